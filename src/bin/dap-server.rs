@@ -1,0 +1,161 @@
+//! dap-server: loads the model, starts the executor lanes, serves gRPC (Planner, health,
+//! reflection) and /metrics on its own port.
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use clap::Parser;
+use dap::config::Config;
+use dap::engine::{runtime, Model};
+use dap::metrics::Metrics;
+use dap::proto::planner_server::PlannerServer;
+use dap::scheduler::Scheduler;
+use dap::service::PlannerService;
+
+#[derive(Parser, Debug)]
+#[command(name = "dap-server", version, about = "Serves the DAP planner over gRPC")]
+struct Args {
+    /// gRPC listen address [default: 127.0.0.1:50051].
+    #[arg(long, env = "DAP_ADDR")]
+    addr: Option<String>,
+    /// Prometheus /metrics listen address [default: 127.0.0.1:9090].
+    #[arg(long, env = "DAP_METRICS_ADDR")]
+    metrics_addr: Option<String>,
+    /// Model directory with manifest.json [default: models/dap-fixture].
+    #[arg(long, env = "DAP_MODEL_DIR")]
+    model_dir: Option<PathBuf>,
+    /// TOML configuration file; the environment and flags override it.
+    #[arg(long, env = "DAP_CONFIG")]
+    config: Option<PathBuf>,
+    /// Log format: text or json.
+    #[arg(long)]
+    log_format: Option<String>,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+}
+
+fn effective_config(a: &Args) -> Result<Config, String> {
+    let mut c = Config::load(a.config.as_deref())?;
+    if let Some(v) = &a.addr {
+        c.addr = v.clone();
+    }
+    if let Some(v) = &a.metrics_addr {
+        c.metrics_addr = v.clone();
+    }
+    if let Some(v) = &a.model_dir {
+        c.model_dir = v.clone();
+    }
+    if let Some(v) = &a.log_format {
+        c.log.format = v.clone();
+    }
+    c.validate()?;
+    Ok(c)
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let cfg = match effective_config(&args) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("dap-server: invalid configuration: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    if args.print_config {
+        match toml::to_string_pretty(&cfg) {
+            Ok(s) => {
+                print!("{s}");
+                return ExitCode::SUCCESS;
+            }
+            Err(e) => {
+                eprintln!("dap-server: cannot print the configuration: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+    }
+    dap::telemetry::init(&cfg.log.format);
+    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("dap-server: cannot start the async runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match rt.block_on(run(cfg)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e}");
+            eprintln!("dap-server: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+            }
+            Err(_) => {
+                let _ = ctrl_c.await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}
+
+async fn run(cfg: Config) -> Result<(), String> {
+    let model = Arc::new(Model::load(&cfg.model_dir).map_err(|e| e.to_string())?);
+    let m = &model.manifest;
+    let env = runtime::environment(Some(&cfg.ort_dylib_path))?;
+    let metrics = Arc::new(Metrics::new().map_err(|e| format!("metrics: {e}"))?);
+    metrics.model_info.with_label_values(&[&m.name, &m.version]).set(1);
+    let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), cfg.post_tune.clone(), metrics.clone())
+        .map_err(|e| e.to_string())?;
+    tracing::info!(model = %m.name, version = %m.version, dir = %cfg.model_dir.display(), lanes = cfg.scheduler.lanes, "model loaded");
+
+    let metrics_listener = tokio::net::TcpListener::bind(&cfg.metrics_addr)
+        .await
+        .map_err(|e| format!("metrics_addr {}: cannot bind: {e}", cfg.metrics_addr))?;
+    let mm = metrics.clone();
+    tokio::spawn(async move {
+        if let Err(e) = dap::metrics::serve(metrics_listener, mm).await {
+            tracing::error!(error = %e, "metrics endpoint stopped");
+        }
+    });
+
+    let (reporter, health) = tonic_health::server::health_reporter();
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(dap::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| format!("reflection: {e}"))?;
+    let svc = PlannerService { model: model.clone(), scheduler: scheduler.clone(), metrics, limits: cfg.limits.clone() };
+    let max = cfg.limits.max_message_bytes;
+    let planner = PlannerServer::new(svc).max_decoding_message_size(max).max_encoding_message_size(max);
+    reporter.set_serving::<PlannerServer<PlannerService>>().await;
+    reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
+
+    let addr: std::net::SocketAddr = cfg.addr.parse().map_err(|e| format!("addr {}: {e}", cfg.addr))?;
+    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("addr {addr}: cannot bind: {e}"))?;
+    tracing::info!(%addr, metrics = %cfg.metrics_addr, "serving");
+    tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(planner)
+        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async {
+            shutdown_signal().await;
+            tracing::info!("shutting down: draining");
+            reporter.set_not_serving::<PlannerServer<PlannerService>>().await;
+        })
+        .await
+        .map_err(|e| format!("server: {e}"))?;
+    scheduler.close();
+    Ok(())
+}

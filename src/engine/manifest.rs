@@ -1,0 +1,221 @@
+//! `manifest.json`: the contract between the exported graphs and the server (DESIGN.md, "ONNX
+//! graph contract"). Everything the server needs about the model is read from here.
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+use crate::error::ModelError;
+use crate::tokens::{ActionTokenizer, Vocab};
+
+pub const SCHEMA_VERSION: u32 = 1;
+pub const PLANNER_INPUTS: [&str; 8] =
+    ["input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "past_key", "past_value", "logit_index"];
+pub const PLANNER_OUTPUTS: [&str; 3] = ["logits", "present_key", "present_value"];
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct RasterSpec {
+    pub channels: Vec<String>,
+    pub height: u32,
+    pub width: u32,
+    pub meters_per_pixel: f64,
+    pub ego_row: u32,
+    pub ego_col: u32,
+    pub orientation: String,
+    pub lane_centre_channel: String,
+}
+
+impl RasterSpec {
+    pub fn num_channels(&self) -> usize {
+        self.channels.len()
+    }
+    /// Bytes of one uint8 C×H×W raster.
+    pub fn bytes(&self) -> usize {
+        self.channels.len() * self.height as usize * self.width as usize
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct VocabSpec {
+    pub size: usize,
+    pub command: [usize; 2],
+    pub bev: [usize; 2],
+    pub action: [usize; 2],
+    pub query: usize,
+    pub pad: usize,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct ActionSpec {
+    pub kappa_edges: Vec<f64>,
+    pub kappa_centers: Vec<f64>,
+    pub accel_centers: Vec<f64>,
+    pub accel_min: f64,
+    pub accel_step: f64,
+    pub eps_speed: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct ModelDims {
+    pub n_layers: usize,
+    pub n_heads: usize,
+    pub d_model: usize,
+    pub head_dim: usize,
+    pub n_experts: usize,
+    pub expert_top_k: usize,
+    pub d_expert: usize,
+    pub parameters: u64,
+    pub flops_per_plan: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct GraphSpec {
+    pub file: String,
+    pub sha256: String,
+    pub inputs: Vec<String>,
+    pub outputs: Vec<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Graphs {
+    pub bev_encoder: GraphSpec,
+    pub bev_decoder: GraphSpec,
+    pub planner: GraphSpec,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Manifest {
+    pub schema_version: u32,
+    pub name: String,
+    pub version: String,
+    pub history_steps: usize,
+    pub horizon_steps: usize,
+    pub dt_s: f64,
+    pub bev_tokens_per_step: usize,
+    pub codebook_size: usize,
+    pub raster: RasterSpec,
+    pub vocab: VocabSpec,
+    pub actions: ActionSpec,
+    pub model: ModelDims,
+    pub graphs: Graphs,
+}
+
+impl Manifest {
+    /// Reads and checks `dir/manifest.json`; every error names the file and the problem.
+    pub fn load(dir: &Path) -> Result<(Self, PathBuf), ModelError> {
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| ModelError::file(&path, format!("cannot read: {e}")))?;
+        let m: Manifest =
+            serde_json::from_str(&text).map_err(|e| ModelError::file(&path, format!("invalid manifest: {e}")))?;
+        m.check().map_err(|e| ModelError::file(&path, e))?;
+        Ok((m, path))
+    }
+
+    fn check(&self) -> Result<(), String> {
+        if self.schema_version != SCHEMA_VERSION {
+            return Err(format!("schema_version {} is not supported (expected {SCHEMA_VERSION})", self.schema_version));
+        }
+        let pos = |name: &str, v: usize| if v == 0 { Err(format!("{name}: must be > 0")) } else { Ok(()) };
+        pos("history_steps", self.history_steps)?;
+        pos("horizon_steps", self.horizon_steps)?;
+        pos("bev_tokens_per_step", self.bev_tokens_per_step)?;
+        pos("codebook_size", self.codebook_size)?;
+        if !(self.dt_s.is_finite() && self.dt_s > 0.0) {
+            return Err(format!("dt_s: expected a positive number, got {}", self.dt_s));
+        }
+        let r = &self.raster;
+        if r.channels.is_empty() || r.height == 0 || r.width == 0 {
+            return Err("raster: channels, height and width must be non-empty".into());
+        }
+        if r.ego_row >= r.height || r.ego_col >= r.width {
+            return Err(format!("raster: ego pixel ({}, {}) outside {}x{}", r.ego_row, r.ego_col, r.height, r.width));
+        }
+        if !(r.meters_per_pixel.is_finite() && r.meters_per_pixel > 0.0) {
+            return Err("raster.meters_per_pixel: expected a positive number".into());
+        }
+        if !r.channels.iter().any(|c| *c == r.lane_centre_channel) {
+            return Err(format!("raster.lane_centre_channel: {:?} is not one of the channels", r.lane_centre_channel));
+        }
+        let a = &self.actions;
+        if a.kappa_centers.is_empty() || a.kappa_edges.len() != a.kappa_centers.len() + 1 {
+            return Err("actions: kappa_edges must have one more entry than kappa_centers".into());
+        }
+        if a.kappa_edges.windows(2).any(|w| !(w[0] < w[1])) {
+            return Err("actions.kappa_edges: must be strictly increasing".into());
+        }
+        if a.accel_centers.is_empty() || !(a.accel_step > 0.0) || !(a.eps_speed > 0.0) {
+            return Err("actions: accel_centers, accel_step and eps_speed must be set".into());
+        }
+        let v = self.vocab();
+        v.check()?;
+        if v.n_codes != self.codebook_size {
+            return Err(format!("vocab.bev: {} codes, codebook_size {}", v.n_codes, self.codebook_size));
+        }
+        let na = a.kappa_centers.len() * a.accel_centers.len();
+        if v.n_actions != na {
+            return Err(format!("vocab.action: {} tokens, the κ–a grid has {na}", v.n_actions));
+        }
+        if v.n_commands != 4 {
+            return Err(format!("vocab.command: expected the 4 DrivingCommand values, got {}", v.n_commands));
+        }
+        let d = &self.model;
+        if d.n_heads * d.head_dim != d.d_model || d.n_layers == 0 {
+            return Err(format!("model: n_heads {} x head_dim {} != d_model {}", d.n_heads, d.head_dim, d.d_model));
+        }
+        let io = |g: &GraphSpec, name: &str, ins: &[&str], outs: &[&str]| {
+            if g.inputs != ins || g.outputs != outs {
+                Err(format!("graphs.{name}: inputs {:?} / outputs {:?}, expected {ins:?} / {outs:?}", g.inputs, g.outputs))
+            } else {
+                Ok(())
+            }
+        };
+        io(&self.graphs.bev_encoder, "bev_encoder", &["bev"], &["tokens"])?;
+        io(&self.graphs.bev_decoder, "bev_decoder", &["tokens"], &["bev"])?;
+        io(&self.graphs.planner, "planner", &PLANNER_INPUTS, &PLANNER_OUTPUTS)?;
+        Ok(())
+    }
+
+    pub fn vocab(&self) -> Vocab {
+        let v = &self.vocab;
+        Vocab {
+            size: v.size,
+            command_start: v.command[0],
+            n_commands: v.command[1],
+            bev_start: v.bev[0],
+            n_codes: v.bev[1],
+            action_start: v.action[0],
+            n_actions: v.action[1],
+            query: v.query,
+            pad: v.pad,
+        }
+    }
+
+    pub fn action_tokenizer(&self) -> ActionTokenizer {
+        let a = &self.actions;
+        ActionTokenizer::new(
+            a.kappa_edges.clone(),
+            a.kappa_centers.clone(),
+            a.accel_centers.clone(),
+            a.accel_min,
+            a.accel_step,
+            a.eps_speed,
+            self.dt_s,
+        )
+    }
+
+    pub fn lane_channel_index(&self) -> usize {
+        let r = &self.raster;
+        r.channels.iter().position(|c| *c == r.lane_centre_channel).unwrap_or(0)
+    }
+}
+
+/// Reads a graph file and checks its sha256 against the manifest.
+pub fn read_graph(dir: &Path, g: &GraphSpec) -> Result<(Vec<u8>, PathBuf), ModelError> {
+    let path = dir.join(&g.file);
+    let bytes = std::fs::read(&path).map_err(|e| ModelError::file(&path, format!("cannot read: {e}")))?;
+    let got = hex::encode(Sha256::digest(&bytes));
+    if !got.eq_ignore_ascii_case(&g.sha256) {
+        return Err(ModelError::file(&path, format!("sha256 {got} does not match the manifest's {}", g.sha256)));
+    }
+    Ok((bytes, path))
+}

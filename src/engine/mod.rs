@@ -1,0 +1,220 @@
+//! The model engine: manifest, graphs, encode, decode, sample. One [`Executor`] per lane owns
+//! its ONNX Runtime sessions and plans whole batches of rows at once.
+pub mod decode;
+pub mod graphs;
+pub mod layout;
+pub mod manifest;
+pub mod runtime;
+pub mod sample;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::error::ModelError;
+use crate::post_tune::{post_tune, LaneMap, Pose, PostTuneConfig};
+use crate::tokens::{ActionTokenizer, KinematicPoint, Vocab};
+use decode::{DecodeStats, Forced, KvDims, Row};
+use graphs::{Graphs, SessionOptions};
+use layout::Layout;
+use manifest::Manifest;
+use sample::{Sampler, SamplingParams};
+
+/// A loaded, checked model directory (immutable, shared by every lane).
+pub struct Model {
+    pub manifest: Manifest,
+    pub dir: PathBuf,
+    pub vocab: Vocab,
+    pub tokenizer: ActionTokenizer,
+    pub layout: Layout,
+}
+
+impl Model {
+    pub fn load(dir: &Path) -> Result<Self, ModelError> {
+        let (manifest, _) = Manifest::load(dir)?;
+        let vocab = manifest.vocab();
+        let layout = Layout { vocab, h: manifest.history_steps, t: manifest.horizon_steps, m: manifest.bev_tokens_per_step };
+        Ok(Self { tokenizer: manifest.action_tokenizer(), vocab, layout, dir: dir.to_path_buf(), manifest })
+    }
+
+    pub fn kv_dims(&self) -> KvDims {
+        let d = &self.manifest.model;
+        KvDims { layers: d.n_layers, heads: d.n_heads, head_dim: d.head_dim }
+    }
+}
+
+/// One validated scene, as the engine takes it.
+#[derive(Debug, Clone)]
+pub struct PlanInput {
+    /// DrivingCommand value, 0 … 3.
+    pub command: usize,
+    /// H history poses (x, y, yaw), oldest first, in the ego frame at t = 0.
+    pub poses: Vec<[f64; 3]>,
+    /// Current speed (m/s), the start of the detokenizer's integration.
+    pub speed: f64,
+    /// H uint8 C×H×W rasters, concatenated.
+    pub bev: Vec<u8>,
+    pub sampling: SamplingParams,
+    /// Candidates to sample (≥ 1); the one with the highest log-probability is returned.
+    pub num_samples: usize,
+    pub skip_post_tuning: bool,
+    /// Teacher forcing, for parity checks.
+    pub forced: Option<Forced>,
+    pub record_logits: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct Candidate {
+    pub points: Vec<KinematicPoint>,
+    pub raw: Vec<KinematicPoint>,
+    pub action_tokens: Vec<u32>,
+    pub bev_tokens: Vec<Vec<u32>>,
+    pub log_prob: f64,
+    pub bev_logits: Vec<f32>,
+    pub action_logits: Vec<f32>,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+pub struct EngineTiming {
+    pub encode_s: f64,
+    pub decode_s: f64,
+    pub post_tune_s: f64,
+    /// Seconds inside ONNX Runtime, all graphs.
+    pub runtime_s: f64,
+    pub forward_calls: u32,
+    pub batch_size: u32,
+}
+
+#[derive(Debug, Clone)]
+pub struct PlanOutput {
+    /// Best first.
+    pub candidates: Vec<Candidate>,
+    /// [H*M] BEV codes of the history rasters.
+    pub history_codes: Vec<i64>,
+    pub timing: EngineTiming,
+}
+
+/// Seed of candidate k of a request: distinct streams from one request seed.
+fn candidate_seed(seed: u64, k: usize) -> u64 {
+    seed.wrapping_add((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+pub struct Executor {
+    pub graphs: Graphs,
+}
+
+impl Executor {
+    pub fn open(model: &Model, env: &ort::environment::Environment, opt: &SessionOptions) -> Result<Self, ModelError> {
+        Ok(Self { graphs: Graphs::open(env, &model.dir, &model.manifest, opt)? })
+    }
+
+    /// Plans a batch; an ONNX Runtime failure fails the whole batch.
+    pub fn plan(&mut self, model: &Model, inputs: &[PlanInput], pt: &PostTuneConfig) -> Result<Vec<PlanOutput>, String> {
+        let m = &model.manifest;
+        let lay = &model.layout;
+        let (h, mt) = (lay.h, lay.m);
+        let r = &m.raster;
+        let frame = r.bytes();
+        // Encode: every history raster of every scene in one encoder call.
+        let t0 = Instant::now();
+        let n_frames = inputs.len() * h;
+        let mut bev = Vec::with_capacity(n_frames * frame);
+        for inp in inputs {
+            if inp.bev.len() != h * frame {
+                return Err(format!("scene has {} raster bytes, expected {}", inp.bev.len(), h * frame));
+            }
+            bev.extend(inp.bev.iter().map(|b| *b as f32 * (1.0 / 255.0)));
+        }
+        let shape = [n_frames, r.num_channels(), r.height as usize, r.width as usize];
+        let (codes, enc_rt) = self.graphs.encode(bev, shape)?;
+        if codes.len() != n_frames * mt || codes.iter().any(|c| *c < 0 || *c as usize >= m.codebook_size) {
+            return Err(format!("bev_encoder returned {} tokens (expected {}) or codes outside 0..{}", codes.len(), n_frames * mt, m.codebook_size));
+        }
+        let encode_s = t0.elapsed().as_secs_f64();
+
+        // Rows: num_samples per scene, each with its own seeded sampler.
+        let t1 = Instant::now();
+        let mut rows = Vec::new();
+        let mut owner = Vec::new();
+        for (i, inp) in inputs.iter().enumerate() {
+            let hist_codes = &codes[i * h * mt..(i + 1) * h * mt];
+            let hist_actions = model.tokenizer.tokenize(&inp.poses);
+            let prefix = lay.prefix(inp.command, hist_codes, &hist_actions);
+            for k in 0..inp.num_samples.max(1) {
+                let params = SamplingParams { seed: candidate_seed(inp.sampling.seed, k), ..inp.sampling };
+                rows.push(Row { prefix: prefix.clone(), sampler: Sampler::new(params), forced: inp.forced.as_ref(), record_logits: inp.record_logits });
+                owner.push(i);
+            }
+        }
+        let (outs, stats): (_, DecodeStats) = decode::decode(&mut self.graphs, lay, model.kv_dims(), &mut rows)?;
+        let decode_s = t1.elapsed().as_secs_f64();
+
+        // Detokenize and post-tune.
+        let t2 = Instant::now();
+        let lane_ch = m.lane_channel_index();
+        let plane = r.height as usize * r.width as usize;
+        let mut results: Vec<PlanOutput> = inputs
+            .iter()
+            .enumerate()
+            .map(|(i, _)| PlanOutput {
+                candidates: Vec::new(),
+                history_codes: codes[i * h * mt..(i + 1) * h * mt].to_vec(),
+                timing: EngineTiming::default(),
+            })
+            .collect();
+        for (out, &i) in outs.into_iter().zip(&owner) {
+            let inp = &inputs[i];
+            let raw = model
+                .tokenizer
+                .detokenize(&out.actions, inp.speed)
+                .ok_or_else(|| "planner sampled an action token outside the action range".to_string())?;
+            let points = if inp.skip_post_tuning {
+                raw.clone()
+            } else {
+                // Lane-centre likelihood map from the current (last) raster.
+                let cur = &inp.bev[(h - 1) * frame..h * frame];
+                let lane: Vec<f32> = cur[lane_ch * plane..(lane_ch + 1) * plane].iter().map(|b| *b as f32 / 255.0).collect();
+                let map = LaneMap {
+                    data: &lane,
+                    height: r.height as usize,
+                    width: r.width as usize,
+                    meters_per_pixel: r.meters_per_pixel,
+                    ego_row: r.ego_row as usize,
+                    ego_col: r.ego_col as usize,
+                };
+                let raw_poses: Vec<Pose> = raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect();
+                let tuned = post_tune(&raw_poses, Some(&map), pt, m.dt_s);
+                let xyz: Vec<[f64; 3]> = tuned.iter().map(|p| [p.x, p.y, p.yaw]).collect();
+                let kin = model.tokenizer.kinematics(&xyz);
+                tuned
+                    .iter()
+                    .zip(kin)
+                    .map(|(p, (speed, curvature, acceleration))| KinematicPoint { x: p.x, y: p.y, yaw: p.yaw, speed, curvature, acceleration })
+                    .collect()
+            };
+            results[i].candidates.push(Candidate {
+                points,
+                raw,
+                action_tokens: out.actions,
+                bev_tokens: out.bev,
+                log_prob: out.log_prob,
+                bev_logits: out.bev_logits,
+                action_logits: out.action_logits,
+            });
+        }
+        let post_tune_s = t2.elapsed().as_secs_f64();
+        let n = inputs.len().max(1) as f64;
+        for res in &mut results {
+            // Best first; a stable sort keeps candidate order among equal scores.
+            res.candidates.sort_by(|a, b| b.log_prob.total_cmp(&a.log_prob));
+            res.timing = EngineTiming {
+                encode_s,
+                decode_s,
+                post_tune_s: post_tune_s / n,
+                runtime_s: enc_rt + stats.runtime_s,
+                forward_calls: stats.forward_calls,
+                batch_size: rows.len() as u32,
+            };
+        }
+        Ok(results)
+    }
+}

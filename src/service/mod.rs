@@ -1,0 +1,191 @@
+//! gRPC handlers: convert, validate, call the scheduler, convert back. The work lives below.
+pub mod status;
+pub mod validate;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tonic::{Request, Response, Status};
+
+use crate::config::Limits;
+use crate::engine::{Candidate, Model, PlanOutput};
+use crate::error::PlanError;
+use crate::metrics::Metrics;
+use crate::proto::{
+    planner_server::Planner, BevForecast, GetModelInfoRequest, ModelInfo, PlanRequest, PlanResponse, Pose2D,
+    RasterSpec, Timing, Trajectory, TrajectoryPoint,
+};
+use crate::scheduler::Scheduler;
+use crate::tokens::KinematicPoint;
+
+pub struct PlannerService {
+    pub model: Arc<Model>,
+    pub scheduler: Scheduler,
+    pub metrics: Arc<Metrics>,
+    pub limits: Limits,
+}
+
+/// Parses a `grpc-timeout` header value ("<digits><unit>", unit one of H M S m u n).
+pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
+    if v.len() < 2 || v.len() > 9 {
+        return None;
+    }
+    let (num, unit) = v.split_at(v.len() - 1);
+    let n: u64 = num.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n.checked_mul(3600)?),
+        "M" => Duration::from_secs(n.checked_mul(60)?),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+fn point(t: f64, p: &KinematicPoint) -> TrajectoryPoint {
+    TrajectoryPoint {
+        t,
+        pose: Some(Pose2D { x: p.x, y: p.y, yaw: p.yaw }),
+        speed: p.speed,
+        curvature: p.curvature,
+        acceleration: p.acceleration,
+    }
+}
+
+fn trajectory(dt: f64, pts: &[KinematicPoint], c: &Candidate) -> Trajectory {
+    Trajectory {
+        points: pts.iter().enumerate().map(|(i, p)| point((i + 1) as f64 * dt, p)).collect(),
+        action_tokens: c.action_tokens.clone(),
+        log_prob: c.log_prob,
+    }
+}
+
+impl PlannerService {
+    fn response(&self, req: &PlanRequest, out: PlanOutput, queue_s: f64, total_s: f64) -> Result<PlanResponse, PlanError> {
+        let m = &self.model.manifest;
+        let dt = m.dt_s;
+        let mut cands = out.candidates.into_iter();
+        let best = cands.next().ok_or_else(|| PlanError::Internal("no candidate decoded".into()))?;
+        let bev_forecast = if req.return_bev_forecast {
+            best.bev_tokens.iter().enumerate().map(|(i, t)| BevForecast { step: (i + 1) as u32, tokens: t.clone() }).collect()
+        } else {
+            Vec::new()
+        };
+        let t = out.timing;
+        Ok(PlanResponse {
+            scene_id: req.scene_id.clone(),
+            trajectory: Some(trajectory(dt, &best.points, &best)),
+            raw_trajectory: Some(trajectory(dt, &best.raw, &best)),
+            candidates: cands.map(|c| trajectory(dt, &c.points, &c)).collect(),
+            bev_forecast,
+            timing: Some(Timing {
+                queue_s,
+                encode_s: t.encode_s,
+                decode_s: t.decode_s,
+                post_tune_s: t.post_tune_s,
+                total_s,
+                forward_calls: t.forward_calls,
+                batch_size: t.batch_size,
+                runtime_s: t.runtime_s,
+            }),
+            model: m.name.clone(),
+            model_version: m.version.clone(),
+        })
+    }
+
+    fn finish<T>(&self, method: &str, start: Instant, r: Result<T, PlanError>) -> Result<Response<T>, Status> {
+        let code = match &r {
+            Ok(_) => tonic::Code::Ok,
+            Err(e) => status::code(e),
+        };
+        let label = status::label(code);
+        self.metrics.requests.with_label_values(&[method, label]).inc();
+        self.metrics.request_duration.with_label_values(&[method, label]).observe(start.elapsed().as_secs_f64());
+        match r {
+            Ok(v) => Ok(Response::new(v)),
+            Err(e) => {
+                if code == tonic::Code::InvalidArgument || code == tonic::Code::NotFound {
+                    self.metrics.rejected.with_label_values(&["invalid"]).inc();
+                }
+                Err(status::to_status(&e))
+            }
+        }
+    }
+}
+
+#[tonic::async_trait]
+impl Planner for PlannerService {
+    async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {
+        let start = Instant::now();
+        self.metrics.inflight.inc();
+        let deadline = request
+            .metadata()
+            .get("grpc-timeout")
+            .and_then(|v| v.to_str().ok())
+            .and_then(parse_grpc_timeout)
+            .map(|d| start + d);
+        let req = request.into_inner();
+        let span = tracing::info_span!("plan", scene_id = %req.scene_id);
+        let _g = span.enter();
+        let r = async {
+            let input = validate::validate(&req, &self.model, &self.limits)?;
+            let (out, queue_s) = self.scheduler.submit(input, deadline).await?;
+            self.response(&req, out, queue_s, start.elapsed().as_secs_f64())
+        }
+        .await;
+        self.metrics.inflight.dec();
+        if let Err(e) = &r {
+            tracing::debug!(error = %e, "plan refused");
+        }
+        self.finish("Plan", start, r)
+    }
+
+    async fn get_model_info(&self, _request: Request<GetModelInfoRequest>) -> Result<Response<ModelInfo>, Status> {
+        let start = Instant::now();
+        let m = &self.model.manifest;
+        let r = &m.raster;
+        let info = ModelInfo {
+            name: m.name.clone(),
+            version: m.version.clone(),
+            history_steps: m.history_steps as u32,
+            horizon_steps: m.horizon_steps as u32,
+            step_seconds: m.dt_s,
+            bev_tokens_per_step: m.bev_tokens_per_step as u32,
+            codebook_size: m.codebook_size as u32,
+            raster: Some(RasterSpec {
+                channels: r.channels.clone(),
+                height: r.height,
+                width: r.width,
+                meters_per_pixel: r.meters_per_pixel,
+                ego_row: r.ego_row,
+                ego_col: r.ego_col,
+            }),
+            curvature_bins: m.actions.kappa_centers.len() as u32,
+            acceleration_bins: m.actions.accel_centers.len() as u32,
+            parameters: m.model.parameters,
+            flops_per_plan: m.model.flops_per_plan,
+            layers: m.model.n_layers as u32,
+            d_model: m.model.d_model as u32,
+            experts: m.model.n_experts as u32,
+            experts_top_k: m.model.expert_top_k as u32,
+            vocab_size: m.vocab.size as u32,
+        };
+        self.finish("GetModelInfo", start, Ok(info))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeout_units() {
+        assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
+        assert_eq!(parse_grpc_timeout("2S"), Some(Duration::from_secs(2)));
+        assert_eq!(parse_grpc_timeout("5u"), Some(Duration::from_micros(5)));
+        assert_eq!(parse_grpc_timeout("x"), None);
+        assert_eq!(parse_grpc_timeout("10q"), None);
+        assert_eq!(parse_grpc_timeout("1234567890S"), None);
+    }
+}

@@ -1,0 +1,121 @@
+//! Request validation: shapes, lengths, finiteness and enums, checked before anything is
+//! allocated from client-given sizes. Each error names the field's path and what was expected.
+use crate::config::Limits;
+use crate::engine::sample::SamplingParams;
+use crate::engine::{Model, PlanInput};
+use crate::error::PlanError;
+use crate::proto::{DrivingCommand, PlanRequest};
+
+/// Tolerance on history timestamps (s) and on the current pose being the frame origin.
+const T_TOL: f64 = 0.05;
+const ORIGIN_TOL: f64 = 1e-2;
+
+fn finite(field: String, v: f64) -> Result<f64, PlanError> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(PlanError::invalid(field, format!("expected a finite number, got {v}")))
+    }
+}
+
+/// FNV-1a: a stable seed from the scene id when the request gives none.
+pub fn seed_from_scene(scene_id: &str) -> u64 {
+    scene_id.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<PlanInput, PlanError> {
+    let m = &model.manifest;
+    if !req.model.is_empty() && req.model != m.name {
+        return Err(PlanError::ModelNotFound(req.model.clone()));
+    }
+    let command = DrivingCommand::try_from(req.command).map_err(|_| {
+        PlanError::invalid("command", format!("unknown DrivingCommand value {}, expected 0..3", req.command))
+    })? as usize;
+
+    let h = m.history_steps;
+    if req.ego_history.len() != h {
+        return Err(PlanError::invalid(
+            "ego_history",
+            format!("expected {h} entries (oldest first, the last at t = 0), got {}", req.ego_history.len()),
+        ));
+    }
+    let mut poses = Vec::with_capacity(h);
+    let mut speed = 0.0;
+    for (i, e) in req.ego_history.iter().enumerate() {
+        let f = |name: &str| format!("ego_history[{i}].{name}");
+        let p = e.pose.as_ref().ok_or_else(|| PlanError::invalid(f("pose"), "required"))?;
+        let (x, y, yaw) = (finite(f("pose.x"), p.x)?, finite(f("pose.y"), p.y)?, finite(f("pose.yaw"), p.yaw)?);
+        let t = finite(f("t"), e.t)?;
+        let want_t = (i as f64 - (h - 1) as f64) * m.dt_s;
+        if (t - want_t).abs() > T_TOL {
+            return Err(PlanError::invalid(
+                f("t"),
+                format!("expected {want_t:.2} s (oldest first, {} s apart, the last at 0), got {t}", m.dt_s),
+            ));
+        }
+        speed = finite(f("speed"), e.speed)?;
+        if speed < 0.0 {
+            return Err(PlanError::invalid(f("speed"), format!("expected >= 0, got {speed}")));
+        }
+        finite(f("acceleration"), e.acceleration)?;
+        poses.push([x, y, yaw]);
+    }
+    if let Some(last) = poses.last() {
+        if last[0].abs() > ORIGIN_TOL || last[1].abs() > ORIGIN_TOL || last[2].abs() > ORIGIN_TOL {
+            return Err(PlanError::invalid(
+                format!("ego_history[{}].pose", h - 1),
+                format!("expected the origin (0, 0, 0): poses are in the ego frame at t = 0, got ({}, {}, {})", last[0], last[1], last[2]),
+            ));
+        }
+    }
+
+    let r = &m.raster;
+    if req.bev_history.len() != h {
+        return Err(PlanError::invalid("bev_history", format!("expected {h} rasters, got {}", req.bev_history.len())));
+    }
+    let (c, hh, w) = (r.num_channels() as u64, r.height as u64, r.width as u64);
+    let frame = r.bytes();
+    let mut bev = Vec::with_capacity(h * frame);
+    for (i, b) in req.bev_history.iter().enumerate() {
+        // Compare the dimensions before any product of client-given numbers is formed.
+        if (b.channels as u64, b.height as u64, b.width as u64) != (c, hh, w) || b.data.len() != frame {
+            return Err(PlanError::invalid(
+                format!("bev_history[{i}]"),
+                format!(
+                    "expected {c}x{hh}x{w} uint8 ({frame} bytes, channels {:?}), got {}x{}x{} with {} bytes",
+                    r.channels,
+                    b.channels,
+                    b.height,
+                    b.width,
+                    b.data.len()
+                ),
+            ));
+        }
+        bev.extend_from_slice(&b.data);
+    }
+
+    let s = req.sampling.clone().unwrap_or_default();
+    let temperature = s.temperature;
+    if !temperature.is_finite() || temperature < 0.0 {
+        return Err(PlanError::invalid("sampling.temperature", format!("expected a finite value >= 0 (0 = greedy), got {temperature}")));
+    }
+    if !s.top_p.is_finite() || !(0.0..=1.0).contains(&s.top_p) {
+        return Err(PlanError::invalid("sampling.top_p", format!("expected a value in [0, 1], got {}", s.top_p)));
+    }
+    let max = limits.max_num_samples;
+    if s.num_samples > max {
+        return Err(PlanError::invalid("sampling.num_samples", format!("expected 0..{max}, got {}", s.num_samples)));
+    }
+    let seed = if s.seed == 0 { seed_from_scene(&req.scene_id) } else { s.seed };
+    Ok(PlanInput {
+        command,
+        poses,
+        speed,
+        bev,
+        sampling: SamplingParams { temperature, top_k: s.top_k, top_p: s.top_p, seed },
+        num_samples: s.num_samples.max(1) as usize,
+        skip_post_tuning: req.skip_post_tuning,
+        forced: None,
+        record_logits: false,
+    })
+}

@@ -1,0 +1,1 @@
+"""DAP: discrete-token autoregressive planner. Training, ONNX export and reference decoding."""

@@ -1,0 +1,122 @@
+"""κ–a action tokenizer (paper §3.1a, Eq. 2–3) and its detokenizer.
+
+Conventions (shared with the Rust server, src/tokens/action.rs, checked on shared vectors):
+- `kappa_accel(poses, dt)` is Eq. 2–3 over N poses: pair j describes the segment j → j+1, and
+  the last pair copies the one before it (a_{N-1} = a_{N-2}, κ_{N-1} = κ_{N-2}).
+- History: the H history poses give H tokens, A_{-H+1} … A_0, in order.
+- Future: the T+1 poses p_0 … p_T give pairs 0 … T-1, which are A_1 … A_T (A_{t+1} moves the
+  ego from p_t to p_{t+1}).
+- `detokenize` integrates A_1 … A_T from the pose at t = 0 and the current speed.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from typing import Sequence
+
+from .config import ActionSpec
+
+
+def wrap(a: float) -> float:
+    """Map an angle to (-π, π]."""
+    a = math.fmod(a + math.pi, 2.0 * math.pi)
+    if a <= 0.0:
+        a += 2.0 * math.pi
+    return a - math.pi
+
+
+def node_speeds(poses: Sequence[Sequence[float]], dt: float) -> list[float]:
+    """Finite-difference segment speeds s_t, trapezoidally smoothed onto the nodes (Eq. 2)."""
+    n = len(poses)
+    if n < 2:
+        return [0.0] * n
+    s = [math.hypot(poses[t + 1][0] - poses[t][0], poses[t + 1][1] - poses[t][1]) / dt
+         for t in range(n - 1)]
+    v = [s[0]] + [0.5 * (s[t - 1] + s[t]) for t in range(1, n - 1)] + [s[-1]]
+    return v
+
+
+def kappa_accel(poses: Sequence[Sequence[float]], dt: float, eps: float) -> list[tuple[float, float]]:
+    """Eq. 2–3: (κ_t, a_t) per pose; the last pair copies the one before it."""
+    n = len(poses)
+    if n < 2:
+        return [(0.0, 0.0)] * n
+    v = node_speeds(poses, dt)
+    out = []
+    for t in range(n - 1):
+        a = (v[t + 1] - v[t]) / dt  # Eq. 2
+        v_mid = 0.5 * (v[t] + v[t + 1])
+        kappa = wrap(poses[t + 1][2] - poses[t][2]) / (dt * max(v_mid, eps))  # Eq. 3
+        out.append((kappa, a))
+    out.append(out[-1])
+    return out
+
+
+class ActionTokenizer:
+    """Packs (κ, a) into S = iκ·A + ia (paper Eq. 4) and back to the bin centres."""
+
+    def __init__(self, spec: ActionSpec, dt: float):
+        self.spec = spec
+        self.dt = dt
+        self.kappa_edges = spec.kappa_edges()
+        self.kappa_centers = spec.kappa_centers()
+        self.accel_centers = spec.accel_centers()
+        self.n_kappa = len(self.kappa_centers)
+        self.n_accel = len(self.accel_centers)
+
+    @property
+    def num_tokens(self) -> int:
+        return self.n_kappa * self.n_accel
+
+    def kappa_index(self, kappa: float) -> int:
+        # Interior edges only: values beyond the grid fall into the outer bins.
+        return bisect.bisect_right(self.kappa_edges[1:-1], kappa)
+
+    def accel_index(self, a: float) -> int:
+        i = math.floor((a - self.spec.accel_min) / self.spec.accel_step)
+        return min(max(i, 0), self.n_accel - 1)
+
+    def pack(self, kappa: float, a: float) -> int:
+        return self.kappa_index(kappa) * self.n_accel + self.accel_index(a)  # Eq. 4
+
+    def unpack(self, token: int) -> tuple[float, float]:
+        if not 0 <= token < self.num_tokens:
+            raise ValueError(f"action token {token} out of range 0..{self.num_tokens - 1}")
+        return self.kappa_centers[token // self.n_accel], self.accel_centers[token % self.n_accel]
+
+    def tokenize(self, poses: Sequence[Sequence[float]]) -> list[int]:
+        return [self.pack(k, a) for k, a in kappa_accel(poses, self.dt, self.spec.eps_speed)]
+
+    def tokenize_history(self, history: Sequence[Sequence[float]]) -> list[int]:
+        """A_{-H+1} … A_0 from the H history poses."""
+        return self.tokenize(history)
+
+    def tokenize_future(self, current: Sequence[float], future: Sequence[Sequence[float]]) -> list[int]:
+        """A_1 … A_T from p_0 and the T future poses."""
+        return self.tokenize([current, *future])[: len(future)]
+
+    def detokenize(self, tokens: Sequence[int], v0: float) -> list[dict]:
+        """Integrates A_1 … A_T from the origin pose (0, 0, 0) at speed v0.
+
+        Each step holds its bin-centre (κ, a) for dt: v_{t+1} = max(0, v_t + a·dt), the heading
+        turns by κ·dt·max(v_mid, ε) (Eq. 3 inverted) and the position advances v_mid·dt along
+        the mid-step heading.
+        """
+        x = y = yaw = 0.0
+        v = max(v0, 0.0)
+        out = []
+        for tok in tokens:
+            kappa, a = self.unpack(tok)
+            v_next = max(0.0, v + a * self.dt)
+            v_mid = 0.5 * (v + v_next)
+            dyaw = kappa * self.dt * max(v_mid, self.spec.eps_speed)
+            heading = yaw + 0.5 * dyaw
+            dist = v_mid * self.dt
+            x += dist * math.cos(heading)
+            y += dist * math.sin(heading)
+            yaw = wrap(yaw + dyaw)
+            a_eff = (v_next - v) / self.dt
+            out.append({"x": x, "y": y, "yaw": yaw, "speed": v_next, "curvature": kappa,
+                        "acceleration": a_eff})
+            v = v_next
+        return out

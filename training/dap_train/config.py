@@ -1,0 +1,123 @@
+"""One configuration of the model and its data layout; the manifest is written from it."""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass(frozen=True)
+class RasterSpec:
+    """The semantic BEV raster, in the ego frame at t = 0.
+
+    Pixel (r, c) has its centre at x = (ego_row - r) * mpp, y = (ego_col - c) * mpp:
+    row 0 is the far front, column 0 the far left.
+    """
+
+    channels: tuple[str, ...] = ("drivable", "lane_centerline", "lane_divider", "vehicles", "ego")
+    height: int = 64
+    width: int = 32
+    meters_per_pixel: float = 2.0
+    ego_row: int = 56
+    ego_col: int = 16
+    orientation: str = "row0_front_col0_left"
+
+    @property
+    def num_channels(self) -> int:
+        return len(self.channels)
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    """κ–a discretisation (paper Eq. 2–3): piecewise curvature grid, uniform acceleration grid."""
+
+    # Curvature (1/m): fine steps around zero, coarse outside.
+    kappa_fine_limit: float = 0.02
+    kappa_fine_step: float = 0.0025
+    kappa_coarse_limit: float = 0.2
+    kappa_coarse_step: float = 0.02
+    # Acceleration (m/s²): uniform bins of width accel_step on [accel_min, accel_max].
+    accel_min: float = -6.0
+    accel_max: float = 4.0
+    accel_step: float = 0.5
+    # ε of Eq. 3 (m/s): the speed floor under which curvature is not amplified.
+    eps_speed: float = 0.5
+
+    def kappa_edges(self) -> list[float]:
+        n_fine = round(self.kappa_fine_limit / self.kappa_fine_step)
+        n_coarse = round((self.kappa_coarse_limit - self.kappa_fine_limit) / self.kappa_coarse_step)
+        pos = [i * self.kappa_fine_step for i in range(n_fine + 1)]
+        pos += [self.kappa_fine_limit + (i + 1) * self.kappa_coarse_step for i in range(n_coarse)]
+        return [-p for p in reversed(pos[1:])] + pos
+
+    def kappa_centers(self) -> list[float]:
+        e = self.kappa_edges()
+        return [0.5 * (e[i] + e[i + 1]) for i in range(len(e) - 1)]
+
+    @property
+    def accel_bins(self) -> int:
+        return round((self.accel_max - self.accel_min) / self.accel_step)
+
+    def accel_centers(self) -> list[float]:
+        return [self.accel_min + (i + 0.5) * self.accel_step for i in range(self.accel_bins)]
+
+    @property
+    def kappa_bins(self) -> int:
+        return len(self.kappa_edges()) - 1
+
+    @property
+    def num_actions(self) -> int:
+        return self.kappa_bins * self.accel_bins
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "dap-small"
+    version: str = "0.1.0"
+    history_steps: int = 4  # H
+    horizon_steps: int = 8  # T
+    dt_s: float = 0.5
+    raster: RasterSpec = field(default_factory=RasterSpec)
+    actions: ActionSpec = field(default_factory=ActionSpec)
+    # VQ-VAE
+    codebook_size: int = 256  # K
+    code_dim: int = 32
+    vq_channels: tuple[int, ...] = (32, 64, 64)  # one stride-2 stage each
+    vq_commitment: float = 0.25
+    vq_ema_decay: float = 0.99
+    # Planner transformer
+    n_layers: int = 2
+    n_heads: int = 4
+    d_model: int = 128
+    n_experts: int = 4
+    expert_top_k: int = 2
+    d_expert: int = 256
+    n_commands: int = 4
+
+    @property
+    def latent_hw(self) -> tuple[int, int]:
+        f = 2 ** len(self.vq_channels)
+        return self.raster.height // f, self.raster.width // f
+
+    @property
+    def bev_tokens(self) -> int:  # M
+        h, w = self.latent_hw
+        return h * w
+
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.n_heads
+
+    def validate(self) -> None:
+        f = 2 ** len(self.vq_channels)
+        if self.raster.height % f or self.raster.width % f:
+            raise ValueError(f"raster {self.raster.height}x{self.raster.width} not divisible by {f}")
+        if self.d_model % self.n_heads:
+            raise ValueError("d_model must divide by n_heads")
+        if not 1 <= self.expert_top_k <= self.n_experts:
+            raise ValueError("expert_top_k must be in 1..n_experts")
+        if not math.isclose(self.actions.accel_bins * self.actions.accel_step,
+                            self.actions.accel_max - self.actions.accel_min):
+            raise ValueError("acceleration range must be a whole number of steps")
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,137 @@
+"""Builds the committed test fixtures: a small model of the real architecture, briefly trained
+on procedural scenes, exported to ONNX; fixture scenes with the PyTorch reference decoder's
+greedy tokens and logits; shared κ–a tokenizer test vectors.
+
+    python -m dap_train.fixtures --model-out ../models/dap-fixture --fixtures-out ../tests/fixtures
+"""
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .action_tokens import ActionTokenizer, kappa_accel
+from .config import ModelConfig
+from .decode import TorchBackend, decode, encode_scene_codes
+from .export import export_model
+from .layout import Layout
+from .planner import Planner
+from .synthetic import make_scene
+from .train import SequenceBatch, train_planner, train_vqvae
+from .vqvae import VQVAE
+
+N_FIXTURE_SCENES = 8
+FIXTURE_SEED_BASE = 1_000_000  # fixture scenes are held out from the training seeds
+
+
+def fixture_config() -> ModelConfig:
+    return ModelConfig(name="dap-fixture", version="0.1.0")
+
+
+def scene_to_json(scene, scene_id: str, cfg: ModelConfig) -> dict:
+    H = cfg.history_steps
+    ego = []
+    for i in range(H):
+        x, y, yaw = (float(v) for v in scene.poses[i])
+        ego.append({"pose": {"x": x, "y": y, "yaw": yaw}, "t": (i - (H - 1)) * cfg.dt_s,
+                    "speed": float(scene.speeds[i]), "acceleration": 0.0})
+    r = cfg.raster
+    return {"scene_id": scene_id, "command": int(scene.command), "ego_history": ego,
+            "bev_history": [{"channels": r.num_channels, "height": r.height, "width": r.width,
+                             "data": base64.b64encode(f.astype(np.uint8).tobytes()).decode()}
+                            for f in scene.bev]}
+
+
+def action_vectors(cfg: ModelConfig, rng: np.random.Generator) -> dict:
+    tok = ActionTokenizer(cfg.actions, cfg.dt_s)
+    cases = []
+    for k in range(40):
+        n = int(rng.integers(2, 12))
+        v = float(rng.uniform(0, 30)) if k % 10 else 0.0
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        x = y = 0.0
+        poses = []
+        for _ in range(n):
+            poses.append([x, y, yaw])
+            kap = float(rng.normal(0, 0.05 if k % 7 else 0.5))
+            v = max(0.0, v + float(rng.normal(0, 1.5 if k % 5 else 6.0)) * cfg.dt_s)
+            yaw = (yaw + kap * v * cfg.dt_s + math.pi) % (2 * math.pi) - math.pi
+            x += v * cfg.dt_s * math.cos(yaw)
+            y += v * cfg.dt_s * math.sin(yaw)
+        ka = kappa_accel(poses, cfg.dt_s, cfg.actions.eps_speed)
+        toks = tok.tokenize(poses)
+        v0 = float(rng.uniform(0, 30))
+        det = tok.detokenize(toks, v0)
+        cases.append({"poses": poses, "kappa_accel": [list(p) for p in ka], "tokens": toks, "v0": v0,
+                      "detokenized": [[d["x"], d["y"], d["yaw"], d["speed"], d["curvature"], d["acceleration"]] for d in det]})
+    return {"dt": cfg.dt_s, "cases": cases}
+
+
+def build(model_out: Path, fixtures_out: Path, vq_steps: int, planner_steps: int, n_train: int, seed: int,
+          batch: int = 8) -> None:
+    t0 = time.time()
+    torch.manual_seed(seed)
+    cfg = fixture_config()
+    samples = [make_scene(cfg, seed * 100_000 + i) for i in range(n_train)]
+    scenes = [s for s, _ in samples]
+    futures = [m["future"] for _, m in samples]
+    frames = torch.from_numpy(np.concatenate([s.bev for s in scenes]).astype(np.float32) / 255.0)
+    print(f"{len(scenes)} procedural scenes in {time.time() - t0:.1f}s")
+    vq = VQVAE(cfg)
+    vq_stats = train_vqvae(cfg, vq, frames, vq_steps, seed=seed)
+    print("vq-vae:", vq_stats)
+    planner = Planner(cfg)
+    sb = SequenceBatch(cfg, vq, scenes, futures)
+    bc_stats = train_planner(planner, sb, planner_steps, batch=batch, seed=seed)
+    card = {"training": {"data": f"{n_train} procedural scenes (dap_train.synthetic), seed {seed}",
+                         "vqvae_steps": vq_steps, "planner_steps": planner_steps, "batch": batch,
+                         "vqvae": vq_stats, "bc_final_losses": bc_stats}}
+    manifest = export_model(cfg, vq, planner, model_out, extra=card)
+    print(f"exported {model_out} ({manifest['model']['parameters']} parameters)")
+
+    # Fixture scenes and the reference decoder's greedy tokens.
+    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+    fx = [make_scene(cfg, FIXTURE_SEED_BASE + i)[0] for i in range(N_FIXTURE_SCENES)]
+    codes = encode_scene_codes(vq, fx)
+    dec = decode(TorchBackend(planner), lay, tok, fx, codes)
+    fixtures_out.mkdir(parents=True, exist_ok=True)
+    logits = bytearray()
+    out = []
+    for i, (s, d) in enumerate(zip(fx, dec)):
+        j = scene_to_json(s, f"fixture-{i:02d}", cfg)
+        j["expected"] = {"history_codes": codes[i].tolist(), "bev_tokens": d.bev_tokens.tolist(),
+                         "action_tokens": d.action_tokens.tolist(), "min_margin": d.min_margin}
+        out.append(j)
+        logits += d.bev_logits.astype("<f4").tobytes() + d.action_logits.astype("<f4").tobytes()
+        print(f"fixture-{i:02d}: actions {d.action_tokens.tolist()} min top-2 margin {d.min_margin:.2e}")
+    (fixtures_out / "parity.json").write_text(json.dumps({
+        "model_dir": str(model_out.name), "planner_sha256": manifest["graphs"]["planner"]["sha256"],
+        "logits_file": "parity_logits.f32",
+        "logits_layout": "per scene: bev f32[T,M,K] then action f32[T,A], little-endian",
+        "scenes": out}, indent=1) + "\n")
+    (fixtures_out / "parity_logits.f32").write_bytes(bytes(logits))
+    (fixtures_out / "action_tokens.json").write_text(json.dumps(action_vectors(cfg, np.random.default_rng(7))) + "\n")
+    print(f"done in {time.time() - t0:.1f}s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model-out", type=Path, required=True)
+    ap.add_argument("--fixtures-out", type=Path, required=True)
+    ap.add_argument("--vq-steps", type=int, default=400)
+    ap.add_argument("--planner-steps", type=int, default=150)
+    ap.add_argument("--train-scenes", type=int, default=400)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=1)
+    a = ap.parse_args()
+    build(a.model_out, a.fixtures_out, a.vq_steps, a.planner_steps, a.train_scenes, a.seed, a.batch)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""Stage I behaviour cloning (paper §3.1c): the VQ-VAE first, then the planner with weighted
+cross-entropy (λ_traj > λ_bev), the MoE balance loss and scheduled sampling (Eq. 6)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .action_tokens import ActionTokenizer
+from .config import ModelConfig
+from .decode import Scene, full_sequence
+from .layout import Layout
+from .planner import Planner, block_mask
+from .vocab import TYPE_ACTION, TYPE_BEV, TYPE_QUERY
+from .vqvae import VQVAE
+
+
+@dataclass
+class BCWeights:
+    traj: float = 1.0  # λ_traj
+    bev: float = 0.25  # λ_bev < λ_traj
+    balance: float = 0.01  # MoE load-balancing loss
+
+
+def codebook_stats(idx: torch.Tensor, k: int) -> dict:
+    counts = torch.bincount(idx.flatten(), minlength=k).float()
+    p = counts / counts.sum()
+    ent = -(p[p > 0] * p[p > 0].log()).sum()
+    return {"perplexity": float(ent.exp()), "dead_codes": int((counts == 0).sum())}
+
+
+def reconstruction_iou(vq: VQVAE, bev: torch.Tensor) -> list[float]:
+    """IoU per channel of the thresholded reconstruction against the input (both at 0.5)."""
+    with torch.no_grad():
+        rec = vq.decode(vq.encode(bev)) > 0.5
+    tgt = bev > 0.5
+    inter = (rec & tgt).sum(dim=(0, 2, 3)).float()
+    union = (rec | tgt).sum(dim=(0, 2, 3)).float()
+    return [float(i / u) if u > 0 else 1.0 for i, u in zip(inter, union)]
+
+
+def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, batch: int = 64,
+                lr: float = 2e-3, seed: int = 0, log=print) -> dict:
+    """frames: f32[N,C,H,W] in 0..1."""
+    g = torch.Generator().manual_seed(seed)
+    opt = torch.optim.AdamW(vq.parameters(), lr=lr, weight_decay=1e-4)
+    vq.train()
+    # Rare channels (centre lines, boxes) would otherwise be drowned by the empty background.
+    pos = frames.mean(dim=(0, 2, 3)).clamp(1e-3, 0.5)
+    pos_weight = ((1 - pos) / pos).sqrt().view(1, -1, 1, 1)
+    for it in range(steps):
+        idx = torch.randint(0, frames.shape[0], (batch,), generator=g)
+        x = frames[idx]
+        if it == 0:
+            # Seed the codebook from encoder outputs so that no code starts dead.
+            with torch.no_grad():
+                z = vq.encoder(x).permute(0, 2, 3, 1).reshape(-1, cfg.code_dim)
+                pick = torch.randint(0, z.shape[0], (cfg.codebook_size,), generator=g)
+                vq.codebook.embed.copy_(z[pick])
+                vq.codebook.embed_sum.copy_(z[pick])
+        logits, commit, codes = vq(x)
+        rec = F.binary_cross_entropy_with_logits(logits, x, pos_weight=pos_weight)
+        loss = rec + commit
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(vq.parameters(), 1.0)
+        opt.step()
+        if it % max(1, steps // 5) == 0 or it == steps - 1:
+            log(f"vqvae {it}/{steps} rec {rec.item():.4f} commit {commit.item():.4f} {codebook_stats(codes, cfg.codebook_size)}")
+    vq.eval()
+    with torch.no_grad():
+        all_codes = torch.cat([vq.encode(frames[i:i + 256]) for i in range(0, frames.shape[0], 256)])
+    stats = codebook_stats(all_codes, cfg.codebook_size)
+    stats["iou"] = dict(zip(cfg.raster.channels, reconstruction_iou(vq, frames[:512])))
+    return stats
+
+
+class SequenceBatch:
+    """Training sequences in the decode layout, with the loss positions and targets."""
+
+    def __init__(self, cfg: ModelConfig, vq: VQVAE, scenes: list[Scene], futures: list[np.ndarray],
+                 future_bev: np.ndarray | None = None):
+        lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+        bev = np.stack([s.bev for s in scenes]).astype(np.float32) / 255.0
+        n, h = bev.shape[:2]
+        with torch.no_grad():
+            codes = vq.encode(torch.from_numpy(bev.reshape(n * h, *bev.shape[2:]))).numpy().reshape(n, h, -1)
+        ids = []
+        for i, s in enumerate(scenes):
+            prefix = lay.prefix(s.command, codes[i].tolist(), tok.tokenize_history(s.poses.tolist()))
+            fut_actions = tok.tokenize_future((0.0, 0.0, 0.0), futures[i][:, :3].tolist())
+            # Without rendered future frames the BEV targets repeat the current frame's codes.
+            fut_codes = future_bev[i] if future_bev is not None else np.repeat(codes[i][-1:], cfg.horizon_steps, 0)
+            seq = full_sequence(lay, prefix, fut_codes, np.array(fut_actions))
+            ids.append(seq.ids)
+        self.ids = torch.tensor(ids)
+        self.steps = torch.tensor(seq.steps).expand_as(self.ids)
+        self.slots = torch.tensor(seq.slots).expand_as(self.ids)
+        self.types = torch.tensor(seq.types).expand_as(self.ids)
+        self.mask = block_mask(seq.types, seq.steps)
+        types = seq.types
+        # Q position m of step s predicts the V token M positions later; the last V of a step
+        # predicts the A right after it.
+        self.q_pos = torch.tensor([i for i, t in enumerate(types) if t == TYPE_QUERY])
+        self.v_target_pos = self.q_pos + lay.M
+        fut_start = lay.prefix_len()
+        self.a_target_pos = torch.tensor([i for i, t in enumerate(types) if t == TYPE_ACTION and i >= fut_start])
+        self.a_pred_pos = self.a_target_pos - 1
+        self.vocab = lay.vocab
+
+    def __len__(self) -> int:
+        return self.ids.shape[0]
+
+
+def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights, p_sample: float,
+            g: torch.Generator) -> tuple[torch.Tensor, dict]:
+    ids = sb.ids[idx].clone()
+    b = ids.shape[0]
+    mask = sb.mask.unsqueeze(0).expand(b, -1, -1)
+    empty = planner.empty_cache(b)
+    args = (sb.steps[idx], sb.slots[idx], sb.types[idx], mask, *empty)
+    voc = sb.vocab
+    if p_sample > 0:
+        # Scheduled sampling (Eq. 6): a gradient-free pass predicts every V and A; each real
+        # input token is replaced by the prediction with probability p.
+        with torch.no_grad():
+            logits, *_ = planner(ids, *args)
+            pv = logits[:, sb.q_pos, voc.bev_start:voc.bev_start + voc.n_codes].argmax(-1) + voc.bev_start
+            pa = logits[:, sb.a_pred_pos, voc.action_start:voc.action_start + voc.n_actions].argmax(-1) + voc.action_start
+            rv = torch.rand(pv.shape, generator=g) < p_sample
+            ra = torch.rand(pa.shape, generator=g) < p_sample
+            ids[:, sb.v_target_pos] = torch.where(rv, pv, ids[:, sb.v_target_pos])
+            ids[:, sb.a_target_pos] = torch.where(ra, pa, ids[:, sb.a_target_pos])
+    logits, _, _, aux = planner(ids, *args)
+    tgt = sb.ids[idx]
+    bev_logits = logits[:, sb.q_pos, voc.bev_start:voc.bev_start + voc.n_codes]
+    act_logits = logits[:, sb.a_pred_pos, voc.action_start:voc.action_start + voc.n_actions]
+    l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (tgt[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
+    l_traj = F.cross_entropy(act_logits.reshape(-1, voc.n_actions), (tgt[:, sb.a_target_pos] - voc.action_start).reshape(-1))
+    loss = w.traj * l_traj + w.bev * l_bev + w.balance * aux
+    return loss, {"traj": l_traj.item(), "bev": l_bev.item(), "balance": float(aux.detach())}
+
+
+def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 16, lr: float = 1e-3,
+                  w: BCWeights = BCWeights(), seed: int = 0, log=print) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    opt = torch.optim.AdamW(planner.parameters(), lr=lr, weight_decay=1e-4)
+    planner.train()
+    stats: dict = {}
+    for it in range(steps):
+        p = it / max(1, steps - 1)  # scheduled-sampling ratio rises from 0 to 1
+        idx = torch.randint(0, len(sb), (batch,), generator=g)
+        lr_t = lr * 0.5 * (1 + math.cos(math.pi * it / steps))
+        for group in opt.param_groups:
+            group["lr"] = lr_t
+        loss, stats = bc_loss(planner, sb, idx, w, p, g)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(planner.parameters(), 1.0)
+        opt.step()
+        if it % max(1, steps // 5) == 0 or it == steps - 1:
+            log(f"planner {it}/{steps} p={p:.2f} loss {loss.item():.3f} {stats}")
+    planner.eval()
+    return stats
