@@ -1,5 +1,6 @@
 //! DAP planner service: gRPC front end, scheduler, ONNX Runtime engine, κ–a tokens and the
 //! Frenet post-tuner (paper §3.3).
+pub mod client;
 pub mod config;
 pub mod engine;
 pub mod error;

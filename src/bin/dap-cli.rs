@@ -1,1 +1,162 @@
-fn main() {}
+//! dap-cli: the command-line client of the DAP planner.
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use dap::client::read_scene;
+use dap::proto::planner_client::PlannerClient;
+use dap::proto::{GetModelInfoRequest, SamplingOptions};
+
+#[derive(Parser)]
+#[command(name = "dap-cli", version, about = "Client of the DAP planner service")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Plans one scene and prints the trajectory and the timings.
+    Plan {
+        /// Server URL, e.g. http://127.0.0.1:50051.
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        server: String,
+        /// Scene file, FILE or FILE#index for a scene list.
+        #[arg(long)]
+        scene: String,
+        /// Sampling temperature (0 = greedy).
+        #[arg(long, default_value_t = 0.0)]
+        temperature: f32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print the response as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Exits 0 when the server's health service says SERVING (for container health checks).
+    Health {
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        server: String,
+    },
+    /// Sends N Plan requests from a scene list at a given concurrency and reports latency
+    /// percentiles and the split between ONNX Runtime and everything else.
+    Bench {
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        server: String,
+        /// Scene list (e.g. tests/fixtures/parity.json).
+        #[arg(long)]
+        scenes: String,
+        #[arg(long, default_value_t = 100)]
+        requests: usize,
+        #[arg(long, default_value_t = 1)]
+        concurrency: usize,
+        /// Unmeasured requests sent first.
+        #[arg(long, default_value_t = 10)]
+        warmup: usize,
+    },
+    /// Prints the served model's description.
+    Info {
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        server: String,
+    },
+}
+
+async fn run(cli: Cli) -> Result<(), String> {
+    match cli.cmd {
+        Cmd::Plan { server, scene, temperature, seed, json } => {
+            let s = read_scene(&scene)?;
+            let req = s.to_request(Some(SamplingOptions { temperature, seed, ..Default::default() }))?;
+            let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;
+            let r = c.plan(req).await.map_err(|e| format!("{:?}: {}", e.code(), e.message()))?.into_inner();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&plan_json(&r)).map_err(|e| e.to_string())?);
+                return Ok(());
+            }
+            println!("scene {} · model {} {}", r.scene_id, r.model, r.model_version);
+            println!("{:>5} {:>9} {:>9} {:>8} {:>7} {:>9} {:>7}", "t", "x", "y", "yaw", "v", "kappa", "a");
+            for p in r.trajectory.iter().flat_map(|t| &t.points) {
+                let q = p.pose.clone().unwrap_or_default();
+                println!(
+                    "{:>5.1} {:>9.3} {:>9.3} {:>8.4} {:>7.3} {:>9.5} {:>7.3}",
+                    p.t, q.x, q.y, q.yaw, p.speed, p.curvature, p.acceleration
+                );
+            }
+            if let Some(t) = &r.trajectory {
+                println!("action tokens {:?} · log p {:.3}", t.action_tokens, t.log_prob);
+            }
+            if let Some(t) = &r.timing {
+                println!(
+                    "timing: total {:.2} ms = queue {:.2} + encode {:.2} + decode {:.2} + post-tune {:.3} ms; ONNX Runtime {:.2} ms; {} planner calls; batch {}",
+                    t.total_s * 1e3, t.queue_s * 1e3, t.encode_s * 1e3, t.decode_s * 1e3, t.post_tune_s * 1e3,
+                    t.runtime_s * 1e3, t.forward_calls, t.batch_size
+                );
+            }
+        }
+        Cmd::Health { server } => {
+            use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
+            let ch = tonic::transport::Channel::from_shared(server.clone())
+                .map_err(|e| format!("{server}: {e}"))?
+                .connect()
+                .await
+                .map_err(|e| format!("{server}: {e}"))?;
+            let r = HealthClient::new(ch)
+                .check(HealthCheckRequest { service: "dap.v1.Planner".into() })
+                .await
+                .map_err(|e| format!("health: {}", e.message()))?;
+            if r.into_inner().status != 1 {
+                return Err("dap.v1.Planner is not SERVING".into());
+            }
+            println!("SERVING");
+        }
+        Cmd::Bench { server, scenes, requests, concurrency, warmup } => {
+            dap::client::bench::run(&server, &scenes, requests, concurrency, warmup).await?;
+        }
+        Cmd::Info { server } => {
+            let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;
+            let i = c.get_model_info(GetModelInfoRequest {}).await.map_err(|e| e.message().to_string())?.into_inner();
+            println!("{i:#?}");
+        }
+    }
+    Ok(())
+}
+
+fn plan_json(r: &dap::proto::PlanResponse) -> serde_json::Value {
+    let traj = |t: &Option<dap::proto::Trajectory>| {
+        t.as_ref().map(|t| {
+            serde_json::json!({
+                "action_tokens": t.action_tokens,
+                "log_prob": t.log_prob,
+                "points": t.points.iter().map(|p| {
+                    let q = p.pose.clone().unwrap_or_default();
+                    serde_json::json!({"t": p.t, "x": q.x, "y": q.y, "yaw": q.yaw, "speed": p.speed,
+                                       "curvature": p.curvature, "acceleration": p.acceleration})
+                }).collect::<Vec<_>>()
+            })
+        })
+    };
+    let t = r.timing.clone().unwrap_or_default();
+    serde_json::json!({
+        "scene_id": r.scene_id, "model": r.model, "model_version": r.model_version,
+        "trajectory": traj(&r.trajectory), "raw_trajectory": traj(&r.raw_trajectory),
+        "timing": {"queue_s": t.queue_s, "encode_s": t.encode_s, "decode_s": t.decode_s,
+                   "post_tune_s": t.post_tune_s, "total_s": t.total_s, "runtime_s": t.runtime_s,
+                   "forward_calls": t.forward_calls, "batch_size": t.batch_size}
+    })
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("dap-cli: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match rt.block_on(run(cli)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("dap-cli: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

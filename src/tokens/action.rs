@@ -181,8 +181,8 @@ mod tests {
     use super::*;
 
     fn tok() -> ActionTokenizer {
-        let edges = vec![-0.2, -0.02, 0.0, 0.02, 0.2];
-        let centers = vec![-0.11, -0.01, 0.01, 0.11];
+        let edges = vec![-0.2, -0.01, 0.01, 0.2];
+        let centers = vec![-0.105, 0.0, 0.105];
         ActionTokenizer::new(edges, centers, vec![-1.0, 0.0, 1.0], -1.5, 1.0, 0.5, 0.5)
     }
 
@@ -197,14 +197,14 @@ mod tests {
     #[test]
     fn pack_unpack_roundtrip_and_clamping() {
         let t = tok();
-        assert_eq!(t.num_tokens(), 12);
-        for s in 0..12u32 {
+        assert_eq!(t.num_tokens(), 9);
+        for s in 0..9u32 {
             let (k, a) = t.unpack(s).unwrap();
             assert_eq!(t.pack(k, a), s);
         }
-        assert_eq!(t.pack(5.0, 100.0), 11);
+        assert_eq!(t.pack(5.0, 100.0), 8);
         assert_eq!(t.pack(-5.0, -100.0), 0);
-        assert!(t.unpack(12).is_none());
+        assert!(t.unpack(9).is_none());
     }
 
     #[test]
@@ -216,6 +216,6 @@ mod tests {
         let toks = t.tokenize(&poses);
         assert_eq!(toks.len(), 4);
         let det = t.detokenize(&toks, 10.0).unwrap();
-        assert!((det[0].x - 5.0).abs() < 0.1 && det[0].y.abs() < 0.1);
+        assert!((det[0].x - 5.0).abs() < 1e-9 && det[0].y.abs() < 1e-9, "{:?}", det[0]);
     }
 }

@@ -3,6 +3,7 @@ on procedural scenes, exported to ONNX; fixture scenes with the PyTorch referenc
 greedy tokens and logits; shared κ–a tokenizer test vectors.
 
     python -m dap_train.fixtures --model-out ../models/dap-fixture --fixtures-out ../tests/fixtures
+    python -m dap_train.fixtures ... --from-checkpoint   # re-export after a code change, no training
 """
 from __future__ import annotations
 
@@ -89,13 +90,30 @@ def build(model_out: Path, fixtures_out: Path, vq_steps: int, planner_steps: int
     planner = Planner(cfg)
     sb = SequenceBatch(cfg, vq, scenes, futures)
     bc_stats = train_planner(planner, sb, planner_steps, batch=batch, seed=seed)
+    model_out.mkdir(parents=True, exist_ok=True)
+    torch.save({"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planner.state_dict()},
+               model_out / "checkpoint.pt")
     card = {"training": {"data": f"{n_train} procedural scenes (dap_train.synthetic), seed {seed}",
                          "vqvae_steps": vq_steps, "planner_steps": planner_steps, "batch": batch,
                          "vqvae": vq_stats, "bc_final_losses": bc_stats}}
+    (model_out / "training.json").write_text(json.dumps(card, indent=1) + "\n")
+    write_fixtures(cfg, vq, planner, model_out, fixtures_out, card)
+    print(f"done in {time.time() - t0:.1f}s")
+
+
+def load_checkpoint(model_dir: Path) -> tuple[ModelConfig, VQVAE, Planner]:
+    ck = torch.load(model_dir / "checkpoint.pt", weights_only=True)
+    cfg = fixture_config()
+    vq, planner = VQVAE(cfg), Planner(cfg)
+    vq.load_state_dict(ck["vqvae"])
+    planner.load_state_dict(ck["planner"])
+    return cfg, vq.eval(), planner.eval()
+
+
+def write_fixtures(cfg: ModelConfig, vq: VQVAE, planner: Planner, model_out: Path, fixtures_out: Path, card: dict) -> None:
+    """Exports the graphs and writes the fixture scenes with the reference decoder's tokens."""
     manifest = export_model(cfg, vq, planner, model_out, extra=card)
     print(f"exported {model_out} ({manifest['model']['parameters']} parameters)")
-
-    # Fixture scenes and the reference decoder's greedy tokens.
     lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
     fx = [make_scene(cfg, FIXTURE_SEED_BASE + i)[0] for i in range(N_FIXTURE_SCENES)]
     codes = encode_scene_codes(vq, fx)
@@ -117,7 +135,6 @@ def build(model_out: Path, fixtures_out: Path, vq_steps: int, planner_steps: int
         "scenes": out}, indent=1) + "\n")
     (fixtures_out / "parity_logits.f32").write_bytes(bytes(logits))
     (fixtures_out / "action_tokens.json").write_text(json.dumps(action_vectors(cfg, np.random.default_rng(7))) + "\n")
-    print(f"done in {time.time() - t0:.1f}s")
 
 
 def main() -> None:
@@ -129,7 +146,14 @@ def main() -> None:
     ap.add_argument("--train-scenes", type=int, default=400)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--from-checkpoint", action="store_true",
+                    help="re-export and regenerate the fixtures from model-out/checkpoint.pt, without training")
     a = ap.parse_args()
+    if a.from_checkpoint:
+        cfg, vq, planner = load_checkpoint(a.model_out)
+        card = json.loads((a.model_out / "training.json").read_text())
+        write_fixtures(cfg, vq, planner, a.model_out, a.fixtures_out, card)
+        return
     build(a.model_out, a.fixtures_out, a.vq_steps, a.planner_steps, a.train_scenes, a.seed, a.batch)
 
 

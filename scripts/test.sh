@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Runs every test: the Rust unit and integration tests (the real server binary over gRPC on
+# loopback) and the Python training/export tests. Installs what they need once per machine
+# (scripts/bootstrap.sh), outside the checkout.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+eval "$(scripts/bootstrap.sh all)"
+export ORT_DYLIB_PATH DAP_VENV
+
+echo "== Rust: cargo test --release"
+cargo test --release --locked
+
+echo "== Python: pytest training/tests"
+(cd training && "$DAP_VENV/bin/python" -m pytest -q -p no:cacheprovider tests)

@@ -1,0 +1,96 @@
+//! A missing or corrupt model makes dap-server exit non-zero with a message naming the file.
+mod common;
+
+use std::path::Path;
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use common::*;
+
+fn copy_model(dst: &Path) {
+    std::fs::create_dir_all(dst).expect("mkdir");
+    for e in std::fs::read_dir(model_dir()).expect("model dir") {
+        let e = e.expect("entry");
+        std::fs::copy(e.path(), dst.join(e.file_name())).expect("copy");
+    }
+}
+
+/// Runs the server on `dir` and returns (exit success, stderr).
+fn run_expecting_exit(dir: &Path) -> (bool, String) {
+    let (mut cmd, _, _) = server_command(dir, &[]);
+    let mut child = cmd.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("spawn");
+    let t0 = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            let out = child.wait_with_output().expect("output");
+            return (status.success(), String::from_utf8_lossy(&out.stderr).into_owned());
+        }
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            panic!("dap-server kept running on a broken model in {}", dir.display());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("dap-bad-model-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn missing_graph_file_is_named() {
+    let d = scratch("missing");
+    copy_model(&d);
+    std::fs::remove_file(d.join("planner.onnx")).expect("rm");
+    let (ok, err) = run_expecting_exit(&d);
+    assert!(!ok);
+    assert!(err.contains("planner.onnx"), "{err}");
+}
+
+#[test]
+fn corrupt_graph_file_is_named() {
+    let d = scratch("corrupt");
+    copy_model(&d);
+    let p = d.join("bev_encoder.onnx");
+    let mut bytes = std::fs::read(&p).expect("read");
+    let n = bytes.len();
+    bytes[n / 2] ^= 0xff;
+    std::fs::write(&p, bytes).expect("write");
+    let (ok, err) = run_expecting_exit(&d);
+    assert!(!ok);
+    assert!(err.contains("bev_encoder.onnx") && err.contains("sha256"), "{err}");
+}
+
+#[test]
+fn corrupt_manifest_is_named() {
+    let d = scratch("manifest");
+    copy_model(&d);
+    std::fs::write(d.join("manifest.json"), "{ not json").expect("write");
+    let (ok, err) = run_expecting_exit(&d);
+    assert!(!ok);
+    assert!(err.contains("manifest.json"), "{err}");
+}
+
+#[test]
+fn mismatched_manifest_is_refused() {
+    let d = scratch("mismatch");
+    copy_model(&d);
+    let p = d.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");
+    // A raster the encoder graph was not exported for.
+    m["raster"]["height"] = serde_json::json!(128);
+    std::fs::write(&p, serde_json::to_string(&m).expect("ser")).expect("write");
+    let (ok, err) = run_expecting_exit(&d);
+    assert!(!ok);
+    assert!(err.contains("bev_encoder.onnx") && err.contains("shape"), "{err}");
+}
+
+#[test]
+fn missing_model_dir_is_named() {
+    let d = scratch("nothing");
+    let (ok, err) = run_expecting_exit(&d);
+    assert!(!ok);
+    assert!(err.contains("manifest.json"), "{err}");
+}

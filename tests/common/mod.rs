@@ -1,0 +1,92 @@
+//! Shared helpers of the integration tests: the real server binary on loopback, the fixtures.
+#![allow(dead_code)]
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use dap::client::{SceneJson, SceneListJson};
+use tonic::transport::Channel;
+use tonic_health::pb::health_client::HealthClient;
+use tonic_health::pb::HealthCheckRequest;
+
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn model_dir() -> PathBuf {
+    root().join("models/dap-fixture")
+}
+
+pub fn fixtures() -> SceneListJson {
+    let p = root().join("tests/fixtures/parity.json");
+    let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port")
+}
+
+/// The dap-server binary, killed on drop.
+pub struct Server {
+    pub child: Child,
+    pub addr: String,
+    pub metrics_addr: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Server {
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    pub async fn channel(&self) -> Channel {
+        Channel::from_shared(self.url()).expect("url").connect().await.expect("connect")
+    }
+}
+
+pub fn server_command(model: &Path, extra: &[&str]) -> (Command, String, String) {
+    let addr = format!("127.0.0.1:{}", free_port());
+    let metrics_addr = format!("127.0.0.1:{}", free_port());
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dap-server"));
+    cmd.args(["--addr", &addr, "--metrics-addr", &metrics_addr, "--model-dir"])
+        .arg(model)
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null());
+    (cmd, addr, metrics_addr)
+}
+
+/// Starts the server and waits until health says SERVING.
+pub async fn start(model: &Path, extra: &[&str]) -> Server {
+    let (mut cmd, addr, metrics_addr) = server_command(model, extra);
+    let child = cmd.stdout(Stdio::null()).stderr(Stdio::inherit()).spawn().expect("spawn dap-server");
+    let mut server = Server { child, addr, metrics_addr };
+    let t0 = Instant::now();
+    loop {
+        if let Ok(Some(status)) = server.child.try_wait() {
+            panic!("dap-server exited early: {status}");
+        }
+        if let Ok(ch) = Channel::from_shared(server.url()).expect("url").connect().await {
+            let mut h = HealthClient::new(ch);
+            if let Ok(r) = h.check(HealthCheckRequest { service: "dap.v1.Planner".into() }).await {
+                if r.into_inner().status == 1 {
+                    return server;
+                }
+            }
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "dap-server did not become SERVING in 60 s");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+pub fn scene_request(s: &SceneJson) -> dap::proto::PlanRequest {
+    s.to_request(None).expect("fixture scene")
+}

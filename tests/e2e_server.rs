@@ -1,0 +1,150 @@
+//! The real dap-server binary on loopback, over real gRPC.
+mod common;
+
+use common::*;
+use dap::proto::planner_client::PlannerClient;
+use dap::proto::{GetModelInfoRequest, PlanRequest, SamplingOptions};
+use tonic::Code;
+
+#[tokio::test]
+async fn parity_greedy_tokens_match_the_pytorch_reference() {
+    let server = start(&model_dir(), &[]).await;
+    let mut c = PlannerClient::new(server.channel().await);
+    let info = c.get_model_info(GetModelInfoRequest {}).await.expect("info").into_inner();
+    let fx = fixtures();
+    assert!(fx.scenes.len() >= 4, "need fixture scenes");
+    let mut near_ties = Vec::new();
+    for s in &fx.scenes {
+        let exp = s.expected.as_ref().expect("expected tokens");
+        let mut req = scene_request(s);
+        req.return_bev_forecast = true;
+        let r = c.plan(req).await.unwrap_or_else(|e| panic!("{}: {e}", s.scene_id)).into_inner();
+        let t = r.trajectory.as_ref().expect("trajectory");
+        let want_a: Vec<u32> = serde_json::from_value(exp["action_tokens"].clone()).expect("action_tokens");
+        let want_v: Vec<Vec<u32>> = serde_json::from_value(exp["bev_tokens"].clone()).expect("bev_tokens");
+        let margin = exp["min_margin"].as_f64().unwrap_or(0.0);
+        if margin < 1e-3 {
+            near_ties.push(format!("{} (top-2 margin {margin:.1e})", s.scene_id));
+        }
+        assert_eq!(t.action_tokens, want_a, "{}: action tokens", s.scene_id);
+        let got_v: Vec<Vec<u32>> = r.bev_forecast.iter().map(|f| f.tokens.clone()).collect();
+        assert_eq!(got_v, want_v, "{}: BEV tokens", s.scene_id);
+        let timing = r.timing.expect("timing");
+        assert_eq!(timing.forward_calls, 2 * info.horizon_steps, "{}: exactly 2T planner calls", s.scene_id);
+        assert_eq!(t.points.len(), info.horizon_steps as usize);
+        assert_eq!(r.raw_trajectory.as_ref().map(|t| t.points.len()), Some(info.horizon_steps as usize));
+        for p in t.points.iter().chain(r.raw_trajectory.iter().flat_map(|t| &t.points)) {
+            let q = p.pose.clone().expect("pose");
+            assert!(q.x.is_finite() && q.y.is_finite() && q.yaw.is_finite() && p.speed >= 0.0);
+        }
+    }
+    // Reported, not hidden: scenes whose argmax sits within 1e-3 of a tie still matched above.
+    eprintln!("parity: {} scenes matched; near ties: {near_ties:?}", fx.scenes.len());
+}
+
+fn sampled(s: &PlanRequest, seed: u64) -> PlanRequest {
+    let mut r = s.clone();
+    r.sampling = Some(SamplingOptions { temperature: 1.5, top_k: 0, top_p: 0.0, seed, num_samples: 1 });
+    r.return_bev_forecast = true;
+    r
+}
+
+#[tokio::test]
+async fn seeded_sampling_is_repeatable_and_seed_dependent() {
+    let server = start(&model_dir(), &[]).await;
+    let mut c = PlannerClient::new(server.channel().await);
+    let fx = fixtures();
+    let base = scene_request(&fx.scenes[0]);
+    let tokens = |r: dap::proto::PlanResponse| {
+        let a = r.trajectory.map(|t| t.action_tokens).unwrap_or_default();
+        let v: Vec<u32> = r.bev_forecast.into_iter().flat_map(|f| f.tokens).collect();
+        (a, v)
+    };
+    let a1 = tokens(c.plan(sampled(&base, 7)).await.expect("plan").into_inner());
+    let a2 = tokens(c.plan(sampled(&base, 7)).await.expect("plan").into_inner());
+    let b = tokens(c.plan(sampled(&base, 8)).await.expect("plan").into_inner());
+    assert_eq!(a1, a2, "same seed, same tokens");
+    assert_ne!(a1, b, "different seed, different tokens");
+    // num_samples: candidates come back, best first by log-probability.
+    let mut r = sampled(&base, 11);
+    r.sampling.as_mut().map(|s| s.num_samples = 3);
+    let resp = c.plan(r).await.expect("plan").into_inner();
+    assert_eq!(resp.candidates.len(), 2);
+    let best = resp.trajectory.expect("trajectory").log_prob;
+    assert!(resp.candidates.iter().all(|c| c.log_prob <= best));
+}
+
+#[tokio::test]
+async fn health_serving_and_reflection_lists_the_planner() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+
+    let server = start(&model_dir(), &[]).await;
+    let ch = server.channel().await;
+    let mut h = tonic_health::pb::health_client::HealthClient::new(ch.clone());
+    let st = h.check(tonic_health::pb::HealthCheckRequest { service: "dap.v1.Planner".into() }).await.expect("health");
+    assert_eq!(st.into_inner().status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+
+    let mut r = ServerReflectionClient::new(ch);
+    let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let mut stream = r.server_reflection_info(tokio_stream::iter(vec![req])).await.expect("reflection").into_inner();
+    let msg = stream.message().await.expect("reply").expect("one reply");
+    let names: Vec<String> = match msg.message_response {
+        Some(MessageResponse::ListServicesResponse(l)) => l.service.into_iter().map(|s| s.name).collect(),
+        other => panic!("unexpected reflection reply {other:?}"),
+    };
+    assert!(names.iter().any(|n| n == "dap.v1.Planner"), "{names:?}");
+    assert!(names.iter().any(|n| n == "grpc.health.v1.Health"), "{names:?}");
+}
+
+#[tokio::test]
+async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
+    let server = start(&model_dir(), &[]).await;
+    let mut c = PlannerClient::new(server.channel().await);
+    let good = scene_request(&fixtures().scenes[0]);
+    type Mutate = fn(&mut PlanRequest);
+    let cases: Vec<(&str, Mutate, &str)> = vec![
+        ("too few ego entries", |r| { r.ego_history.pop(); }, "ego_history"),
+        ("too many rasters", |r| { let x = r.bev_history[0].clone(); r.bev_history.push(x); }, "bev_history"),
+        ("raster shape", |r| r.bev_history[2].width /= 2, "bev_history[2]"),
+        ("raster bytes", |r| { r.bev_history[1].data.pop(); }, "bev_history[1]"),
+        ("NaN pose", |r| r.ego_history[1].pose.as_mut().map_or((), |p| p.x = f64::NAN), "ego_history[1].pose.x"),
+        ("infinite yaw", |r| r.ego_history[0].pose.as_mut().map_or((), |p| p.yaw = f64::INFINITY), "ego_history[0].pose.yaw"),
+        ("unknown command", |r| r.command = 9, "command"),
+        ("negative temperature", |r| r.sampling = Some(SamplingOptions { temperature: -1.0, ..Default::default() }), "sampling.temperature"),
+        ("top_p above 1", |r| r.sampling = Some(SamplingOptions { top_p: 1.5, ..Default::default() }), "sampling.top_p"),
+        ("timestamps out of order", |r| r.ego_history.swap(0, 1), "ego_history[0]"),
+        ("num_samples 10^6", |r| r.sampling = Some(SamplingOptions { num_samples: 1_000_000, ..Default::default() }), "sampling.num_samples"),
+    ];
+    for (what, mutate, field) in cases {
+        let mut r = good.clone();
+        mutate(&mut r);
+        let e = c.plan(r).await.expect_err(what);
+        assert_eq!(e.code(), Code::InvalidArgument, "{what}: {e:?}");
+        assert!(e.message().starts_with(field), "{what}: message {:?} should name {field}", e.message());
+        // The next good request is answered.
+        let ok = c.plan(good.clone()).await.unwrap_or_else(|e| panic!("after {what}: {e}"));
+        assert_eq!(ok.into_inner().scene_id, good.scene_id);
+    }
+    let mut r = good.clone();
+    r.model = "no-such-model".into();
+    assert_eq!(c.plan(r).await.expect_err("model").code(), Code::NotFound);
+}
+
+#[tokio::test]
+async fn model_info_describes_the_manifest() {
+    let server = start(&model_dir(), &[]).await;
+    let mut c = PlannerClient::new(server.channel().await);
+    let i = c.get_model_info(GetModelInfoRequest {}).await.expect("info").into_inner();
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model_dir().join("manifest.json")).expect("manifest")).expect("json");
+    assert_eq!(i.name, m["name"].as_str().unwrap_or_default());
+    assert_eq!(i.history_steps as u64, m["history_steps"].as_u64().unwrap_or(0));
+    assert_eq!(i.horizon_steps, 8);
+    assert_eq!(i.bev_tokens_per_step as u64, m["bev_tokens_per_step"].as_u64().unwrap_or(0));
+    assert!(i.parameters > 0 && i.flops_per_plan > 0.0);
+    let r = i.raster.expect("raster");
+    assert_eq!(r.channels.len(), 5);
+}

@@ -1,0 +1,94 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from dap_train.action_tokens import ActionTokenizer, kappa_accel, node_speeds, wrap
+from dap_train.config import ActionSpec
+from dap_train.fixtures import action_vectors, fixture_config
+
+DT = 0.5
+
+
+def arc(radius, speed, n, accel=0.0):
+    poses, s = [], 0.0
+    for i in range(n):
+        t = i * DT
+        s = speed * t + 0.5 * accel * t * t
+        th = s / radius
+        poses.append((radius * math.sin(th), radius * (1 - math.cos(th)), th))
+    return poses
+
+
+def test_wrap_range():
+    assert wrap(math.pi) == pytest.approx(math.pi)
+    assert wrap(-math.pi) == pytest.approx(math.pi)
+    assert wrap(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    for a in np.linspace(-20, 20, 101):
+        w = wrap(a)
+        assert -math.pi < w <= math.pi
+        assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9)
+
+
+def test_eq3_curvature_and_eq2_acceleration_on_an_arc():
+    ka = kappa_accel(arc(50.0, 10.0, 6), DT, 0.5)
+    # A chord is slightly shorter than its arc, so κ from chord speeds reads a little high.
+    for k, a in ka:
+        assert k == pytest.approx(1 / 50.0, rel=2e-3)
+        assert abs(a) < 1e-3
+    ka = kappa_accel(arc(1e9, 10.0, 6, accel=2.0), DT, 0.5)
+    # Trapezoidal node speeds: interior accelerations equal the true one.
+    assert [a for _, a in ka[1:-2]] == pytest.approx([2.0] * 3, abs=1e-6)
+
+
+def test_last_pair_copies_the_one_before():
+    ka = kappa_accel(arc(30.0, 8.0, 5, accel=-1.0), DT, 0.5)
+    assert ka[-1] == ka[-2]
+
+
+def test_node_speeds_trapezoidal():
+    poses = [(0, 0, 0), (5, 0, 0), (15, 0, 0)]
+    assert node_speeds(poses, DT) == pytest.approx([10.0, 15.0, 20.0])
+
+
+def test_eps_floor_keeps_curvature_finite_at_standstill():
+    poses = [(0, 0, 0), (0, 0, 0.1), (0, 0, 0.2)]
+    for k, _ in kappa_accel(poses, DT, 0.5):
+        assert math.isfinite(k) and k == pytest.approx(0.1 / (DT * 0.5))
+
+
+def test_curvature_grid_is_finer_around_zero_and_packing_roundtrips():
+    spec = ActionSpec()
+    edges = spec.kappa_edges()
+    widths = np.diff(edges)
+    assert widths[len(widths) // 2] < widths[0]
+    assert edges == sorted(edges) and edges[0] == -edges[-1]
+    tok = ActionTokenizer(spec, DT)
+    for s in range(tok.num_tokens):
+        k, a = tok.unpack(s)
+        assert tok.pack(k, a) == s
+    assert tok.pack(10.0, 100.0) == tok.num_tokens - 1
+    assert tok.pack(-10.0, -100.0) == 0
+
+
+def test_detokenize_tokenize_stays_within_bin_quantisation():
+    spec = ActionSpec()
+    tok = ActionTokenizer(spec, DT)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        toks = [int(t) for t in rng.integers(0, tok.num_tokens, 8)]
+        pts = tok.detokenize(toks, v0=15.0)
+        for t, p in zip(toks, pts):
+            k, a = tok.unpack(t)
+            assert p["curvature"] == k
+            if p["speed"] > 0:
+                assert p["acceleration"] == pytest.approx(a)
+
+
+def test_committed_vectors_match_the_current_code():
+    """The shared vectors that the Rust test reads are what this code produces."""
+    committed = json.loads((ROOT / "tests/fixtures/action_tokens.json").read_text())
+    fresh = action_vectors(fixture_config(), np.random.default_rng(7))
+    assert committed["cases"] == json.loads(json.dumps(fresh["cases"]))

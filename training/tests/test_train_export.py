@@ -1,0 +1,102 @@
+import hashlib
+import json
+
+import numpy as np
+import torch
+
+from conftest import ROOT
+from dap_train.action_tokens import ActionTokenizer
+from dap_train.decode import OrtBackend, TorchBackend, decode, encode_scene_codes
+from dap_train.export import export_model
+from dap_train.layout import Layout
+from dap_train.planner import Planner
+from dap_train.synthetic import make_scene
+from dap_train.train import SequenceBatch, bc_loss, BCWeights, codebook_stats, train_vqvae
+from dap_train.vqvae import VQVAE
+
+
+def test_vqvae_tokens_and_training_reduce_reconstruction(tiny_cfg):
+    torch.manual_seed(0)
+    cfg = tiny_cfg
+    vq = VQVAE(cfg)
+    frames = torch.from_numpy(np.concatenate([make_scene(cfg, i)[0].bev for i in range(20)]).astype(np.float32) / 255)
+    tok = vq.eval().encode(frames[:4])
+    assert tok.shape == (4, cfg.bev_tokens) and tok.dtype == torch.int64
+    assert int(tok.min()) >= 0 and int(tok.max()) < cfg.codebook_size
+    logs = []
+    stats = train_vqvae(cfg, vq, frames, steps=40, batch=16, log=logs.append)
+    first = float(logs[0].split("rec ")[1].split()[0])
+    last = float(logs[-1].split("rec ")[1].split()[0])
+    assert last < first
+    assert stats["perplexity"] > 1.5, "dead-code restarts keep more than one code alive"
+    assert set(stats["iou"]) == set(cfg.raster.channels)
+
+
+def test_codebook_stats():
+    s = codebook_stats(torch.tensor([0, 1, 2, 3]), 8)
+    assert abs(s["perplexity"] - 4) < 1e-5 and s["dead_codes"] == 4
+
+
+def test_bc_loss_decreases_and_scheduled_sampling_runs(tiny_cfg):
+    torch.manual_seed(0)
+    cfg = tiny_cfg
+    samples = [make_scene(cfg, i) for i in range(8)]
+    vq, pl = VQVAE(cfg).eval(), Planner(cfg)
+    sb = SequenceBatch(cfg, vq, [s for s, _ in samples], [m["future"] for _, m in samples])
+    g = torch.Generator().manual_seed(0)
+    opt = torch.optim.AdamW(pl.parameters(), lr=3e-3)
+    idx = torch.arange(8)
+    losses = []
+    for it in range(25):
+        loss, parts = bc_loss(pl, sb, idx, BCWeights(), p_sample=it / 24, g=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0]
+    assert BCWeights().traj > BCWeights().bev
+
+
+def test_export_onnx_matches_pytorch_and_manifest_checksums(tiny_cfg, tmp_path):
+    torch.manual_seed(2)
+    cfg = tiny_cfg
+    vq, pl = VQVAE(cfg).eval(), Planner(cfg).eval()
+    man = export_model(cfg, vq, pl, tmp_path)
+    for g in man["graphs"].values():
+        assert hashlib.sha256((tmp_path / g["file"]).read_bytes()).hexdigest() == g["sha256"]
+    assert json.loads((tmp_path / "manifest.json").read_text())["vocab"]["size"] == pl.vocab.size
+    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+    scenes = [make_scene(cfg, 50 + i)[0] for i in range(3)]
+    codes = encode_scene_codes(vq, scenes)
+    import onnxruntime as ort
+    enc = ort.InferenceSession(str(tmp_path / "bev_encoder.onnx"))
+    bev = np.stack([s.bev for s in scenes]).astype(np.float32).reshape(-1, *scenes[0].bev.shape[1:]) / 255
+    np.testing.assert_array_equal(enc.run(None, {"bev": bev})[0].reshape(codes.shape), codes)
+    a = decode(TorchBackend(pl), lay, tok, scenes, codes)
+    b = decode(OrtBackend(str(tmp_path / "planner.onnx")), lay, tok, scenes, codes)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x.bev_logits, y.bev_logits, atol=1e-4)
+        np.testing.assert_allclose(x.action_logits, y.action_logits, atol=1e-4)
+        assert (x.action_tokens == y.action_tokens).all() or x.min_margin < 1e-3
+
+
+def test_committed_fixture_tokens_reproduce_in_pytorch_and_onnxruntime():
+    """Three-way parity, Python side: the committed checkpoint (PyTorch) and the committed graphs
+    (ONNX Runtime) both give the committed greedy tokens; the Rust server test checks the third."""
+    from dap_train.client_scene import scenes_from_fixture
+    from dap_train.fixtures import load_checkpoint
+
+    model_dir = ROOT / "models/dap-fixture"
+    cfg, vq, pl = load_checkpoint(model_dir)
+    fx = json.loads((ROOT / "tests/fixtures/parity.json").read_text())
+    scenes = scenes_from_fixture(fx)
+    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+    codes = encode_scene_codes(vq, scenes)
+    ref = decode(TorchBackend(pl), lay, tok, scenes, codes)
+    onx = decode(OrtBackend(str(model_dir / "planner.onnx")), lay, tok, scenes, codes)
+    for s, r, o in zip(fx["scenes"], ref, onx):
+        want = s["expected"]
+        assert r.action_tokens.tolist() == want["action_tokens"]
+        assert r.bev_tokens.tolist() == want["bev_tokens"]
+        assert o.action_tokens.tolist() == want["action_tokens"]
+        assert o.bev_tokens.tolist() == want["bev_tokens"]
