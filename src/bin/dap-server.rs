@@ -149,7 +149,8 @@ async fn run(cfg: Config) -> Result<(), String> {
         .add_service(health)
         .add_service(reflection)
         .add_service(planner)
-        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async {
+        // Without TCP_NODELAY, Nagle's algorithm and delayed ACKs add ~40 ms to small replies.
+        .serve_with_incoming_shutdown(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)), async {
             shutdown_signal().await;
             tracing::info!("shutting down: draining");
             reporter.set_not_serving::<PlannerServer<PlannerService>>().await;

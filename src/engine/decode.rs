@@ -36,6 +36,8 @@ pub struct RowOut {
 pub struct DecodeStats {
     pub forward_calls: u32,
     pub runtime_s: f64,
+    /// Seconds of the first call, which carries the whole prefix.
+    pub prefill_s: f64,
 }
 
 /// Cache geometry: [L, B, h, P, d].
@@ -120,6 +122,9 @@ pub fn decode(graphs: &mut Graphs, lay: &Layout, kv: KvDims, rows: &mut [Row<'_>
         let out = call(&new, m, std::mem::take(&mut pk), std::mem::take(&mut pv), past)?;
         stats.forward_calls += 1;
         stats.runtime_s += out.seconds;
+        if s == 1 {
+            stats.prefill_s = out.seconds;
+        }
         // Drop the Q positions from the cache: no real token ever attends to them.
         let keep = past + s_len - m;
         pk = truncate_positions(out.present_key, outer, past + s_len, keep, kv.head_dim);

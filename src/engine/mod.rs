@@ -76,6 +76,8 @@ pub struct Candidate {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct EngineTiming {
     pub encode_s: f64,
+    /// The first planner call (prefix + first query block), part of decode_s.
+    pub prefill_s: f64,
     pub decode_s: f64,
     pub post_tune_s: f64,
     /// Seconds inside ONNX Runtime, all graphs.
@@ -208,6 +210,7 @@ impl Executor {
             res.candidates.sort_by(|a, b| b.log_prob.total_cmp(&a.log_prob));
             res.timing = EngineTiming {
                 encode_s,
+                prefill_s: stats.prefill_s,
                 decode_s,
                 post_tune_s: post_tune_s / n,
                 runtime_s: enc_rt + stats.runtime_s,

@@ -190,7 +190,8 @@ fn lane(sh: Arc<Shared>, model: Arc<Model>, mut ex: Executor, pt: PostTuneConfig
                     let t = &o.timing;
                     sh.metrics.batch_size.observe(t.batch_size as f64);
                     sh.metrics.stage_duration.with_label_values(&["encode"]).observe(t.encode_s);
-                    sh.metrics.stage_duration.with_label_values(&["decode"]).observe(t.decode_s);
+                    sh.metrics.stage_duration.with_label_values(&["prefill"]).observe(t.prefill_s);
+                    sh.metrics.stage_duration.with_label_values(&["decode"]).observe(t.decode_s - t.prefill_s);
                     sh.metrics.forward_calls.inc_by(t.forward_calls as u64);
                     let per_row = (model.layout.m + 1) * model.layout.t;
                     sh.metrics.tokens_decoded.inc_by((per_row as u64) * t.batch_size as u64);

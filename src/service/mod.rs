@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use tonic::{Request, Response, Status};
+use tracing::Instrument;
 
 use crate::config::Limits;
 use crate::engine::{Candidate, Model, PlanOutput};
@@ -114,11 +115,27 @@ impl PlannerService {
     }
 }
 
+struct InflightGuard<'a>(&'a Metrics);
+
+impl<'a> InflightGuard<'a> {
+    fn new(m: &'a Metrics) -> Self {
+        m.inflight.inc();
+        Self(m)
+    }
+}
+
+impl Drop for InflightGuard<'_> {
+    fn drop(&mut self) {
+        self.0.inflight.dec();
+    }
+}
+
 #[tonic::async_trait]
 impl Planner for PlannerService {
     async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {
         let start = Instant::now();
-        self.metrics.inflight.inc();
+        // Decremented on drop, so a cancelled call (client gone) does not leak the gauge.
+        let _inflight = InflightGuard::new(&self.metrics);
         let deadline = request
             .metadata()
             .get("grpc-timeout")
@@ -127,14 +144,13 @@ impl Planner for PlannerService {
             .map(|d| start + d);
         let req = request.into_inner();
         let span = tracing::info_span!("plan", scene_id = %req.scene_id);
-        let _g = span.enter();
         let r = async {
             let input = validate::validate(&req, &self.model, &self.limits)?;
             let (out, queue_s) = self.scheduler.submit(input, deadline).await?;
             self.response(&req, out, queue_s, start.elapsed().as_secs_f64())
         }
+        .instrument(span)
         .await;
-        self.metrics.inflight.dec();
         if let Err(e) = &r {
             tracing::debug!(error = %e, "plan refused");
         }

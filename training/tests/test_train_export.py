@@ -24,12 +24,25 @@ def test_vqvae_tokens_and_training_reduce_reconstruction(tiny_cfg):
     assert tok.shape == (4, cfg.bev_tokens) and tok.dtype == torch.int64
     assert int(tok.min()) >= 0 and int(tok.max()) < cfg.codebook_size
     logs = []
-    stats = train_vqvae(cfg, vq, frames, steps=40, batch=16, log=logs.append)
+    stats = train_vqvae(cfg, vq, frames, steps=120, batch=16, log=logs.append)
     first = float(logs[0].split("rec ")[1].split()[0])
     last = float(logs[-1].split("rec ")[1].split()[0])
     assert last < first
     assert stats["perplexity"] > 1.5, "dead-code restarts keep more than one code alive"
     assert set(stats["iou"]) == set(cfg.raster.channels)
+
+
+def test_dead_codes_are_restarted_on_encoder_outputs():
+    from dap_train.vqvae import Codebook
+
+    torch.manual_seed(0)
+    cb = Codebook(8, 4, decay=0.5)
+    z = torch.randn(64, 4) + 10.0  # far from every initial code: one code wins everything
+    for _ in range(5):
+        cb.ema_update(z, cb.nearest(z))
+    used = torch.bincount(cb.nearest(z), minlength=8)
+    assert (used > 0).sum() > 1
+    assert (cb.embed - 10.0).abs().mean() < 5.0, "restarted codes moved onto the data"
 
 
 def test_codebook_stats():
