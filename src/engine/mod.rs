@@ -84,6 +84,8 @@ pub struct EngineTiming {
     pub runtime_s: f64,
     pub forward_calls: u32,
     pub batch_size: u32,
+    /// Set by the scheduler: the batch this plan ran in.
+    pub batch_id: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -216,6 +218,7 @@ impl Executor {
                 runtime_s: enc_rt + stats.runtime_s,
                 forward_calls: stats.forward_calls,
                 batch_size: rows.len() as u32,
+                batch_id: 0,
             };
         }
         Ok(results)

@@ -39,6 +39,7 @@ struct Queue {
 
 struct Shared {
     queue: Mutex<Queue>,
+    next_batch_id: std::sync::atomic::AtomicU64,
     ready: Condvar,
     cfg: SchedulerConfig,
     metrics: Arc<Metrics>,
@@ -67,6 +68,7 @@ impl Scheduler {
         }
         let shared = Arc::new(Shared {
             queue: Mutex::new(Queue { jobs: VecDeque::new(), closed: false }),
+            next_batch_id: std::sync::atomic::AtomicU64::new(1),
             ready: Condvar::new(),
             cfg,
             metrics,
@@ -178,12 +180,14 @@ fn lane(sh: Arc<Shared>, model: Arc<Model>, mut ex: Executor, pt: PostTuneConfig
             continue;
         }
         let start = Instant::now();
+        let batch_id = sh.next_batch_id.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let queue_s: Vec<f64> = batch.iter().map(|j| (start - j.enqueued).as_secs_f64()).collect();
         for q in &queue_s {
             sh.metrics.queue_wait.observe(*q);
         }
         let inputs: Vec<PlanInput> = batch.iter().map(|j| j.input.clone()).collect();
         let result = ex.plan(&model, &inputs, &pt);
+        tracing::debug!(batch_id, scenes = inputs.len(), seconds = start.elapsed().as_secs_f64(), "batch done");
         match result {
             Ok(outs) => {
                 if let Some(o) = outs.first() {
@@ -196,7 +200,8 @@ fn lane(sh: Arc<Shared>, model: Arc<Model>, mut ex: Executor, pt: PostTuneConfig
                     let per_row = (model.layout.m + 1) * model.layout.t;
                     sh.metrics.tokens_decoded.inc_by((per_row as u64) * t.batch_size as u64);
                 }
-                for ((job, out), q) in batch.into_iter().zip(outs).zip(queue_s) {
+                for ((job, mut out), q) in batch.into_iter().zip(outs).zip(queue_s) {
+                    out.timing.batch_id = batch_id;
                     sh.metrics.stage_duration.with_label_values(&["post_tune"]).observe(out.timing.post_tune_s);
                     let _ = job.reply.send(Ok((out, q)));
                 }

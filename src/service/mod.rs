@@ -89,6 +89,7 @@ impl PlannerService {
                 forward_calls: t.forward_calls,
                 batch_size: t.batch_size,
                 runtime_s: t.runtime_s,
+                batch_id: t.batch_id,
             }),
             model: m.name.clone(),
             model_version: m.version.clone(),
