@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::engine::CandidateConfig;
 use crate::post_tune::PostTuneConfig;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -21,6 +22,7 @@ pub struct Config {
     pub limits: Limits,
     pub log: LogConfig,
     pub post_tune: PostTuneConfig,
+    pub candidates: CandidateConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -28,6 +30,11 @@ pub struct Config {
 pub struct SchedulerConfig {
     /// Most rows (scenes × samples) in one batch.
     pub max_batch_size: usize,
+    /// Most rows decoding at once per lane, over all its cohorts (continuous mode).
+    pub max_inflight_rows: usize,
+    /// "continuous": new requests join between the decode steps of running ones;
+    /// "wave": a lane admits a new batch only when the previous one has finished.
+    pub batching: BatchingMode,
     /// Milliseconds a batch waits for more requests, only while it is not full (Triton's meaning).
     pub max_queue_delay_ms: u64,
     /// Queued requests beyond which new ones get RESOURCE_EXHAUSTED at once.
@@ -38,6 +45,13 @@ pub struct SchedulerConfig {
     pub intra_threads: usize,
     /// Let ONNX Runtime's threads spin while idle (faster hand-off, burns CPU).
     pub spinning: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BatchingMode {
+    Continuous,
+    Wave,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -77,13 +91,23 @@ impl Default for Config {
             limits: Limits::default(),
             log: LogConfig::default(),
             post_tune: PostTuneConfig::default(),
+            candidates: CandidateConfig::default(),
         }
     }
 }
 
 impl Default for SchedulerConfig {
     fn default() -> Self {
-        Self { max_batch_size: 16, max_queue_delay_ms: 2, max_queue_size: 256, lanes: 1, intra_threads: 2, spinning: false }
+        Self {
+            max_batch_size: 16,
+            max_inflight_rows: 32,
+            batching: BatchingMode::Continuous,
+            max_queue_delay_ms: 2,
+            max_queue_size: 256,
+            lanes: 1,
+            intra_threads: 2,
+            spinning: false,
+        }
     }
 }
 
@@ -123,6 +147,12 @@ impl Config {
         let pos = |k: &str, v: usize| if v == 0 { Err(format!("{k}: must be at least 1")) } else { Ok(()) };
         pos("scheduler.max_batch_size", s.max_batch_size)?;
         pos("scheduler.max_queue_size", s.max_queue_size)?;
+        if s.max_inflight_rows < s.max_batch_size {
+            return Err(format!(
+                "scheduler.max_inflight_rows: {} is below scheduler.max_batch_size {}",
+                s.max_inflight_rows, s.max_batch_size
+            ));
+        }
         pos("scheduler.lanes", s.lanes)?;
         pos("scheduler.intra_threads", s.intra_threads)?;
         if self.limits.max_num_samples == 0 {
@@ -140,6 +170,7 @@ impl Config {
         if self.log.format != "text" && self.log.format != "json" {
             return Err(format!("log.format: expected \"text\" or \"json\", got {:?}", self.log.format));
         }
+        self.candidates.validate()?;
         self.post_tune.validate()
     }
 }

@@ -9,7 +9,7 @@ use dap::config::Config;
 use dap::engine::{runtime, Model};
 use dap::metrics::Metrics;
 use dap::proto::planner_server::PlannerServer;
-use dap::scheduler::Scheduler;
+use dap::scheduler::{Finishing, Scheduler};
 use dap::service::PlannerService;
 
 #[derive(Parser, Debug)]
@@ -116,7 +116,8 @@ async fn run(cfg: Config) -> Result<(), String> {
     let env = runtime::environment(Some(&cfg.ort_dylib_path))?;
     let metrics = Arc::new(Metrics::new().map_err(|e| format!("metrics: {e}"))?);
     metrics.model_info.with_label_values(&[&m.name, &m.version]).set(1);
-    let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), cfg.post_tune.clone(), metrics.clone())
+    let finishing = Finishing { post_tune: cfg.post_tune.clone(), candidates: cfg.candidates.clone() };
+    let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), finishing, metrics.clone())
         .map_err(|e| e.to_string())?;
     tracing::info!(model = %m.name, version = %m.version, dir = %cfg.model_dir.display(), lanes = cfg.scheduler.lanes, "model loaded");
 

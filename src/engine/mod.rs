@@ -1,5 +1,6 @@
 //! The model engine: manifest, graphs, encode, decode, sample. One [`Executor`] per lane owns
 //! its ONNX Runtime sessions and plans whole batches of rows at once.
+pub mod candidates;
 pub mod decode;
 pub mod graphs;
 pub mod layout;
@@ -13,7 +14,8 @@ use std::time::Instant;
 use crate::error::ModelError;
 use crate::post_tune::{post_tune, LaneMap, Pose, PostTuneConfig};
 use crate::tokens::{ActionTokenizer, KinematicPoint, Vocab};
-use decode::{DecodeStats, Forced, KvDims, Row};
+pub use candidates::CandidateConfig;
+use decode::{Cohort, Forced, KvDims, Row};
 use graphs::{Graphs, SessionOptions};
 use layout::Layout;
 use manifest::Manifest;
@@ -69,6 +71,10 @@ pub struct Candidate {
     pub action_tokens: Vec<u32>,
     pub bev_tokens: Vec<Vec<u32>>,
     pub log_prob: f64,
+    /// log_prob less the collision penalty: what ranks the candidates.
+    pub score: f64,
+    /// Future steps whose predicted BEV puts another vehicle on the ego's footprint.
+    pub predicted_collisions: u32,
     pub bev_logits: Vec<f32>,
     pub action_logits: Vec<f32>,
 }
@@ -102,6 +108,23 @@ fn candidate_seed(seed: u64, k: usize) -> u64 {
     seed.wrapping_add((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
+/// A batch in flight: its scenes, their encoded history and the decoding cohort.
+pub struct InFlight {
+    pub inputs: Vec<PlanInput>,
+    pub history_codes: Vec<i64>,
+    pub cohort: Cohort,
+    pub encode_s: f64,
+    pub encode_runtime_s: f64,
+    /// Wall seconds spent in this batch's planner calls.
+    pub decode_s: f64,
+}
+
+impl InFlight {
+    pub fn done(&self, model: &Model) -> bool {
+        self.cohort.done(&model.layout)
+    }
+}
+
 pub struct Executor {
     pub graphs: Graphs,
 }
@@ -111,62 +134,83 @@ impl Executor {
         Ok(Self { graphs: Graphs::open(env, &model.dir, &model.manifest, opt)? })
     }
 
-    /// Plans a batch; an ONNX Runtime failure fails the whole batch.
-    pub fn plan(&mut self, model: &Model, inputs: &[PlanInput], pt: &PostTuneConfig) -> Result<Vec<PlanOutput>, String> {
+    /// Encodes every history raster of every scene in one encoder call and sets up the rows:
+    /// num_samples per scene, each with its own seeded sampler.
+    pub fn prepare(&mut self, model: &Model, inputs: Vec<PlanInput>) -> Result<InFlight, String> {
         let m = &model.manifest;
         let lay = &model.layout;
         let (h, mt) = (lay.h, lay.m);
         let r = &m.raster;
         let frame = r.bytes();
-        // Encode: every history raster of every scene in one encoder call.
         let t0 = Instant::now();
         let n_frames = inputs.len() * h;
         let mut bev = Vec::with_capacity(n_frames * frame);
-        for inp in inputs {
+        for inp in &inputs {
             if inp.bev.len() != h * frame {
                 return Err(format!("scene has {} raster bytes, expected {}", inp.bev.len(), h * frame));
             }
             bev.extend(inp.bev.iter().map(|b| *b as f32 * (1.0 / 255.0)));
         }
         let shape = [n_frames, r.num_channels(), r.height as usize, r.width as usize];
-        let (codes, enc_rt) = self.graphs.encode(bev, shape)?;
+        let (codes, encode_runtime_s) = self.graphs.encode(bev, shape)?;
         if codes.len() != n_frames * mt || codes.iter().any(|c| *c < 0 || *c as usize >= m.codebook_size) {
-            return Err(format!("bev_encoder returned {} tokens (expected {}) or codes outside 0..{}", codes.len(), n_frames * mt, m.codebook_size));
+            return Err(format!(
+                "bev_encoder returned {} tokens (expected {}) or codes outside 0..{}",
+                codes.len(),
+                n_frames * mt,
+                m.codebook_size
+            ));
         }
-        let encode_s = t0.elapsed().as_secs_f64();
-
-        // Rows: num_samples per scene, each with its own seeded sampler.
-        let t1 = Instant::now();
+        let mut prefixes = Vec::with_capacity(inputs.len());
         let mut rows = Vec::new();
-        let mut owner = Vec::new();
         for (i, inp) in inputs.iter().enumerate() {
-            let hist_codes = &codes[i * h * mt..(i + 1) * h * mt];
             let hist_actions = model.tokenizer.tokenize(&inp.poses);
-            let prefix = lay.prefix(inp.command, hist_codes, &hist_actions);
+            prefixes.push(lay.prefix(inp.command, &codes[i * h * mt..(i + 1) * h * mt], &hist_actions));
             for k in 0..inp.num_samples.max(1) {
                 let params = SamplingParams { seed: candidate_seed(inp.sampling.seed, k), ..inp.sampling };
-                rows.push(Row { prefix: prefix.clone(), sampler: Sampler::new(params), forced: inp.forced.as_ref(), record_logits: inp.record_logits });
-                owner.push(i);
+                rows.push(Row::new(i, Sampler::new(params), inp.forced.clone(), inp.record_logits));
             }
         }
-        let (outs, stats): (_, DecodeStats) = decode::decode(&mut self.graphs, lay, model.kv_dims(), &mut rows)?;
-        let decode_s = t1.elapsed().as_secs_f64();
+        Ok(InFlight {
+            inputs,
+            history_codes: codes,
+            cohort: Cohort::new(prefixes, rows),
+            encode_s: t0.elapsed().as_secs_f64(),
+            encode_runtime_s,
+            decode_s: 0.0,
+        })
+    }
 
-        // Detokenize and post-tune.
+    /// One planner call for every row of the batch.
+    pub fn advance(&mut self, model: &Model, b: &mut InFlight) -> Result<(), String> {
+        let t0 = Instant::now();
+        b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims())?;
+        b.decode_s += t0.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Detokenizes, scores the candidates and post-tunes; one output per scene, in order.
+    pub fn finish(&mut self, model: &Model, b: InFlight, pt: &PostTuneConfig, cc: &CandidateConfig) -> Result<Vec<PlanOutput>, String> {
+        let m = &model.manifest;
+        let lay = &model.layout;
+        let (h, mt) = (lay.h, lay.m);
+        let r = &m.raster;
+        let frame = r.bytes();
         let t2 = Instant::now();
+        let rows = b.cohort.rows;
+        let collisions = candidates::predicted_collisions(&mut self.graphs, model, &b.inputs, &rows, cc)?;
         let lane_ch = m.lane_channel_index();
         let plane = r.height as usize * r.width as usize;
-        let mut results: Vec<PlanOutput> = inputs
-            .iter()
-            .enumerate()
-            .map(|(i, _)| PlanOutput {
+        let mut results: Vec<PlanOutput> = (0..b.inputs.len())
+            .map(|i| PlanOutput {
                 candidates: Vec::new(),
-                history_codes: codes[i * h * mt..(i + 1) * h * mt].to_vec(),
+                history_codes: b.history_codes[i * h * mt..(i + 1) * h * mt].to_vec(),
                 timing: EngineTiming::default(),
             })
             .collect();
-        for (out, &i) in outs.into_iter().zip(&owner) {
-            let inp = &inputs[i];
+        for (row, hits) in rows.into_iter().zip(collisions) {
+            let inp = &b.inputs[row.scene];
+            let out = row.out;
             let raw = model
                 .tokenizer
                 .detokenize(&out.actions, inp.speed)
@@ -192,35 +236,55 @@ impl Executor {
                 tuned
                     .iter()
                     .zip(kin)
-                    .map(|(p, (speed, curvature, acceleration))| KinematicPoint { x: p.x, y: p.y, yaw: p.yaw, speed, curvature, acceleration })
+                    .map(|(p, (speed, curvature, acceleration))| KinematicPoint {
+                        x: p.x,
+                        y: p.y,
+                        yaw: p.yaw,
+                        speed,
+                        curvature,
+                        acceleration,
+                    })
                     .collect()
             };
-            results[i].candidates.push(Candidate {
+            let score = out.log_prob - cc.collision_penalty * hits as f64;
+            results[row.scene].candidates.push(Candidate {
                 points,
                 raw,
                 action_tokens: out.actions,
                 bev_tokens: out.bev,
                 log_prob: out.log_prob,
+                score,
+                predicted_collisions: hits,
                 bev_logits: out.bev_logits,
                 action_logits: out.action_logits,
             });
         }
         let post_tune_s = t2.elapsed().as_secs_f64();
-        let n = inputs.len().max(1) as f64;
+        let n = b.inputs.len().max(1) as f64;
+        let stats = b.cohort.stats;
         for res in &mut results {
             // Best first; a stable sort keeps candidate order among equal scores.
-            res.candidates.sort_by(|a, b| b.log_prob.total_cmp(&a.log_prob));
+            res.candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
             res.timing = EngineTiming {
-                encode_s,
+                encode_s: b.encode_s,
                 prefill_s: stats.prefill_s,
-                decode_s,
+                decode_s: b.decode_s,
                 post_tune_s: post_tune_s / n,
-                runtime_s: enc_rt + stats.runtime_s,
+                runtime_s: b.encode_runtime_s + stats.runtime_s,
                 forward_calls: stats.forward_calls,
-                batch_size: rows.len() as u32,
+                batch_size: stats.max_rows,
                 batch_id: 0,
             };
         }
         Ok(results)
+    }
+
+    /// Plans a batch start to finish; an ONNX Runtime failure fails the whole batch.
+    pub fn plan(&mut self, model: &Model, inputs: &[PlanInput], pt: &PostTuneConfig) -> Result<Vec<PlanOutput>, String> {
+        let mut b = self.prepare(model, inputs.to_vec())?;
+        while !b.done(model) {
+            self.advance(model, &mut b)?;
+        }
+        self.finish(model, b, pt, &CandidateConfig::default())
     }
 }

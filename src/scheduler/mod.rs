@@ -1,53 +1,40 @@
-//! The request queue and batch formation. A bounded queue feeds executor lanes, each a
-//! dedicated OS thread (never a tokio worker) that owns its ONNX Runtime sessions. A lane takes
-//! up to `max_batch_size` rows, waiting up to `max_queue_delay` only while a full batch cannot
-//! be formed (Triton's dynamic batcher). A full queue answers RESOURCE_EXHAUSTED at once.
-//! Expired and abandoned requests are dropped before they reach the engine.
-use std::collections::VecDeque;
-use std::sync::{Arc, Condvar, Mutex};
-use std::time::{Duration, Instant};
+//! The request queue and the executor lanes.
+//!
+//! A bounded queue (full → RESOURCE_EXHAUSTED at once, never blocking) feeds lanes, each a
+//! dedicated OS thread (never a tokio worker) owning its ONNX Runtime sessions. An idle lane
+//! takes up to `max_batch_size` rows, waiting up to `max_queue_delay` only while a full batch
+//! cannot be formed (Triton's dynamic batcher). In `continuous` mode a busy lane admits newly
+//! queued requests as a new cohort between the planner calls of the running ones and
+//! interleaves the cohorts call by call, so nobody waits for a whole wave to finish; in `wave`
+//! mode it admits only when idle. Requests whose deadline passed or whose caller went away are
+//! dropped from the queue and from running cohorts, freeing their rows.
+mod queue;
 
-use tokio::sync::oneshot;
+use std::sync::Arc;
+use std::time::Instant;
 
-use crate::config::SchedulerConfig;
+
+use crate::config::{BatchingMode, SchedulerConfig};
 use crate::engine::graphs::SessionOptions;
-use crate::engine::{Executor, Model, PlanInput, PlanOutput};
+use crate::engine::{CandidateConfig, Executor, InFlight, Model, PlanInput, PlanOutput};
 use crate::error::{ModelError, PlanError};
 use crate::metrics::Metrics;
 use crate::post_tune::PostTuneConfig;
+use queue::{Job, Shared};
 
 /// What a lane hands back: the plan and the seconds it waited in the queue.
 pub type PlanReply = Result<(PlanOutput, f64), PlanError>;
 
-struct Job {
-    input: PlanInput,
-    enqueued: Instant,
-    deadline: Option<Instant>,
-    reply: oneshot::Sender<PlanReply>,
-}
-
-impl Job {
-    fn rows(&self) -> usize {
-        self.input.num_samples.max(1)
-    }
-}
-
-struct Queue {
-    jobs: VecDeque<Job>,
-    closed: bool,
-}
-
-struct Shared {
-    queue: Mutex<Queue>,
-    next_batch_id: std::sync::atomic::AtomicU64,
-    ready: Condvar,
-    cfg: SchedulerConfig,
-    metrics: Arc<Metrics>,
-}
-
 #[derive(Clone)]
 pub struct Scheduler {
     shared: Arc<Shared>,
+}
+
+/// Settings the lanes apply after decoding.
+#[derive(Debug, Clone, Default)]
+pub struct Finishing {
+    pub post_tune: PostTuneConfig,
+    pub candidates: CandidateConfig,
 }
 
 impl Scheduler {
@@ -56,7 +43,7 @@ impl Scheduler {
         model: Arc<Model>,
         env: &ort::environment::Environment,
         cfg: SchedulerConfig,
-        post_tune: PostTuneConfig,
+        finishing: Finishing,
         metrics: Arc<Metrics>,
     ) -> Result<Self, ModelError> {
         let opt = SessionOptions { intra_threads: cfg.intra_threads, spinning: cfg.spinning };
@@ -66,18 +53,12 @@ impl Scheduler {
             ex.graphs.metrics = Some(metrics.clone());
             executors.push(ex);
         }
-        let shared = Arc::new(Shared {
-            queue: Mutex::new(Queue { jobs: VecDeque::new(), closed: false }),
-            next_batch_id: std::sync::atomic::AtomicU64::new(1),
-            ready: Condvar::new(),
-            cfg,
-            metrics,
-        });
+        let shared = Arc::new(Shared::new(cfg, metrics));
         for (i, ex) in executors.into_iter().enumerate() {
-            let (sh, m, pt) = (shared.clone(), model.clone(), post_tune.clone());
+            let (sh, m, f) = (shared.clone(), model.clone(), finishing.clone());
             std::thread::Builder::new()
                 .name(format!("dap-lane-{i}"))
-                .spawn(move || lane(sh, m, ex, pt))
+                .spawn(move || Lane { sh, model: m, ex, finishing: f, active: Vec::new(), turn: 0 }.run())
                 .map_err(|e| ModelError::file(&model.dir, format!("cannot start executor lane: {e}")))?;
         }
         Ok(Self { shared })
@@ -85,20 +66,7 @@ impl Scheduler {
 
     /// Queues one scene and waits for its plan.
     pub async fn submit(&self, input: PlanInput, deadline: Option<Instant>) -> PlanReply {
-        let (tx, rx) = oneshot::channel();
-        {
-            let mut q = self.shared.queue.lock().map_err(|_| PlanError::Internal("scheduler lock poisoned".into()))?;
-            if q.closed {
-                return Err(PlanError::Unavailable("server is shutting down".into()));
-            }
-            if q.jobs.len() >= self.shared.cfg.max_queue_size {
-                self.shared.metrics.rejected.with_label_values(&["overloaded"]).inc();
-                return Err(PlanError::Overloaded(format!("queue full ({} requests)", q.jobs.len())));
-            }
-            q.jobs.push_back(Job { input, enqueued: Instant::now(), deadline, reply: tx });
-            self.shared.metrics.queue_depth.set(q.jobs.len() as i64);
-        }
-        self.shared.ready.notify_one();
+        let rx = self.shared.push(input, deadline)?;
         let wait = async { rx.await.unwrap_or_else(|_| Err(PlanError::Internal("executor lane stopped".into()))) };
         match deadline {
             Some(d) => match tokio::time::timeout_at(d.into(), wait).await {
@@ -112,112 +80,153 @@ impl Scheduler {
         }
     }
 
-    /// Stops accepting work; queued jobs are still served.
+    /// Stops accepting work; queued and running requests are still served.
     pub fn close(&self) {
-        if let Ok(mut q) = self.shared.queue.lock() {
-            q.closed = true;
-        }
-        self.shared.ready.notify_all();
+        self.shared.close();
     }
 }
 
-/// Takes the next batch: blocks for a first job, then waits for more only while the batch is
-/// not full and the oldest job has waited less than max_queue_delay.
-fn next_batch(sh: &Shared) -> Option<Vec<Job>> {
-    let max_rows = sh.cfg.max_batch_size;
-    let delay = Duration::from_millis(sh.cfg.max_queue_delay_ms);
-    let mut q = sh.queue.lock().ok()?;
-    loop {
-        drop_dead(&mut q.jobs, &sh.metrics);
-        if !q.jobs.is_empty() {
-            let rows: usize = q.jobs.iter().map(Job::rows).sum();
-            let oldest = q.jobs.front().map(|j| j.enqueued.elapsed()).unwrap_or_default();
-            if rows >= max_rows || oldest >= delay || q.closed {
-                break;
+/// A running cohort and the callers of its scenes (None once a caller is gone).
+struct Running {
+    batch: InFlight,
+    jobs: Vec<Option<Job>>,
+    admitted: Instant,
+    batch_id: u64,
+}
+
+impl Running {
+    fn rows(&self) -> usize {
+        self.batch.cohort.rows.len()
+    }
+}
+
+struct Lane {
+    sh: Arc<Shared>,
+    model: Arc<Model>,
+    ex: Executor,
+    finishing: Finishing,
+    active: Vec<Running>,
+    turn: usize,
+}
+
+impl Lane {
+    fn run(mut self) {
+        loop {
+            let in_flight: usize = self.active.iter().map(Running::rows).sum();
+            let cfg = &self.sh.cfg;
+            let may_admit = match cfg.batching {
+                BatchingMode::Continuous => in_flight < cfg.max_inflight_rows,
+                BatchingMode::Wave => self.active.is_empty(),
+            };
+            if may_admit {
+                let cap = cfg.max_batch_size.min(cfg.max_inflight_rows - in_flight).max(1);
+                let jobs = if self.active.is_empty() { self.sh.next_batch(cap) } else { Some(self.sh.try_take(cap)) };
+                match jobs {
+                    None => return, // closed and drained
+                    Some(jobs) if !jobs.is_empty() => self.admit(jobs),
+                    Some(_) => {}
+                }
             }
-            let (g, _) = sh.ready.wait_timeout(q, delay - oldest).ok()?;
-            q = g;
-            continue;
+            if self.active.is_empty() {
+                continue;
+            }
+            self.prune();
+            self.step();
         }
-        if q.closed {
-            return None;
-        }
-        q = sh.ready.wait(q).ok()?;
     }
-    let mut batch = Vec::new();
-    let mut rows = 0;
-    while let Some(j) = q.jobs.front() {
-        if !batch.is_empty() && rows + j.rows() > max_rows {
-            break;
+
+    fn admit(&mut self, jobs: Vec<Job>) {
+        let admitted = Instant::now();
+        for j in &jobs {
+            self.sh.metrics.queue_wait.observe((admitted - j.enqueued).as_secs_f64());
         }
-        rows += j.rows();
-        batch.extend(q.jobs.pop_front());
+        let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
+        let batch_id = self.sh.next_batch_id();
+        match self.ex.prepare(&self.model, inputs) {
+            Ok(batch) => {
+                self.sh.metrics.stage_duration.with_label_values(&["encode"]).observe(batch.encode_s);
+                self.sh.metrics.batch_size.observe(batch.cohort.rows.len() as f64);
+                self.active.push(Running { batch, jobs: jobs.into_iter().map(Some).collect(), admitted, batch_id });
+            }
+            Err(e) => fail(jobs.into_iter().map(Some).collect(), &e),
+        }
     }
-    sh.metrics.queue_depth.set(q.jobs.len() as i64);
-    Some(batch)
-}
 
-/// Removes jobs whose deadline passed or whose caller went away.
-fn drop_dead(jobs: &mut VecDeque<Job>, metrics: &Metrics) {
-    let now = Instant::now();
-    jobs.retain(|j| {
-        if j.reply.is_closed() {
-            metrics.rejected.with_label_values(&["cancelled"]).inc();
-            return false;
+    /// Drops the rows of callers that are gone or out of time.
+    fn prune(&mut self) {
+        let now = Instant::now();
+        let kv = self.model.kv_dims();
+        for r in &mut self.active {
+            let mut alive = Vec::with_capacity(r.jobs.len());
+            for slot in &mut r.jobs {
+                if let Some(j) = slot {
+                    if queue::is_dead(j, now, &self.sh.metrics) {
+                        *slot = None;
+                    }
+                }
+                alive.push(slot.is_some());
+            }
+            r.batch.cohort.retain(kv, |row| alive[row.scene]);
         }
-        if j.deadline.is_some_and(|d| d <= now) {
-            // The waiting caller answers DEADLINE_EXCEEDED itself (and counts it).
-            return false;
-        }
-        true
-    });
-}
+        self.active.retain(|r| r.rows() > 0);
+    }
 
-fn lane(sh: Arc<Shared>, model: Arc<Model>, mut ex: Executor, pt: PostTuneConfig) {
-    while let Some(mut batch) = next_batch(&sh) {
-        drop_dead_batch(&mut batch, &sh.metrics);
-        if batch.is_empty() {
-            continue;
+    /// One planner call for the next cohort in turn; a finished cohort replies and leaves.
+    fn step(&mut self) {
+        if self.active.is_empty() {
+            return;
         }
-        let start = Instant::now();
-        let batch_id = sh.next_batch_id.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let queue_s: Vec<f64> = batch.iter().map(|j| (start - j.enqueued).as_secs_f64()).collect();
-        for q in &queue_s {
-            sh.metrics.queue_wait.observe(*q);
+        let i = self.turn % self.active.len();
+        self.turn = self.turn.wrapping_add(1);
+        let r = &mut self.active[i];
+        let res = self.ex.advance(&self.model, &mut r.batch);
+        if let Err(e) = res {
+            let r = self.active.swap_remove(i);
+            tracing::error!(error = %e, batch_id = r.batch_id, "batch failed");
+            fail(r.jobs, &e);
+            return;
         }
-        let inputs: Vec<PlanInput> = batch.iter().map(|j| j.input.clone()).collect();
-        let result = ex.plan(&model, &inputs, &pt);
-        tracing::debug!(batch_id, scenes = inputs.len(), seconds = start.elapsed().as_secs_f64(), "batch done");
-        match result {
+        if !r.batch.done(&self.model) {
+            return;
+        }
+        let r = self.active.swap_remove(i);
+        self.complete(r);
+    }
+
+    fn complete(&mut self, r: Running) {
+        let m = &self.sh.metrics;
+        let started = r.admitted;
+        let (batch_id, jobs) = (r.batch_id, r.jobs);
+        let f = &self.finishing;
+        match self.ex.finish(&self.model, r.batch, &f.post_tune, &f.candidates) {
             Ok(outs) => {
                 if let Some(o) = outs.first() {
                     let t = &o.timing;
-                    sh.metrics.batch_size.observe(t.batch_size as f64);
-                    sh.metrics.stage_duration.with_label_values(&["encode"]).observe(t.encode_s);
-                    sh.metrics.stage_duration.with_label_values(&["prefill"]).observe(t.prefill_s);
-                    sh.metrics.stage_duration.with_label_values(&["decode"]).observe(t.decode_s - t.prefill_s);
-                    sh.metrics.forward_calls.inc_by(t.forward_calls as u64);
-                    let per_row = (model.layout.m + 1) * model.layout.t;
-                    sh.metrics.tokens_decoded.inc_by((per_row as u64) * t.batch_size as u64);
+                    m.stage_duration.with_label_values(&["prefill"]).observe(t.prefill_s);
+                    m.stage_duration.with_label_values(&["decode"]).observe(t.decode_s - t.prefill_s);
+                    m.forward_calls.inc_by(t.forward_calls as u64);
                 }
-                for ((job, mut out), q) in batch.into_iter().zip(outs).zip(queue_s) {
+                let per_row = ((self.model.layout.m + 1) * self.model.layout.t) as u64;
+                tracing::debug!(batch_id, scenes = jobs.len(), seconds = started.elapsed().as_secs_f64(), "batch done");
+                for (job, mut out) in jobs.into_iter().zip(outs) {
+                    let Some(job) = job else { continue };
+                    m.tokens_decoded.inc_by(per_row * out.candidates.len() as u64);
+                    m.stage_duration.with_label_values(&["post_tune"]).observe(out.timing.post_tune_s);
                     out.timing.batch_id = batch_id;
-                    sh.metrics.stage_duration.with_label_values(&["post_tune"]).observe(out.timing.post_tune_s);
+                    let q = (started - job.enqueued).as_secs_f64();
                     let _ = job.reply.send(Ok((out, q)));
                 }
             }
             Err(e) => {
-                tracing::error!(error = %e, rows = batch.len(), "batch failed");
-                for job in batch {
-                    let _ = job.reply.send(Err(PlanError::Internal(e.clone())));
-                }
+                tracing::error!(error = %e, batch_id, "batch failed");
+                fail(jobs, &e);
             }
         }
     }
 }
 
-fn drop_dead_batch(batch: &mut Vec<Job>, metrics: &Metrics) {
-    let mut q: VecDeque<Job> = batch.drain(..).collect();
-    drop_dead(&mut q, metrics);
-    batch.extend(q);
+fn fail(jobs: Vec<Option<Job>>, e: &str) {
+    for j in jobs.into_iter().flatten() {
+        let _ = j.reply.send(Err(PlanError::Internal(e.to_string())));
+    }
 }

@@ -59,6 +59,8 @@ fn trajectory(dt: f64, pts: &[KinematicPoint], c: &Candidate) -> Trajectory {
         points: pts.iter().enumerate().map(|(i, p)| point((i + 1) as f64 * dt, p)).collect(),
         action_tokens: c.action_tokens.clone(),
         log_prob: c.log_prob,
+        score: c.score,
+        predicted_collisions: c.predicted_collisions,
     }
 }
 

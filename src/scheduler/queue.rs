@@ -1,0 +1,149 @@
+//! The bounded request queue shared by the lanes.
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use tokio::sync::oneshot;
+
+use super::PlanReply;
+use crate::config::SchedulerConfig;
+use crate::engine::PlanInput;
+use crate::error::PlanError;
+use crate::metrics::Metrics;
+
+pub(super) struct Job {
+    pub input: PlanInput,
+    pub enqueued: Instant,
+    pub deadline: Option<Instant>,
+    pub reply: oneshot::Sender<PlanReply>,
+}
+
+impl Job {
+    fn rows(&self) -> usize {
+        self.input.num_samples.max(1)
+    }
+}
+
+struct Queue {
+    jobs: VecDeque<Job>,
+    closed: bool,
+}
+
+pub(super) struct Shared {
+    queue: Mutex<Queue>,
+    ready: Condvar,
+    batch_ids: AtomicU64,
+    pub cfg: SchedulerConfig,
+    pub metrics: Arc<Metrics>,
+}
+
+/// Whether a job should be dropped: its deadline passed (its caller answers DEADLINE_EXCEEDED
+/// and counts it) or its caller went away (counted here as cancelled).
+pub(super) fn is_dead(j: &Job, now: Instant, metrics: &Metrics) -> bool {
+    if j.deadline.is_some_and(|d| d <= now) {
+        return true;
+    }
+    if j.reply.is_closed() {
+        metrics.rejected.with_label_values(&["cancelled"]).inc();
+        return true;
+    }
+    false
+}
+
+impl Shared {
+    pub fn new(cfg: SchedulerConfig, metrics: Arc<Metrics>) -> Self {
+        Self {
+            queue: Mutex::new(Queue { jobs: VecDeque::new(), closed: false }),
+            ready: Condvar::new(),
+            batch_ids: AtomicU64::new(1),
+            cfg,
+            metrics,
+        }
+    }
+
+    pub fn next_batch_id(&self) -> u64 {
+        self.batch_ids.fetch_add(1, Ordering::Relaxed)
+    }
+
+    pub fn push(&self, input: PlanInput, deadline: Option<Instant>) -> Result<oneshot::Receiver<PlanReply>, PlanError> {
+        let (tx, rx) = oneshot::channel();
+        {
+            let mut q = self.queue.lock().map_err(|_| PlanError::Internal("scheduler lock poisoned".into()))?;
+            if q.closed {
+                return Err(PlanError::Unavailable("server is shutting down".into()));
+            }
+            if q.jobs.len() >= self.cfg.max_queue_size {
+                self.metrics.rejected.with_label_values(&["overloaded"]).inc();
+                return Err(PlanError::Overloaded(format!("queue full ({} requests)", q.jobs.len())));
+            }
+            q.jobs.push_back(Job { input, enqueued: Instant::now(), deadline, reply: tx });
+            self.metrics.queue_depth.set(q.jobs.len() as i64);
+        }
+        self.ready.notify_one();
+        Ok(rx)
+    }
+
+    pub fn close(&self) {
+        if let Ok(mut q) = self.queue.lock() {
+            q.closed = true;
+        }
+        self.ready.notify_all();
+    }
+
+    fn drop_dead(&self, jobs: &mut VecDeque<Job>) {
+        let now = Instant::now();
+        jobs.retain(|j| !is_dead(j, now, &self.metrics));
+    }
+
+    /// Pops jobs (oldest first) up to `cap` rows; a job larger than `cap` goes alone.
+    fn take(&self, q: &mut Queue, cap: usize) -> Vec<Job> {
+        let mut batch = Vec::new();
+        let mut rows = 0;
+        while let Some(j) = q.jobs.front() {
+            if !batch.is_empty() && rows + j.rows() > cap {
+                break;
+            }
+            rows += j.rows();
+            batch.extend(q.jobs.pop_front());
+        }
+        self.metrics.queue_depth.set(q.jobs.len() as i64);
+        batch
+    }
+
+    /// Blocks for a first job, then waits for more only while `cap` rows are not queued and the
+    /// oldest job has waited less than max_queue_delay. None: closed and drained.
+    pub fn next_batch(&self, cap: usize) -> Option<Vec<Job>> {
+        let delay = Duration::from_millis(self.cfg.max_queue_delay_ms);
+        let mut q = self.queue.lock().ok()?;
+        loop {
+            let mut jobs = std::mem::take(&mut q.jobs);
+            self.drop_dead(&mut jobs);
+            q.jobs = jobs;
+            if !q.jobs.is_empty() {
+                let rows: usize = q.jobs.iter().map(Job::rows).sum();
+                let oldest = q.jobs.front().map(|j| j.enqueued.elapsed()).unwrap_or_default();
+                if rows >= cap || oldest >= delay || q.closed {
+                    break;
+                }
+                let (g, _) = self.ready.wait_timeout(q, delay - oldest).ok()?;
+                q = g;
+                continue;
+            }
+            if q.closed {
+                return None;
+            }
+            q = self.ready.wait(q).ok()?;
+        }
+        Some(self.take(&mut q, cap))
+    }
+
+    /// Whatever is queued now, up to `cap` rows, without waiting.
+    pub fn try_take(&self, cap: usize) -> Vec<Job> {
+        let Ok(mut q) = self.queue.lock() else { return Vec::new() };
+        let mut jobs = std::mem::take(&mut q.jobs);
+        self.drop_dead(&mut jobs);
+        q.jobs = jobs;
+        self.take(&mut q, cap)
+    }
+}
