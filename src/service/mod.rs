@@ -144,7 +144,9 @@ impl Planner for PlannerService {
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
             .and_then(parse_grpc_timeout)
-            .map(|d| start + d);
+            // Answer a little before the client's deadline, so that DEADLINE_EXCEEDED (ours) wins
+            // over tonic's own timer, which would answer CANCELLED.
+            .map(|d| start + d.saturating_sub((d / 10).min(Duration::from_millis(5))));
         let req = request.into_inner();
         let span = tracing::info_span!("plan", scene_id = %req.scene_id);
         let r = async {

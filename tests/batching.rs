@@ -1,0 +1,153 @@
+//! Batching across scenes, batch invariance, overload and deadlines, on the real server.
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use dap::proto::planner_client::PlannerClient;
+use dap::proto::{PlanRequest, PlanResponse, SamplingOptions};
+use tonic::Code;
+
+fn tokens(r: &PlanResponse) -> (Vec<u32>, Vec<Vec<u32>>, Vec<Vec<u32>>) {
+    let a = r.trajectory.as_ref().map(|t| t.action_tokens.clone()).unwrap_or_default();
+    let v = r.bev_forecast.iter().map(|f| f.tokens.clone()).collect();
+    let c = r.candidates.iter().map(|c| c.action_tokens.clone()).collect();
+    (a, v, c)
+}
+
+/// 64 requests over the fixture scenes: greedy, seeded sampling, and K = 3 candidates.
+fn requests() -> Vec<PlanRequest> {
+    let fx = fixtures();
+    (0..64)
+        .map(|i| {
+            let mut r = scene_request(&fx.scenes[i % fx.scenes.len()]);
+            r.scene_id = format!("{}-{i}", r.scene_id);
+            r.return_bev_forecast = true;
+            r.sampling = match i % 3 {
+                0 => None,
+                1 => Some(SamplingOptions { temperature: 1.0, top_k: 20, top_p: 0.95, seed: 100 + i as u64, num_samples: 1 }),
+                _ => Some(SamplingOptions { temperature: 0.8, top_k: 0, top_p: 0.0, seed: 7 + i as u64, num_samples: 3 }),
+            };
+            r
+        })
+        .collect()
+}
+
+fn config(dir: &std::path::Path, body: &str) -> std::path::PathBuf {
+    std::fs::create_dir_all(dir).expect("dir");
+    let p = dir.join("dap.toml");
+    std::fs::write(&p, body).expect("config");
+    p
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_requests_batch_and_match_their_solo_runs() {
+    let server = start(&model_dir(), &[]).await;
+    let ch = server.channel().await;
+    let reqs = requests();
+    // Solo: one at a time, each in a batch of its own.
+    let mut c = PlannerClient::new(ch.clone());
+    let mut solo = Vec::new();
+    for r in &reqs {
+        let resp = c.plan(r.clone()).await.expect("solo").into_inner();
+        solo.push(tokens(&resp));
+    }
+    // All at once, staggered a little so that requests join while others are decoding.
+    let mut tasks = Vec::new();
+    for (i, r) in reqs.iter().cloned().enumerate() {
+        let ch = ch.clone();
+        tasks.push(tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis((i % 8) as u64 * 3)).await;
+            PlannerClient::new(ch).plan(r).await.map(|r| r.into_inner())
+        }));
+    }
+    let mut max_batch = 0;
+    let mut ids = std::collections::HashSet::new();
+    for (i, t) in tasks.into_iter().enumerate() {
+        let resp = t.await.expect("join").expect("concurrent plan");
+        let timing = resp.timing.clone().expect("timing");
+        max_batch = max_batch.max(timing.batch_size);
+        ids.insert(timing.batch_id);
+        assert_eq!(tokens(&resp), solo[i], "{}: tokens differ from its solo run", reqs[i].scene_id);
+    }
+    assert!(max_batch > 1, "no batch larger than 1 formed (max {max_batch})");
+    assert!(ids.len() > 1 && ids.len() < 64, "{} batches for 64 requests", ids.len());
+    eprintln!("64 concurrent requests: {} batches, largest {max_batch} rows", ids.len());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn full_queue_answers_resource_exhausted_and_keeps_serving() {
+    let dir = std::env::temp_dir().join(format!("dap-batching-q-{}", std::process::id()));
+    let cfg = config(&dir, "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 2\n[limits]\nmax_num_samples = 1\n");
+    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    let ch = server.channel().await;
+    let good = scene_request(&fixtures().scenes[0]);
+    let mut tasks = Vec::new();
+    for _ in 0..24 {
+        let (ch, r) = (ch.clone(), good.clone());
+        tasks.push(tokio::spawn(async move { PlannerClient::new(ch).plan(r).await.map(|_| ()) }));
+    }
+    let (mut ok, mut exhausted) = (0, 0);
+    for t in tasks {
+        match t.await.expect("join") {
+            Ok(()) => ok += 1,
+            Err(e) if e.code() == Code::ResourceExhausted => exhausted += 1,
+            Err(e) => panic!("unexpected {e:?}"),
+        }
+    }
+    assert!(exhausted > 0 && ok > 0, "ok {ok}, exhausted {exhausted}");
+    let r = PlannerClient::new(ch).plan(good).await.expect("served after overload");
+    assert_eq!(r.into_inner().trajectory.map(|t| t.points.len()), Some(8));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn short_deadlines_expire_and_free_capacity() {
+    let dir = std::env::temp_dir().join(format!("dap-batching-d-{}", std::process::id()));
+    let cfg = config(&dir, "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 64\n[limits]\nmax_num_samples = 1\n");
+    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    let ch = server.channel().await;
+    let good = scene_request(&fixtures().scenes[1]);
+    let mut tasks = Vec::new();
+    for i in 0..16 {
+        let (ch, mut r) = (ch.clone(), good.clone());
+        let deadline = i % 2 == 1;
+        r.scene_id = format!("d{i}");
+        tasks.push(tokio::spawn(async move {
+            let mut req = tonic::Request::new(r);
+            if deadline {
+                req.set_timeout(Duration::from_millis(50));
+            }
+            (deadline, PlannerClient::new(ch).plan(req).await.map(|r| r.into_inner()))
+        }));
+    }
+    let (mut expired, mut served) = (0, 0);
+    for t in tasks {
+        match t.await.expect("join") {
+            (true, Err(e)) => {
+                assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+                expired += 1;
+            }
+            (_, Ok(r)) => {
+                assert_eq!(r.trajectory.map(|t| t.points.len()), Some(8));
+                served += 1;
+            }
+            (false, Err(e)) => panic!("a request without a deadline failed: {e:?}"),
+        }
+    }
+    // 16 plans of ~30 ms in one lane of one row: most 50 ms requests cannot make it, and every
+    // request without a deadline is served.
+    assert!(expired >= 4, "only {expired} expired");
+    assert!(served >= 8, "served {served}");
+    let metrics = reqwest_metrics(&server.metrics_addr).await;
+    assert!(metrics.contains("dap_rejected_total{reason=\"deadline\"}"), "deadline rejections counted");
+}
+
+/// GET /metrics over a raw TCP connection (no HTTP client dependency).
+async fn reqwest_metrics(addr: &str) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.expect("metrics connect");
+    s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes()).await.expect("write");
+    let mut buf = String::new();
+    s.read_to_string(&mut buf).await.expect("read");
+    buf
+}
