@@ -35,6 +35,7 @@ fn teacher_forced_logits_match_the_reference() {
             sampling: SamplingParams::greedy(),
             num_samples: 1,
             skip_post_tuning: true,
+            known_codes: Vec::new(),
             forced: Some(Forced {
                 bev: serde_json::from_value(exp["bev_tokens"].clone()).expect("bev"),
                 actions: serde_json::from_value(exp["action_tokens"].clone()).expect("actions"),

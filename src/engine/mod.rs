@@ -59,6 +59,9 @@ pub struct PlanInput {
     /// Candidates to sample (≥ 1); the one with the highest log-probability is returned.
     pub num_samples: usize,
     pub skip_post_tuning: bool,
+    /// Codes of history frames already encoded (a stream's older frames), by frame; an empty
+    /// or missing entry is encoded from `bev`.
+    pub known_codes: Vec<Vec<i64>>,
     /// Teacher forcing, for parity checks.
     pub forced: Option<Forced>,
     pub record_logits: bool,
@@ -90,6 +93,8 @@ pub struct EngineTiming {
     pub runtime_s: f64,
     pub forward_calls: u32,
     pub batch_size: u32,
+    /// History rasters of this scene that went through the encoder.
+    pub frames_encoded: u32,
     /// Set by the scheduler: the batch this plan ran in.
     pub batch_id: u64,
 }
@@ -115,6 +120,8 @@ pub struct InFlight {
     pub cohort: Cohort,
     pub encode_s: f64,
     pub encode_runtime_s: f64,
+    /// History rasters that went through the encoder (the others had known codes).
+    pub frames_encoded: usize,
     /// Wall seconds spent in this batch's planner calls.
     pub decode_s: f64,
 }
@@ -143,24 +150,48 @@ impl Executor {
         let r = &m.raster;
         let frame = r.bytes();
         let t0 = Instant::now();
-        let n_frames = inputs.len() * h;
-        let mut bev = Vec::with_capacity(n_frames * frame);
-        for inp in &inputs {
+        // Encode only the frames whose codes are not known yet (a stream's older frames are).
+        let mut todo = Vec::new();
+        for (i, inp) in inputs.iter().enumerate() {
             if inp.bev.len() != h * frame {
                 return Err(format!("scene has {} raster bytes, expected {}", inp.bev.len(), h * frame));
             }
-            bev.extend(inp.bev.iter().map(|b| *b as f32 * (1.0 / 255.0)));
+            for f in 0..h {
+                if inp.known_codes.get(f).is_none_or(|c| c.len() != mt) {
+                    todo.push((i, f));
+                }
+            }
         }
-        let shape = [n_frames, r.num_channels(), r.height as usize, r.width as usize];
-        let (codes, encode_runtime_s) = self.graphs.encode(bev, shape)?;
-        if codes.len() != n_frames * mt || codes.iter().any(|c| *c < 0 || *c as usize >= m.codebook_size) {
-            return Err(format!(
-                "bev_encoder returned {} tokens (expected {}) or codes outside 0..{}",
-                codes.len(),
-                n_frames * mt,
-                m.codebook_size
-            ));
+        let mut codes = vec![0i64; inputs.len() * h * mt];
+        for (i, inp) in inputs.iter().enumerate() {
+            for (f, c) in inp.known_codes.iter().enumerate().take(h) {
+                if c.len() == mt {
+                    codes[(i * h + f) * mt..(i * h + f + 1) * mt].copy_from_slice(c);
+                }
+            }
         }
+        let mut encode_runtime_s = 0.0;
+        if !todo.is_empty() {
+            let mut bev = Vec::with_capacity(todo.len() * frame);
+            for &(i, f) in &todo {
+                bev.extend(inputs[i].bev[f * frame..(f + 1) * frame].iter().map(|b| *b as f32 * (1.0 / 255.0)));
+            }
+            let shape = [todo.len(), r.num_channels(), r.height as usize, r.width as usize];
+            let (got, rt) = self.graphs.encode(bev, shape)?;
+            if got.len() != todo.len() * mt || got.iter().any(|c| *c < 0 || *c as usize >= m.codebook_size) {
+                return Err(format!(
+                    "bev_encoder returned {} tokens (expected {}) or codes outside 0..{}",
+                    got.len(),
+                    todo.len() * mt,
+                    m.codebook_size
+                ));
+            }
+            for (k, &(i, f)) in todo.iter().enumerate() {
+                codes[(i * h + f) * mt..(i * h + f + 1) * mt].copy_from_slice(&got[k * mt..(k + 1) * mt]);
+            }
+            encode_runtime_s = rt;
+        }
+        let frames_encoded = todo.len();
         let mut prefixes = Vec::with_capacity(inputs.len());
         let mut rows = Vec::new();
         for (i, inp) in inputs.iter().enumerate() {
@@ -177,6 +208,7 @@ impl Executor {
             cohort: Cohort::new(prefixes, rows),
             encode_s: t0.elapsed().as_secs_f64(),
             encode_runtime_s,
+            frames_encoded,
             decode_s: 0.0,
         })
     }
@@ -262,7 +294,8 @@ impl Executor {
         let post_tune_s = t2.elapsed().as_secs_f64();
         let n = b.inputs.len().max(1) as f64;
         let stats = b.cohort.stats;
-        for res in &mut results {
+        for (i, res) in results.iter_mut().enumerate() {
+            let frames_encoded = (0..h).filter(|f| b.inputs[i].known_codes.get(*f).is_none_or(|c| c.len() != mt)).count() as u32;
             // Best first; a stable sort keeps candidate order among equal scores.
             res.candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
             res.timing = EngineTiming {
@@ -273,6 +306,7 @@ impl Executor {
                 runtime_s: b.encode_runtime_s + stats.runtime_s,
                 forward_calls: stats.forward_calls,
                 batch_size: stats.max_rows,
+                frames_encoded,
                 batch_id: 0,
             };
         }

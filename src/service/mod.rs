@@ -1,4 +1,5 @@
 //! gRPC handlers: convert, validate, call the scheduler, convert back. The work lives below.
+pub mod session;
 pub mod status;
 pub mod validate;
 
@@ -19,6 +20,7 @@ use crate::proto::{
 use crate::scheduler::Scheduler;
 use crate::tokens::KinematicPoint;
 
+#[derive(Clone)]
 pub struct PlannerService {
     pub model: Arc<Model>,
     pub scheduler: Scheduler,
@@ -92,13 +94,15 @@ impl PlannerService {
                 batch_size: t.batch_size,
                 runtime_s: t.runtime_s,
                 batch_id: t.batch_id,
+                frames_encoded: t.frames_encoded,
             }),
             model: m.name.clone(),
             model_version: m.version.clone(),
         })
     }
 
-    fn finish<T>(&self, method: &str, start: Instant, r: Result<T, PlanError>) -> Result<Response<T>, Status> {
+    /// Records the request metrics and maps the error, in one place for every method.
+    fn record<T>(&self, method: &str, start: Instant, r: Result<T, PlanError>) -> Result<T, Status> {
         let code = match &r {
             Ok(_) => tonic::Code::Ok,
             Err(e) => status::code(e),
@@ -106,15 +110,27 @@ impl PlannerService {
         let label = status::label(code);
         self.metrics.requests.with_label_values(&[method, label]).inc();
         self.metrics.request_duration.with_label_values(&[method, label]).observe(start.elapsed().as_secs_f64());
-        match r {
-            Ok(v) => Ok(Response::new(v)),
-            Err(e) => {
-                if code == tonic::Code::InvalidArgument || code == tonic::Code::NotFound {
-                    self.metrics.rejected.with_label_values(&["invalid"]).inc();
-                }
-                Err(status::to_status(&e))
+        r.map_err(|e| {
+            if code == tonic::Code::InvalidArgument || code == tonic::Code::NotFound {
+                self.metrics.rejected.with_label_values(&["invalid"]).inc();
             }
-        }
+            status::to_status(&e)
+        })
+    }
+
+    fn finish<T>(&self, method: &str, start: Instant, r: Result<T, PlanError>) -> Result<Response<T>, Status> {
+        self.record(method, start, r).map(Response::new)
+    }
+
+    /// One tick of a PlanStream session.
+    async fn stream_tick(&self, session: &mut session::Session, msg: PlanRequest) -> Result<PlanResponse, PlanError> {
+        let start = Instant::now();
+        let (req, known) = session.tick(msg)?;
+        let mut input = validate::validate(&req, &self.model, &self.limits)?;
+        input.known_codes = known;
+        let (out, queue_s) = self.scheduler.submit(input, None).await?;
+        session.store_codes(&out.history_codes);
+        self.response(&req, out, queue_s, start.elapsed().as_secs_f64())
     }
 }
 
@@ -135,6 +151,41 @@ impl Drop for InflightGuard<'_> {
 
 #[tonic::async_trait]
 impl Planner for PlannerService {
+    type PlanStreamStream = std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<PlanResponse, Status>> + Send + 'static>>;
+
+    async fn plan_stream(
+        &self,
+        request: Request<tonic::Streaming<PlanRequest>>,
+    ) -> Result<Response<Self::PlanStreamStream>, Status> {
+        let mut inbound = request.into_inner();
+        let (tx, rx) = tokio::sync::mpsc::channel(2);
+        let svc = self.clone();
+        let m = &self.model.manifest;
+        let mut session = session::Session::new(m.history_steps, m.dt_s);
+        tokio::spawn(async move {
+            // One tick at a time: replies stay in order and the session sees each tick once.
+            loop {
+                let msg = match inbound.message().await {
+                    Ok(Some(msg)) => msg,
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::debug!(error = %e, "stream closed by the client");
+                        break;
+                    }
+                };
+                let start = Instant::now();
+                let span = tracing::info_span!("plan_stream_tick", scene_id = %msg.scene_id);
+                let r = svc.stream_tick(&mut session, msg).instrument(span).await;
+                let r = svc.record("PlanStream", start, r);
+                let end = r.is_err();
+                if tx.send(r).await.is_err() || end {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
     async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {
         let start = Instant::now();
         // Decremented on drop, so a cancelled call (client gone) does not leak the gauge.

@@ -115,6 +115,7 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
         sampling: SamplingParams { temperature, top_k: s.top_k, top_p: s.top_p, seed },
         num_samples: s.num_samples.max(1) as usize,
         skip_post_tuning: req.skip_post_tuning,
+        known_codes: Vec::new(),
         forced: None,
         record_logits: false,
     })

@@ -1,0 +1,107 @@
+//! PlanStream sessions: a 20-tick session sending one frame per tick gives the same plans as
+//! unary requests carrying the full history, and encodes one raster per tick.
+mod common;
+
+use common::*;
+use dap::proto::planner_client::PlannerClient;
+use dap::proto::{EgoState, PlanRequest, PlanResponse, Pose2D, SamplingOptions};
+
+const H: usize = 4;
+const DT: f64 = 0.5;
+
+/// Frame k of a drive along an arc, in an odometry frame that is not the ego frame.
+fn odom_pose(k: usize) -> Pose2D {
+    let (r, v) = (120.0, 12.0);
+    let th = v * k as f64 * DT / r;
+    let (x, y) = (r * th.sin(), r * (1.0 - th.cos()));
+    let (c, s) = (0.7f64.cos(), 0.7f64.sin());
+    Pose2D { x: 100.0 + c * x - s * y, y: -50.0 + s * x + c * y, yaw: 0.7 + th }
+}
+
+fn ego(t: f64, pose: Pose2D) -> EgoState {
+    EgoState { pose: Some(pose), t, speed: 12.0, acceleration: 0.0 }
+}
+
+fn key(r: &PlanResponse) -> (Vec<u32>, Vec<Vec<u32>>, Vec<(f64, f64, f64)>) {
+    let t = r.trajectory.clone().unwrap_or_default();
+    let pts = t.points.iter().map(|p| p.pose.clone().map(|q| (q.x, q.y, q.yaw)).unwrap_or_default()).collect();
+    (t.action_tokens, r.bev_forecast.iter().map(|f| f.tokens.clone()).collect(), pts)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_session_matches_unary_plans_and_encodes_one_frame_per_tick() {
+    let server = start(&model_dir(), &[]).await;
+    let ch = server.channel().await;
+    let fx = fixtures();
+    let base = scene_request(&fx.scenes[2]);
+    // 23 frames: rasters cycle through the fixture scenes' frames.
+    let rasters: Vec<_> = (0..23).map(|k| fx.scenes[k % fx.scenes.len()].to_request(None).expect("scene").bev_history[k % H].clone()).collect();
+    let template = PlanRequest {
+        scene_id: "stream".into(),
+        command: 2,
+        return_bev_forecast: true,
+        sampling: Some(SamplingOptions { temperature: 0.7, seed: 42, ..Default::default() }),
+        ..base
+    };
+
+    // Unary: each tick k carries frames k-3 … k, expressed in the ego frame of frame k.
+    let mut c = PlannerClient::new(ch.clone());
+    let mut unary = Vec::new();
+    for k in H - 1..23 {
+        let p0 = odom_pose(k);
+        let (cs, sn) = (p0.yaw.cos(), p0.yaw.sin());
+        let mut r = template.clone();
+        r.ego_history = (k + 1 - H..=k)
+            .map(|j| {
+                let p = odom_pose(j);
+                let (dx, dy) = (p.x - p0.x, p.y - p0.y);
+                ego((j as f64 - k as f64) * DT, Pose2D { x: cs * dx + sn * dy, y: -sn * dx + cs * dy, yaw: p.yaw - p0.yaw })
+            })
+            .collect();
+        r.bev_history = rasters[k + 1 - H..=k].to_vec();
+        let resp = c.plan(r).await.expect("unary plan").into_inner();
+        assert_eq!(resp.timing.as_ref().map(|t| t.frames_encoded), Some(H as u32));
+        unary.push(resp);
+    }
+
+    // Stream: the full history first, then one frame per tick, poses in the odometry frame.
+    let mut msgs = Vec::new();
+    let mut first = template.clone();
+    first.ego_history = (0..H).map(|j| ego(j as f64 * DT, odom_pose(j))).collect();
+    first.bev_history = rasters[..H].to_vec();
+    msgs.push(first);
+    for k in H..23 {
+        let mut m = template.clone();
+        m.ego_history = vec![ego(k as f64 * DT, odom_pose(k))];
+        m.bev_history = vec![rasters[k].clone()];
+        msgs.push(m);
+    }
+    assert_eq!(msgs.len(), 20);
+    let mut stream = c.plan_stream(tokio_stream::iter(msgs)).await.expect("stream").into_inner();
+    let mut n = 0;
+    while let Some(resp) = stream.message().await.expect("tick") {
+        let encoded = resp.timing.as_ref().map(|t| t.frames_encoded).unwrap_or(0);
+        assert_eq!(encoded, if n == 0 { H as u32 } else { 1 }, "tick {n}: rasters encoded");
+        let (a, b) = (key(&resp), key(&unary[n]));
+        assert_eq!(a.0, b.0, "tick {n}: action tokens");
+        assert_eq!(a.1, b.1, "tick {n}: BEV tokens");
+        for (p, q) in a.2.iter().zip(&b.2) {
+            assert!((p.0 - q.0).abs() < 1e-9 && (p.1 - q.1).abs() < 1e-9 && (p.2 - q.2).abs() < 1e-9, "tick {n}: poses");
+        }
+        n += 1;
+    }
+    assert_eq!(n, 20, "one reply per tick");
+}
+
+#[tokio::test]
+async fn stream_refuses_a_partial_first_message() {
+    let server = start(&model_dir(), &[]).await;
+    let mut c = PlannerClient::new(server.channel().await);
+    let mut m = scene_request(&fixtures().scenes[0]);
+    m.ego_history.truncate(1);
+    m.bev_history.truncate(1);
+    let mut stream = c.plan_stream(tokio_stream::iter(vec![m])).await.expect("stream").into_inner();
+    let e = stream.message().await.expect_err("must refuse");
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().starts_with("ego_history"), "{}", e.message());
+}
