@@ -32,6 +32,8 @@ pub struct SchedulerConfig {
     pub max_batch_size: usize,
     /// Most rows decoding at once per lane, over all its cohorts (continuous mode).
     pub max_inflight_rows: usize,
+    /// Most cohorts (batches admitted together) decoding at once per lane, continuous mode.
+    pub max_cohorts: usize,
     /// "continuous": new requests join between the decode steps of running ones;
     /// "wave": a lane admits a new batch only when the previous one has finished.
     pub batching: BatchingMode,
@@ -101,6 +103,7 @@ impl Default for SchedulerConfig {
         Self {
             max_batch_size: 16,
             max_inflight_rows: 32,
+            max_cohorts: 2,
             batching: BatchingMode::Continuous,
             max_queue_delay_ms: 2,
             max_queue_size: 256,
@@ -147,6 +150,7 @@ impl Config {
         let pos = |k: &str, v: usize| if v == 0 { Err(format!("{k}: must be at least 1")) } else { Ok(()) };
         pos("scheduler.max_batch_size", s.max_batch_size)?;
         pos("scheduler.max_queue_size", s.max_queue_size)?;
+        pos("scheduler.max_cohorts", s.max_cohorts)?;
         if s.max_inflight_rows < s.max_batch_size {
             return Err(format!(
                 "scheduler.max_inflight_rows: {} is below scheduler.max_batch_size {}",

@@ -52,6 +52,15 @@ enum Cmd {
         /// Unmeasured requests sent first.
         #[arg(long, default_value_t = 10)]
         warmup: usize,
+        /// Open-loop Poisson arrivals at this many requests/s instead of closed-loop clients.
+        #[arg(long)]
+        rate: Option<f64>,
+        /// Seed of the Poisson arrival process.
+        #[arg(long, default_value_t = 1)]
+        arrival_seed: u64,
+        /// Write the summary as JSON to this file ("-" for standard output).
+        #[arg(long)]
+        json: Option<String>,
     },
     /// Prints the served model's description.
     Info {
@@ -107,8 +116,22 @@ async fn run(cli: Cli) -> Result<(), String> {
             }
             println!("SERVING");
         }
-        Cmd::Bench { server, scenes, requests, concurrency, warmup } => {
-            dap::client::bench::run(&server, &scenes, requests, concurrency, warmup).await?;
+        Cmd::Bench { server, scenes, requests, concurrency, warmup, rate, arrival_seed, json } => {
+            let load = match rate {
+                Some(r) if r.is_finite() && r > 0.0 => dap::client::bench::Load::Poisson { rate: r, seed: arrival_seed },
+                Some(r) => return Err(format!("--rate: expected a positive number, got {r}")),
+                None => dap::client::bench::Load::Closed { clients: concurrency.max(1) },
+            };
+            let summary = dap::client::bench::run(&server, &scenes, requests, load, warmup).await?;
+            println!("{}", summary.text());
+            if let Some(path) = json {
+                let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?;
+                if path == "-" {
+                    println!("{text}");
+                } else {
+                    std::fs::write(&path, text + "\n").map_err(|e| format!("{path}: {e}"))?;
+                }
+            }
         }
         Cmd::Info { server } => {
             let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;

@@ -115,7 +115,7 @@ impl Lane {
             let in_flight: usize = self.active.iter().map(Running::rows).sum();
             let cfg = &self.sh.cfg;
             let may_admit = match cfg.batching {
-                BatchingMode::Continuous => in_flight < cfg.max_inflight_rows,
+                BatchingMode::Continuous => in_flight < cfg.max_inflight_rows && self.active.len() < cfg.max_cohorts,
                 BatchingMode::Wave => self.active.is_empty(),
             };
             if may_admit {

@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# The benchmark harness: every figure of docs/PERFORMANCE.md, measured side by side in one run.
+#   bench/run.sh [OUT_DIR]      (default bench/out; takes a few minutes)
+# It measures the fp32 GEMM peak (2048³ MatMul in ONNX Runtime, 2 threads), PyTorch eager
+# generate at batch 1, then the Rust server: 1 and 32 closed-loop clients, and Poisson arrivals
+# at 70% of the 32-client throughput with continuous and with wave-by-wave batching.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:-bench/out}
+mkdir -p "$out"
+eval "$(scripts/bootstrap.sh all)"
+cargo build --release --locked --bins >&2
+py="$DAP_VENV/bin/python"
+cli=target/release/dap-cli
+scenes=tests/fixtures/parity.json
+port=$((20000 + RANDOM % 20000))
+
+"$py" bench/gemm_peak.py --threads 2 > "$out/gemm.json"
+"$py" bench/torch_eager.py --threads 2 > "$out/torch_eager.json"
+
+serve() {  # serve MODE: starts dap-server in that batching mode, waits until SERVING
+  printf '[scheduler]\nbatching = "%s"\nmax_batch_size = 32\nmax_inflight_rows = 64\nmax_queue_size = 1024\nmax_cohorts = %s\n' "$1" "${COHORTS:-2}" > "$out/$1.toml"
+  target/release/dap-server --addr "127.0.0.1:$port" --metrics-addr "127.0.0.1:$((port + 1))" \
+    --config "$out/$1.toml" > "$out/server-$1.log" 2>&1 &
+  pid=$!
+  for _ in $(seq 100); do "$cli" health --server "http://127.0.0.1:$port" >/dev/null 2>&1 && return 0; sleep 0.2; done
+  echo "server did not start" >&2; exit 1
+}
+stop() { kill "$pid"; wait "$pid" 2>/dev/null || true; }
+
+serve continuous
+"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 100 --concurrency 1 --json "$out/closed1.json"
+"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 320 --concurrency 32 --json "$out/closed32.json"
+rate=$("$py" -c "import json;print(round(0.7*json.load(open('$out/closed32.json'))['plans_per_s'],2))")
+"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-continuous.json"
+flops=$("$cli" info --server "http://127.0.0.1:$port" | sed -n 's/.*flops_per_plan: \([0-9.e+]*\).*/\1/p')
+stop
+serve wave
+"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-wave.json"
+stop
+
+"$py" - "$out" "$flops" <<'PY'
+import json, sys
+out, flops = sys.argv[1], float(sys.argv[2])
+j = lambda n: json.load(open(f"{out}/{n}.json"))
+g, te, c1, c32, pc, pw = j("gemm"), j("torch_eager"), j("closed1"), j("closed32"), j("poisson-continuous"), j("poisson-wave")
+eff = c32["plans_per_s"] * flops / (g["gflops"] * 1e9)
+rows = [
+    ("GEMM peak (2048³, 2 threads)", f"{g['gflops']:.1f} GFLOP/s"),
+    ("efficiency at 32 clients: plans/s × flops_per_plan / peak", f"{100 * eff:.1f}% ({c32['plans_per_s']:.1f} plans/s × {flops / 1e6:.0f} MFLOP)"),
+    ("throughput 32 clients / 1 client", f"{c32['plans_per_s'] / c1['plans_per_s']:.2f}× ({c32['plans_per_s']:.1f} vs {c1['plans_per_s']:.1f} plans/s)"),
+    ("batch-1 p50: PyTorch eager / Rust server", f"{te['p50_ms'] / c1['latency_ms']['p50']:.2f}× ({te['p50_ms']:.1f} vs {c1['latency_ms']['p50']:.1f} ms)"),
+    ("batch 1: everything but ONNX Runtime, share of latency", f"{100 * (1 - c1['runtime_fraction_of_latency']):.1f}%"),
+    (f"p99 at Poisson {pc['load'].split()[-2]} req/s: continuous vs wave", f"{pc['latency_ms']['p99']:.1f} vs {pw['latency_ms']['p99']:.1f} ms"),
+]
+print("| figure | measured |\n| --- | --- |")
+for k, v in rows:
+    print(f"| {k} | {v} |")
+json.dump({"gemm": g, "torch_eager": te, "closed1": c1, "closed32": c32, "poisson_continuous": pc,
+           "poisson_wave": pw, "flops_per_plan": flops, "efficiency": eff}, open(f"{out}/results.json", "w"), indent=1)
+PY
