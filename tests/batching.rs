@@ -115,7 +115,9 @@ async fn short_deadlines_expire_and_free_capacity() {
         tasks.push(tokio::spawn(async move {
             let mut req = tonic::Request::new(r);
             if deadline {
-                req.set_timeout(Duration::from_millis(50));
+                // The header alone, as any gRPC client sends it; tonic's client would also
+                // enforce it locally and could answer CANCELLED itself before the reply lands.
+                req.metadata_mut().insert("grpc-timeout", tonic::metadata::MetadataValue::from_static("50m"));
             }
             (deadline, PlannerClient::new(ch).plan(req).await.map(|r| r.into_inner()))
         }));
@@ -124,7 +126,11 @@ async fn short_deadlines_expire_and_free_capacity() {
     for t in tasks {
         match t.await.expect("join") {
             (true, Err(e)) => {
-                assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+                // The server answers DEADLINE_EXCEEDED shortly before the deadline; on a loaded
+                // machine tonic's client-side timer can still fire first and report CANCELLED
+                // "Timeout expired" locally. Anything else is a bug.
+                let local = e.code() == Code::Cancelled && e.message() == "Timeout expired";
+                assert!(e.code() == Code::DeadlineExceeded || local, "{e:?}");
                 expired += 1;
             }
             (_, Ok(r)) => {
@@ -138,8 +144,16 @@ async fn short_deadlines_expire_and_free_capacity() {
     // request without a deadline is served.
     assert!(expired >= 4, "only {expired} expired");
     assert!(served >= 8, "served {served}");
+    // Every expired request was dropped by the server and counted: as a deadline when the
+    // server answered, as cancelled when the client gave up first.
     let metrics = reqwest_metrics(&server.metrics_addr).await;
-    assert!(metrics.contains("dap_rejected_total{reason=\"deadline\"}"), "deadline rejections counted");
+    let count = |reason: &str| -> f64 {
+        let key = format!("dap_rejected_total{{reason=\"{reason}\"}} ");
+        metrics.lines().find_map(|l| l.strip_prefix(&key)).and_then(|v| v.trim().parse().ok()).unwrap_or(0.0)
+    };
+    let dropped = count("deadline") + count("cancelled");
+    assert!(dropped >= expired as f64, "server counted {dropped} dropped for {expired} expired");
+    assert!(count("deadline") >= 1.0, "no DEADLINE_EXCEEDED answered by the server");
 }
 
 /// GET /metrics over a raw TCP connection (no HTTP client dependency).

@@ -71,10 +71,8 @@ impl Scheduler {
         match deadline {
             Some(d) => match tokio::time::timeout_at(d.into(), wait).await {
                 Ok(r) => r,
-                Err(_) => {
-                    self.shared.metrics.rejected.with_label_values(&["deadline"]).inc();
-                    Err(PlanError::DeadlineExceeded("while queued or planning".into()))
-                }
+                // The lane counts it when it drops the job (scheduler::queue::reap).
+                Err(_) => Err(PlanError::DeadlineExceeded("while queued or planning".into())),
             },
             None => wait.await,
         }
@@ -159,11 +157,7 @@ impl Lane {
         for r in &mut self.active {
             let mut alive = Vec::with_capacity(r.jobs.len());
             for slot in &mut r.jobs {
-                if let Some(j) = slot {
-                    if queue::is_dead(j, now, &self.sh.metrics) {
-                        *slot = None;
-                    }
-                }
+                *slot = slot.take().and_then(|j| queue::reap(j, now, &self.sh.metrics));
                 alive.push(slot.is_some());
             }
             r.batch.cohort.retain(kv, |row| alive[row.scene]);
@@ -214,6 +208,10 @@ impl Lane {
                     m.stage_duration.with_label_values(&["post_tune"]).observe(out.timing.post_tune_s);
                     out.timing.batch_id = batch_id;
                     let q = (started - job.enqueued).as_secs_f64();
+                    if job.reply.is_closed() {
+                        queue::count_gone(&job, Instant::now(), m);
+                        continue;
+                    }
                     let _ = job.reply.send(Ok((out, q)));
                 }
             }

@@ -38,17 +38,28 @@ pub(super) struct Shared {
     pub metrics: Arc<Metrics>,
 }
 
-/// Whether a job should be dropped: its deadline passed (its caller answers DEADLINE_EXCEEDED
-/// and counts it) or its caller went away (counted here as cancelled).
-pub(super) fn is_dead(j: &Job, now: Instant, metrics: &Metrics) -> bool {
-    if j.deadline.is_some_and(|d| d <= now) {
-        return true;
-    }
+/// Counts a job dropped because its caller is gone: by deadline when it had expired (the
+/// caller's own timer fired, or the client gave up at its deadline), else as cancelled.
+pub(super) fn count_gone(j: &Job, now: Instant, metrics: &Metrics) {
+    let reason = if j.deadline.is_some_and(|d| d <= now) { "deadline" } else { "cancelled" };
+    metrics.rejected.with_label_values(&[reason]).inc();
+}
+
+/// Keeps a live job; drops one whose caller went away or whose deadline passed (answered
+/// DEADLINE_EXCEEDED here, so no caller ever sees its reply channel just close). Every drop
+/// is counted once, here.
+pub(super) fn reap(j: Job, now: Instant, metrics: &Metrics) -> Option<Job> {
+    let expired = j.deadline.is_some_and(|d| d <= now);
     if j.reply.is_closed() {
-        metrics.rejected.with_label_values(&["cancelled"]).inc();
-        return true;
+        count_gone(&j, now, metrics);
+        return None;
     }
-    false
+    if expired {
+        metrics.rejected.with_label_values(&["deadline"]).inc();
+        let _ = j.reply.send(Err(PlanError::DeadlineExceeded("while queued or planning".into())));
+        return None;
+    }
+    Some(j)
 }
 
 impl Shared {
@@ -93,7 +104,7 @@ impl Shared {
 
     fn drop_dead(&self, jobs: &mut VecDeque<Job>) {
         let now = Instant::now();
-        jobs.retain(|j| !is_dead(j, now, &self.metrics));
+        *jobs = jobs.drain(..).filter_map(|j| reap(j, now, &self.metrics)).collect();
     }
 
     /// Pops jobs (oldest first) up to `cap` rows; a job larger than `cap` goes alone.

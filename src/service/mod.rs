@@ -195,9 +195,10 @@ impl Planner for PlannerService {
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
             .and_then(parse_grpc_timeout)
-            // Answer a little before the client's deadline, so that DEADLINE_EXCEEDED (ours) wins
-            // over tonic's own timer, which would answer CANCELLED.
-            .map(|d| start + d.saturating_sub((d / 10).min(Duration::from_millis(5))));
+            // Answer a little before the client's deadline, so that DEADLINE_EXCEEDED (ours)
+            // reaches the client before tonic's own timers (server or client side) turn it into
+            // CANCELLED "Timeout expired".
+            .map(|d| start + d.saturating_sub((d / 5).min(Duration::from_millis(20))));
         let req = request.into_inner();
         let span = tracing::info_span!("plan", scene_id = %req.scene_id);
         let r = async {
