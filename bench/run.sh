@@ -3,7 +3,8 @@
 #   bench/run.sh [OUT_DIR]      (default bench/out; takes a few minutes)
 # It measures the fp32 GEMM peak (2048³ MatMul in ONNX Runtime, 2 threads), PyTorch eager
 # generate at batch 1, then the Rust server: 1 and 32 closed-loop clients, and Poisson arrivals
-# at 70% of the 32-client throughput with continuous and with wave-by-wave batching.
+# at 70% of the 32-client throughput with continuous and with wave-by-wave batching, and the
+# reference Python server (bench/python_server.py) at 32 clients.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-bench/out}
@@ -35,6 +36,14 @@ rate=$("$py" -c "import json;print(round(0.7*json.load(open('$out/closed32.json'
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-continuous.json"
 flops=$("$cli" info --server "http://127.0.0.1:$port" | sed -n 's/.*flops_per_plan: \([0-9.e+]*\).*/\1/p')
 stop
+# Peer (b): the reference Python server (grpcio + onnxruntime), same graphs and scenes.
+pport=$((port + 2))
+"$py" bench/python_server.py --addr "127.0.0.1:$pport" > "$out/python-server.log" 2>&1 &
+ppid=$!
+for _ in $(seq 150); do "$cli" plan --server "http://127.0.0.1:$pport" --scene "$scenes#0" >/dev/null 2>&1 && break; sleep 0.2; done
+"$cli" bench --server "http://127.0.0.1:$pport" --scenes $scenes --requests 320 --concurrency 32 --json "$out/python32.json"
+kill "$ppid"; wait "$ppid" 2>/dev/null || true
+
 serve wave
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-wave.json"
 stop
@@ -44,11 +53,14 @@ import json, sys
 out, flops = sys.argv[1], float(sys.argv[2])
 j = lambda n: json.load(open(f"{out}/{n}.json"))
 g, te, c1, c32, pc, pw = j("gemm"), j("torch_eager"), j("closed1"), j("closed32"), j("poisson-continuous"), j("poisson-wave")
+py32 = j("python32")
 eff = c32["plans_per_s"] * flops / (g["gflops"] * 1e9)
 rows = [
     ("GEMM peak (2048³, 2 threads)", f"{g['gflops']:.1f} GFLOP/s"),
     ("efficiency at 32 clients: plans/s × flops_per_plan / peak", f"{100 * eff:.1f}% ({c32['plans_per_s']:.1f} plans/s × {flops / 1e6:.0f} MFLOP)"),
     ("throughput 32 clients / 1 client", f"{c32['plans_per_s'] / c1['plans_per_s']:.2f}× ({c32['plans_per_s']:.1f} vs {c1['plans_per_s']:.1f} plans/s)"),
+    ("32 clients: Rust server / Python reference server, throughput", f"{c32['plans_per_s'] / py32['plans_per_s']:.2f}× ({c32['plans_per_s']:.1f} vs {py32['plans_per_s']:.1f} plans/s)"),
+    ("32 clients: Rust server / Python reference server, p99", f"{c32['latency_ms']['p99'] / py32['latency_ms']['p99']:.2f}× ({c32['latency_ms']['p99']:.0f} vs {py32['latency_ms']['p99']:.0f} ms)"),
     ("batch-1 p50: PyTorch eager / Rust server", f"{te['p50_ms'] / c1['latency_ms']['p50']:.2f}× ({te['p50_ms']:.1f} vs {c1['latency_ms']['p50']:.1f} ms)"),
     ("batch 1: everything but ONNX Runtime, share of latency", f"{100 * (1 - c1['runtime_fraction_of_latency']):.1f}%"),
     (f"p99 at Poisson {pc['load'].split()[-2]} req/s: continuous vs wave", f"{pc['latency_ms']['p99']:.1f} vs {pw['latency_ms']['p99']:.1f} ms"),
@@ -56,6 +68,6 @@ rows = [
 print("| figure | measured |\n| --- | --- |")
 for k, v in rows:
     print(f"| {k} | {v} |")
-json.dump({"gemm": g, "torch_eager": te, "closed1": c1, "closed32": c32, "poisson_continuous": pc,
+json.dump({"gemm": g, "torch_eager": te, "closed1": c1, "closed32": c32, "python32": py32, "poisson_continuous": pc,
            "poisson_wave": pw, "flops_per_plan": flops, "efficiency": eff}, open(f"{out}/results.json", "w"), indent=1)
 PY

@@ -23,19 +23,15 @@ def block_mask(types: list[int], steps: list[int], past_len: int = 0) -> torch.T
     itself; no real token ever sees a query; a BEV block is bidirectional within its step; the
     rest is causal.
     """
-    n = len(types)
-    m = torch.zeros(n - past_len, n, dtype=torch.bool)
-    for r in range(past_len, n):
-        for c in range(n):
-            qi, qj = types[r] == TYPE_QUERY, types[c] == TYPE_QUERY
-            if qj:
-                ok = qi and steps[r] == steps[c]
-            elif qi:
-                ok = c < r
-            else:
-                ok = c <= r or (types[r] == TYPE_BEV and types[c] == TYPE_BEV and steps[r] == steps[c])
-            m[r - past_len, c] = ok
-    return m
+    t = torch.as_tensor(types)
+    st = torch.as_tensor(steps)
+    n = t.shape[0]
+    r = torch.arange(past_len, n).unsqueeze(1)
+    c = torch.arange(n).unsqueeze(0)
+    qi, qj = (t[r] == TYPE_QUERY), (t[c] == TYPE_QUERY)
+    same = st[r] == st[c]
+    real = (c <= r) | ((t[r] == TYPE_BEV) & (t[c] == TYPE_BEV) & same)
+    return torch.where(qj, qi & same, torch.where(qi, c < r, real))
 
 
 class CausalSelfAttention(nn.Module):

@@ -1,0 +1,145 @@
+"""Peer (b): a reference Python server, the way one would write it first: grpcio with
+onnxruntime's Python API, the same graphs, the same 2T-call decode loop (dap_train.decode) and
+simple batching (a thread takes up to --max-batch queued requests, waiting --delay-ms for more).
+It serves dap.v1.Planner.Plan from the same proto, greedy only, without post-tuning.
+
+    python bench/python_server.py --addr 127.0.0.1:50061 --model-dir models/dap-fixture
+"""
+import argparse
+import json
+import queue
+import sys
+import tempfile
+import threading
+import time
+from concurrent import futures
+from pathlib import Path
+
+import grpc
+import numpy as np
+import onnxruntime as ort
+from grpc_tools import protoc
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "training"))
+from dap_train.action_tokens import ActionTokenizer  # noqa: E402
+from dap_train.config import ActionSpec, ModelConfig, RasterSpec  # noqa: E402
+from dap_train.decode import OrtBackend, Scene, decode  # noqa: E402
+from dap_train.layout import Layout  # noqa: E402
+
+
+def load_stubs():
+    out = Path(tempfile.mkdtemp(prefix="dap-pb-"))
+    rc = protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"--python_out={out}", f"--grpc_python_out={out}",
+                      str(ROOT / "proto/dap/v1/planner.proto")])
+    if rc != 0:
+        raise SystemExit("protoc failed")
+    sys.path.insert(0, str(out))
+    from dap.v1 import planner_pb2, planner_pb2_grpc  # type: ignore
+    return planner_pb2, planner_pb2_grpc
+
+
+def config_from_manifest(m: dict) -> ModelConfig:
+    r = m["raster"]
+    d = m["model"]
+    return ModelConfig(name=m["name"], history_steps=m["history_steps"], horizon_steps=m["horizon_steps"],
+                       dt_s=m["dt_s"], raster=RasterSpec(channels=tuple(r["channels"]), height=r["height"],
+                                                         width=r["width"], meters_per_pixel=r["meters_per_pixel"],
+                                                         ego_row=r["ego_row"], ego_col=r["ego_col"]),
+                       actions=ActionSpec(), codebook_size=m["codebook_size"], n_layers=d["n_layers"],
+                       n_heads=d["n_heads"], d_model=d["d_model"], n_experts=d["n_experts"],
+                       expert_top_k=d["expert_top_k"], d_expert=d["d_expert"],
+                       vq_channels=(0,) * stages(r["height"], r["width"], m["bev_tokens_per_step"]))
+
+
+def stages(h: int, w: int, m: int) -> int:
+    """Stride-2 stages of the encoder: (h >> n)·(w >> n) = M tokens per frame."""
+    for n in range(8):
+        if (h >> n) * (w >> n) == m:
+            return n
+    raise SystemExit(f"manifest: no encoder depth gives {m} tokens for a {h}x{w} raster")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--addr", default="127.0.0.1:50061")
+    ap.add_argument("--model-dir", default=str(ROOT / "models/dap-fixture"))
+    ap.add_argument("--max-batch", type=int, default=32)
+    ap.add_argument("--delay-ms", type=float, default=2.0)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    pb, pbg = load_stubs()
+    md = Path(a.model_dir)
+    man = json.loads((md / "manifest.json").read_text())
+    cfg = config_from_manifest(man)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = a.threads
+    enc = ort.InferenceSession(str(md / "bev_encoder.onnx"), so)
+    backend = OrtBackend(str(md / "planner.onnx"))
+    backend.sess = ort.InferenceSession(str(md / "planner.onnx"), so)
+    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+    H, r = cfg.history_steps, cfg.raster
+    work: "queue.Queue" = queue.Queue()
+
+    def batcher():
+        while True:
+            items = [work.get()]
+            t_end = time.perf_counter() + a.delay_ms / 1e3
+            while len(items) < a.max_batch:
+                left = t_end - time.perf_counter()
+                if left <= 0:
+                    break
+                try:
+                    items.append(work.get(timeout=left))
+                except queue.Empty:
+                    break
+            try:
+                t0 = time.perf_counter()
+                scenes = []
+                for req, _ in items:
+                    bev = np.stack([np.frombuffer(b.data, np.uint8).reshape(b.channels, b.height, b.width)
+                                    for b in req.bev_history])
+                    poses = np.array([[e.pose.x, e.pose.y, e.pose.yaw] for e in req.ego_history])
+                    scenes.append(Scene(req.command, poses, np.array([e.speed for e in req.ego_history]), bev))
+                frames = np.stack([s.bev for s in scenes]).astype(np.float32).reshape(-1, r.num_channels, r.height, r.width) / 255.0
+                codes = enc.run(None, {"bev": frames})[0].reshape(len(scenes), H, -1)
+                t1 = time.perf_counter()
+                out = decode(backend, lay, tok, scenes, codes)
+                t2 = time.perf_counter()
+                for (req, fut), s, d in zip(items, scenes, out):
+                    pts = tok.detokenize(d.action_tokens.tolist(), float(s.speeds[-1]))
+                    traj = pb.Trajectory(action_tokens=d.action_tokens.tolist(), points=[
+                        pb.TrajectoryPoint(t=(i + 1) * cfg.dt_s, pose=pb.Pose2D(x=p["x"], y=p["y"], yaw=p["yaw"]),
+                                           speed=p["speed"], curvature=p["curvature"], acceleration=p["acceleration"])
+                        for i, p in enumerate(pts)])
+                    fut.set_result(pb.PlanResponse(scene_id=req.scene_id, trajectory=traj, raw_trajectory=traj,
+                                                   model=man["name"], model_version=man["version"],
+                                                   timing=pb.Timing(encode_s=t1 - t0, decode_s=t2 - t1, total_s=t2 - t0,
+                                                                    runtime_s=t2 - t0, forward_calls=2 * cfg.horizon_steps,
+                                                                    batch_size=len(items))))
+            except Exception as e:  # noqa: BLE001 - every waiting caller gets the error
+                for _, fut in items:
+                    if not fut.done():
+                        fut.set_exception(e)
+
+    threading.Thread(target=batcher, daemon=True).start()
+
+    class Planner(pbg.PlannerServicer):
+        def Plan(self, request, context):
+            fut: futures.Future = futures.Future()
+            work.put((request, fut))
+            try:
+                return fut.result()
+            except Exception as e:  # noqa: BLE001
+                context.abort(grpc.StatusCode.INTERNAL, str(e))
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=64))
+    pbg.add_PlannerServicer_to_server(Planner(), server)
+    server.add_insecure_port(a.addr)
+    server.start()
+    print(f"python reference server on {a.addr}", flush=True)
+    server.wait_for_termination()
+
+
+if __name__ == "__main__":
+    main()
