@@ -1,13 +1,30 @@
-//! Prometheus metrics, in base units, with the names of DESIGN.md.
+//! Prometheus metrics, in base units, with the names of DESIGN.md ("Metric names"), served on
+//! their own port. docs/OBSERVABILITY.md lists them with their labels and buckets.
+//!
+//! Per-request metrics (request duration, queue wait, the four stages) are observed once per
+//! answered plan, with the very values that plan's `Timing` reports, so the histograms are the
+//! distribution of what the responses say. Per-batch metrics (batch size, forward calls) are
+//! observed once per batch, and `dap_forward_duration_seconds` once per ONNX Runtime call.
 use prometheus::{
     Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
     TextEncoder,
 };
 
-/// Sub-millisecond to seconds.
-const LATENCY_BUCKETS: &[f64] =
-    &[0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
-const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
+use crate::engine::EngineTiming;
+
+/// Durations, 10 µs to 10 s: a post-tune solve takes tens of microseconds, one planner call a
+/// millisecond or more, a plan under load a few hundred milliseconds.
+pub const LATENCY_BUCKETS: &[f64] = &[
+    0.00001, 0.000025, 0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
+    2.5, 5.0, 10.0,
+];
+/// Rows per batch: fine where batches usually are, then doubling.
+pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0];
+
+/// The `stage` label values of `dap_stage_duration_seconds`.
+pub const STAGES: [&str; 4] = ["encode", "prefill", "decode", "post_tune"];
+/// The `reason` label values of `dap_rejected_total`.
+pub const REJECT_REASONS: [&str; 4] = ["overloaded", "deadline", "cancelled", "invalid"];
 
 pub struct Metrics {
     pub registry: Registry,
@@ -17,6 +34,7 @@ pub struct Metrics {
     pub forward_duration: HistogramVec,
     pub batch_size: Histogram,
     pub queue_depth: IntGauge,
+    pub queue_capacity: IntGauge,
     pub inflight: IntGauge,
     pub requests: IntCounterVec,
     pub rejected: IntCounterVec,
@@ -34,24 +52,39 @@ impl Metrics {
         let m = Self {
             registry: Registry::new(),
             request_duration: HistogramVec::new(
-                hist("dap_request_duration_seconds", "gRPC request duration", LATENCY_BUCKETS),
+                hist("dap_request_duration_seconds", "gRPC request duration, by method and gRPC code", LATENCY_BUCKETS),
                 &["method", "code"],
             )?,
-            queue_wait: Histogram::with_opts(hist("dap_queue_wait_seconds", "Time queued before a batch", LATENCY_BUCKETS))?,
+            queue_wait: Histogram::with_opts(hist(
+                "dap_queue_wait_seconds",
+                "Time a plan waited in the queue before its batch was admitted (Timing.queue_s)",
+                LATENCY_BUCKETS,
+            ))?,
             stage_duration: HistogramVec::new(
-                hist("dap_stage_duration_seconds", "Duration of a plan's stages", LATENCY_BUCKETS),
+                hist(
+                    "dap_stage_duration_seconds",
+                    "Duration of a plan's stages: encode, prefill, decode (after prefill), post_tune; one observation per plan",
+                    LATENCY_BUCKETS,
+                ),
                 &["stage"],
             )?,
             forward_duration: HistogramVec::new(
-                hist("dap_forward_duration_seconds", "ONNX Runtime call duration", LATENCY_BUCKETS),
+                hist("dap_forward_duration_seconds", "Duration of one ONNX Runtime call, by graph", LATENCY_BUCKETS),
                 &["graph"],
             )?,
-            batch_size: Histogram::with_opts(hist("dap_batch_size", "Rows per batch", BATCH_BUCKETS))?,
+            batch_size: Histogram::with_opts(hist("dap_batch_size", "Rows (scenes x samples) per batch", BATCH_BUCKETS))?,
             queue_depth: IntGauge::new("dap_queue_depth", "Requests waiting in the queue")?,
-            inflight: IntGauge::new("dap_inflight_requests", "Requests being handled")?,
-            requests: IntCounterVec::new(Opts::new("dap_requests_total", "Requests by method and code"), &["method", "code"])?,
-            rejected: IntCounterVec::new(Opts::new("dap_rejected_total", "Rejected requests by reason"), &["reason"])?,
-            model_info: IntGaugeVec::new(Opts::new("dap_model_info", "The loaded model"), &["name", "version"])?,
+            queue_capacity: IntGauge::new("dap_queue_capacity", "Queue size beyond which requests are rejected as overloaded")?,
+            inflight: IntGauge::new("dap_inflight_requests", "Requests being handled (queued or planning)")?,
+            requests: IntCounterVec::new(
+                Opts::new("dap_requests_total", "Finished gRPC requests, by method and gRPC code"),
+                &["method", "code"],
+            )?,
+            rejected: IntCounterVec::new(
+                Opts::new("dap_rejected_total", "Rejected requests, by reason: overloaded, deadline, cancelled, invalid"),
+                &["reason"],
+            )?,
+            model_info: IntGaugeVec::new(Opts::new("dap_model_info", "The loaded model (1 while loaded)"), &["name", "version"])?,
             tokens_decoded: IntCounter::new("dap_tokens_decoded_total", "BEV and action tokens decoded")?,
             forward_calls: IntCounter::new("dap_forward_calls_total", "Planner graph calls")?,
         };
@@ -62,15 +95,44 @@ impl Metrics {
         r.register(Box::new(m.forward_duration.clone()))?;
         r.register(Box::new(m.batch_size.clone()))?;
         r.register(Box::new(m.queue_depth.clone()))?;
+        r.register(Box::new(m.queue_capacity.clone()))?;
         r.register(Box::new(m.inflight.clone()))?;
         r.register(Box::new(m.requests.clone()))?;
         r.register(Box::new(m.rejected.clone()))?;
         r.register(Box::new(m.model_info.clone()))?;
         r.register(Box::new(m.tokens_decoded.clone()))?;
         r.register(Box::new(m.forward_calls.clone()))?;
+        // Counters that exist from the start read 0, not "no data", so rates and ratios over
+        // them are defined before the first rejection.
+        for reason in REJECT_REASONS {
+            let _ = m.rejected.with_label_values(&[reason]);
+        }
+        let _ = m.requests.with_label_values(&["Plan", "OK"]);
         Ok(m)
     }
 
+    /// Records one answered plan, with the values its `Timing` reports. The decode stage is
+    /// the decoding after the prefill call (`Timing.decode_s - Timing.prefill_s`).
+    pub fn observe_plan(&self, t: &EngineTiming) {
+        let s = &self.stage_duration;
+        s.with_label_values(&[STAGES[0]]).observe(t.encode_s);
+        s.with_label_values(&[STAGES[1]]).observe(t.prefill_s);
+        s.with_label_values(&[STAGES[2]]).observe((t.decode_s - t.prefill_s).max(0.0));
+        s.with_label_values(&[STAGES[3]]).observe(t.post_tune_s);
+    }
+
+    /// Records one finished batch: its planner calls.
+    pub fn observe_batch(&self, forward_calls: u32) {
+        self.forward_calls.inc_by(u64::from(forward_calls));
+    }
+
+    /// Marks `name`/`version` as the loaded model.
+    pub fn set_model(&self, name: &str, version: &str) {
+        self.model_info.reset();
+        self.model_info.with_label_values(&[name, version]).set(1);
+    }
+
+    /// The Prometheus text exposition format (version 0.0.4).
     pub fn render(&self) -> String {
         let mut buf = Vec::new();
         if let Err(e) = TextEncoder::new().encode(&self.registry.gather(), &mut buf) {
@@ -87,8 +149,12 @@ pub async fn serve(listener: tokio::net::TcpListener, metrics: std::sync::Arc<Me
         "/metrics",
         get(move || {
             let m = metrics.clone();
-            async move { ([("content-type", "text/plain; version=0.0.4")], m.render()) }
+            async move { ([("content-type", prometheus::TEXT_FORMAT)], m.render()) }
         }),
     );
     axum::serve(listener, app).await
 }
+
+#[cfg(test)]
+#[path = "metrics_format_tests.rs"]
+mod format_tests;

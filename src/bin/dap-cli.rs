@@ -108,7 +108,7 @@ async fn run(cli: Cli) -> Result<(), String> {
             println!("SERVING");
         }
         Cmd::Bench { server, scenes, requests, concurrency, warmup } => {
-            dap::client::bench::run(&server, &scenes, requests, concurrency, warmup).await?;
+            print!("{}", dap::client::bench::run(&server, &scenes, requests, concurrency, warmup).await?);
         }
         Cmd::Info { server } => {
             let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;

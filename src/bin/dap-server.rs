@@ -115,7 +115,8 @@ async fn run(cfg: Config) -> Result<(), String> {
     let m = &model.manifest;
     let env = runtime::environment(Some(&cfg.ort_dylib_path))?;
     let metrics = Arc::new(Metrics::new().map_err(|e| format!("metrics: {e}"))?);
-    metrics.model_info.with_label_values(&[&m.name, &m.version]).set(1);
+    metrics.set_model(&m.name, &m.version);
+    metrics.queue_capacity.set(i64::try_from(cfg.scheduler.max_queue_size).unwrap_or(i64::MAX));
     let finishing = Finishing { post_tune: cfg.post_tune.clone(), candidates: cfg.candidates.clone() };
     let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), finishing, metrics.clone())
         .map_err(|e| e.to_string())?;

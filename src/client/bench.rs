@@ -1,5 +1,6 @@
 //! `dap-cli bench`: closed-loop load from a scene list; latency percentiles as the client saw
 //! them and the server's own split (ONNX Runtime time against everything else).
+use std::fmt::Write as _;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -31,7 +32,8 @@ fn sorted(mut v: Vec<f64>) -> Vec<f64> {
     v
 }
 
-pub async fn run(server: &str, scenes: &str, requests: usize, concurrency: usize, warmup: usize) -> Result<(), String> {
+/// Runs the load and returns the report, one line per figure.
+pub async fn run(server: &str, scenes: &str, requests: usize, concurrency: usize, warmup: usize) -> Result<String, String> {
     let text = std::fs::read_to_string(scenes).map_err(|e| format!("{scenes}: {e}"))?;
     let list: SceneListJson = serde_json::from_str(&text).map_err(|e| format!("{scenes}: not a scene list: {e}"))?;
     let reqs: Vec<PlanRequest> = list.scenes.iter().map(|s| s.to_request(None)).collect::<Result<_, _>>()?;
@@ -84,8 +86,10 @@ pub async fn run(server: &str, scenes: &str, requests: usize, concurrency: usize
     let client = sorted(s.client_s.clone());
     let total = sorted(s.total_s.clone());
     let rt = sorted(s.runtime_s.clone());
-    println!("requests {} · concurrency {} · {:.1} plans/s", n, concurrency, n / wall);
-    println!(
+    let mut out = String::new();
+    let _ = writeln!(out, "requests {} · concurrency {} · {:.1} plans/s", n, concurrency, n / wall);
+    let _ = writeln!(
+        out,
         "client latency ms: p50 {:.2}  p90 {:.2}  p99 {:.2}  max {:.2}",
         percentile(&client, 0.5) * 1e3,
         percentile(&client, 0.9) * 1e3,
@@ -93,7 +97,8 @@ pub async fn run(server: &str, scenes: &str, requests: usize, concurrency: usize
         client.last().copied().unwrap_or(f64::NAN) * 1e3
     );
     let (p50_total, p50_rt) = (percentile(&total, 0.5), percentile(&rt, 0.5));
-    println!(
+    let _ = writeln!(
+        out,
         "server ms (p50): total {:.2} · ONNX Runtime {:.2} ({:.0}%) · rest {:.2} · queue {:.2} (mean) · batch {:.2} (mean)",
         p50_total * 1e3,
         p50_rt * 1e3,
@@ -102,5 +107,5 @@ pub async fn run(server: &str, scenes: &str, requests: usize, concurrency: usize
         mean(&s.queue_s) * 1e3,
         mean(&s.batch)
     );
-    Ok(())
+    Ok(out)
 }

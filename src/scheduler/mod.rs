@@ -144,7 +144,6 @@ impl Lane {
         let batch_id = self.sh.next_batch_id();
         match self.ex.prepare(&self.model, inputs) {
             Ok(batch) => {
-                self.sh.metrics.stage_duration.with_label_values(&["encode"]).observe(batch.encode_s);
                 self.sh.metrics.batch_size.observe(batch.cohort.rows.len() as f64);
                 self.active.push(Running { batch, jobs: jobs.into_iter().map(Some).collect(), admitted, batch_id });
             }
@@ -201,17 +200,14 @@ impl Lane {
         match self.ex.finish(&self.model, r.batch, &f.post_tune, &f.candidates) {
             Ok(outs) => {
                 if let Some(o) = outs.first() {
-                    let t = &o.timing;
-                    m.stage_duration.with_label_values(&["prefill"]).observe(t.prefill_s);
-                    m.stage_duration.with_label_values(&["decode"]).observe(t.decode_s - t.prefill_s);
-                    m.forward_calls.inc_by(t.forward_calls as u64);
+                    m.observe_batch(o.timing.forward_calls);
                 }
                 let per_row = ((self.model.layout.m + 1) * self.model.layout.t) as u64;
                 tracing::debug!(batch_id, scenes = jobs.len(), seconds = started.elapsed().as_secs_f64(), "batch done");
                 for (job, mut out) in jobs.into_iter().zip(outs) {
                     let Some(job) = job else { continue };
                     m.tokens_decoded.inc_by(per_row * out.candidates.len() as u64);
-                    m.stage_duration.with_label_values(&["post_tune"]).observe(out.timing.post_tune_s);
+                    m.observe_plan(&out.timing);
                     out.timing.batch_id = batch_id;
                     let q = (started - job.enqueued).as_secs_f64();
                     let _ = job.reply.send(Ok((out, q)));

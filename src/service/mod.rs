@@ -17,6 +17,7 @@ use crate::proto::{
     RasterSpec, Timing, Trajectory, TrajectoryPoint,
 };
 use crate::scheduler::Scheduler;
+use crate::telemetry;
 use crate::tokens::KinematicPoint;
 
 pub struct PlannerService {
@@ -92,6 +93,7 @@ impl PlannerService {
                 batch_size: t.batch_size,
                 runtime_s: t.runtime_s,
                 batch_id: t.batch_id,
+                prefill_s: t.prefill_s,
             }),
             model: m.name.clone(),
             model_version: m.version.clone(),
@@ -145,19 +147,19 @@ impl Planner for PlannerService {
             .and_then(|v| v.to_str().ok())
             .and_then(parse_grpc_timeout)
             .map(|d| start + d);
+        let request_id = telemetry::request_id(request.metadata());
         let req = request.into_inner();
-        let span = tracing::info_span!("plan", scene_id = %req.scene_id);
+        let span = telemetry::plan_span(&req.scene_id, &request_id);
         let r = async {
             let input = validate::validate(&req, &self.model, &self.limits)?;
             let (out, queue_s) = self.scheduler.submit(input, deadline).await?;
+            telemetry::record_batch(out.timing.batch_id);
             self.response(&req, out, queue_s, start.elapsed().as_secs_f64())
         }
-        .instrument(span)
+        .instrument(span.clone())
         .await;
-        if let Err(e) = &r {
-            tracing::debug!(error = %e, "plan refused");
-        }
-        self.finish("Plan", start, r)
+        span.in_scope(|| telemetry::log_plan(&r));
+        telemetry::tag_reply(self.finish("Plan", start, r), &request_id)
     }
 
     async fn get_model_info(&self, _request: Request<GetModelInfoRequest>) -> Result<Response<ModelInfo>, Status> {
