@@ -13,10 +13,12 @@ use prometheus::{
 use crate::engine::EngineTiming;
 
 /// Durations, 10 µs to 10 s: a post-tune solve takes tens of microseconds, one planner call a
-/// millisecond or more, a plan under load a few hundred milliseconds.
+/// millisecond or more, a plan under load a few hundred milliseconds. Coarse (×2 to ×2.5) below
+/// a millisecond and above a second, finer (×1.25 to ×1.7) where plans and their stages fall,
+/// so that histogram_quantile interpolates within narrow buckets there.
 pub const LATENCY_BUCKETS: &[f64] = &[
-    0.00001, 0.000025, 0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
-    2.5, 5.0, 10.0,
+    0.00001, 0.000025, 0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.0015, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015,
+    0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0, 1.5, 2.5, 5.0, 10.0,
 ];
 /// Rows per batch: fine where batches usually are, then doubling.
 pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0];

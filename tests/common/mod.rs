@@ -1,5 +1,7 @@
 //! Shared helpers of the integration tests: the real server binary on loopback, the fixtures.
 #![allow(dead_code)]
+pub mod http;
+pub mod prometheus;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -68,7 +70,11 @@ pub fn server_command(model: &Path, extra: &[&str]) -> (Command, String, String)
 pub async fn start(model: &Path, extra: &[&str]) -> Server {
     let (mut cmd, addr, metrics_addr) = server_command(model, extra);
     let child = cmd.stdout(Stdio::null()).stderr(Stdio::inherit()).spawn().expect("spawn dap-server");
-    let mut server = Server { child, addr, metrics_addr };
+    wait_serving(Server { child, addr, metrics_addr }).await
+}
+
+/// Waits until a spawned server's health says SERVING.
+pub async fn wait_serving(mut server: Server) -> Server {
     let t0 = Instant::now();
     loop {
         if let Ok(Some(status)) = server.child.try_wait() {
@@ -89,4 +95,28 @@ pub async fn start(model: &Path, extra: &[&str]) -> Server {
 
 pub fn scene_request(s: &SceneJson) -> dap::proto::PlanRequest {
     s.to_request(None).expect("fixture scene")
+}
+
+/// A fresh directory under the system temp dir, removed on drop.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(tag: &str) -> Self {
+        static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let p = std::env::temp_dir().join(format!("dap-{tag}-{}-{n}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        Self(p)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
