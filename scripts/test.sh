@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
 # Runs every test: the Rust unit and integration tests (the real server binary over gRPC on
-# loopback) and the Python training/export tests. Installs what they need once per machine
-# (scripts/bootstrap.sh), outside the checkout.
+# loopback, a real Prometheus scraping it) and the Python training/export tests. Installs what
+# they need once per machine (scripts/bootstrap.sh, scripts/install-prometheus.sh), outside the
+# checkout.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 eval "$(scripts/bootstrap.sh all)"
 export ORT_DYLIB_PATH DAP_VENV
+# A real Prometheus and promtool for tests/metrics_prometheus.rs (Debian's package, once).
+scripts/install-prometheus.sh
 
 echo "== Rust: cargo test --release"
 cargo test --release --locked

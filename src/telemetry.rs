@@ -21,11 +21,17 @@ const MAX_REQUEST_ID_LEN: usize = 128;
 /// The filter used when RUST_LOG is unset or unparsable.
 pub const DEFAULT_FILTER: &str = "info,ort=warn";
 
-/// Installs the global subscriber (stderr). A second call (tests) keeps the first one.
+/// Installs the global subscriber, writing to stderr.
 pub fn init(format: &str) {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(DEFAULT_FILTER));
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    let _ = if format == "json" { builder.json().with_current_span(true).with_span_list(false).try_init() } else { builder.try_init() };
+    // A second init keeps the first subscriber, so the results are ignored.
+    let _ = if format == "json" {
+        builder.json().with_current_span(true).with_span_list(false).try_init()
+    } else {
+        // Colours only on a terminal, not in files and log collectors.
+        builder.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).try_init()
+    };
 }
 
 /// A caller's request id is kept when it is 1 to 128 visible ASCII characters.
@@ -67,9 +73,9 @@ pub fn log_plan(r: &Result<PlanResponse, PlanError>) {
     match r {
         Ok(p) => {
             let t = p.timing.clone().unwrap_or_default();
-            tracing::debug!(total_s = t.total_s, queue_s = t.queue_s, batch_size = t.batch_size, "plan done");
+            tracing::debug!(target: "dap::service", total_s = t.total_s, queue_s = t.queue_s, batch_size = t.batch_size, "plan done");
         }
-        Err(e) => tracing::debug!(error = %e, "plan refused"),
+        Err(e) => tracing::debug!(target: "dap::service", error = %e, "plan refused"),
     }
 }
 

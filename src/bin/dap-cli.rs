@@ -85,9 +85,9 @@ async fn run(cli: Cli) -> Result<(), String> {
             }
             if let Some(t) = &r.timing {
                 println!(
-                    "timing: total {:.2} ms = queue {:.2} + encode {:.2} + decode {:.2} + post-tune {:.3} ms; ONNX Runtime {:.2} ms; {} planner calls; batch {}",
-                    t.total_s * 1e3, t.queue_s * 1e3, t.encode_s * 1e3, t.decode_s * 1e3, t.post_tune_s * 1e3,
-                    t.runtime_s * 1e3, t.forward_calls, t.batch_size
+                    "timing: total {:.2} ms: queue {:.2} + encode {:.2} + decode {:.2} (prefill {:.2}) + post-tune {:.3} ms; ONNX Runtime {:.2} ms; {} planner calls; batch {} of {} rows",
+                    t.total_s * 1e3, t.queue_s * 1e3, t.encode_s * 1e3, t.decode_s * 1e3, t.prefill_s * 1e3, t.post_tune_s * 1e3,
+                    t.runtime_s * 1e3, t.forward_calls, t.batch_id, t.batch_size
                 );
             }
         }
@@ -139,7 +139,8 @@ fn plan_json(r: &dap::proto::PlanResponse) -> serde_json::Value {
         "trajectory": traj(&r.trajectory), "raw_trajectory": traj(&r.raw_trajectory),
         "timing": {"queue_s": t.queue_s, "encode_s": t.encode_s, "decode_s": t.decode_s,
                    "post_tune_s": t.post_tune_s, "total_s": t.total_s, "runtime_s": t.runtime_s,
-                   "forward_calls": t.forward_calls, "batch_size": t.batch_size}
+                   "prefill_s": t.prefill_s, "forward_calls": t.forward_calls, "batch_size": t.batch_size,
+                   "batch_id": t.batch_id}
     })
 }
 
