@@ -27,7 +27,7 @@ fn exercised() -> Metrics {
 }
 
 fn metric_name(line: &str) -> &str {
-    line.split(|c: char| c == '{' || c == ' ').next().unwrap_or("")
+    line.split(['{', ' ']).next().unwrap_or("")
 }
 
 /// The family a sample line belongs to (histogram series carry a suffix).

@@ -72,7 +72,7 @@ pub fn record_batch(batch_id: u64) {
 pub fn log_plan(r: &Result<PlanResponse, PlanError>) {
     match r {
         Ok(p) => {
-            let t = p.timing.clone().unwrap_or_default();
+            let t = p.timing.unwrap_or_default();
             tracing::debug!(target: "dap::service", total_s = t.total_s, queue_s = t.queue_s, batch_size = t.batch_size, "plan done");
         }
         Err(e) => tracing::debug!(target: "dap::service", error = %e, "plan refused"),

@@ -169,6 +169,8 @@ async fn a_real_prometheus_scrapes_the_server_under_load_and_every_dashboard_que
     let p50 = one(&prom, &format!("histogram_quantile(0.50, sum by (le) (rate(dap_request_duration_seconds_bucket{{{sel},method=\"Plan\",code=\"OK\"}}[{WINDOW}])))"), t);
     let rate = one(&prom, &format!("sum(rate(dap_requests_total{{{sel},method=\"Plan\"}}[{WINDOW}]))"), t);
     assert!(p99 > 0.0 && p99 >= p50 && rate > 0.0, "p99 {p99}, p50 {p50}, rate {rate}");
+    // The rate while loaded (the 30 s window also averages in the idle time around the load).
+    let peak = one(&prom, &format!("max_over_time(sum(rate(dap_requests_total{{{sel},method=\"Plan\",code=\"OK\"}}[3s]))[{WINDOW}:1s])"), t);
     let multi = one(&prom, &format!("sum(dap_batch_size_count{{{sel}}}) - sum(dap_batch_size_bucket{{{sel},le=~\"1|1.0\"}})"), t);
     let batches = one(&prom, &format!("sum(dap_batch_size_count{{{sel}}})"), t);
     let mean_batch = one(&prom, &format!("sum(dap_batch_size_sum{{{sel}}}) / sum(dap_batch_size_count{{{sel}}})"), t);
@@ -231,7 +233,8 @@ async fn a_real_prometheus_scrapes_the_server_under_load_and_every_dashboard_que
     let mut client = tally.client_s.clone();
     client.sort_by(f64::total_cmp);
     eprintln!(
-        "prometheus: {} requests ({:?}) in {load_s:.1} s; p50 {:.1} ms, p99 {:.1} ms, {rate:.1} plans/s over {WINDOW}; \
+        "prometheus: {} requests ({:?}) in {load_s:.1} s; p50 {:.1} ms, p99 {:.1} ms, {rate:.1} requests/s over {WINDOW}, \
+         {peak:.1} plans/s at the peak (3 s rate); \
          client p99 {:.1} ms; {batches} batches, mean {mean_batch:.2} rows, {multi} with more than 1; \
          largest single-sample batch {}; rejected: {}; stage p99: {}; forward p99: {}; \
          {} dashboard queries, {rules} rules, all with data; test took {:.1} s",

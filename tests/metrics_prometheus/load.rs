@@ -62,7 +62,7 @@ impl Tally {
     }
 
     fn ok(&mut self, id: &str, single: bool, r: &PlanResponse, client_s: f64) {
-        let Some(t) = r.timing.clone() else {
+        let Some(t) = r.timing else {
             self.problems.push(format!("{id}: no timing"));
             return;
         };
