@@ -228,9 +228,10 @@ impl Executor {
         let (h, mt) = (lay.h, lay.m);
         let r = &m.raster;
         let frame = r.bytes();
-        let t2 = Instant::now();
         let rows = b.cohort.rows;
         let collisions = candidates::predicted_collisions(&mut self.graphs, model, &b.inputs, &rows, cc)?;
+        // Candidate scoring (a bev_decoder call when K > 1) is not post-tuning.
+        let t2 = Instant::now();
         let lane_ch = m.lane_channel_index();
         let plane = r.height as usize * r.width as usize;
         let mut results: Vec<PlanOutput> = (0..b.inputs.len())

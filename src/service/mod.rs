@@ -18,6 +18,7 @@ use crate::proto::{
     RasterSpec, Timing, Trajectory, TrajectoryPoint,
 };
 use crate::scheduler::Scheduler;
+use crate::telemetry;
 use crate::tokens::KinematicPoint;
 
 #[derive(Clone)]
@@ -95,6 +96,7 @@ impl PlannerService {
                 runtime_s: t.runtime_s,
                 batch_id: t.batch_id,
                 frames_encoded: t.frames_encoded,
+                prefill_s: t.prefill_s,
             }),
             model: m.name.clone(),
             model_version: m.version.clone(),
@@ -199,19 +201,19 @@ impl Planner for PlannerService {
             // reaches the client before tonic's own timers (server or client side) turn it into
             // CANCELLED "Timeout expired".
             .map(|d| start + d.saturating_sub((d / 5).min(Duration::from_millis(20))));
+        let request_id = telemetry::request_id(request.metadata());
         let req = request.into_inner();
-        let span = tracing::info_span!("plan", scene_id = %req.scene_id);
+        let span = telemetry::plan_span(&req.scene_id, &request_id);
         let r = async {
             let input = validate::validate(&req, &self.model, &self.limits)?;
             let (out, queue_s) = self.scheduler.submit(input, deadline).await?;
+            telemetry::record_batch(out.timing.batch_id);
             self.response(&req, out, queue_s, start.elapsed().as_secs_f64())
         }
-        .instrument(span)
+        .instrument(span.clone())
         .await;
-        if let Err(e) = &r {
-            tracing::debug!(error = %e, "plan refused");
-        }
-        self.finish("Plan", start, r)
+        span.in_scope(|| telemetry::log_plan(&r));
+        telemetry::tag_reply(self.finish("Plan", start, r), &request_id)
     }
 
     async fn get_model_info(&self, _request: Request<GetModelInfoRequest>) -> Result<Response<ModelInfo>, Status> {
