@@ -2,7 +2,7 @@
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use dap::client::read_scene;
+use dap::client::read_request;
 use dap::proto::planner_client::PlannerClient;
 use dap::proto::{GetModelInfoRequest, SamplingOptions};
 
@@ -20,7 +20,7 @@ enum Cmd {
         /// Server URL, e.g. http://127.0.0.1:50051.
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         server: String,
-        /// Scene file, FILE or FILE#index for a scene list.
+        /// Scene file: FILE or FILE#index, for a scene shard (.dapscene) or a JSON scene list.
         #[arg(long)]
         scene: String,
         /// Sampling temperature (0 = greedy).
@@ -42,7 +42,7 @@ enum Cmd {
     Bench {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         server: String,
-        /// Scene list (e.g. tests/fixtures/parity.json).
+        /// Scene list (e.g. tests/fixtures/parity.json) or scene shard (.dapscene).
         #[arg(long)]
         scenes: String,
         #[arg(long, default_value_t = 100)]
@@ -63,8 +63,7 @@ enum Cmd {
 async fn run(cli: Cli) -> Result<(), String> {
     match cli.cmd {
         Cmd::Plan { server, scene, temperature, seed, json } => {
-            let s = read_scene(&scene)?;
-            let req = s.to_request(Some(SamplingOptions { temperature, seed, ..Default::default() }))?;
+            let req = read_request(&scene, Some(SamplingOptions { temperature, seed, ..Default::default() }))?;
             let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;
             let r = c.plan(req).await.map_err(|e| format!("{:?}: {}", e.code(), e.message()))?.into_inner();
             if json {

@@ -5,7 +5,6 @@ use std::time::Instant;
 
 use tokio::sync::Mutex;
 
-use crate::client::SceneListJson;
 use crate::proto::planner_client::PlannerClient;
 use crate::proto::PlanRequest;
 
@@ -32,9 +31,7 @@ fn sorted(mut v: Vec<f64>) -> Vec<f64> {
 }
 
 pub async fn run(server: &str, scenes: &str, requests: usize, concurrency: usize, warmup: usize) -> Result<(), String> {
-    let text = std::fs::read_to_string(scenes).map_err(|e| format!("{scenes}: {e}"))?;
-    let list: SceneListJson = serde_json::from_str(&text).map_err(|e| format!("{scenes}: not a scene list: {e}"))?;
-    let reqs: Vec<PlanRequest> = list.scenes.iter().map(|s| s.to_request(None)).collect::<Result<_, _>>()?;
+    let reqs: Vec<PlanRequest> = crate::client::read_requests(scenes)?;
     if reqs.is_empty() {
         return Err(format!("{scenes}: no scenes"));
     }

@@ -1,4 +1,4 @@
-//! What clients need: scene JSON → PlanRequest, and the benchmark.
+//! What clients need: scene JSON or a scene shard record → PlanRequest, and the benchmark.
 pub mod bench;
 use base64::Engine as _;
 use serde::Deserialize;
@@ -46,6 +46,18 @@ pub struct SceneListJson {
     pub scenes: Vec<SceneJson>,
 }
 
+/// The ego history as the request carries it.
+pub fn ego_states(rows: &[EgoJson]) -> Vec<EgoState> {
+    rows.iter()
+        .map(|e| EgoState {
+            pose: Some(Pose2D { x: e.pose.x, y: e.pose.y, yaw: e.pose.yaw }),
+            t: e.t,
+            speed: e.speed,
+            acceleration: e.acceleration,
+        })
+        .collect()
+}
+
 impl SceneJson {
     pub fn to_request(&self, sampling: Option<SamplingOptions>) -> Result<PlanRequest, String> {
         let mut bev = Vec::with_capacity(self.bev_history.len());
@@ -58,16 +70,7 @@ impl SceneJson {
         Ok(PlanRequest {
             scene_id: self.scene_id.clone(),
             command: self.command,
-            ego_history: self
-                .ego_history
-                .iter()
-                .map(|e| EgoState {
-                    pose: Some(Pose2D { x: e.pose.x, y: e.pose.y, yaw: e.pose.yaw }),
-                    t: e.t,
-                    speed: e.speed,
-                    acceleration: e.acceleration,
-                })
-                .collect(),
+            ego_history: ego_states(&self.ego_history),
             bev_history: bev,
             sampling,
             return_bev_forecast: false,
@@ -77,12 +80,38 @@ impl SceneJson {
     }
 }
 
-/// Reads `FILE` or `FILE#index` (a scene list) or a single scene JSON file.
-pub fn read_scene(spec: &str) -> Result<SceneJson, String> {
-    let (path, index) = match spec.rsplit_once('#') {
+fn split_spec(spec: &str) -> Result<(&str, Option<usize>), String> {
+    Ok(match spec.rsplit_once('#') {
         Some((p, i)) => (p, Some(i.parse::<usize>().map_err(|_| format!("{spec}: index after # must be a number"))?)),
         None => (spec, None),
-    };
+    })
+}
+
+/// The request of `FILE` or `FILE#index`: record `index` (default 0) of a scene shard
+/// (`.dapscene`, docs/SCENE_FORMAT.md), or a scene of a JSON scene list or scene file.
+pub fn read_request(spec: &str, sampling: Option<SamplingOptions>) -> Result<PlanRequest, String> {
+    let (path, index) = split_spec(spec)?;
+    if crate::scene::is_scene_shard(path) {
+        let s = crate::scene::SceneReader::read_index(path, index.unwrap_or(0)).map_err(|e| e.to_string())?;
+        return Ok(s.to_request(sampling));
+    }
+    read_scene(spec)?.to_request(sampling)
+}
+
+/// The requests of every scene in a JSON scene list or a scene shard.
+pub fn read_requests(path: &str) -> Result<Vec<PlanRequest>, String> {
+    if crate::scene::is_scene_shard(path) {
+        let reader = crate::scene::SceneReader::open(path).map_err(|e| e.to_string())?;
+        return reader.map(|s| s.map(|s| s.to_request(None)).map_err(|e| e.to_string())).collect();
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{path}: {e}"))?;
+    let list: SceneListJson = serde_json::from_str(&text).map_err(|e| format!("{path}: not a scene list: {e}"))?;
+    list.scenes.iter().map(|s| s.to_request(None)).collect()
+}
+
+/// Reads `FILE` or `FILE#index` (a scene list) or a single scene JSON file.
+pub fn read_scene(spec: &str) -> Result<SceneJson, String> {
+    let (path, index) = split_spec(spec)?;
     let text = std::fs::read_to_string(path).map_err(|e| format!("{path}: cannot read: {e}"))?;
     if let Ok(list) = serde_json::from_str::<SceneListJson>(&text) {
         let i = index.unwrap_or(0);
