@@ -40,6 +40,8 @@ fn first_error(path: &std::path::Path) -> String {
 fn sample_shard_has_the_request_and_the_ground_truth() {
     let scenes = read_all(&sample());
     assert_eq!(scenes.len(), 8);
+    let text = std::fs::read_to_string(model_dir().join("manifest.json")).expect("manifest");
+    let manifest: serde_json::Value = serde_json::from_str(&text).expect("manifest json");
     let families: BTreeSet<_> = scenes.iter().map(|s| s.family.as_str()).collect();
     assert_eq!(families.into_iter().collect::<Vec<_>>(), ["highway", "intersection", "merge", "roundabout"]);
     for s in &scenes {
@@ -47,8 +49,20 @@ fn sample_shard_has_the_request_and_the_ground_truth() {
         assert!((1..=3).contains(&s.command), "{id}: command {}", s.command);
         assert_eq!(s.split, "test");
         assert_eq!(s.dt_s, 0.5);
-        assert_eq!(s.raster.channels, ["drivable", "lane_centerline", "lane_divider", "vehicles", "ego"]);
-        assert_eq!((s.raster.height, s.raster.width, s.raster.ego_row, s.raster.ego_col), (64, 32, 56, 16));
+        // One raster spec: the model manifest's.
+        let r = &s.raster;
+        let m = &manifest["raster"];
+        assert_eq!(r.channels, ["drivable", "lane_centerline", "lane_divider", "vehicles", "ego"]);
+        assert_eq!(serde_json::json!(r.channels), m["channels"]);
+        assert_eq!((r.height, r.width, r.ego_row, r.ego_col), (64, 32, 56, 16));
+        assert_eq!(
+            serde_json::json!([r.height, r.width, r.ego_row, r.ego_col, r.meters_per_pixel]),
+            serde_json::json!([m["height"], m["width"], m["ego_row"], m["ego_col"], m["meters_per_pixel"]])
+        );
+        assert_eq!(
+            (r.orientation.as_str(), r.lane_centre_channel.as_str()),
+            ("row0_front_col0_left", "lane_centerline")
+        );
         let t: Vec<f64> = s.ego_history.iter().map(|e| e.t).collect();
         assert_eq!(t, [-1.5, -1.0, -0.5, 0.0], "{id}");
         let now = s.ego_history[3].pose.expect("pose");

@@ -12,20 +12,9 @@ use std::path::Path;
 use serde::Deserialize;
 
 use crate::client::{ego_states, EgoJson};
+use crate::engine::manifest::RasterSpec;
 use crate::proto::{BevRaster, EgoState, PlanRequest, SamplingOptions};
 pub use format::{is_scene_shard, SceneError, FORMAT_VERSION};
-
-#[derive(Debug, Clone, Deserialize)]
-pub struct RasterInfo {
-    pub channels: Vec<String>,
-    pub height: u32,
-    pub width: u32,
-    pub meters_per_pixel: f64,
-    pub ego_row: u32,
-    pub ego_col: u32,
-    #[serde(default)]
-    pub orientation: String,
-}
 
 #[derive(Debug, Deserialize)]
 struct AgentsJson {
@@ -63,7 +52,7 @@ struct HeaderJson {
     ego: EgoSize,
     ego_history: Vec<EgoJson>,
     ego_future: Vec<EgoJson>,
-    raster: RasterInfo,
+    raster: RasterSpec,
     agents: AgentsJson,
     lanes: Vec<LaneJson>,
     arrays: arrays::ArrayIndex,
@@ -128,7 +117,7 @@ pub struct Scene {
     pub command: i32,
     pub ego_length: f64,
     pub ego_width: f64,
-    pub raster: RasterInfo,
+    pub raster: RasterSpec,
     pub ego_history: Vec<EgoState>,
     pub bev_history: Vec<BevRaster>,
     pub truth: GroundTruth,
@@ -155,7 +144,7 @@ fn rasters(
     a: &arrays::ArrayIndex,
     blob: &[u8],
     name: &str,
-    r: &RasterInfo,
+    r: &RasterSpec,
     frames: usize,
 ) -> Result<Vec<BevRaster>, String> {
     let c = r.channels.len() as u64;

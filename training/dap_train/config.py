@@ -25,6 +25,18 @@ class RasterSpec:
     def num_channels(self) -> int:
         return len(self.channels)
 
+    def to_json(self) -> dict:
+        """The raster spec as manifest.json and the scene shards carry it."""
+        return {"channels": list(self.channels), "height": self.height, "width": self.width,
+                "meters_per_pixel": self.meters_per_pixel, "ego_row": self.ego_row, "ego_col": self.ego_col,
+                "orientation": self.orientation, "lane_centre_channel": "lane_centerline"}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "RasterSpec":
+        return cls(channels=tuple(d["channels"]), height=int(d["height"]), width=int(d["width"]),
+                   meters_per_pixel=float(d["meters_per_pixel"]), ego_row=int(d["ego_row"]),
+                   ego_col=int(d["ego_col"]), orientation=d["orientation"])
+
 
 @dataclass(frozen=True)
 class ActionSpec:

@@ -104,7 +104,6 @@ def generate(out: Path, split: str, samples: int, workers: int, shard_size: int 
             writer.close()
     elapsed = time.time() - t0
     cfg = ModelConfig()
-    r = cfg.raster
     summary = {
         "format_version": FORMAT_VERSION, "split": split, "samples": written, "episodes": episodes,
         "seeds": [SPLIT_SEEDS[split], SPLIT_SEEDS[split] + episodes - 1],
@@ -112,8 +111,7 @@ def generate(out: Path, split: str, samples: int, workers: int, shard_size: int 
         "families": dict(sorted(fam.items())), "commands": {str(k): v for k, v in sorted(cmd.items())},
         "shards": shards, "sim_hz": SIM_HZ, "log_hz": LOG_HZ,
         "history_steps": cfg.history_steps, "horizon_steps": cfg.horizon_steps, "dt_s": cfg.dt_s,
-        "raster": {"channels": list(r.channels), "height": r.height, "width": r.width,
-                   "meters_per_pixel": r.meters_per_pixel, "ego_row": r.ego_row, "ego_col": r.ego_col},
+        "raster": cfg.raster.to_json(),
         "workers": workers, "elapsed_s": round(elapsed, 1),
         "samples_per_s": round(written / elapsed, 2) if elapsed > 0 else None,
     }

@@ -77,16 +77,13 @@ def encode(s: SceneSample) -> bytes:
     blob.add("agent_valid", s.agent_valid.astype(np.uint8), "u8")
     pts = [np.stack([ln.centre, ln.left, ln.right], 1) for ln in s.lanes]
     blob.add("lane_points", np.concatenate(pts) if pts else np.zeros((0, 3, 2), np.float32), "f32")
-    r = s.raster
     header = {
         "scene_id": s.scene_id, "family": s.family, "split": s.split, "seed": int(s.seed),
         "t0_s": float(s.t0_s), "dt_s": float(s.dt_s), "command": int(s.command),
         "ego": {"length": float(s.ego_length), "width": float(s.ego_width)},
         "ego_history": _ego_rows(s.history, s.history_times),
         "ego_future": _ego_rows(s.future, s.future_times),
-        "raster": {"channels": list(r.channels), "height": r.height, "width": r.width,
-                   "meters_per_pixel": r.meters_per_pixel, "ego_row": r.ego_row, "ego_col": r.ego_col,
-                   "orientation": r.orientation},
+        "raster": s.raster.to_json(),
         "agents": {"ids": [int(i) for i in s.agent_ids], "kinds": list(s.agent_kinds),
                    "times": [round(float(t), 6) for t in s.agent_times]},
         "lanes": [{"id": ln.id, "width": float(ln.width), "left": ln.left_type, "right": ln.right_type,
@@ -167,10 +164,6 @@ def decode(header_bytes: bytes, blob: bytes) -> SceneSample:
         p = pts[at:at + n]
         lanes.append(Lane(ln["id"], float(ln["width"]), ln["left"], ln["right"], p[:, 0], p[:, 1], p[:, 2]))
         at += n
-    r = h["raster"]
-    spec = RasterSpec(channels=tuple(r["channels"]), height=r["height"], width=r["width"],
-                      meters_per_pixel=r["meters_per_pixel"], ego_row=r["ego_row"], ego_col=r["ego_col"],
-                      orientation=r["orientation"])
     return SceneSample(
         scene_id=h["scene_id"], family=h["family"], split=h["split"], seed=int(h["seed"]),
         command=int(h["command"]), t0_s=float(h["t0_s"]), dt_s=float(h["dt_s"]),
@@ -179,7 +172,7 @@ def decode(header_bytes: bytes, blob: bytes) -> SceneSample:
         agent_ids=np.array(h["agents"]["ids"], np.int32), agent_kinds=list(h["agents"]["kinds"]),
         agents=_array(h, blob, "agent_boxes"), agent_valid=_array(h, blob, "agent_valid").astype(bool),
         lanes=lanes, ego_length=float(h["ego"]["length"]), ego_width=float(h["ego"]["width"]),
-        raster=spec, source=h.get("source", {}))
+        raster=RasterSpec.from_json(h["raster"]), source=h.get("source", {}))
 
 
 def iter_records(path: str | os.PathLike) -> Iterator[tuple[bytes, bytes]]:
