@@ -265,3 +265,12 @@ def test_generate_command_writes_a_split(tmp_path):
     summary = json.loads((tmp_path / "val.json").read_text())
     assert summary["samples"] == 7 and summary["shards"] == [p.name for p in paths]
     assert not list(tmp_path.glob("*.part"))
+
+
+def test_samples_feed_the_training_batch(samples):
+    from dap_train.train import SequenceBatch
+    from dap_train.vqvae import VQVAE
+
+    ss = [ss[0] for ss in samples.values()]
+    sb = SequenceBatch(CFG, VQVAE(CFG), [s.to_scene() for s in ss], [s.future_xyyv() for s in ss])
+    assert len(sb) == len(ss)
