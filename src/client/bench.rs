@@ -9,7 +9,6 @@ use rand_core::{RngCore, SeedableRng};
 use serde::Serialize;
 use tokio::sync::Mutex;
 
-use crate::client::SceneListJson;
 use crate::proto::planner_client::PlannerClient;
 use crate::proto::PlanRequest;
 
@@ -106,9 +105,7 @@ async fn one(c: &mut PlannerClient<tonic::transport::Channel>, req: PlanRequest,
 }
 
 pub async fn run(server: &str, scenes: &str, requests: usize, load: Load, warmup: usize) -> Result<Summary, String> {
-    let text = std::fs::read_to_string(scenes).map_err(|e| format!("{scenes}: {e}"))?;
-    let list: SceneListJson = serde_json::from_str(&text).map_err(|e| format!("{scenes}: not a scene list: {e}"))?;
-    let reqs: Vec<PlanRequest> = list.scenes.iter().map(|s| s.to_request(None)).collect::<Result<_, _>>()?;
+    let reqs: Vec<PlanRequest> = crate::client::read_requests(scenes)?;
     if reqs.is_empty() {
         return Err(format!("{scenes}: no scenes"));
     }
