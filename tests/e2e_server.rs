@@ -117,6 +117,13 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
         ("top_p above 1", |r| r.sampling = Some(SamplingOptions { top_p: 1.5, ..Default::default() }), "sampling.top_p"),
         ("timestamps out of order", |r| r.ego_history.swap(0, 1), "ego_history[0]"),
         ("num_samples 10^6", |r| r.sampling = Some(SamplingOptions { num_samples: 1_000_000, ..Default::default() }), "sampling.num_samples"),
+        ("NaN temperature", |r| r.sampling = Some(SamplingOptions { temperature: f32::NAN, ..Default::default() }), "sampling.temperature"),
+        ("empty message", |r| *r = PlanRequest::default(), "ego_history"),
+        ("missing pose", |r| r.ego_history[2].pose = None, "ego_history[2].pose"),
+        ("negative speed", |r| r.ego_history[3].speed = -1.0, "ego_history[3].speed"),
+        ("current pose off the origin", |r| r.ego_history[3].pose.as_mut().map_or((), |p| p.x = 5.0), "ego_history[3].pose"),
+        // Dimensions whose product overflows 32 bits: refused before anything is allocated.
+        ("huge dimensions", |r| { let b = &mut r.bev_history[0]; b.channels = u32::MAX; b.height = u32::MAX; b.width = u32::MAX; }, "bev_history[0]"),
     ];
     for (what, mutate, field) in cases {
         let mut r = good.clone();
@@ -131,6 +138,13 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
     let mut r = good.clone();
     r.model = "no-such-model".into();
     assert_eq!(c.plan(r).await.expect_err("model").code(), Code::NotFound);
+    // Past the configured message limit (4 MiB by default): refused by the transport.
+    let mut r = good.clone();
+    r.bev_history[0].data = vec![0u8; 5 << 20];
+    let e = c.plan(r).await.expect_err("oversized");
+    assert!(matches!(e.code(), Code::ResourceExhausted | Code::OutOfRange), "oversized: {e:?}");
+    let ok = c.plan(good.clone()).await.expect("after an oversized message");
+    assert_eq!(ok.into_inner().scene_id, good.scene_id);
 }
 
 #[tokio::test]
