@@ -1,0 +1,164 @@
+"""Per-step rewards of paper §3.2 ("Reward signal"), from a scene's ground-truth geometry.
+
+For a trajectory of T future poses (x, y, yaw) in the ego frame at t = 0 (steps t = 1 … T,
+dt apart), with the ego at the origin at t = 0:
+
+    r_ctr(t)  = [1 − d_ctr(t)/σ_ctr]_+                      (Eq. "bounded, scaled geometry rewards")
+    r_clr(t)  = [d_clr(t)/σ_clr]_+, saturated at 1           (same equation; see below)
+    r_comf(t) = −(λ_Δa·|Δa_t| + λ_α·|α_t|)·1{|v_t| > ε_spd}  (comfort equation)
+    r_t       = w_ctr·r_ctr(t) + w_clr·r_clr(t) + w_comf·r_comf(t)   (per-step reward used by SAC)
+
+d_ctr(t): distance (m) of pose t to the nearest lane centre line of the scene (`SceneSample.lanes`).
+d_clr(t): distance (m) between the ego box at pose t and the nearest other agent's oriented box
+at the same step (`SceneSample.agents[H + t − 1]`, valid rows only); 0 when they overlap; +∞ with
+no agent. The paper calls both rewards "bounded", so r_clr is clipped at 1 (`clr_saturate`):
+beyond σ_clr of clearance the reward no longer grows, and an absent agent gives 1.
+Kinematics (v_t, a_t, ω_t, α_t) come from finite differences of (x_t, y_t, yaw_t) as in §3.1a:
+v_t = ‖p_t − p_{t−1}‖/dt (p_0 = origin), a_t = (v_t − v_{t−1})/dt with v_0 the current speed,
+Δa_t = a_t − a_{t−1} (a_0 = the current acceleration), ω_t = wrap(yaw_t − yaw_{t−1})/dt and
+α_t = (ω_t − ω_{t−1})/dt (ω_0 = the last history yaw rate).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    sigma_ctr: float = 2.0  # σ_ctr (m): r_ctr reaches 0 at this distance from the centre line
+    sigma_clr: float = 5.0  # σ_clr (m): the clearance at which r_clr saturates
+    clr_saturate: bool = True
+    lambda_da: float = 0.1  # λ_Δa (per m/s²)
+    lambda_alpha: float = 0.5  # λ_α (per rad/s²)
+    eps_speed: float = 0.5  # ε_spd (m/s), the low-speed mask
+    w_ctr: float = 1.0
+    w_clr: float = 1.0
+    w_comf: float = 1.0
+
+
+def wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def distance_to_polylines(points: np.ndarray, lines: list[np.ndarray]) -> np.ndarray:
+    """[N] distance of each point [N,2] to the nearest segment of any polyline; +∞ without lines."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    best = np.full(len(pts), np.inf)
+    for line in lines:
+        q = np.asarray(line, np.float64)
+        if len(q) == 1:
+            best = np.minimum(best, np.hypot(*(pts - q[0]).T))
+            continue
+        a, v = q[:-1], q[1:] - q[:-1]  # [S,2]
+        ll = np.maximum((v * v).sum(1), 1e-12)
+        d = pts[:, None, :] - a[None]  # [N,S,2]
+        t = np.clip((d * v[None]).sum(-1) / ll, 0.0, 1.0)
+        foot = a[None] + t[..., None] * v[None]
+        best = np.minimum(best, np.hypot(*(pts[:, None, :] - foot).transpose(2, 0, 1)).min(1))
+    return best
+
+
+def box_corners(x, y, yaw, length, width) -> np.ndarray:
+    """[..., 4, 2] corners of oriented boxes (centre, heading, full length and width)."""
+    x, y, yaw, length, width = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (x, y, yaw, length, width)))
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = length / 2, width / 2
+    lx = np.stack([hl, hl, -hl, -hl], -1)
+    ly = np.stack([hw, -hw, -hw, hw], -1)
+    cx = x[..., None] + c[..., None] * lx - s[..., None] * ly
+    cy = y[..., None] + s[..., None] * lx + c[..., None] * ly
+    return np.stack([cx, cy], -1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis test for convex quadrilaterals a, b [..., 4, 2] (broadcast): [...] bool."""
+    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
+    sep = np.zeros(a.shape[:-2], bool)
+    for poly in (a, b):
+        for i in range(4):
+            e = poly[..., (i + 1) % 4, :] - poly[..., i, :]
+            n = np.stack([-e[..., 1], e[..., 0]], -1)[..., None, :]  # axis normal to the edge
+            pa, pb = (a * n).sum(-1), (b * n).sum(-1)
+            sep |= (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
+    return ~sep
+
+
+def _point_segment(p: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
+    v = s1 - s0
+    ll = np.maximum((v * v).sum(-1), 1e-12)
+    t = np.clip(((p - s0) * v).sum(-1) / ll, 0.0, 1.0)
+    return np.linalg.norm(p - (s0 + t[..., None] * v), axis=-1)
+
+
+def box_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distance between oriented boxes a, b [..., 4, 2] (broadcast); 0 when they overlap."""
+    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
+    d = np.full(a.shape[:-2], np.inf)
+    for p, q in ((a, b), (b, a)):
+        for i in range(4):
+            for j in range(4):
+                d = np.minimum(d, _point_segment(p[..., i, :], q[..., j, :], q[..., (j + 1) % 4, :]))
+    return np.where(boxes_overlap(a, b), 0.0, d)
+
+
+def kinematics(traj: np.ndarray, dt: float, v0: float = 0.0, a0: float = 0.0, w0: float = 0.0) -> dict:
+    """Finite-difference kinematics of T poses [T,≥3] after the origin: v, a, Δa, ω, α, each [T]."""
+    p = np.concatenate([np.zeros((1, 3)), np.asarray(traj, np.float64)[:, :3]])
+    v = np.hypot(*np.diff(p[:, :2], axis=0).T) / dt
+    acc = np.diff(np.concatenate([[v0], v])) / dt
+    da = np.diff(np.concatenate([[a0], acc]))
+    w = wrap(np.diff(p[:, 2])) / dt
+    alpha = np.diff(np.concatenate([[w0], w])) / dt
+    return {"v": v, "a": acc, "da": da, "omega": w, "alpha": alpha}
+
+
+def lane_distance(traj: np.ndarray, sample) -> np.ndarray:
+    """d_ctr(t) [T]: distance of each pose to the nearest lane centre line."""
+    return distance_to_polylines(np.asarray(traj)[:, :2], [ln.centre for ln in sample.lanes])
+
+
+def clearance(traj: np.ndarray, sample) -> np.ndarray:
+    """d_clr(t) [T]: ego-box distance to the nearest valid agent box at the same step (+∞ if none)."""
+    traj = np.asarray(traj, np.float64)
+    H, T = len(sample.history), len(traj)
+    ego = box_corners(traj[:, 0], traj[:, 1], traj[:, 2], sample.ego_length, sample.ego_width)  # [T,4,2]
+    out = np.full(T, np.inf)
+    if sample.agents.shape[1] == 0:
+        return out
+    ag = sample.agents[H:H + T].astype(np.float64)  # [T,N,6]
+    valid = sample.agent_valid[H:H + T]
+    boxes = box_corners(ag[..., 0], ag[..., 1], ag[..., 2], ag[..., 3], ag[..., 4])  # [T,N,4,2]
+    d = box_distance(ego[:, None], np.nan_to_num(boxes))  # [T,N]
+    d = np.where(valid, d, np.inf)
+    return d.min(1)
+
+
+def _history_rates(sample) -> tuple[float, float, float]:
+    h = np.asarray(sample.history, np.float64)
+    v0, a0 = float(h[-1, 3]), float(h[-1, 4]) if h.shape[1] > 4 else 0.0
+    w0 = float(wrap(h[-1, 2] - h[-2, 2]) / sample.dt_s) if len(h) > 1 else 0.0
+    return v0, a0, w0
+
+
+def step_rewards(traj: np.ndarray, sample, cfg: RewardConfig = RewardConfig()) -> dict:
+    """The per-step reward r_t [T] of a trajectory [T,≥3] in `sample`'s scene, with its parts."""
+    d_ctr = lane_distance(traj, sample)
+    d_clr = clearance(traj, sample)
+    r_ctr = np.maximum(1.0 - d_ctr / cfg.sigma_ctr, 0.0)
+    r_clr = np.maximum(d_clr / cfg.sigma_clr, 0.0)
+    r_clr = np.minimum(r_clr, 1.0) if cfg.clr_saturate else np.where(np.isfinite(r_clr), r_clr, 1.0)
+    v0, a0, w0 = _history_rates(sample)
+    k = kinematics(traj, sample.dt_s, v0, a0, w0)
+    moving = np.abs(k["v"]) > cfg.eps_speed  # 1{|v_t| > ε_spd}
+    r_comf = -(cfg.lambda_da * np.abs(k["da"]) + cfg.lambda_alpha * np.abs(k["alpha"])) * moving
+    r = cfg.w_ctr * r_ctr + cfg.w_clr * r_clr + cfg.w_comf * r_comf
+    return {"reward": r, "r_ctr": r_ctr, "r_clr": r_clr, "r_comf": r_comf, "d_ctr": d_ctr, "d_clr": d_clr,
+            "moving": moving}
+
+
+def batch_rewards(trajs, samples, cfg: RewardConfig = RewardConfig()) -> np.ndarray:
+    """[B,T] per-step rewards of trajectories [B,T,≥3] (numpy or torch), one scene each."""
+    arr = trajs.detach().cpu().numpy() if hasattr(trajs, "detach") else np.asarray(trajs)
+    return np.stack([step_rewards(t, s, cfg)["reward"] for t, s in zip(arr, samples)]).astype(np.float32)
