@@ -133,3 +133,23 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def paper_scale() -> ModelConfig:
+    """The paper's model size (~120M parameters, §1 and §4): a 12-layer, 768-wide planner with
+    8 experts (top-2) per layer over a 1024-code BEV codebook (the best ablation setting, C = 1024),
+    on the same raster, horizon and action grid as the default configuration."""
+    return ModelConfig(name="dap-paper", codebook_size=1024, code_dim=64, vq_channels=(64, 128, 128),
+                       n_layers=12, n_heads=12, d_model=768, n_experts=8, expert_top_k=2, d_expert=608)
+
+
+def planner_parameter_count(cfg: ModelConfig) -> int:
+    """Parameters of planner.Planner for `cfg`, counted from the shapes alone (no allocation)."""
+    d, L, E, dh = cfg.d_model, cfg.n_layers, cfg.n_experts, cfg.d_expert
+    vocab = cfg.n_commands + cfg.codebook_size + cfg.actions.num_actions + 2
+    emb = (vocab + cfg.history_steps + cfg.horizon_steps + cfg.bev_tokens + 4) * d  # token, step, slot, type
+    attn = (3 * d * d + 3 * d) + (d * d + d)
+    moe = d * E + E * ((d * dh + dh) + (dh * d + d))
+    block = 2 * (2 * d) + attn + moe  # two LayerNorms
+    return emb + L * block + 2 * d + vocab * d  # final LayerNorm, bias-free shared head
+

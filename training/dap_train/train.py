@@ -78,16 +78,44 @@ def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, b
     return stats
 
 
+def scheduled_sampling_p(it: int, steps: int, warmup: float = 0.0, p_max: float = 1.0) -> float:
+    """The scheduled-sampling ratio p of Eq. 6 at iteration `it` of `steps`: 0 for the first
+    `warmup` fraction of training, then a linear ramp that reaches `p_max` (1 by default, pure
+    model-generated prefixes as at inference) at the last iteration."""
+    if steps <= 1:
+        return p_max
+    start = warmup * (steps - 1)
+    if it <= start:
+        return 0.0
+    return float(min(p_max, p_max * (it - start) / max(steps - 1 - start, 1e-9)))
+
+
+def _encode_frames(vq: VQVAE, frames: np.ndarray) -> np.ndarray:
+    """[N,S,C,h,w] uint8 rasters → [N,S,M] codes."""
+    x = frames.astype(np.float32) / 255.0
+    n, s = x.shape[:2]
+    with torch.no_grad():
+        flat = torch.from_numpy(x.reshape(n * s, *x.shape[2:]))
+        codes = torch.cat([vq.encode(flat[i:i + 256]) for i in range(0, n * s, 256)])
+    return codes.numpy().reshape(n, s, -1)
+
+
 class SequenceBatch:
-    """Training sequences in the decode layout, with the loss positions and targets."""
+    """Training sequences in the decode layout, with the loss positions and targets.
+
+    `future_bev` gives the future BEV codes [N,T,M] directly; `future_rasters` ([N,T,C,h,w]
+    uint8, a shard's `bev_future`) are encoded with `vq` instead. `rewards` [N,T] are the
+    per-step rewards of the logged future (dap_train.rewards), kept for Stage II."""
 
     def __init__(self, cfg: ModelConfig, vq: VQVAE, scenes: list[Scene], futures: list[np.ndarray],
-                 future_bev: np.ndarray | None = None):
+                 future_bev: np.ndarray | None = None, future_rasters: np.ndarray | None = None,
+                 rewards: np.ndarray | None = None):
         lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
-        bev = np.stack([s.bev for s in scenes]).astype(np.float32) / 255.0
-        n, h = bev.shape[:2]
-        with torch.no_grad():
-            codes = vq.encode(torch.from_numpy(bev.reshape(n * h, *bev.shape[2:]))).numpy().reshape(n, h, -1)
+        codes = _encode_frames(vq, np.stack([s.bev for s in scenes]))
+        if future_bev is None and future_rasters is not None:
+            future_bev = _encode_frames(vq, np.asarray(future_rasters))
+        self.future_codes = None if future_bev is None else torch.as_tensor(np.asarray(future_bev))
+        self.rewards = None if rewards is None else torch.as_tensor(np.asarray(rewards, np.float32))
         ids = []
         for i, s in enumerate(scenes):
             prefix = lay.prefix(s.command, codes[i].tolist(), tok.tokenize_history(s.poses.tolist()))
@@ -110,6 +138,21 @@ class SequenceBatch:
         self.a_target_pos = torch.tensor([i for i, t in enumerate(types) if t == TYPE_ACTION and i >= fut_start])
         self.a_pred_pos = self.a_target_pos - 1
         self.vocab = lay.vocab
+        # Data actions A_t^gt [N,T] (indices in the action range).
+        self.actions = self.ids[:, self.a_target_pos] - lay.vocab.action_start
+
+    @classmethod
+    def from_samples(cls, cfg: ModelConfig, vq: VQVAE, samples: list, reward_cfg=None) -> "SequenceBatch":
+        """From data.SceneSamples: their future rasters as BEV targets and the rewards of their
+        logged futures."""
+        from .rewards import RewardConfig, step_rewards
+
+        rc = reward_cfg or RewardConfig()
+        rewards = np.stack([step_rewards(s.future[:, :3], s, rc)["reward"] for s in samples])
+        fut = np.stack([s.bev_future for s in samples]) if all(s.bev_future is not None and len(s.bev_future)
+                                                                for s in samples) else None
+        return cls(cfg, vq, [s.to_scene() for s in samples], [s.future_xyyv() for s in samples],
+                   future_rasters=fut, rewards=rewards)
 
     def __len__(self) -> int:
         return self.ids.shape[0]
@@ -151,7 +194,7 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
     planner.train()
     stats: dict = {}
     for it in range(steps):
-        p = it / max(1, steps - 1)  # scheduled-sampling ratio rises from 0 to 1
+        p = scheduled_sampling_p(it, steps)  # rises from 0 to 1
         idx = torch.randint(0, len(sb), (batch,), generator=g)
         lr_t = lr * 0.5 * (1 + math.cos(math.pi * it / steps))
         for group in opt.param_groups:
