@@ -1,0 +1,99 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+from dap_train.planner import Planner
+from dap_train.sac_bc import (CriticHeads, SACBCConfig, SACBCTrainer, actor_loss, advantage, awac_weights,
+                              cql_penalty, n_step_targets, polyak_update, soft_value)
+from dap_train.synthetic import make_scene
+from dap_train.train import SequenceBatch
+from dap_train.vqvae import VQVAE
+
+
+def test_cql_term_on_a_toy_table():
+    q = torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]])
+    got = cql_penalty(q, torch.tensor([0, 2]))
+    want0 = math.log(math.e + math.e ** 2 + math.e ** 3) - 1.0  # 2.4076
+    want1 = math.log(3.0)
+    assert got.tolist() == pytest.approx([want0, want1], abs=1e-6)
+    # The data action with the largest Q is penalised least.
+    assert cql_penalty(q[:1], torch.tensor([2])) < cql_penalty(q[:1], torch.tensor([0]))
+
+
+def test_awac_weights_on_a_toy_table():
+    q = torch.tensor([[0.0, 1.0], [0.0, 1.0]])
+    logits = torch.zeros(2, 2)  # π = (½, ½), V = ½
+    a = torch.tensor([1, 0])
+    assert advantage(q, logits, a).tolist() == pytest.approx([0.5, -0.5])
+    w = awac_weights(q, logits, a, temperature=1.0, max_weight=20.0)
+    assert w.tolist() == pytest.approx([math.exp(0.5), math.exp(-0.5)], abs=1e-6)
+    wc = awac_weights(q, logits, a, temperature=0.1, max_weight=20.0)  # exp(5) = 148 → 20
+    assert wc.tolist() == pytest.approx([20.0, math.exp(-5)], abs=1e-6)
+    assert not awac_weights(q, logits.requires_grad_(), a, 1.0, 20.0).requires_grad
+
+
+def test_actor_loss_sums_exactly_and_is_minimised_by_the_boltzmann_policy():
+    q = torch.tensor([1.0, 3.0])
+    alpha = 0.5
+    logits = torch.log(torch.tensor([0.25, 0.75]))
+    want = 0.25 * (alpha * math.log(0.25) - 1.0) + 0.75 * (alpha * math.log(0.75) - 3.0)
+    assert float(actor_loss(logits, q, alpha)) == pytest.approx(want, abs=1e-6)
+    assert float(soft_value(q, logits, alpha)) == pytest.approx(-want, abs=1e-6)
+    # KL to the Boltzmann distribution: the minimiser is softmax(Q/α).
+    z = torch.zeros(3, requires_grad=True)
+    q3 = torch.tensor([0.0, 1.0, -0.5])
+    opt = torch.optim.SGD([z], lr=0.5)
+    for _ in range(500):
+        opt.zero_grad()
+        actor_loss(z, q3, 1.0).backward()
+        opt.step()
+    assert torch.softmax(z, 0).tolist() == pytest.approx(torch.softmax(q3, 0).tolist(), abs=1e-3)
+    assert float(actor_loss(z.detach(), q3, 1.0)) == pytest.approx(-float(torch.logsumexp(q3, 0)), abs=1e-4)
+
+
+def test_n_step_targets_truncate_at_the_horizon():
+    r = torch.ones(1, 4)
+    v = torch.tensor([[10.0, 20.0, 30.0, 40.0]])
+    y = n_step_targets(r, v, gamma=0.5, n=2)
+    # y_1 = 1 + ½ + ¼·V(ctx_3); y_2 = 1 + ½ + ¼·V(ctx_4); y_3 = 1 + ½; y_4 = 1.
+    assert y.tolist() == [[9.0, 11.5, 1.5, 1.0]]
+    y1 = n_step_targets(r, v, gamma=0.9, n=1)  # the paper's one-step y_t = r_t + γ V̄(ctx_{t+1})
+    assert y1[0].tolist() == pytest.approx([1 + 0.9 * 20, 1 + 0.9 * 30, 1 + 0.9 * 40, 1.0])
+
+
+def test_polyak_update_of_the_target_critics():
+    src, tgt = nn.Linear(2, 2), nn.Linear(2, 2)
+    nn.init.ones_(src.weight), nn.init.zeros_(tgt.weight)
+    polyak_update(tgt, src, 0.1)
+    assert torch.allclose(tgt.weight, torch.full((2, 2), 0.1))
+    polyak_update(tgt, src, 0.1)
+    assert torch.allclose(tgt.weight, torch.full((2, 2), 0.19))
+    ch = CriticHeads(8, 5)
+    assert all(not p.requires_grad for p in ch.target.parameters())
+    for a, b in zip(ch.q.parameters(), ch.target.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_trainer_steps_on_a_planner(tiny_cfg):
+    torch.manual_seed(0)
+    cfg = tiny_cfg
+    samples = [make_scene(cfg, i) for i in range(6)]
+    vq, pl = VQVAE(cfg).eval(), Planner(cfg)
+    rewards = np.random.default_rng(0).uniform(0, 1, (6, cfg.horizon_steps)).astype(np.float32)
+    sb = SequenceBatch(cfg, vq, [s for s, _ in samples], [m["future"] for _, m in samples], rewards=rewards)
+    assert sb.actions.shape == (6, cfg.horizon_steps) and sb.rewards.shape == (6, cfg.horizon_steps)
+    critics = CriticHeads.for_planner(pl)
+    tr = SACBCTrainer(pl, critics, SACBCConfig(lr=3e-3))
+    before = [p.clone() for p in critics.target.parameters()]
+    idx = torch.arange(6)
+    first = tr.step(sb, idx)
+    for _ in range(15):
+        last = tr.step(sb, idx)
+    for k in ("total", "sac", "critic", "actor", "bc", "cql", "td", "bev", "awac_w"):
+        assert math.isfinite(last[k]), k
+    assert last["td"] < first["td"]
+    assert any(not torch.equal(a, b) for a, b in zip(before, critics.target.parameters()))
+    assert not pl.ln_f._forward_hooks, "the hidden-state hook is removed after each pass"
