@@ -1,0 +1,1 @@
+"""Evaluation of trained planners on logged scenes."""

@@ -1,0 +1,183 @@
+"""Open-loop metrics on logged scenes (the test split), for a planner or a baseline.
+
+    python -m dap_train.eval.open_loop --data DIR [--model models/NAME] [--split test] [--limit N]
+
+All positions are in the ego frame at t = 0; a trajectory is T poses (x, y, yaw) at
+t = dt … T·dt (dt = 0.5 s, T = 8 by default). With e_t = ‖p̂_t − p_t‖₂ the displacement error
+of step t against the logged future:
+
+  l2_{h}s      e at the step at h seconds (h = 1, 2, 3, 4; UniAD's "L2 at h");
+  l2_avg_{h}s  mean of e over the steps up to h seconds (ST-P3's L2 at h);
+  l2_avg       mean of l2_avg_{1,2,3,4}s (the "Avg." column of the ST-P3/UniAD tables);
+  ade, fde     mean of e over all T steps, e_T;
+  collision_rate   fraction of scenes in which the ego box (ego_length × ego_width, centred on
+               the predicted pose, oriented by its yaw) overlaps a valid agent box at the same step
+               (separating-axis test of oriented rectangles) at any step; scenes whose logged
+               future already collides are excluded (`collision_excluded` counts them);
+               collision_rate_{h}s the same over the steps up to h seconds;
+  offroad_rate fraction of scenes with a step whose predicted centre lies off the drivable area
+               (the union of the scene's lanes: within half a lane width of a centre-line segment
+               or interior vertex, data.geometry.point_on_lanes, the raster's drivable layer);
+               scenes whose logged future is off-road are excluded likewise;
+  bev_token_acc  fraction of predicted future BEV tokens equal to the VQ-VAE codes of the logged
+               future rasters (planners that predict BEV tokens only).
+
+Aggregates are means over scenes (each scene weighs the same); every value is per metric over
+the scenes it applies to, with the counts alongside. `constant_velocity` is the baseline: the
+current speed held along the current heading.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..data.geometry import point_on_lanes
+from ..rewards import box_corners, boxes_overlap
+
+HORIZONS_S = (1.0, 2.0, 3.0, 4.0)
+
+
+def _tag(h: float) -> str:
+    return f"{h:g}s"
+
+
+def displacement_metrics(pred: np.ndarray, gt: np.ndarray, dt: float) -> dict:
+    """pred, gt [B,T,≥2]: the L2/ADE/FDE means over the batch."""
+    e = np.linalg.norm(np.asarray(pred, np.float64)[..., :2] - np.asarray(gt, np.float64)[..., :2], axis=-1)
+    T = e.shape[1]
+    out: dict = {}
+    avgs = []
+    for h in HORIZONS_S:
+        k = int(round(h / dt))
+        if k < 1 or k > T:
+            continue
+        out[f"l2_{_tag(h)}"] = float(e[:, k - 1].mean())
+        out[f"l2_avg_{_tag(h)}"] = float(e[:, :k].mean())
+        avgs.append(out[f"l2_avg_{_tag(h)}"])
+    if avgs:
+        out["l2_avg"] = float(np.mean(avgs))
+    out["ade"] = float(e.mean())
+    out["fde"] = float(e[:, -1].mean())
+    out["l2_per_step"] = e.mean(0).tolist()
+    return out
+
+
+def collision_steps(traj: np.ndarray, sample) -> np.ndarray:
+    """bool[T]: the ego box at pose t overlaps a valid agent box at future step t."""
+    traj = np.asarray(traj, np.float64)
+    H, T = len(sample.history), len(traj)
+    if sample.agents.shape[1] == 0:
+        return np.zeros(T, bool)
+    ego = box_corners(traj[:, 0], traj[:, 1], traj[:, 2], sample.ego_length, sample.ego_width)
+    ag = np.nan_to_num(sample.agents[H:H + T].astype(np.float64))
+    boxes = box_corners(ag[..., 0], ag[..., 1], ag[..., 2], ag[..., 3], ag[..., 4])
+    return (boxes_overlap(ego[:, None], boxes) & sample.agent_valid[H:H + T]).any(1)
+
+
+def offroad_steps(traj: np.ndarray, sample) -> np.ndarray:
+    """bool[T]: the predicted centre at step t is off every lane of the scene."""
+    centres = [ln.centre for ln in sample.lanes]
+    widths = [ln.width for ln in sample.lanes]
+    return np.array([not point_on_lanes(np.asarray(p[:2], np.float64), centres, widths) for p in traj])
+
+
+def constant_velocity(sample) -> np.ndarray:
+    """[T,3] the baseline: speed v_0 held along the heading at t = 0 (x forward)."""
+    T = len(sample.future)
+    v0 = float(sample.history[-1, 3])
+    t = (np.arange(T) + 1) * sample.dt_s
+    return np.stack([v0 * t, np.zeros(T), np.zeros(T)], 1)
+
+
+def bev_token_accuracy(pred: np.ndarray, gt: np.ndarray) -> float:
+    return float((np.asarray(pred) == np.asarray(gt)).mean())
+
+
+def _rate(flags: np.ndarray, keep: np.ndarray) -> float | None:
+    return float(flags[keep].mean()) if keep.any() else None
+
+
+def evaluate(trajs, samples, bev_pred=None, bev_gt=None) -> dict:
+    """trajs [B,T,≥3] predicted poses for `samples` (data.SceneSample); bev_pred/bev_gt [B,T,M]."""
+    trajs = np.asarray(trajs, np.float64)
+    gt = np.stack([s.future[:, :3] for s in samples]).astype(np.float64)
+    dt = samples[0].dt_s
+    out = {"scenes": len(samples), **displacement_metrics(trajs, gt, dt)}
+    T = trajs.shape[1]
+    col = np.stack([collision_steps(t, s) for t, s in zip(trajs, samples)])
+    col_gt = np.stack([collision_steps(g, s) for g, s in zip(gt, samples)]).any(1)
+    off = np.stack([offroad_steps(t, s) for t, s in zip(trajs, samples)])
+    off_gt = np.stack([offroad_steps(g, s) for g, s in zip(gt, samples)]).any(1)
+    out["collision_rate"] = _rate(col.any(1), ~col_gt)
+    for h in HORIZONS_S:
+        k = int(round(h / dt))
+        if 1 <= k <= T:
+            out[f"collision_rate_{_tag(h)}"] = _rate(col[:, :k].any(1), ~col_gt)
+    out["collision_excluded"] = int(col_gt.sum())
+    out["offroad_rate"] = _rate(off.any(1), ~off_gt)
+    out["offroad_excluded"] = int(off_gt.sum())
+    if bev_pred is not None and bev_gt is not None:
+        out["bev_token_acc"] = bev_token_accuracy(bev_pred, bev_gt)
+    return out
+
+
+def planner_predictions(cfg, vq, backend, samples, batch: int = 16):
+    """Greedy decode (decode.decode) of `samples`: ([B,T,3] poses, [B,T,M] BEV tokens)."""
+    from ..action_tokens import ActionTokenizer
+    from ..decode import decode, encode_scene_codes
+    from ..layout import Layout
+
+    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+    poses, bev = [], []
+    for i in range(0, len(samples), batch):
+        scenes = [s.to_scene() for s in samples[i:i + batch]]
+        for s, d in zip(scenes, decode(backend, lay, tok, scenes, encode_scene_codes(vq, scenes))):
+            det = tok.detokenize(d.action_tokens.tolist(), float(s.speeds[-1]))
+            poses.append([[p["x"], p["y"], p["yaw"]] for p in det])
+            bev.append(d.bev_tokens)
+    return np.array(poses), np.stack(bev)
+
+
+def future_codes(vq, samples) -> np.ndarray:
+    """[B,T,M] VQ-VAE codes of the logged future rasters."""
+    from ..train import _encode_frames
+
+    return _encode_frames(vq, np.stack([s.bev_future for s in samples]))
+
+
+def evaluate_planner(cfg, vq, backend, samples) -> dict:
+    poses, bev = planner_predictions(cfg, vq, backend, samples)
+    return evaluate(poses, samples, bev, future_codes(vq, samples))
+
+
+def evaluate_baseline(samples) -> dict:
+    return evaluate(np.stack([constant_velocity(s) for s in samples]), samples)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from ..data.scene_format import read_scenes, shard_paths
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--model", type=Path, help="a pipeline output folder (checkpoint.pt); baseline only without")
+    ap.add_argument("--limit", type=int, default=None)
+    a = ap.parse_args(argv)
+    samples = [s for p in shard_paths(a.data, a.split) for s in read_scenes(p)][: a.limit]
+    if not samples:
+        ap.error(f"no {a.split} scenes under {a.data}")
+    res = {"constant_velocity": evaluate_baseline(samples)}
+    if a.model:
+        from ..decode import TorchBackend
+        from ..pipeline import load_model
+
+        cfg, vq, pl = load_model(a.model)
+        res["planner"] = evaluate_planner(cfg, vq, TorchBackend(pl), samples)
+    print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

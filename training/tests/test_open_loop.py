@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+
+from dap_train.eval.open_loop import (bev_token_accuracy, collision_steps, constant_velocity, displacement_metrics,
+                                      evaluate, evaluate_baseline, offroad_steps)
+from scene_builders import make_sample, straight_future
+
+
+def test_l2_ade_fde_on_known_offsets():
+    gt = straight_future(10.0, T=8)[None, :, :3]
+    pred = gt.copy()
+    pred[0, :, 1] += np.arange(1, 9) * 0.5  # e_t = 0.5·t
+    m = displacement_metrics(pred, gt, dt=0.5)
+    assert m["l2_1s"] == pytest.approx(1.0) and m["l2_2s"] == pytest.approx(2.0)
+    assert m["l2_3s"] == pytest.approx(3.0) and m["l2_4s"] == pytest.approx(4.0)
+    assert m["l2_avg_1s"] == pytest.approx(0.75)  # mean(0.5, 1.0)
+    assert m["l2_avg_4s"] == pytest.approx(2.25)  # mean(0.5 … 4.0)
+    assert m["l2_avg"] == pytest.approx(np.mean([0.75, 1.25, 1.75, 2.25]))
+    assert m["ade"] == pytest.approx(2.25) and m["fde"] == pytest.approx(4.0)
+    assert m["l2_per_step"] == pytest.approx(list(np.arange(1, 9) * 0.5))
+
+
+def test_collision_and_offroad_cases():
+    fut = straight_future(10.0, T=4)
+    # A stopped 5 m car ahead at x = 18 in the ego lane: the braking GT (x ≤ 10) stops short; the
+    # plan at speed (x = 5, 10, 15, 20) reaches it from step 3.
+    stop = fut.copy()
+    stop[:, 0] = [4.0, 7.0, 9.0, 10.0]
+    car = np.zeros((4, 1, 6), np.float32)
+    car[:, 0] = [18.0, 0.0, 0.0, 5.0, 2.0, 0.0]
+    s = make_sample(stop, agents=car)
+    assert not collision_steps(stop[:, :3], s).any()
+    hit = collision_steps(fut[:, :3], s)
+    assert hit.tolist() == [False, False, True, True]
+    # A plan that swerves off the only lane (4 m wide, centred on y = 0) and past the car.
+    off = fut[:, :3].copy()
+    off[:, 1] = [0.0, 1.0, 2.5, 4.0]
+    assert offroad_steps(off, s).tolist() == [False, False, True, True]
+    res = evaluate(np.stack([fut[:, :3], off, stop[:, :3]]), [s, s, s])
+    assert not collision_steps(off, s).any()
+    assert res["collision_rate"] == pytest.approx(1 / 3)
+    assert res["collision_rate_1s"] == 0.0 and res["collision_rate_2s"] == pytest.approx(1 / 3)
+    assert res["offroad_rate"] == pytest.approx(1 / 3)
+    assert res["collision_excluded"] == 0 and res["offroad_excluded"] == 0
+
+
+def test_scenes_whose_ground_truth_collides_are_excluded():
+    fut = straight_future(10.0, T=4)
+    car = np.zeros((4, 1, 6), np.float32)
+    car[:, 0] = [10.0, 0.0, 0.0, 5.0, 2.0, 0.0]
+    s = make_sample(fut, agents=car)
+    res = evaluate(fut[None, :, :3], [s])
+    assert res["collision_excluded"] == 1 and res["collision_rate"] is None
+
+
+def test_constant_velocity_baseline_and_bev_accuracy():
+    s = make_sample(straight_future(8.0, T=4))
+    np.testing.assert_allclose(constant_velocity(s)[:, 0], [4, 8, 12, 16])
+    r = evaluate_baseline([s])
+    assert r["ade"] == pytest.approx(0.0, abs=1e-6) and r["collision_rate"] == 0.0
+    assert bev_token_accuracy(np.array([[1, 2], [3, 4]]), np.array([[1, 2], [0, 4]])) == 0.75
