@@ -1,0 +1,45 @@
+"""The tiny preset end to end on freshly simulated scenes (a few of each family)."""
+import json
+
+import numpy as np
+
+from dap_train.config import ModelConfig
+from dap_train.data.episode import generate_episode
+from dap_train.data.scenarios import FAMILIES
+from dap_train.data.scene_format import SceneWriter
+
+
+def _write_split(path, split, seed0, per_family):
+    cfg = ModelConfig()
+    n = 0
+    with SceneWriter(path / f"{split}-00000.dapscene") as w:
+        for i, fam in enumerate(FAMILIES):
+            for s in generate_episode(cfg, fam, seed0 + i, split, stride=2)[:per_family]:
+                w.write(s)
+                n += 1
+    return n
+
+
+def test_tiny_pipeline_end_to_end(tmp_path):
+    from dap_train.pipeline import load_model, main
+
+    data = tmp_path / "data"
+    data.mkdir()
+    assert _write_split(data, "train", 0, 3) >= 8
+    assert _write_split(data, "test", 20_000_000, 1) >= 3
+    out = tmp_path / "models" / "dap-tiny"
+    main(["--data", str(data), "--out", str(out), "--preset", "tiny"])
+    card = json.loads((out / "training.json").read_text())
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["name"] == "dap-tiny" and man["horizon_steps"] == 8
+    assert {"bev_encoder", "bev_decoder", "planner"} <= set(man["graphs"])
+    par = card["parity"]
+    assert par["scenes"] == 2 and par["equal"] + par["near_ties"] == 2 and par["equal"] >= 1
+    ol = card["open_loop"]
+    for name in ("constant_velocity", "bc", "sac_bc"):
+        assert np.isfinite(ol[name]["ade"]) and "l2_avg" in ol[name] and "collision_rate" in ol[name]
+    assert 0.0 <= ol["sac_bc"]["bev_token_acc"] <= 1.0
+    for k in ("critic", "actor", "bc", "cql"):
+        assert np.isfinite(card["sac_bc_final_losses"][k])
+    cfg, vq, pl = load_model(out)
+    assert cfg.name == "dap-tiny" and cfg.horizon_steps == 8
