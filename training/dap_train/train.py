@@ -81,9 +81,10 @@ def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, b
 def scheduled_sampling_p(it: int, steps: int, warmup: float = 0.0, p_max: float = 1.0) -> float:
     """The scheduled-sampling ratio p of Eq. 6 at iteration `it` of `steps`: 0 for the first
     `warmup` fraction of training, then a linear ramp that reaches `p_max` (1 by default, pure
-    model-generated prefixes as at inference) at the last iteration."""
+    model-generated prefixes as at inference) at the last iteration. A single iteration is
+    teacher-forced (p = 0)."""
     if steps <= 1:
-        return p_max
+        return 0.0
     start = warmup * (steps - 1)
     if it <= start:
         return 0.0

@@ -20,7 +20,7 @@ def _write_split(path, split, seed0, per_family):
     return n
 
 
-def test_tiny_pipeline_end_to_end(tmp_path):
+def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     from dap_train.pipeline import load_model, main
 
     data = tmp_path / "data"
@@ -43,3 +43,11 @@ def test_tiny_pipeline_end_to_end(tmp_path):
         assert np.isfinite(card["sac_bc_final_losses"][k])
     cfg, vq, pl = load_model(out)
     assert cfg.name == "dap-tiny" and cfg.horizon_steps == 8
+    # The evaluation command on the saved model.
+    from dap_train.eval import open_loop
+
+    capsys.readouterr()
+    open_loop.main(["--data", str(data), "--model", str(out), "--limit", "3"])
+    res = json.loads(capsys.readouterr().out)
+    assert res["planner"]["scenes"] == 3 and np.isfinite(res["planner"]["ade"])
+    assert set(res) == {"constant_velocity", "planner"}

@@ -14,7 +14,7 @@ def test_scheduled_sampling_rises_from_0_to_1():
     w = [scheduled_sampling_p(i, 11, warmup=0.5) for i in range(11)]
     assert w[:6] == [0.0] * 6 and w[-1] == 1.0 and w[8] == pytest.approx(0.6)
     assert scheduled_sampling_p(5, 11, p_max=0.5) == pytest.approx(0.25)
-    assert scheduled_sampling_p(0, 1) == 1.0
+    assert scheduled_sampling_p(0, 1) == 0.0
 
 
 def test_paper_scale_has_about_120m_parameters_without_allocating(tiny_cfg):
@@ -28,3 +28,28 @@ def test_paper_scale_has_about_120m_parameters_without_allocating(tiny_cfg):
     assert 115e6 <= n <= 125e6, n
     for c in (tiny_cfg, ModelConfig()):
         assert planner_parameter_count(c) == count_parameters(Planner(c))
+
+
+def test_sequence_batch_takes_future_rasters_as_bev_targets(tiny_cfg):
+    import numpy as np
+
+    from dap_train.synthetic import make_scene
+    from dap_train.train import SequenceBatch, _encode_frames
+    from dap_train.vqvae import VQVAE
+
+    torch.manual_seed(0)
+    cfg = tiny_cfg
+    samples = [make_scene(cfg, i) for i in range(3)]
+    scenes, futs = [s for s, _ in samples], [m["future"] for _, m in samples]
+    r = cfg.raster
+    rasters = np.random.default_rng(0).choice([0, 255], (3, cfg.horizon_steps, r.num_channels, r.height, r.width)).astype(np.uint8)
+    vq = VQVAE(cfg).eval()
+    sb = SequenceBatch(cfg, vq, scenes, futs, future_rasters=rasters, rewards=np.ones((3, cfg.horizon_steps)))
+    want = torch.from_numpy(_encode_frames(vq, rasters))
+    assert torch.equal(sb.future_codes, want)
+    got = (sb.ids[:, sb.v_target_pos] - sb.vocab.bev_start).view(3, cfg.horizon_steps, -1)
+    assert torch.equal(got, want)
+    assert sb.rewards.shape == (3, cfg.horizon_steps)
+    plain = SequenceBatch(cfg, vq, scenes, futs)
+    assert plain.future_codes is None and plain.rewards is None
+    assert torch.equal(plain.actions, sb.actions)
