@@ -13,5 +13,9 @@ scripts/install-prometheus.sh
 echo "== Rust: cargo test --release"
 cargo test --release --locked
 
+echo "== Deploy: the image build without Docker (deploy/image-check.sh), the Kubernetes manifests (deploy/k8s-check.sh)"
+deploy/image-check.sh
+deploy/k8s-check.sh
+
 echo "== Python: pytest training/tests"
 (cd training && "$DAP_VENV/bin/python" -m pytest -q -p no:cacheprovider tests)

@@ -1,48 +1,76 @@
-# First draft: one Deployment and a headless Service (gRPC pins connections, so clients balance
-# across pod addresses themselves).
+# The planner Deployment. Drain: on scale-down or rollout the pod is removed from the Service's
+# endpoints while preStop sleeps (clients re-resolve and stop sending), then SIGTERM: the server
+# reports NOT_SERVING, stops accepting RPCs, finishes every accepted one and exits 0.
+# terminationGracePeriodSeconds covers preStop (10 s) plus the longest request drain.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
   name: dap-planner
-  labels: {app: dap-planner}
+  labels: {app.kubernetes.io/name: dap-planner}
 spec:
   replicas: 2
+  revisionHistoryLimit: 5
+  strategy:
+    type: RollingUpdate
+    rollingUpdate: {maxUnavailable: 0, maxSurge: 1}
   selector:
-    matchLabels: {app: dap-planner}
+    matchLabels: {app.kubernetes.io/name: dap-planner}
   template:
     metadata:
-      labels: {app: dap-planner}
+      labels: {app.kubernetes.io/name: dap-planner}
       annotations:
+        # Prometheus' kubernetes_sd pod role (deploy/observability/prometheus-k8s.yml) keeps pods
+        # with these annotations.
         prometheus.io/scrape: "true"
         prometheus.io/port: "9090"
         prometheus.io/path: /metrics
     spec:
-      terminationGracePeriodSeconds: 30
-      securityContext: {runAsNonRoot: true}
+      terminationGracePeriodSeconds: 45
+      automountServiceAccountToken: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
       containers:
         - name: dap-server
-          image: dap-planner:latest
+          image: dap-planner:0.1.0
+          imagePullPolicy: IfNotPresent
+          args: ["--config", "/etc/dap/dap.toml"]
+          env:
+            - {name: RUST_LOG, value: "info,ort=warn"}
           ports:
-            - {name: grpc, containerPort: 50051}
-            - {name: metrics, containerPort: 9090}
+            - {name: grpc, containerPort: 50051, protocol: TCP}
+            - {name: metrics, containerPort: 9090, protocol: TCP}
+          # Native gRPC probes (grpc.health.v1). Readiness asks for dap.v1.Planner, which goes
+          # NOT_SERVING when draining; liveness asks for the overall status "", which stays
+          # SERVING until exit, so a draining pod is not restarted.
+          startupProbe:
+            grpc: {port: 50051, service: dap.v1.Planner}
+            periodSeconds: 2
+            failureThreshold: 30
           readinessProbe:
             grpc: {port: 50051, service: dap.v1.Planner}
             periodSeconds: 5
+            failureThreshold: 1
           livenessProbe:
             grpc: {port: 50051}
             periodSeconds: 10
+            timeoutSeconds: 3
             failureThreshold: 3
+          lifecycle:
+            preStop:
+              exec: {command: ["/bin/sleep", "10"]}
           resources:
+            # Requests match scheduler.lanes × intra_threads in the ConfigMap.
             requests: {cpu: "2", memory: 1Gi}
-            limits: {memory: 2Gi}
----
-apiVersion: v1
-kind: Service
-metadata:
-  name: dap-planner
-spec:
-  clusterIP: None
-  selector: {app: dap-planner}
-  ports:
-    - {name: grpc, port: 50051, targetPort: grpc}
-    - {name: metrics, port: 9090, targetPort: metrics}
+            limits: {cpu: "2", memory: 2Gi}
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities: {drop: [ALL]}
+          volumeMounts:
+            - {name: config, mountPath: /etc/dap, readOnly: true}
+      volumes:
+        - name: config
+          configMap: {name: dap-planner-config}
