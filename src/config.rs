@@ -1,5 +1,6 @@
-//! One configuration struct: defaults, then a TOML file, then the environment and flags
-//! (applied by the binary). Every field is documented once, here.
+//! One configuration struct, in layers: defaults, then a TOML file, then the environment
+//! (`DAP_<KEY>`, see [`env_name`]), then flags (applied by the binary). Every field is documented
+//! once, here; docs/DEPLOYMENT.md lists every key with its variable (a test keeps it complete).
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -10,11 +11,11 @@ use crate::post_tune::PostTuneConfig;
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
-    /// gRPC listen address (env DAP_ADDR, flag --addr).
+    /// gRPC listen address (flag --addr).
     pub addr: String,
-    /// Prometheus /metrics listen address, separate from the API (env DAP_METRICS_ADDR).
+    /// Prometheus /metrics listen address, separate from the API (flag --metrics-addr).
     pub metrics_addr: String,
-    /// Model directory holding manifest.json and the graphs (env DAP_MODEL_DIR).
+    /// Model directory holding manifest.json and the graphs (flag --model-dir).
     pub model_dir: PathBuf,
     /// ONNX Runtime shared library; empty: ORT_DYLIB_PATH, beside the binary, the build's path.
     pub ort_dylib_path: String,
@@ -23,6 +24,9 @@ pub struct Config {
     pub log: LogConfig,
     pub post_tune: PostTuneConfig,
     pub candidates: CandidateConfig,
+    pub tls: TlsConfig,
+    pub auth: AuthConfig,
+    pub drain: DrainConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -68,8 +72,40 @@ pub struct Limits {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LogConfig {
-    /// "text" or "json"; the level comes from RUST_LOG (default info).
+    /// "text" or "json" (flag --log-format); the level comes from RUST_LOG (default info).
     pub format: String,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TlsConfig {
+    /// PEM certificate chain of the gRPC port; with `key`, the API serves TLS only (empty: plaintext).
+    pub cert: PathBuf,
+    /// PEM private key of `cert`.
+    pub key: PathBuf,
+    /// PEM CA bundle; when set, clients must present a certificate it signed (mutual TLS).
+    pub client_ca: PathBuf,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthConfig {
+    /// File holding the bearer token (surrounding whitespace ignored); when set, every RPC except
+    /// grpc.health.v1 needs `authorization: Bearer <token>` (empty: no authentication).
+    pub token_file: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DrainConfig {
+    /// Seconds that SIGTERM waits for accepted requests to finish before exiting anyway.
+    pub timeout_s: u64,
+}
+
+impl Default for DrainConfig {
+    fn default() -> Self {
+        Self { timeout_s: 30 }
+    }
 }
 
 /// The shipped default model: `models/dap-fixture` under the working directory, else under the
@@ -94,6 +130,9 @@ impl Default for Config {
             log: LogConfig::default(),
             post_tune: PostTuneConfig::default(),
             candidates: CandidateConfig::default(),
+            tls: TlsConfig::default(),
+            auth: AuthConfig::default(),
+            drain: DrainConfig::default(),
         }
     }
 }
@@ -129,14 +168,45 @@ impl Default for LogConfig {
 impl Config {
     /// Defaults, overridden by `file` when given; errors name the file and the key.
     pub fn load(file: Option<&Path>) -> Result<Self, String> {
-        let cfg = match file {
-            None => Self::default(),
-            Some(p) => {
-                let text = std::fs::read_to_string(p).map_err(|e| format!("{}: cannot read: {e}", p.display()))?;
-                toml::from_str(&text).map_err(|e| format!("{}: {}", p.display(), e.to_string().trim()))?
-            }
-        };
-        Ok(cfg)
+        let Some(p) = file else { return Ok(Self::default()) };
+        let text = std::fs::read_to_string(p).map_err(|e| format!("{}: cannot read: {e}", p.display()))?;
+        let table: toml::Table = toml::from_str(&text).map_err(|e| format!("{}: {}", p.display(), e.to_string().trim()))?;
+        let mut layer = Layer::new(&Self::default())?;
+        let mut leaves = Vec::new();
+        flatten("", &toml::Value::Table(table), &mut leaves);
+        for (key, value) in leaves {
+            layer.set(&key, value).map_err(|e| format!("{}: {e}", p.display()))?;
+        }
+        layer.finish().map_err(|e| format!("{}: {e}", p.display()))
+    }
+
+    /// `self` overridden by the process environment (see [`Config::apply_env_vars`]).
+    pub fn apply_env(self) -> Result<Self, String> {
+        self.apply_env_vars(std::env::vars())
+    }
+
+    /// `self` overridden by the variables named [`env_name`] of a key. Values are read as the
+    /// key's type (strings verbatim). A `DAP_` variable with `__` that names no key is refused;
+    /// other `DAP_` variables (DAP_CONFIG, DAP_CACHE, ...) are not configuration keys.
+    pub fn apply_env_vars(self, vars: impl IntoIterator<Item = (String, String)>) -> Result<Self, String> {
+        let mut layer = Layer::new(&self)?;
+        let by_env: std::collections::BTreeMap<String, String> =
+            keys().into_iter().map(|(k, _)| (env_name(&k), k)).collect();
+        let mut vars: Vec<_> = vars.into_iter().filter(|(n, _)| n.starts_with(ENV_PREFIX)).collect();
+        vars.sort();
+        for (name, raw) in vars {
+            let Some(key) = by_env.get(&name) else {
+                if name.contains("__") {
+                    let key = name[ENV_PREFIX.len()..].to_lowercase().replace("__", ".");
+                    return Err(format!("{name}: unknown configuration key {key:?}"));
+                }
+                continue;
+            };
+            let old = layer.get(key).cloned().ok_or_else(|| format!("{key}: no such key"))?;
+            let value = parse_as(&old, &raw).map_err(|e| format!("{key} (from {name}): {e}"))?;
+            layer.set(key, value).map_err(|e| format!("{e} (from {name})"))?;
+        }
+        layer.finish()
     }
 
     /// Refuses invalid values, naming the key.
@@ -174,9 +244,125 @@ impl Config {
         if self.log.format != "text" && self.log.format != "json" {
             return Err(format!("log.format: expected \"text\" or \"json\", got {:?}", self.log.format));
         }
+        let set = |p: &Path| !p.as_os_str().is_empty();
+        let t = &self.tls;
+        if set(&t.cert) != set(&t.key) {
+            return Err("tls.cert, tls.key: set both (TLS) or neither (plaintext)".into());
+        }
+        if set(&t.client_ca) && !set(&t.cert) {
+            return Err("tls.client_ca: mutual TLS needs tls.cert and tls.key".into());
+        }
+        for (k, p) in [("tls.cert", &t.cert), ("tls.key", &t.key), ("tls.client_ca", &t.client_ca), ("auth.token_file", &self.auth.token_file)] {
+            if set(p) && !p.is_file() {
+                return Err(format!("{k}: {} is not a readable file", p.display()));
+            }
+        }
+        if self.drain.timeout_s == 0 {
+            return Err("drain.timeout_s: must be at least 1".into());
+        }
         self.candidates.validate()?;
         self.post_tune.validate()
     }
+}
+
+/// Prefix of the configuration's environment variables.
+pub const ENV_PREFIX: &str = "DAP_";
+
+/// The environment variable of a dotted key: `scheduler.max_batch_size` is
+/// `DAP_SCHEDULER__MAX_BATCH_SIZE`, `addr` is `DAP_ADDR`.
+pub fn env_name(key: &str) -> String {
+    format!("{ENV_PREFIX}{}", key.replace('.', "__").to_uppercase())
+}
+
+/// Every key (dotted) with its default value, in declaration order.
+pub fn keys() -> Vec<(String, toml::Value)> {
+    let mut out = Vec::new();
+    if let Ok(v) = toml::Value::try_from(Config::default()) {
+        flatten("", &v, &mut out);
+    }
+    out
+}
+
+fn flatten(prefix: &str, v: &toml::Value, out: &mut Vec<(String, toml::Value)>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&key, v, out);
+            }
+        }
+        leaf => out.push((prefix.to_string(), leaf.clone())),
+    }
+}
+
+/// A configuration as a TOML tree, overridden key by key with type checks, so that every error
+/// names its key.
+struct Layer {
+    root: toml::Value,
+    set: Vec<(String, toml::Value)>,
+}
+
+impl Layer {
+    fn new(c: &Config) -> Result<Self, String> {
+        let root = toml::Value::try_from(c).map_err(|e| format!("configuration: {e}"))?;
+        Ok(Self { root, set: Vec::new() })
+    }
+
+    fn get(&self, key: &str) -> Option<&toml::Value> {
+        key.split('.').try_fold(&self.root, |v, k| v.as_table()?.get(k))
+    }
+
+    fn set(&mut self, key: &str, value: toml::Value) -> Result<(), String> {
+        let slot = key
+            .split('.')
+            .try_fold(&mut self.root, |v, k| v.as_table_mut()?.get_mut(k))
+            .filter(|v| !v.is_table())
+            .ok_or_else(|| format!("{key}: unknown configuration key"))?;
+        let value = match (&*slot, value) {
+            // `w_lane = 1` means 1.0.
+            (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+            (old, new) if old.same_type(&new) => new,
+            (old, new) => return Err(format!("{key}: expected {}, got {} {new}", old.type_str(), new.type_str())),
+        };
+        *slot = value.clone();
+        self.set.push((key.to_string(), value));
+        Ok(())
+    }
+
+    /// The typed configuration; a value its field refuses (a negative count, an unknown mode)
+    /// is reported with its key.
+    fn finish(self) -> Result<Config, String> {
+        self.root.clone().try_into::<Config>().map_err(|e| {
+            for (key, value) in &self.set {
+                let mut alone = Layer::new(&Config::default()).expect("defaults serialize");
+                let _ = alone.set(key, value.clone());
+                if let Err(e) = alone.root.try_into::<Config>() {
+                    return format!("{key}: {}", e.to_string().trim());
+                }
+            }
+            e.to_string().trim().to_string()
+        })
+    }
+}
+
+/// Reads an environment value as the type of the key's current value.
+fn parse_as(old: &toml::Value, raw: &str) -> Result<toml::Value, String> {
+    use toml::Value as V;
+    let t = raw.trim();
+    Ok(match old {
+        V::String(_) => V::String(raw.to_string()),
+        V::Integer(_) => V::Integer(t.parse().map_err(|_| format!("expected an integer, got {raw:?}"))?),
+        V::Float(_) => V::Float(t.parse().map_err(|_| format!("expected a number, got {raw:?}"))?),
+        V::Boolean(_) => match t {
+            "true" | "1" => V::Boolean(true),
+            "false" | "0" => V::Boolean(false),
+            _ => return Err(format!("expected true or false, got {raw:?}")),
+        },
+        _ => toml::from_str::<toml::Table>(&format!("v = {t}"))
+            .ok()
+            .and_then(|mut tb| tb.remove("v"))
+            .ok_or_else(|| format!("expected a TOML {}, got {raw:?}", old.type_str()))?,
+    })
 }
 
 #[cfg(test)]
@@ -205,6 +391,69 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(&p, "[scheduler]\nmax_batch = 3\n").unwrap();
         let e = Config::load(Some(&p)).unwrap_err();
-        assert!(e.contains("c.toml") && e.contains("max_batch"), "{e}");
+        assert!(e.contains("c.toml") && e.contains("scheduler.max_batch"), "{e}");
+        std::fs::write(&p, "[scheduler]\nmax_batch_size = \"many\"\n").unwrap();
+        let e = Config::load(Some(&p)).unwrap_err();
+        assert!(e.contains("scheduler.max_batch_size: expected integer"), "{e}");
+        std::fs::write(&p, "[scheduler]\nmax_batch_size = -3\nbatching = \"wave\"\n[post_tune]\nw_lane = 2\n").unwrap();
+        let e = Config::load(Some(&p)).unwrap_err();
+        assert!(e.contains("scheduler.max_batch_size: ") && e.contains("-3"), "{e}");
+        std::fs::write(&p, "[scheduler]\nbatching = \"wave\"\n[post_tune]\nw_lane = 2\n").unwrap();
+        let c = Config::load(Some(&p)).unwrap();
+        assert_eq!((c.scheduler.batching, c.post_tune.w_lane), (BatchingMode::Wave, 2.0));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    fn env(vars: &[(&str, &str)]) -> Result<Config, String> {
+        Config::default().apply_env_vars(vars.iter().map(|(k, v)| (k.to_string(), v.to_string())))
+    }
+
+    #[test]
+    fn every_key_has_an_env_override() {
+        assert_eq!(env_name("scheduler.max_batch_size"), "DAP_SCHEDULER__MAX_BATCH_SIZE");
+        let c = env(&[
+            ("DAP_ADDR", "0.0.0.0:1"),
+            ("DAP_SCHEDULER__MAX_BATCH_SIZE", "8"),
+            ("DAP_SCHEDULER__BATCHING", "wave"),
+            ("DAP_SCHEDULER__SPINNING", "true"),
+            ("DAP_POST_TUNE__W_LANE", "3"),
+            ("DAP_TLS__CERT", "/etc/tls/tls.crt"),
+            ("DAP_CONFIG", "ignored.toml"),
+            ("DAP_VENV", "/not/a/key"),
+        ])
+        .unwrap();
+        assert_eq!(c.addr, "0.0.0.0:1");
+        assert_eq!(c.scheduler.max_batch_size, 8);
+        assert_eq!(c.scheduler.batching, BatchingMode::Wave);
+        assert!(c.scheduler.spinning);
+        assert_eq!(c.post_tune.w_lane, 3.0);
+        assert_eq!(c.tls.cert, Path::new("/etc/tls/tls.crt"));
+        // Every key's variable is accepted with its own default value.
+        let vars: Vec<(String, String)> = keys()
+            .into_iter()
+            .map(|(k, v)| (env_name(&k), v.as_str().map(String::from).unwrap_or_else(|| v.to_string())))
+            .collect();
+        assert!(Config::default().apply_env_vars(vars).is_ok());
+    }
+
+    #[test]
+    fn bad_env_values_name_the_key() {
+        let e = env(&[("DAP_SCHEDULER__MAX_BATCH_SIZE", "lots")]).unwrap_err();
+        assert!(e.starts_with("scheduler.max_batch_size (from DAP_SCHEDULER__MAX_BATCH_SIZE)"), "{e}");
+        let e = env(&[("DAP_SCHEDULER__BATCHING", "sometimes")]).unwrap_err();
+        assert!(e.starts_with("scheduler.batching"), "{e}");
+        let e = env(&[("DAP_SCHEDULER__LANES", "-1")]).unwrap_err();
+        assert!(e.starts_with("scheduler.lanes"), "{e}");
+        let e = env(&[("DAP_SCHEDULER__MAX_BATCH", "3")]).unwrap_err();
+        assert!(e.contains("DAP_SCHEDULER__MAX_BATCH") && e.contains("scheduler.max_batch"), "{e}");
+    }
+
+    #[test]
+    fn deployment_doc_lists_every_key_and_variable() {
+        let doc = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/DEPLOYMENT.md")).unwrap();
+        for (k, _) in keys() {
+            let row = format!("| `{k}` | `{}` |", env_name(&k));
+            assert!(doc.contains(&row), "docs/DEPLOYMENT.md lacks the row {row}");
+        }
     }
 }

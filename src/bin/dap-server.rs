@@ -15,16 +15,17 @@ use dap::service::PlannerService;
 #[derive(Parser, Debug)]
 #[command(name = "dap-server", version, about = "Serves the DAP planner over gRPC")]
 struct Args {
-    /// gRPC listen address [default: 127.0.0.1:50051].
-    #[arg(long, env = "DAP_ADDR")]
+    /// gRPC listen address, key `addr` [default: 127.0.0.1:50051].
+    #[arg(long)]
     addr: Option<String>,
-    /// Prometheus /metrics listen address [default: 127.0.0.1:9090].
-    #[arg(long, env = "DAP_METRICS_ADDR")]
+    /// Prometheus /metrics listen address, key `metrics_addr` [default: 127.0.0.1:9090].
+    #[arg(long)]
     metrics_addr: Option<String>,
-    /// Model directory with manifest.json [default: models/dap-fixture].
-    #[arg(long, env = "DAP_MODEL_DIR")]
+    /// Model directory with manifest.json, key `model_dir` [default: models/dap-fixture].
+    #[arg(long)]
     model_dir: Option<PathBuf>,
-    /// TOML configuration file; the environment and flags override it.
+    /// TOML configuration file; the environment (DAP_<KEY>, e.g. DAP_SCHEDULER__LANES) overrides
+    /// it and flags override both.
     #[arg(long, env = "DAP_CONFIG")]
     config: Option<PathBuf>,
     /// Log format: text or json.
@@ -36,7 +37,7 @@ struct Args {
 }
 
 fn effective_config(a: &Args) -> Result<Config, String> {
-    let mut c = Config::load(a.config.as_deref())?;
+    let mut c = Config::load(a.config.as_deref())?.apply_env()?;
     if let Some(v) = &a.addr {
         c.addr = v.clone();
     }
