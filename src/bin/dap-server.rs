@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
+use std::time::Duration;
 
 use clap::Parser;
 use dap::config::Config;
@@ -10,7 +11,9 @@ use dap::engine::{runtime, Model};
 use dap::metrics::Metrics;
 use dap::proto::planner_server::PlannerServer;
 use dap::scheduler::{Finishing, Scheduler};
+use dap::service::auth::BearerAuth;
 use dap::service::PlannerService;
+use tonic::service::interceptor::InterceptedService;
 
 #[derive(Parser, Debug)]
 #[command(name = "dap-server", version, about = "Serves the DAP planner over gRPC")]
@@ -141,25 +144,55 @@ async fn run(cfg: Config) -> Result<(), String> {
         .map_err(|e| format!("reflection: {e}"))?;
     let svc = PlannerService { model: model.clone(), scheduler: scheduler.clone(), metrics, limits: cfg.limits.clone() };
     let max = cfg.limits.max_message_bytes;
-    let planner = PlannerServer::new(svc).max_decoding_message_size(max).max_encoding_message_size(max);
+    // Health stays open; the Planner and reflection need the bearer token when one is set.
+    let auth = BearerAuth::from_file(&cfg.auth.token_file)?;
+    let planner = InterceptedService::new(
+        PlannerServer::new(svc).max_decoding_message_size(max).max_encoding_message_size(max),
+        auth.clone(),
+    );
+    let reflection = InterceptedService::new(reflection, auth.clone());
     reporter.set_serving::<PlannerServer<PlannerService>>().await;
     reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
 
+    let mut builder = tonic::transport::Server::builder();
+    let tls = dap::service::tls::server_config(&cfg.tls)?;
+    let mode = match (&tls, cfg.tls.client_ca.as_os_str().is_empty()) {
+        (None, _) => "plaintext",
+        (Some(_), true) => "tls",
+        (Some(_), false) => "mtls",
+    };
+    if let Some(t) = tls {
+        builder = builder.tls_config(t).map_err(|e| format!("tls: {e}"))?;
+    }
     let addr: std::net::SocketAddr = cfg.addr.parse().map_err(|e| format!("addr {}: {e}", cfg.addr))?;
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("addr {addr}: cannot bind: {e}"))?;
-    tracing::info!(%addr, metrics = %cfg.metrics_addr, "serving");
-    tonic::transport::Server::builder()
+    tracing::info!(%addr, metrics = %cfg.metrics_addr, transport = mode, auth = auth.enabled(), "serving");
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = builder
         .add_service(health)
         .add_service(reflection)
         .add_service(planner)
         // Without TCP_NODELAY, Nagle's algorithm and delayed ACKs add ~40 ms to small replies.
         .serve_with_incoming_shutdown(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)), async {
-            shutdown_signal().await;
-            tracing::info!("shutting down: draining");
+            let _ = stopped.await;
+        });
+    tokio::pin!(server);
+    // Drain: on SIGTERM the Planner reports NOT_SERVING, the listener closes and open connections
+    // get GOAWAY (no new RPCs), and every accepted request, queued or decoding, runs to its reply;
+    // then the lanes stop. drain.timeout_s bounds the wait.
+    tokio::select! {
+        r = &mut server => r.map_err(|e| format!("server: {e}"))?,
+        _ = shutdown_signal() => {
+            tracing::info!(timeout_s = cfg.drain.timeout_s, "shutting down: draining accepted requests");
             reporter.set_not_serving::<PlannerServer<PlannerService>>().await;
-        })
-        .await
-        .map_err(|e| format!("server: {e}"))?;
+            let _ = stop.send(());
+            match tokio::time::timeout(Duration::from_secs(cfg.drain.timeout_s), &mut server).await {
+                Ok(r) => r.map_err(|e| format!("server: {e}"))?,
+                Err(_) => tracing::warn!(timeout_s = cfg.drain.timeout_s, "drain timed out; exiting with requests unfinished"),
+            }
+            tracing::info!("drained");
+        }
+    }
     scheduler.close();
     Ok(())
 }

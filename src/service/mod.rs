@@ -1,6 +1,8 @@
 //! gRPC handlers: convert, validate, call the scheduler, convert back. The work lives below.
+pub mod auth;
 pub mod session;
 pub mod status;
+pub mod tls;
 pub mod validate;
 
 use std::sync::Arc;
