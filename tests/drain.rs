@@ -1,0 +1,88 @@
+//! SIGTERM drain on the real server: the Planner's health goes NOT_SERVING, new connections are
+//! refused, every request accepted before the signal (queued or decoding) gets its plan, and the
+//! process exits 0.
+mod common;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use common::{fixtures, scene_request, wait_serving};
+use dap::proto::planner_client::PlannerClient;
+use tonic::transport::Channel;
+use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
+
+#[tokio::test]
+async fn sigterm_finishes_every_accepted_request() {
+    // One row per batch, so that most requests wait in the queue when the signal comes.
+    let (mut cmd, addr, metrics_addr) = common::server_command(&common::model_dir(), &[]);
+    cmd.env("DAP_SCHEDULER__MAX_BATCH_SIZE", "1")
+        .env("DAP_SCHEDULER__MAX_INFLIGHT_ROWS", "1")
+        .env("DAP_LIMITS__MAX_NUM_SAMPLES", "1")
+        .env("DAP_DRAIN__TIMEOUT_S", "60");
+    let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
+    let mut server = wait_serving(common::Server { child, addr, metrics_addr }).await;
+    let ch = server.channel().await;
+
+    let mut watch = HealthClient::new(ch.clone())
+        .watch(HealthCheckRequest { service: "dap.v1.Planner".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(watch.message().await.unwrap().unwrap().status, 1);
+
+    const N: usize = 24;
+    let scenes = fixtures().scenes;
+    let done = Arc::new(AtomicUsize::new(0));
+    let mut tasks = Vec::new();
+    for i in 0..N {
+        let req = scene_request(&scenes[i % scenes.len()]);
+        let mut client = PlannerClient::new(ch.clone());
+        let done = done.clone();
+        tasks.push(tokio::spawn(async move {
+            let r = client.plan(req).await;
+            done.fetch_add(1, Ordering::SeqCst);
+            r
+        }));
+    }
+    // Mid-way: a few replies in, the rest queued or decoding.
+    let t0 = Instant::now();
+    while done.load(Ordering::SeqCst) < 3 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no replies");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    let pid = server.child.id() as libc::pid_t;
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGTERM) }, 0);
+    let at_signal = done.load(Ordering::SeqCst);
+
+    // Health says NOT_SERVING to the watcher; then the watcher leaves (it would hold the drain).
+    let status = tokio::time::timeout(Duration::from_secs(10), watch.message()).await.unwrap().unwrap().unwrap().status;
+    assert_eq!(status, 2, "health after SIGTERM");
+    drop(watch);
+    // New connections are refused while the accepted requests drain.
+    let mut refused = false;
+    for _ in 0..100 {
+        match Channel::from_shared(server.url()).unwrap().connect().await {
+            Err(_) => {
+                refused = true;
+                break;
+            }
+            Ok(c) => {
+                if HealthClient::new(c).check(HealthCheckRequest::default()).await.is_err() {
+                    refused = true;
+                    break;
+                }
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(refused, "a new connection was served after SIGTERM");
+    let pending_when_refused = N - done.load(Ordering::SeqCst);
+
+    for (i, t) in tasks.into_iter().enumerate() {
+        let r = t.await.unwrap().unwrap_or_else(|e| panic!("request {i} accepted before SIGTERM failed: {e:?}"));
+        assert!(r.into_inner().trajectory.is_some(), "request {i}: no plan");
+    }
+    let status = tokio::task::spawn_blocking(move || server.child.wait()).await.unwrap().unwrap();
+    assert!(status.success(), "dap-server exit after drain: {status}");
+    eprintln!("drain: {N} requests, {at_signal} answered at SIGTERM, {pending_when_refused} still pending when a new connection was refused; all answered, exit 0");
+}
