@@ -6,6 +6,7 @@ pub mod engine;
 pub mod error;
 pub mod metrics;
 pub mod post_tune;
+pub mod reload;
 pub mod scene;
 pub mod scheduler;
 pub mod service;

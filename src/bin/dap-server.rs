@@ -12,6 +12,7 @@ use dap::metrics::Metrics;
 use dap::proto::planner_server::PlannerServer;
 use dap::scheduler::{Finishing, Scheduler};
 use dap::service::auth::BearerAuth;
+use dap::reload::Reloadable;
 use dap::service::PlannerService;
 use tonic::service::interceptor::InterceptedService;
 
@@ -122,7 +123,7 @@ async fn run(cfg: Config) -> Result<(), String> {
     metrics.set_model(&m.name, &m.version);
     metrics.queue_capacity.set(i64::try_from(cfg.scheduler.max_queue_size).unwrap_or(i64::MAX));
     let finishing = Finishing { post_tune: cfg.post_tune.clone(), candidates: cfg.candidates.clone() };
-    let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), finishing, metrics.clone())
+    let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), finishing.clone(), metrics.clone())
         .map_err(|e| e.to_string())?;
     tracing::info!(model = %m.name, version = %m.version, dir = %cfg.model_dir.display(), lanes = cfg.scheduler.lanes, "model loaded");
 
@@ -142,16 +143,48 @@ async fn run(cfg: Config) -> Result<(), String> {
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| format!("reflection: {e}"))?;
-    let svc = PlannerService { model: model.clone(), scheduler: scheduler.clone(), metrics, limits: cfg.limits.clone() };
+    let svc = PlannerService { model: model.clone(), scheduler, metrics: metrics.clone(), limits: cfg.limits.clone() };
+    let reloadable = Reloadable::new(svc);
+    // SIGHUP: load cfg.model_dir again and switch new requests to it; accepted ones finish on the
+    // old model. A model that fails to load is logged and the current one kept.
+    #[cfg(unix)]
+    {
+        let (planner, cfg, metrics) = (reloadable.clone(), cfg.clone(), metrics.clone());
+        let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())
+            .map_err(|e| format!("SIGHUP handler: {e}"))?;
+        tokio::spawn(async move {
+            while hup.recv().await.is_some() {
+                let (c, f, m) = (cfg.clone(), finishing.clone(), metrics.clone());
+                let loaded = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
+                    let model = Arc::new(Model::load(&c.model_dir).map_err(|e| e.to_string())?);
+                    let env = runtime::environment(Some(&c.ort_dylib_path))?;
+                    let scheduler = Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone()).map_err(|e| e.to_string())?;
+                    Ok(PlannerService { model, scheduler, metrics: m, limits: c.limits.clone() })
+                })
+                .await
+                .map_err(|e| e.to_string())
+                .and_then(|r| r);
+                match loaded {
+                    Ok(svc) => {
+                        let mf = &svc.model.manifest;
+                        tracing::info!(model = %mf.name, version = %mf.version, dir = %cfg.model_dir.display(), "model reloaded");
+                        metrics.set_model(&mf.name, &mf.version);
+                        planner.switch(svc);
+                    }
+                    Err(e) => tracing::error!(error = %e, dir = %cfg.model_dir.display(), "model reload failed; keeping the current model"),
+                }
+            }
+        });
+    }
     let max = cfg.limits.max_message_bytes;
     // Health stays open; the Planner and reflection need the bearer token when one is set.
     let auth = BearerAuth::from_file(&cfg.auth.token_file)?;
     let planner = InterceptedService::new(
-        PlannerServer::new(svc).max_decoding_message_size(max).max_encoding_message_size(max),
+        PlannerServer::new(reloadable.clone()).max_decoding_message_size(max).max_encoding_message_size(max),
         auth.clone(),
     );
     let reflection = InterceptedService::new(reflection, auth.clone());
-    reporter.set_serving::<PlannerServer<PlannerService>>().await;
+    reporter.set_serving::<PlannerServer<Reloadable>>().await;
     reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
 
     let mut builder = tonic::transport::Server::builder();
@@ -184,7 +217,7 @@ async fn run(cfg: Config) -> Result<(), String> {
         r = &mut server => r.map_err(|e| format!("server: {e}"))?,
         _ = shutdown_signal() => {
             tracing::info!(timeout_s = cfg.drain.timeout_s, "shutting down: draining accepted requests");
-            reporter.set_not_serving::<PlannerServer<PlannerService>>().await;
+            reporter.set_not_serving::<PlannerServer<Reloadable>>().await;
             let _ = stop.send(());
             match tokio::time::timeout(Duration::from_secs(cfg.drain.timeout_s), &mut server).await {
                 Ok(r) => r.map_err(|e| format!("server: {e}"))?,
@@ -193,6 +226,6 @@ async fn run(cfg: Config) -> Result<(), String> {
             tracing::info!("drained");
         }
     }
-    scheduler.close();
+    reloadable.current().0.scheduler.close();
     Ok(())
 }

@@ -1,0 +1,82 @@
+//! Hot model reload on SIGHUP: new requests go to the reloaded model, requests already accepted
+//! finish on the old one, none is lost; a model that fails to load leaves the current one.
+mod common;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use common::{fixtures, scene_request, wait_serving, TempDir};
+use dap::proto::{planner_client::PlannerClient, GetModelInfoRequest};
+
+fn set_version(dir: &std::path::Path, version: &str) {
+    let p = dir.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    m["version"] = serde_json::Value::String(version.into());
+    std::fs::write(&p, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+}
+
+async fn version(client: &mut PlannerClient<tonic::transport::Channel>) -> String {
+    client.get_model_info(GetModelInfoRequest::default()).await.unwrap().into_inner().version
+}
+
+#[tokio::test]
+async fn sighup_switches_models_without_losing_requests() {
+    let dir = TempDir::new("reload");
+    let model = dir.path().join("model");
+    std::fs::create_dir_all(&model).unwrap();
+    for e in std::fs::read_dir(common::model_dir()).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), model.join(e.file_name())).unwrap();
+    }
+    let (mut cmd, addr, metrics_addr) = common::server_command(&model, &[]);
+    cmd.env("DAP_SCHEDULER__MAX_BATCH_SIZE", "1")
+        .env("DAP_SCHEDULER__MAX_INFLIGHT_ROWS", "1")
+        .env("DAP_LIMITS__MAX_NUM_SAMPLES", "1");
+    let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
+    let server = wait_serving(common::Server { child, addr, metrics_addr }).await;
+    let ch = server.channel().await;
+    let mut info = PlannerClient::new(ch.clone());
+    let before = version(&mut info).await;
+
+    const N: usize = 16;
+    let scenes = fixtures().scenes;
+    let done = Arc::new(AtomicUsize::new(0));
+    let mut tasks = Vec::new();
+    for i in 0..N {
+        let (req, mut client, done) = (scene_request(&scenes[i % scenes.len()]), PlannerClient::new(ch.clone()), done.clone());
+        tasks.push(tokio::spawn(async move {
+            let r = client.plan(req).await;
+            done.fetch_add(1, Ordering::SeqCst);
+            r
+        }));
+    }
+    let t0 = Instant::now();
+    while done.load(Ordering::SeqCst) < 2 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no replies");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    set_version(&model, "reloaded");
+    let pid = server.child.id() as libc::pid_t;
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGHUP) }, 0);
+    let t0 = Instant::now();
+    while version(&mut info).await != "reloaded" {
+        assert!(t0.elapsed() < Duration::from_secs(30), "the reloaded model never answered");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let pending_at_switch = N - done.load(Ordering::SeqCst);
+    for (i, t) in tasks.into_iter().enumerate() {
+        let r = t.await.unwrap().unwrap_or_else(|e| panic!("request {i} lost across the reload: {e:?}"));
+        assert!(r.into_inner().trajectory.is_some());
+    }
+    // New requests are served by the new generation.
+    let r = PlannerClient::new(ch.clone()).plan(scene_request(&scenes[0])).await.unwrap().into_inner();
+    assert!(r.trajectory.is_some());
+
+    // A broken model directory: the reload fails, the current model keeps serving.
+    std::fs::write(model.join("manifest.json"), "{ not json").unwrap();
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGHUP) }, 0);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(version(&mut info).await, "reloaded");
+    assert!(PlannerClient::new(ch).plan(scene_request(&scenes[1])).await.is_ok());
+    eprintln!("reload: {before} -> reloaded with {pending_at_switch} of {N} requests still pending at the switch; none lost");
+}
