@@ -2,12 +2,10 @@
 //! refused, every request accepted before the signal (queued or decoding) gets its plan, and the
 //! process exits 0.
 mod common;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::sync::atomic::Ordering;
+use std::time::Duration;
 
-use common::{fixtures, scene_request, wait_serving};
-use dap::proto::planner_client::PlannerClient;
+use common::{one_row_per_batch, spawn_plans, wait_count, wait_serving};
 use tonic::transport::Channel;
 use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
 
@@ -15,10 +13,7 @@ use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
 async fn sigterm_finishes_every_accepted_request() {
     // One row per batch, so that most requests wait in the queue when the signal comes.
     let (mut cmd, addr, metrics_addr) = common::server_command(&common::model_dir(), &[]);
-    cmd.env("DAP_SCHEDULER__MAX_BATCH_SIZE", "1")
-        .env("DAP_SCHEDULER__MAX_INFLIGHT_ROWS", "1")
-        .env("DAP_LIMITS__MAX_NUM_SAMPLES", "1")
-        .env("DAP_DRAIN__TIMEOUT_S", "60");
+    one_row_per_batch(&mut cmd).env("DAP_DRAIN__TIMEOUT_S", "60");
     let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
     let mut server = wait_serving(common::Server { child, addr, metrics_addr }).await;
     let ch = server.channel().await;
@@ -31,25 +26,9 @@ async fn sigterm_finishes_every_accepted_request() {
     assert_eq!(watch.message().await.unwrap().unwrap().status, 1);
 
     const N: usize = 24;
-    let scenes = fixtures().scenes;
-    let done = Arc::new(AtomicUsize::new(0));
-    let mut tasks = Vec::new();
-    for i in 0..N {
-        let req = scene_request(&scenes[i % scenes.len()]);
-        let mut client = PlannerClient::new(ch.clone());
-        let done = done.clone();
-        tasks.push(tokio::spawn(async move {
-            let r = client.plan(req).await;
-            done.fetch_add(1, Ordering::SeqCst);
-            r
-        }));
-    }
+    let (done, tasks) = spawn_plans(&ch, N);
     // Mid-way: a few replies in, the rest queued or decoding.
-    let t0 = Instant::now();
-    while done.load(Ordering::SeqCst) < 3 {
-        assert!(t0.elapsed() < Duration::from_secs(60), "no replies");
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
+    wait_count(&done, 3).await;
     let pid = server.child.id() as libc::pid_t;
     assert_eq!(unsafe { libc::kill(pid, libc::SIGTERM) }, 0);
     let at_signal = done.load(Ordering::SeqCst);

@@ -1,11 +1,10 @@
 //! Hot model reload on SIGHUP: new requests go to the reloaded model, requests already accepted
 //! finish on the old one, none is lost; a model that fails to load leaves the current one.
 mod common;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use common::{fixtures, scene_request, wait_serving, TempDir};
+use common::{fixtures, one_row_per_batch, scene_request, spawn_plans, wait_count, wait_serving, TempDir};
 use dap::proto::{planner_client::PlannerClient, GetModelInfoRequest};
 
 fn set_version(dir: &std::path::Path, version: &str) {
@@ -29,32 +28,17 @@ async fn sighup_switches_models_without_losing_requests() {
         std::fs::copy(e.path(), model.join(e.file_name())).unwrap();
     }
     let (mut cmd, addr, metrics_addr) = common::server_command(&model, &[]);
-    cmd.env("DAP_SCHEDULER__MAX_BATCH_SIZE", "1")
-        .env("DAP_SCHEDULER__MAX_INFLIGHT_ROWS", "1")
-        .env("DAP_LIMITS__MAX_NUM_SAMPLES", "1");
+    one_row_per_batch(&mut cmd);
     let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
     let server = wait_serving(common::Server { child, addr, metrics_addr }).await;
     let ch = server.channel().await;
     let mut info = PlannerClient::new(ch.clone());
     let before = version(&mut info).await;
+    let scenes = fixtures().scenes;
 
     const N: usize = 16;
-    let scenes = fixtures().scenes;
-    let done = Arc::new(AtomicUsize::new(0));
-    let mut tasks = Vec::new();
-    for i in 0..N {
-        let (req, mut client, done) = (scene_request(&scenes[i % scenes.len()]), PlannerClient::new(ch.clone()), done.clone());
-        tasks.push(tokio::spawn(async move {
-            let r = client.plan(req).await;
-            done.fetch_add(1, Ordering::SeqCst);
-            r
-        }));
-    }
-    let t0 = Instant::now();
-    while done.load(Ordering::SeqCst) < 2 {
-        assert!(t0.elapsed() < Duration::from_secs(60), "no replies");
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
+    let (done, tasks) = spawn_plans(&ch, N);
+    wait_count(&done, 2).await;
     set_version(&model, "reloaded");
     let pid = server.child.id() as libc::pid_t;
     assert_eq!(unsafe { libc::kill(pid, libc::SIGHUP) }, 0);

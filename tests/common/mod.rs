@@ -120,3 +120,41 @@ impl Drop for TempDir {
         let _ = std::fs::remove_dir_all(&self.0);
     }
 }
+
+/// One row per batch (and one candidate per request), so that concurrent requests queue.
+pub fn one_row_per_batch(cmd: &mut Command) -> &mut Command {
+    cmd.env("DAP_SCHEDULER__MAX_BATCH_SIZE", "1")
+        .env("DAP_SCHEDULER__MAX_INFLIGHT_ROWS", "1")
+        .env("DAP_LIMITS__MAX_NUM_SAMPLES", "1")
+}
+
+pub type PlanTask = tokio::task::JoinHandle<Result<tonic::Response<dap::proto::PlanResponse>, tonic::Status>>;
+
+/// Sends `n` Plan requests at once over `ch`, the fixture scenes in turn; the counter counts
+/// the replies as they come.
+pub fn spawn_plans(ch: &Channel, n: usize) -> (std::sync::Arc<std::sync::atomic::AtomicUsize>, Vec<PlanTask>) {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let scenes = fixtures().scenes;
+    let done = std::sync::Arc::new(AtomicUsize::new(0));
+    let tasks = (0..n)
+        .map(|i| {
+            let req = scene_request(&scenes[i % scenes.len()]);
+            let (mut client, done) = (dap::proto::planner_client::PlannerClient::new(ch.clone()), done.clone());
+            tokio::spawn(async move {
+                let r = client.plan(req).await;
+                done.fetch_add(1, Ordering::SeqCst);
+                r
+            })
+        })
+        .collect();
+    (done, tasks)
+}
+
+/// Waits until `count` reaches `at_least` (60 s at most).
+pub async fn wait_count(count: &std::sync::atomic::AtomicUsize, at_least: usize) {
+    let t0 = Instant::now();
+    while count.load(std::sync::atomic::Ordering::SeqCst) < at_least {
+        assert!(t0.elapsed() < Duration::from_secs(60), "fewer than {at_least} replies in 60 s");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+}
