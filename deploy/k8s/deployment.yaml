@@ -74,3 +74,11 @@ spec:
       volumes:
         - name: config
           configMap: {name: dap-planner-config}
+      # TLS and a bearer token (docs/DEPLOYMENT.md): mount a Secret, e.g.
+      #   - name: secrets
+      #     secret: {secretName: dap-planner-tls}   # tls.crt, tls.key, ca.crt, token
+      # at /etc/dap-secrets, and set in dap.toml
+      #   [tls]  cert = "/etc/dap-secrets/tls.crt"  key = "/etc/dap-secrets/tls.key"
+      #          client_ca = "/etc/dap-secrets/ca.crt"   (mutual TLS)
+      #   [auth] token_file = "/etc/dap-secrets/token"
+      # With TLS the native gRPC probes above cannot connect: use exec probes instead.
