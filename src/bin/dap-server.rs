@@ -220,10 +220,12 @@ async fn run(cfg: Config) -> Result<(), String> {
             reporter.set_not_serving::<PlannerServer<Reloadable>>().await;
             let _ = stop.send(());
             match tokio::time::timeout(Duration::from_secs(cfg.drain.timeout_s), &mut server).await {
-                Ok(r) => r.map_err(|e| format!("server: {e}"))?,
+                Ok(r) => {
+                    r.map_err(|e| format!("server: {e}"))?;
+                    tracing::info!("drained");
+                }
                 Err(_) => tracing::warn!(timeout_s = cfg.drain.timeout_s, "drain timed out; exiting with requests unfinished"),
             }
-            tracing::info!("drained");
         }
     }
     reloadable.current().0.scheduler.close();
