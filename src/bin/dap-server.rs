@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
+use std::time::Duration;
 
 use clap::Parser;
 use dap::config::Config;
@@ -10,21 +11,25 @@ use dap::engine::{runtime, Model};
 use dap::metrics::Metrics;
 use dap::proto::planner_server::PlannerServer;
 use dap::scheduler::{Finishing, Scheduler};
+use dap::service::auth::BearerAuth;
+use dap::reload::Reloadable;
 use dap::service::PlannerService;
+use tonic::service::interceptor::InterceptedService;
 
 #[derive(Parser, Debug)]
 #[command(name = "dap-server", version, about = "Serves the DAP planner over gRPC")]
 struct Args {
-    /// gRPC listen address [default: 127.0.0.1:50051].
-    #[arg(long, env = "DAP_ADDR")]
+    /// gRPC listen address, key `addr` [default: 127.0.0.1:50051].
+    #[arg(long)]
     addr: Option<String>,
-    /// Prometheus /metrics listen address [default: 127.0.0.1:9090].
-    #[arg(long, env = "DAP_METRICS_ADDR")]
+    /// Prometheus /metrics listen address, key `metrics_addr` [default: 127.0.0.1:9090].
+    #[arg(long)]
     metrics_addr: Option<String>,
-    /// Model directory with manifest.json [default: models/dap-fixture].
-    #[arg(long, env = "DAP_MODEL_DIR")]
+    /// Model directory with manifest.json, key `model_dir` [default: models/dap-fixture].
+    #[arg(long)]
     model_dir: Option<PathBuf>,
-    /// TOML configuration file; the environment and flags override it.
+    /// TOML configuration file; the environment (DAP_<KEY>, e.g. DAP_SCHEDULER__LANES) overrides
+    /// it and flags override both.
     #[arg(long, env = "DAP_CONFIG")]
     config: Option<PathBuf>,
     /// Log format: text or json.
@@ -36,7 +41,7 @@ struct Args {
 }
 
 fn effective_config(a: &Args) -> Result<Config, String> {
-    let mut c = Config::load(a.config.as_deref())?;
+    let mut c = Config::load(a.config.as_deref())?.apply_env()?;
     if let Some(v) = &a.addr {
         c.addr = v.clone();
     }
@@ -118,7 +123,7 @@ async fn run(cfg: Config) -> Result<(), String> {
     metrics.set_model(&m.name, &m.version);
     metrics.queue_capacity.set(i64::try_from(cfg.scheduler.max_queue_size).unwrap_or(i64::MAX));
     let finishing = Finishing { post_tune: cfg.post_tune.clone(), candidates: cfg.candidates.clone() };
-    let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), finishing, metrics.clone())
+    let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), finishing.clone(), metrics.clone())
         .map_err(|e| e.to_string())?;
     tracing::info!(model = %m.name, version = %m.version, dir = %cfg.model_dir.display(), lanes = cfg.scheduler.lanes, "model loaded");
 
@@ -138,27 +143,91 @@ async fn run(cfg: Config) -> Result<(), String> {
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| format!("reflection: {e}"))?;
-    let svc = PlannerService { model: model.clone(), scheduler: scheduler.clone(), metrics, limits: cfg.limits.clone() };
+    let svc = PlannerService { model: model.clone(), scheduler, metrics: metrics.clone(), limits: cfg.limits.clone() };
+    let reloadable = Reloadable::new(svc);
+    // SIGHUP: load cfg.model_dir again and switch new requests to it; accepted ones finish on the
+    // old model. A model that fails to load is logged and the current one kept.
+    #[cfg(unix)]
+    {
+        let (planner, cfg, metrics) = (reloadable.clone(), cfg.clone(), metrics.clone());
+        let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())
+            .map_err(|e| format!("SIGHUP handler: {e}"))?;
+        tokio::spawn(async move {
+            while hup.recv().await.is_some() {
+                let (c, f, m) = (cfg.clone(), finishing.clone(), metrics.clone());
+                let loaded = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
+                    let model = Arc::new(Model::load(&c.model_dir).map_err(|e| e.to_string())?);
+                    let env = runtime::environment(Some(&c.ort_dylib_path))?;
+                    let scheduler = Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone()).map_err(|e| e.to_string())?;
+                    Ok(PlannerService { model, scheduler, metrics: m, limits: c.limits.clone() })
+                })
+                .await
+                .map_err(|e| e.to_string())
+                .and_then(|r| r);
+                match loaded {
+                    Ok(svc) => {
+                        let mf = &svc.model.manifest;
+                        tracing::info!(model = %mf.name, version = %mf.version, dir = %cfg.model_dir.display(), "model reloaded");
+                        metrics.set_model(&mf.name, &mf.version);
+                        planner.switch(svc);
+                    }
+                    Err(e) => tracing::error!(error = %e, dir = %cfg.model_dir.display(), "model reload failed; keeping the current model"),
+                }
+            }
+        });
+    }
     let max = cfg.limits.max_message_bytes;
-    let planner = PlannerServer::new(svc).max_decoding_message_size(max).max_encoding_message_size(max);
-    reporter.set_serving::<PlannerServer<PlannerService>>().await;
+    // Health stays open; the Planner and reflection need the bearer token when one is set.
+    let auth = BearerAuth::from_file(&cfg.auth.token_file)?;
+    let planner = InterceptedService::new(
+        PlannerServer::new(reloadable.clone()).max_decoding_message_size(max).max_encoding_message_size(max),
+        auth.clone(),
+    );
+    let reflection = InterceptedService::new(reflection, auth.clone());
+    reporter.set_serving::<PlannerServer<Reloadable>>().await;
     reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
 
+    let mut builder = tonic::transport::Server::builder();
+    let tls = dap::service::tls::server_config(&cfg.tls)?;
+    let mode = match (&tls, cfg.tls.client_ca.as_os_str().is_empty()) {
+        (None, _) => "plaintext",
+        (Some(_), true) => "tls",
+        (Some(_), false) => "mtls",
+    };
+    if let Some(t) = tls {
+        builder = builder.tls_config(t).map_err(|e| format!("tls: {e}"))?;
+    }
     let addr: std::net::SocketAddr = cfg.addr.parse().map_err(|e| format!("addr {}: {e}", cfg.addr))?;
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("addr {addr}: cannot bind: {e}"))?;
-    tracing::info!(%addr, metrics = %cfg.metrics_addr, "serving");
-    tonic::transport::Server::builder()
+    tracing::info!(%addr, metrics = %cfg.metrics_addr, transport = mode, auth = auth.enabled(), "serving");
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = builder
         .add_service(health)
         .add_service(reflection)
         .add_service(planner)
         // Without TCP_NODELAY, Nagle's algorithm and delayed ACKs add ~40 ms to small replies.
         .serve_with_incoming_shutdown(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)), async {
-            shutdown_signal().await;
-            tracing::info!("shutting down: draining");
-            reporter.set_not_serving::<PlannerServer<PlannerService>>().await;
-        })
-        .await
-        .map_err(|e| format!("server: {e}"))?;
-    scheduler.close();
+            let _ = stopped.await;
+        });
+    tokio::pin!(server);
+    // Drain: on SIGTERM the Planner reports NOT_SERVING, the listener closes and open connections
+    // get GOAWAY (no new RPCs), and every accepted request, queued or decoding, runs to its reply;
+    // then the lanes stop. drain.timeout_s bounds the wait.
+    tokio::select! {
+        r = &mut server => r.map_err(|e| format!("server: {e}"))?,
+        _ = shutdown_signal() => {
+            tracing::info!(timeout_s = cfg.drain.timeout_s, "shutting down: draining accepted requests");
+            reporter.set_not_serving::<PlannerServer<Reloadable>>().await;
+            let _ = stop.send(());
+            match tokio::time::timeout(Duration::from_secs(cfg.drain.timeout_s), &mut server).await {
+                Ok(r) => {
+                    r.map_err(|e| format!("server: {e}"))?;
+                    tracing::info!("drained");
+                }
+                Err(_) => tracing::warn!(timeout_s = cfg.drain.timeout_s, "drain timed out; exiting with requests unfinished"),
+            }
+        }
+    }
+    reloadable.current().0.scheduler.close();
     Ok(())
 }
