@@ -62,6 +62,33 @@ enum Cmd {
         #[arg(long)]
         json: Option<String>,
     },
+    /// Plans every scene of some scene shards, balanced over every --server, and scores the
+    /// plans against the ground truth (docs/SCORING.md): report.json, report.md, scenes.csv and
+    /// predictions.jsonl in --out. Exits 1 when any scene or file failed (listed in the report).
+    Score {
+        /// Server URL; repeat to balance over several (power of two choices, least pending).
+        #[arg(long, required = true)]
+        server: Vec<String>,
+        /// Scene shards (.dapscene); a path given twice is scored twice.
+        #[arg(long, required = true, num_args = 1..)]
+        scenes: Vec<String>,
+        #[arg(long, default_value_t = 4)]
+        concurrency: usize,
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Skip the scenes already in OUT/scenes.csv (and keep them in the report).
+        #[arg(long)]
+        resume: bool,
+        /// Deadline of one attempt, in seconds.
+        #[arg(long, default_value_t = 30.0)]
+        deadline_s: f64,
+        /// Attempts per scene on UNAVAILABLE / RESOURCE_EXHAUSTED (exponential backoff).
+        #[arg(long, default_value_t = 8)]
+        attempts: u32,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Prints the served model's description.
     Info {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
@@ -69,15 +96,31 @@ enum Cmd {
     },
 }
 
-async fn run(cli: Cli) -> Result<(), String> {
+async fn run(cli: Cli) -> Result<bool, String> {
     match cli.cmd {
+        Cmd::Score { server, scenes, concurrency, out, resume, deadline_s, attempts, quiet } => {
+            if !(deadline_s.is_finite() && deadline_s > 0.0) {
+                return Err(format!("--deadline-s: expected a positive number, got {deadline_s}"));
+            }
+            let o = dap::client::score::Options {
+                servers: server,
+                scenes,
+                concurrency,
+                out,
+                resume,
+                deadline: std::time::Duration::from_secs_f64(deadline_s),
+                attempts,
+                progress: !quiet,
+            };
+            return dap::client::score::run(o).await;
+        }
         Cmd::Plan { server, scene, temperature, seed, json } => {
             let req = read_request(&scene, Some(SamplingOptions { temperature, seed, ..Default::default() }))?;
             let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;
             let r = c.plan(req).await.map_err(|e| format!("{:?}: {}", e.code(), e.message()))?.into_inner();
             if json {
                 println!("{}", serde_json::to_string_pretty(&plan_json(&r)).map_err(|e| e.to_string())?);
-                return Ok(());
+                return Ok(true);
             }
             println!("scene {} · model {} {}", r.scene_id, r.model, r.model_version);
             println!("{:>5} {:>9} {:>9} {:>8} {:>7} {:>9} {:>7}", "t", "x", "y", "yaw", "v", "kappa", "a");
@@ -138,7 +181,7 @@ async fn run(cli: Cli) -> Result<(), String> {
             println!("{i:#?}");
         }
     }
-    Ok(())
+    Ok(true)
 }
 
 fn plan_json(r: &dap::proto::PlanResponse) -> serde_json::Value {
@@ -176,7 +219,8 @@ fn main() -> ExitCode {
         }
     };
     match rt.block_on(run(cli)) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::FAILURE,
         Err(e) => {
             eprintln!("dap-cli: {e}");
             ExitCode::FAILURE

@@ -1,5 +1,6 @@
 //! What clients need: scene JSON or a scene shard record → PlanRequest, and the benchmark.
 pub mod bench;
+pub mod score;
 use base64::Engine as _;
 use serde::Deserialize;
 

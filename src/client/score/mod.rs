@@ -1,0 +1,240 @@
+//! `dap-cli score`: plans every scene of some scene shards over one or more servers and scores
+//! the plans against the shards' ground truth (docs/SCORING.md). Scenes stream: a reader thread
+//! feeds a bounded channel, workers plan and score, one collector writes the rows as they come.
+pub mod balance;
+pub mod geometry;
+pub mod metrics;
+pub mod report;
+
+use std::collections::HashSet;
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use serde_json::json;
+use tokio::sync::{mpsc, Mutex};
+
+use crate::scene::{Scene, SceneReader};
+use balance::{Planner, RetryPolicy};
+use metrics::Pose;
+use report::{Report, Row};
+
+pub struct Options {
+    pub servers: Vec<String>,
+    pub scenes: Vec<String>,
+    pub concurrency: usize,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub deadline: Duration,
+    pub attempts: u32,
+    pub progress: bool,
+}
+
+/// What the reader hands the workers.
+enum Item {
+    Scene { key: String, scene: Box<Scene> },
+    Failed { at: String, error: String },
+}
+
+/// What the workers hand the collector.
+enum Done {
+    Row { row: Row, pred: Vec<Pose> },
+    Failed { at: String, error: String },
+}
+
+/// The key of record `i` of the `occ`-th occurrence of `path` among the --scenes arguments.
+fn key(path: &str, i: usize, occ: usize) -> String {
+    if occ == 0 {
+        format!("{path}#{i}")
+    } else {
+        format!("{path}#{i}~{occ}")
+    }
+}
+
+/// Counts the records of the shards (framing and checksums only) for the progress bar.
+fn count(paths: &[String]) -> u64 {
+    let mut n = 0;
+    for p in paths {
+        if let Ok(mut r) = crate::scene::format::RecordReader::open(p) {
+            while let Some(Ok(_)) = r.next_record() {
+                n += 1;
+            }
+        }
+    }
+    n
+}
+
+fn read_all(paths: Vec<String>, done: HashSet<String>, tx: mpsc::Sender<Item>) {
+    for (a, path) in paths.iter().enumerate() {
+        let occ = paths[..a].iter().filter(|p| *p == path).count();
+        let reader = match SceneReader::open(path) {
+            Ok(r) => r,
+            Err(e) => {
+                if tx.blocking_send(Item::Failed { at: path.clone(), error: e.to_string() }).is_err() {
+                    return;
+                }
+                continue;
+            }
+        };
+        for (i, s) in reader.enumerate() {
+            let item = match s {
+                Ok(scene) => {
+                    let key = key(path, i, occ);
+                    if done.contains(&key) {
+                        continue;
+                    }
+                    Item::Scene { key, scene: Box::new(scene) }
+                }
+                Err(e) => Item::Failed { at: key(path, e.record.unwrap_or(i), occ), error: e.to_string() },
+            };
+            if tx.blocking_send(item).is_err() {
+                return;
+            }
+        }
+    }
+}
+
+fn poses(r: &crate::proto::PlanResponse) -> Vec<Pose> {
+    let pts = r.trajectory.as_ref().map(|t| t.points.as_slice()).unwrap_or_default();
+    pts.iter()
+        .map(|p| {
+            let q = p.pose.clone().unwrap_or_default();
+            Pose { t: p.t, x: q.x, y: q.y, yaw: q.yaw }
+        })
+        .collect()
+}
+
+async fn work(mut planner: Planner, rx: Arc<Mutex<mpsc::Receiver<Item>>>, tx: mpsc::Sender<Done>) {
+    loop {
+        let item = {
+            let mut guard = rx.lock().await;
+            guard.recv().await
+        };
+        let out = match item {
+            None => return,
+            Some(Item::Failed { at, error }) => Done::Failed { at, error },
+            Some(Item::Scene { key, scene }) => match planner.plan(scene.to_request(None)).await {
+                Err(s) => Done::Failed { at: key, error: format!("{:?}: {}", s.code(), s.message()) },
+                Ok(a) => {
+                    let pred = poses(&a.response);
+                    match metrics::score(&scene, &pred) {
+                        Err(e) => Done::Failed { at: key, error: format!("{}: {e}", scene.scene_id) },
+                        Ok(m) => {
+                            let (scene_id, family, command) = (scene.scene_id.clone(), scene.family.clone(), scene.command);
+                            Done::Row { row: Row { key, scene_id, family, command, latency_s: a.latency_s, m }, pred }
+                        }
+                    }
+                }
+            },
+        };
+        if tx.send(out).await.is_err() {
+            return;
+        }
+    }
+}
+
+fn io_err(p: &std::path::Path, e: impl std::fmt::Display) -> String {
+    format!("{}: {e}", p.display())
+}
+
+/// Loads scenes.csv of an earlier run into `report`; the keys already scored.
+fn resume(path: &std::path::Path, report: &mut Report) -> Result<HashSet<String>, String> {
+    let mut keys = HashSet::new();
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(keys) };
+    for (i, line) in text.lines().enumerate().skip(1).filter(|(_, l)| !l.is_empty()) {
+        let row = Row::parse(line).map_err(|e| format!("{}: line {}: {e}", path.display(), i + 1))?;
+        if keys.insert(row.key.clone()) {
+            report.add(&row);
+        }
+    }
+    Ok(keys)
+}
+
+fn open_append(p: &std::path::Path, header: Option<&str>) -> Result<std::fs::File, String> {
+    let fresh = !p.exists() || std::fs::metadata(p).map(|m| m.len() == 0).unwrap_or(true);
+    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(p).map_err(|e| io_err(p, e))?;
+    if let (true, Some(h)) = (fresh, header) {
+        writeln!(f, "{h}").map_err(|e| io_err(p, e))?;
+    }
+    Ok(f)
+}
+
+/// Peak resident memory of this process (VmHWM), in kB, where /proc has it.
+pub fn peak_rss_kb() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Scores every scene; Ok(true) when every scene was scored.
+pub async fn run(o: Options) -> Result<bool, String> {
+    std::fs::create_dir_all(&o.out).map_err(|e| io_err(&o.out, e))?;
+    let (csv_path, pred_path) = (o.out.join("scenes.csv"), o.out.join("predictions.jsonl"));
+    let mut report = Report::default();
+    let done = if o.resume { resume(&csv_path, &mut report)? } else { HashSet::new() };
+    if !o.resume {
+        for p in [&csv_path, &pred_path] {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+    let mut csv = open_append(&csv_path, Some(&report::csv_header()))?;
+    let mut preds = open_append(&pred_path, None)?;
+    let policy = RetryPolicy {
+        attempts: o.attempts.max(1),
+        first_backoff: Duration::from_millis(50),
+        max_backoff: Duration::from_secs(2),
+        deadline: o.deadline,
+    };
+    let workers = o.concurrency.max(1);
+    let planner = Planner::new(&o.servers, policy, workers * 2)?;
+    let total = if o.progress { count(&o.scenes).saturating_sub(done.len() as u64) } else { 0 };
+    let bar = if o.progress { indicatif::ProgressBar::new(total) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} scenes · {per_sec} · ETA {eta} {msg}")
+            .map_err(|e| e.to_string())?,
+    );
+    let (item_tx, item_rx) = mpsc::channel(workers * 2);
+    let (done_tx, mut done_rx) = mpsc::channel(workers * 2);
+    let paths = o.scenes.clone();
+    let reader = std::thread::spawn(move || read_all(paths, done, item_tx));
+    let item_rx = Arc::new(Mutex::new(item_rx));
+    for _ in 0..workers {
+        tokio::spawn(work(planner.clone(), item_rx.clone(), done_tx.clone()));
+    }
+    drop(done_tx);
+    while let Some(d) = done_rx.recv().await {
+        match d {
+            Done::Row { row, pred } => {
+                writeln!(csv, "{}", row.csv()).map_err(|e| io_err(&csv_path, e))?;
+                let p = json!({"key": row.key, "scene_id": row.scene_id, "poses": pred});
+                writeln!(preds, "{p}").map_err(|e| io_err(&pred_path, e))?;
+                report.add(&row);
+            }
+            Done::Failed { at, error } => {
+                bar.println(format!("failed: {error}"));
+                report.failures.push(json!({"where": at, "error": error}));
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if reader.join().is_err() {
+        return Err("the scene reader panicked".into());
+    }
+    let j = report.json();
+    let text = serde_json::to_string_pretty(&j).map_err(|e| e.to_string())?;
+    let rj = o.out.join("report.json");
+    std::fs::write(&rj, text + "\n").map_err(|e| io_err(&rj, e))?;
+    let rm = o.out.join("report.md");
+    std::fs::write(&rm, report.markdown()).map_err(|e| io_err(&rm, e))?;
+    let o4 = &j["overall"];
+    eprintln!(
+        "scored {} scenes, {} failed · L2@4s {} · collision {} · off-road {} → {}",
+        j["scored"], j["failed"], o4["l2_4s"], o4["collision_rate"], o4["off_road_rate"], rj.display()
+    );
+    if let Some(kb) = peak_rss_kb() {
+        eprintln!("peak RSS (VmHWM): {kb} kB");
+    }
+    Ok(report.failures.is_empty())
+}

@@ -1,0 +1,1 @@
+"""Evaluation: open-loop metrics of planned trajectories against scene-shard ground truth."""
