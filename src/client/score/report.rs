@@ -138,10 +138,13 @@ impl Agg {
     }
 
     pub fn json(&self) -> Value {
-        let n = self.n.max(1) as f64;
+        let n = self.n as f64;
         let rate = |k: usize, of: usize| if of == 0 { Value::Null } else { json!(k as f64 / of as f64) };
         let mut o = serde_json::Map::new();
         o.insert("scenes".into(), json!(self.n));
+        if self.n == 0 {
+            return Value::Object(o);
+        }
         for h in HORIZONS_S {
             let k = (h / 0.5) as usize; // steps up to the horizon
             o.insert(format!("l2_{h:.0}s"), json!(self.l2[k - 1] / n));
