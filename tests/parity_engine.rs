@@ -41,6 +41,7 @@ fn teacher_forced_logits_match_the_reference() {
                 actions: serde_json::from_value(exp["action_tokens"].clone()).expect("actions"),
             }),
             record_logits: true,
+            decode_bev: false,
         });
     }
     // All fixture scenes in one batch.

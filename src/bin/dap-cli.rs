@@ -88,6 +88,21 @@ enum Cmd {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Render the K worst scenes (by L2 at 4 s) to OUT/render/worst-NN.png.
+        #[arg(long, default_value_t = 0)]
+        render: usize,
+    },
+    /// Draws one scene to a PNG: the current BEV with the ground-truth (green), post-tuned
+    /// (red) and raw (blue) trajectories, the predicted BEV of the next three steps and the
+    /// ground-truth future rasters.
+    Render {
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        server: String,
+        /// FILE#index of a scene shard.
+        #[arg(long)]
+        scene: String,
+        #[arg(long)]
+        out: std::path::PathBuf,
     },
     /// Prints the served model's description.
     Info {
@@ -98,7 +113,21 @@ enum Cmd {
 
 async fn run(cli: Cli) -> Result<bool, String> {
     match cli.cmd {
-        Cmd::Score { server, scenes, concurrency, out, resume, deadline_s, attempts, quiet } => {
+        Cmd::Render { server, scene, out } => {
+            let (path, i) = scene.rsplit_once('#').unwrap_or((scene.as_str(), "0"));
+            let i: usize = i.parse().map_err(|_| format!("{scene}: index after # must be a number"))?;
+            let s = dap::scene::SceneReader::read_index(path, i).map_err(|e| e.to_string())?;
+            let policy = dap::client::score::balance::RetryPolicy {
+                attempts: 3,
+                first_backoff: std::time::Duration::from_millis(100),
+                max_backoff: std::time::Duration::from_secs(1),
+                deadline: std::time::Duration::from_secs(30),
+            };
+            let mut p = dap::client::score::balance::Planner::new(&[server], policy, 2)?;
+            dap::client::render::render(&mut p, &s, &out).await?;
+            println!("{}", out.display());
+        }
+        Cmd::Score { server, scenes, concurrency, out, resume, deadline_s, attempts, quiet, render } => {
             if !(deadline_s.is_finite() && deadline_s > 0.0) {
                 return Err(format!("--deadline-s: expected a positive number, got {deadline_s}"));
             }
@@ -111,6 +140,7 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 deadline: std::time::Duration::from_secs_f64(deadline_s),
                 attempts,
                 progress: !quiet,
+                render,
             };
             return dap::client::score::run(o).await;
         }

@@ -1,5 +1,6 @@
 //! What clients need: scene JSON or a scene shard record → PlanRequest, and the benchmark.
 pub mod bench;
+pub mod render;
 pub mod score;
 use base64::Engine as _;
 use serde::Deserialize;
@@ -77,6 +78,7 @@ impl SceneJson {
             return_bev_forecast: false,
             skip_post_tuning: false,
             model: String::new(),
+            decode_bev_forecast: false,
         })
     }
 }

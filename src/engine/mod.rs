@@ -65,6 +65,8 @@ pub struct PlanInput {
     /// Teacher forcing, for parity checks.
     pub forced: Option<Forced>,
     pub record_logits: bool,
+    /// Decode the best candidate's BEV tokens to probabilities (Candidate::bev_probs).
+    pub decode_bev: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -80,6 +82,8 @@ pub struct Candidate {
     pub predicted_collisions: u32,
     pub bev_logits: Vec<f32>,
     pub action_logits: Vec<f32>,
+    /// T × C×H×W probabilities of the predicted BEV (the best candidate, when asked for).
+    pub bev_probs: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -290,6 +294,7 @@ impl Executor {
                 predicted_collisions: hits,
                 bev_logits: out.bev_logits,
                 action_logits: out.action_logits,
+                bev_probs: Vec::new(),
             });
         }
         let post_tune_s = t2.elapsed().as_secs_f64();
@@ -299,6 +304,10 @@ impl Executor {
             let frames_encoded = (0..h).filter(|f| b.inputs[i].known_codes.get(*f).is_none_or(|c| c.len() != mt)).count() as u32;
             // Best first; a stable sort keeps candidate order among equal scores.
             res.candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
+            if let (true, Some(best)) = (b.inputs[i].decode_bev, res.candidates.first_mut()) {
+                let tokens: Vec<i64> = best.bev_tokens.iter().flatten().map(|c| *c as i64).collect();
+                best.bev_probs = self.graphs.decode_bev(tokens, best.bev_tokens.len(), mt)?.0;
+            }
             res.timing = EngineTiming {
                 encode_s: b.encode_s,
                 prefill_s: stats.prefill_s,

@@ -136,6 +136,7 @@ impl Scene {
             return_bev_forecast: false,
             skip_post_tuning: false,
             model: String::new(),
+            decode_bev_forecast: false,
         }
     }
 }

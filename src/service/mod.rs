@@ -14,7 +14,7 @@ use crate::engine::{Candidate, Model, PlanOutput};
 use crate::error::PlanError;
 use crate::metrics::Metrics;
 use crate::proto::{
-    planner_server::Planner, BevForecast, GetModelInfoRequest, ModelInfo, PlanRequest, PlanResponse, Pose2D,
+    planner_server::Planner, BevForecast, BevRaster, GetModelInfoRequest, ModelInfo, PlanRequest, PlanResponse, Pose2D,
     RasterSpec, Timing, Trajectory, TrajectoryPoint,
 };
 use crate::scheduler::Scheduler;
@@ -73,8 +73,16 @@ impl PlannerService {
         let dt = m.dt_s;
         let mut cands = out.candidates.into_iter();
         let best = cands.next().ok_or_else(|| PlanError::Internal("no candidate decoded".into()))?;
-        let bev_forecast = if req.return_bev_forecast {
-            best.bev_tokens.iter().enumerate().map(|(i, t)| BevForecast { step: (i + 1) as u32, tokens: t.clone() }).collect()
+        let bev_forecast = if req.return_bev_forecast || req.decode_bev_forecast {
+            let r = &m.raster;
+            let frame = best.bev_probs.len() / best.bev_tokens.len().max(1);
+            let raster = |i: usize| {
+                let p = best.bev_probs.get(i * frame..(i + 1) * frame).filter(|p| !p.is_empty())?;
+                let data = p.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
+                Some(BevRaster { channels: r.num_channels() as u32, height: r.height, width: r.width, data })
+            };
+            let steps = best.bev_tokens.iter().enumerate();
+            steps.map(|(i, t)| BevForecast { step: (i + 1) as u32, tokens: t.clone(), raster: raster(i) }).collect()
         } else {
             Vec::new()
         };

@@ -118,5 +118,6 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
         known_codes: Vec::new(),
         forced: None,
         record_logits: false,
+        decode_bev: req.decode_bev_forecast,
     })
 }

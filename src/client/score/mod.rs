@@ -29,6 +29,8 @@ pub struct Options {
     pub deadline: Duration,
     pub attempts: u32,
     pub progress: bool,
+    /// Render this many worst scenes (by L2 at 4 s) to OUT/render/.
+    pub render: usize,
 }
 
 /// What the reader hands the workers.
@@ -187,7 +189,7 @@ pub async fn run(o: Options) -> Result<bool, String> {
         deadline: o.deadline,
     };
     let workers = o.concurrency.max(1);
-    let planner = Planner::new(&o.servers, policy, workers * 2)?;
+    let mut planner = Planner::new(&o.servers, policy, workers * 2)?;
     let total = if o.progress { count(&o.scenes).saturating_sub(done.len() as u64) } else { 0 };
     let bar = if o.progress { indicatif::ProgressBar::new(total) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -203,6 +205,7 @@ pub async fn run(o: Options) -> Result<bool, String> {
         tokio::spawn(work(planner.clone(), item_rx.clone(), done_tx.clone()));
     }
     drop(done_tx);
+    let mut worst: Vec<(f64, String)> = Vec::new();
     while let Some(d) = done_rx.recv().await {
         match d {
             Done::Row { row, pred } => {
@@ -210,6 +213,9 @@ pub async fn run(o: Options) -> Result<bool, String> {
                 let p = json!({"key": row.key, "scene_id": row.scene_id, "poses": pred});
                 writeln!(preds, "{p}").map_err(|e| io_err(&pred_path, e))?;
                 report.add(&row);
+                worst.push((row.m.l2.last().copied().unwrap_or(0.0), row.key));
+                worst.sort_by(|a, b| b.0.total_cmp(&a.0));
+                worst.truncate(o.render);
             }
             Done::Failed { at, error } => {
                 bar.println(format!("failed: {error}"));
@@ -236,5 +242,25 @@ pub async fn run(o: Options) -> Result<bool, String> {
     if let Some(kb) = peak_rss_kb() {
         eprintln!("peak RSS (VmHWM): {kb} kB");
     }
-    Ok(report.failures.is_empty())
+    let mut ok = report.failures.is_empty();
+    for (n, (_, key)) in worst.iter().enumerate() {
+        let png = o.out.join("render").join(format!("worst-{:02}.png", n + 1));
+        if let Err(e) = render_key(&mut planner, key, &png).await {
+            eprintln!("render {key}: {e}");
+            ok = false;
+        }
+    }
+    Ok(ok)
+}
+
+/// Renders the scene of a scenes.csv key (`PATH#RECORD`, `~k` for repeats) to `png`.
+async fn render_key(planner: &mut Planner, key: &str, png: &std::path::Path) -> Result<(), String> {
+    let spec = key.rsplit_once('~').map_or(key, |(k, _)| k);
+    let (path, i) = spec.rsplit_once('#').ok_or("not PATH#RECORD")?;
+    let i: usize = i.parse().map_err(|_| "not PATH#RECORD")?;
+    let scene = SceneReader::read_index(path, i).map_err(|e| e.to_string())?;
+    if let Some(d) = png.parent() {
+        std::fs::create_dir_all(d).map_err(|e| io_err(d, e))?;
+    }
+    super::render::render(planner, &scene, png).await
 }
