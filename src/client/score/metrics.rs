@@ -36,23 +36,21 @@ pub struct SceneMetrics {
     pub gt_collision: bool,
     pub off_road: bool,
     pub gt_off_road: bool,
-    pub lon_accel_min: f64,
-    pub lon_accel_max: f64,
-    pub lat_accel_max: f64,
-    pub lon_jerk_max: f64,
-    pub yaw_rate_max: f64,
-    pub yaw_accel_max: f64,
+    /// lon accel min, max, |lat accel| max, |lon jerk| max, |yaw rate| max, |yaw accel| max
+    /// (`report::COMFORT` names them).
+    pub comfort: [f64; 6],
 }
 
 impl SceneMetrics {
     pub fn comfortable(&self) -> bool {
         use comfort::*;
-        self.lon_accel_min >= MIN_LON_ACCEL
-            && self.lon_accel_max <= MAX_LON_ACCEL
-            && self.lat_accel_max <= MAX_ABS_LAT_ACCEL
-            && self.lon_jerk_max <= MAX_ABS_LON_JERK
-            && self.yaw_rate_max <= MAX_ABS_YAW_RATE
-            && self.yaw_accel_max <= MAX_ABS_YAW_ACCEL
+        let c = &self.comfort;
+        c[0] >= MIN_LON_ACCEL
+            && c[1] <= MAX_LON_ACCEL
+            && c[2] <= MAX_ABS_LAT_ACCEL
+            && c[3] <= MAX_ABS_LON_JERK
+            && c[4] <= MAX_ABS_YAW_RATE
+            && c[5] <= MAX_ABS_YAW_ACCEL
     }
 }
 
@@ -120,7 +118,6 @@ pub fn score(scene: &Scene, pred: &[Pose]) -> Result<SceneMetrics, String> {
     let he: Vec<f64> = pred.iter().zip(&truth).map(|(p, g)| wrap_angle(p.yaw - g.yaw).abs()).collect();
     let n = l2.len() as f64;
     let polys: Vec<Vec<[f64; 2]>> = scene.truth.lanes.iter().map(|l| lane_polygon(&l.left, &l.right)).collect();
-    let c = comfort_values(pred, scene.dt_s);
     Ok(SceneMetrics {
         ade: l2.iter().sum::<f64>() / n,
         fde: l2[l2.len() - 1],
@@ -131,12 +128,7 @@ pub fn score(scene: &Scene, pred: &[Pose]) -> Result<SceneMetrics, String> {
         gt_collision: collides(scene, &truth),
         off_road: off_road(&polys, pred),
         gt_off_road: off_road(&polys, &truth),
-        lon_accel_min: c[0],
-        lon_accel_max: c[1],
-        lat_accel_max: c[2],
-        lon_jerk_max: c[3],
-        yaw_rate_max: c[4],
-        yaw_accel_max: c[5],
+        comfort: comfort_values(pred, scene.dt_s),
     })
 }
 

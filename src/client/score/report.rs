@@ -19,16 +19,12 @@ pub struct Row {
 pub const HORIZONS_S: [f64; 4] = [1.0, 2.0, 3.0, 4.0];
 const STEPS: usize = 8;
 const FLAGS: [&str; 4] = ["collision", "gt_collision", "off_road", "gt_off_road"];
-const COMFORT: [&str; 6] =
+pub const COMFORT: [&str; 6] =
     ["lon_accel_min", "lon_accel_max", "lat_accel_max", "lon_jerk_max", "yaw_rate_max", "yaw_accel_max"];
 
 pub fn csv_header() -> String {
     let l2 = (1..=STEPS).map(|k| format!("l2_{:.1}", k as f64 * 0.5)).collect::<Vec<_>>().join(",");
     format!("key,scene_id,family,command,latency_s,{l2},ade,fde,ahe,fhe,{},{}", FLAGS.join(","), COMFORT.join(","))
-}
-
-fn comfort_vals(m: &SceneMetrics) -> [f64; 6] {
-    [m.lon_accel_min, m.lon_accel_max, m.lat_accel_max, m.lon_jerk_max, m.yaw_rate_max, m.yaw_accel_max]
 }
 
 /// Quotes a CSV field that needs it.
@@ -64,7 +60,7 @@ impl Row {
         f.push(format!("{:e}", self.latency_s));
         f.extend(m.l2.iter().chain([&m.ade, &m.fde, &m.ahe, &m.fhe]).map(|v| format!("{v:e}")));
         f.extend([m.collision, m.gt_collision, m.off_road, m.gt_off_road].map(|b| (b as u8).to_string()));
-        f.extend(comfort_vals(m).iter().map(|v| format!("{v:e}")));
+        f.extend(m.comfort.iter().map(|v| format!("{v:e}")));
         f.join(",")
     }
 
@@ -77,7 +73,6 @@ impl Row {
         let nums = |a: usize, b: usize| (a..b).map(num).collect::<Result<Vec<f64>, String>>();
         let flag = |i: usize| Ok::<bool, String>(f[i] == "1");
         let s = 5 + STEPS;
-        let c = nums(s + 8, s + 14)?;
         let m = SceneMetrics {
             l2: nums(5, s)?,
             ade: num(s)?,
@@ -88,12 +83,7 @@ impl Row {
             gt_collision: flag(s + 5)?,
             off_road: flag(s + 6)?,
             gt_off_road: flag(s + 7)?,
-            lon_accel_min: c[0],
-            lon_accel_max: c[1],
-            lat_accel_max: c[2],
-            lon_jerk_max: c[3],
-            yaw_rate_max: c[4],
-            yaw_accel_max: c[5],
+            comfort: nums(s + 8, s + 14)?.try_into().map_err(|_| "comfort columns")?,
         };
         let command = f[3].parse::<i32>().map_err(|e| format!("command: {e}"))?;
         Ok(Row { key: f[0].clone(), scene_id: f[1].clone(), family: f[2].clone(), command, latency_s: num(4)?, m })
