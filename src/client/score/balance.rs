@@ -167,3 +167,17 @@ impl Planner {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn retries_only_what_may_succeed_later() {
+        assert!(retryable(&Status::unavailable("down")));
+        assert!(retryable(&Status::resource_exhausted("queue full")));
+        assert!(!retryable(&Status::invalid_argument("bad raster")));
+        assert!(!retryable(&Status::internal("bug")));
+        assert!(!retryable(&Status::not_found("no model")));
+    }
+}
