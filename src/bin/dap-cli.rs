@@ -62,6 +62,48 @@ enum Cmd {
         #[arg(long)]
         json: Option<String>,
     },
+    /// Plans every scene of some scene shards, balanced over every --server, and scores the
+    /// plans against the ground truth (docs/SCORING.md): report.json, report.md, scenes.csv and
+    /// predictions.jsonl in --out. Exits 1 when any scene or file failed (listed in the report).
+    Score {
+        /// Server URL; repeat to balance over several (power of two choices, least pending).
+        #[arg(long, required = true)]
+        server: Vec<String>,
+        /// Scene shards (.dapscene); a path given twice is scored twice.
+        #[arg(long, required = true, num_args = 1..)]
+        scenes: Vec<String>,
+        #[arg(long, default_value_t = 4)]
+        concurrency: usize,
+        #[arg(long)]
+        out: std::path::PathBuf,
+        /// Skip the scenes already in OUT/scenes.csv (and keep them in the report).
+        #[arg(long)]
+        resume: bool,
+        /// Deadline of one attempt, in seconds.
+        #[arg(long, default_value_t = 30.0)]
+        deadline_s: f64,
+        /// Attempts per scene on UNAVAILABLE / RESOURCE_EXHAUSTED (exponential backoff).
+        #[arg(long, default_value_t = 8)]
+        attempts: u32,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+        /// Render the K worst scenes (by L2 at 4 s) to OUT/render/worst-NN.png.
+        #[arg(long, default_value_t = 0)]
+        render: usize,
+    },
+    /// Draws one scene to a PNG: the current BEV with the ground-truth (green), post-tuned
+    /// (red) and raw (blue) trajectories, the predicted BEV of the next three steps and the
+    /// ground-truth future rasters.
+    Render {
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        server: String,
+        /// FILE#index of a scene shard.
+        #[arg(long)]
+        scene: String,
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
     /// Prints the served model's description.
     Info {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
@@ -69,15 +111,46 @@ enum Cmd {
     },
 }
 
-async fn run(cli: Cli) -> Result<(), String> {
+async fn run(cli: Cli) -> Result<bool, String> {
     match cli.cmd {
+        Cmd::Render { server, scene, out } => {
+            let (path, i) = scene.rsplit_once('#').unwrap_or((scene.as_str(), "0"));
+            let i: usize = i.parse().map_err(|_| format!("{scene}: index after # must be a number"))?;
+            let s = dap::scene::SceneReader::read_index(path, i).map_err(|e| e.to_string())?;
+            let policy = dap::client::score::balance::RetryPolicy {
+                attempts: 3,
+                first_backoff: std::time::Duration::from_millis(100),
+                max_backoff: std::time::Duration::from_secs(1),
+                deadline: std::time::Duration::from_secs(30),
+            };
+            let mut p = dap::client::score::balance::Planner::new(&[server], policy, 2)?;
+            dap::client::render::render(&mut p, &s, &out).await?;
+            println!("{}", out.display());
+        }
+        Cmd::Score { server, scenes, concurrency, out, resume, deadline_s, attempts, quiet, render } => {
+            if !(deadline_s.is_finite() && deadline_s > 0.0) {
+                return Err(format!("--deadline-s: expected a positive number, got {deadline_s}"));
+            }
+            let o = dap::client::score::Options {
+                servers: server,
+                scenes,
+                concurrency,
+                out,
+                resume,
+                deadline: std::time::Duration::from_secs_f64(deadline_s),
+                attempts,
+                progress: !quiet,
+                render,
+            };
+            return dap::client::score::run(o).await;
+        }
         Cmd::Plan { server, scene, temperature, seed, json } => {
             let req = read_request(&scene, Some(SamplingOptions { temperature, seed, ..Default::default() }))?;
             let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;
             let r = c.plan(req).await.map_err(|e| format!("{:?}: {}", e.code(), e.message()))?.into_inner();
             if json {
                 println!("{}", serde_json::to_string_pretty(&plan_json(&r)).map_err(|e| e.to_string())?);
-                return Ok(());
+                return Ok(true);
             }
             println!("scene {} · model {} {}", r.scene_id, r.model, r.model_version);
             println!("{:>5} {:>9} {:>9} {:>8} {:>7} {:>9} {:>7}", "t", "x", "y", "yaw", "v", "kappa", "a");
@@ -138,7 +211,7 @@ async fn run(cli: Cli) -> Result<(), String> {
             println!("{i:#?}");
         }
     }
-    Ok(())
+    Ok(true)
 }
 
 fn plan_json(r: &dap::proto::PlanResponse) -> serde_json::Value {
@@ -176,7 +249,8 @@ fn main() -> ExitCode {
         }
     };
     match rt.block_on(run(cli)) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::FAILURE,
         Err(e) => {
             eprintln!("dap-cli: {e}");
             ExitCode::FAILURE
