@@ -124,8 +124,8 @@ pub struct InFlight {
     pub cohort: Cohort,
     pub encode_s: f64,
     pub encode_runtime_s: f64,
-    /// History rasters that went through the encoder (the others had known codes).
-    pub frames_encoded: usize,
+    /// Per scene: history rasters that went through the encoder (the others had known codes).
+    pub frames_encoded: Vec<u32>,
     /// Wall seconds spent in this batch's planner calls.
     pub decode_s: f64,
 }
@@ -195,7 +195,10 @@ impl Executor {
             }
             encode_runtime_s = rt;
         }
-        let frames_encoded = todo.len();
+        let mut frames_encoded = vec![0u32; inputs.len()];
+        for &(i, _) in &todo {
+            frames_encoded[i] += 1;
+        }
         let mut prefixes = Vec::with_capacity(inputs.len());
         let mut rows = Vec::new();
         for (i, inp) in inputs.iter().enumerate() {
@@ -301,7 +304,7 @@ impl Executor {
         let n = b.inputs.len().max(1) as f64;
         let stats = b.cohort.stats;
         for (i, res) in results.iter_mut().enumerate() {
-            let frames_encoded = (0..h).filter(|f| b.inputs[i].known_codes.get(*f).is_none_or(|c| c.len() != mt)).count() as u32;
+            let frames_encoded = b.frames_encoded[i];
             // Best first; a stable sort keeps candidate order among equal scores.
             res.candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
             if let (true, Some(best)) = (b.inputs[i].decode_bev, res.candidates.first_mut()) {
