@@ -41,5 +41,18 @@ class SparseMoE(nn.Module):
             # Switch-style balance loss: E · Σ_e (fraction routed to e) · (mean router prob of e).
             routed = (gates > 0).float().mean(dim=(0, 1)) / self.top_k
             self.aux_loss = self.n_experts * (routed * probs.mean(dim=(0, 1))).sum()
+            return self._dispatch(x, gates)
         out = torch.stack([e(x) for e in self.experts], dim=-1)  # [B,S,D,E]
         return (out * gates.unsqueeze(-2)).sum(-1)
+
+    def _dispatch(self, x: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
+        """Token dispatch for training: each expert runs on its routed tokens only (k/E of the
+        dense FLOPs); the same function as the dense form above."""
+        flat = x.reshape(-1, x.shape[-1])
+        g = gates.reshape(-1, self.n_experts)
+        out = torch.zeros_like(flat)
+        for e, expert in enumerate(self.experts):
+            rows = g[:, e].nonzero().squeeze(-1)
+            if rows.numel():
+                out.index_add_(0, rows, (expert(flat[rows]) * g[rows, e].unsqueeze(-1)).to(out.dtype))
+        return out.view_as(x)

@@ -1,16 +1,19 @@
 """The whole training run on simulator scenes, in one command:
 
     python -m dap_train.data.generate --out DIR --split train --samples N   # and --split test
-    python -m dap_train.pipeline --data DIR --out models/NAME --preset tiny|small
+    python -m dap_train.pipeline --data DIR --out models/NAME --preset tiny|small \
+        [--variants traj_only,bc,sac_bc]
 
-Stages: VQ-VAE on every history and future raster of the train split → Stage I behaviour
-cloning (train.train_planner, with scheduled sampling) → Stage II offline SAC-BC (sac_bc) with
-the rewards of the logged futures → export (export.export_model: the ONNX graphs and
-manifest.json) → a check that ONNX Runtime loads the planner and that its greedy tokens equal
-PyTorch's on a few scenes → open-loop metrics (eval.open_loop) of the BC and SAC-BC planners and
-the constant-velocity baseline on the test split (or val, when there is no test split).
+Stages: VQ-VAE on raster frames sampled from the train split → the training sequences (token
+ids, BEV codes, rewards; built a shard at a time) → Stage I behaviour cloning
+(train.train_planner, with scheduled sampling; `traj_only` is the same without the BEV loss) →
+Stage II offline SAC-BC (sac_bc) on the BC planner with the rewards of the logged futures →
+open-loop metrics (eval.open_loop) of every variant and of constant velocity on the test split
+(or val, when there is no test split) → export (export.export_model: the ONNX graphs and
+manifest.json; the shipped variant to OUT, the others to OUT/ablations/<variant>) → a check that
+ONNX Runtime loads the planner and that its greedy tokens equal PyTorch's on a few scenes.
 Writes OUT/checkpoint.pt (config, VQ-VAE, planner, critics), the graphs, manifest.json and
-OUT/training.json (stage statistics, parity, metrics).
+OUT/training.json (stage statistics and wall times, parity, metrics).
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ from .layout import Layout
 from .planner import Planner
 from .rewards import RewardConfig
 from .sac_bc import CriticHeads, SACBCConfig, train_sac_bc
-from .train import SequenceBatch, train_planner, train_vqvae
+from .train import BCWeights, SequenceBatch, train_planner, train_vqvae
 from .vqvae import VQVAE
 
 
@@ -47,14 +50,23 @@ class Preset:
     max_train: int | None = None
     eval_scenes: int = 64
     parity_scenes: int = 4
+    vq_frames: int = 60_000  # raster frames sampled from the train split for the VQ-VAE
+    vq_batch: int = 64
 
 
 PRESETS = {
     "tiny": Preset(model=dict(codebook_size=32, code_dim=8, vq_channels=(8, 8, 8), n_layers=1, n_heads=2, d_model=32,
                               n_experts=2, expert_top_k=1, d_expert=32),
                    vq_steps=40, bc_steps=12, sac_steps=6, batch=4, eval_scenes=8, parity_scenes=2),
-    "small": Preset(model={}, vq_steps=3000, bc_steps=4000, sac_steps=1500, batch=16, eval_scenes=512),
+    # The shipped default: the 2-layer, 128-wide MoE planner (ModelConfig's defaults), sized for a
+    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 2 h of two cores.
+    "small": Preset(model={}, vq_steps=3000, bc_steps=1400, sac_steps=500, batch=32, eval_scenes=4000,
+                    parity_scenes=8),
 }
+
+# Stage-I/II variants that `run` can train on the same data and budget (the ablation table):
+# traj_only is BC without the BEV loss (λ_bev = 0), bc is Stage I, sac_bc is Stage II on bc.
+VARIANTS = ("traj_only", "bc", "sac_bc")
 
 
 def config_from_dict(d: dict) -> ModelConfig:
@@ -75,16 +87,53 @@ def load_model(model_dir: Path) -> tuple[ModelConfig, VQVAE, Planner]:
     return cfg, vq.eval(), pl.eval()
 
 
-def _read_split(data: Path, split: str, limit: int | None = None) -> list:
+def _iter_split(data: Path, split: str, limit: int | None = None):
     from .data.scene_format import read_scenes, shard_paths
 
-    out = []
+    n = 0
     for p in shard_paths(data, split):
         for s in read_scenes(p):
-            out.append(s)
-            if limit is not None and len(out) >= limit:
-                return out
-    return out
+            if limit is not None and n >= limit:
+                return
+            n += 1
+            yield s
+
+
+def _read_split(data: Path, split: str, limit: int | None = None) -> list:
+    return list(_iter_split(data, split, limit))
+
+
+def _count_split(data: Path, split: str, limit: int | None = None) -> int:
+    from .data.scene_format import iter_records, shard_paths
+
+    n = sum(1 for p in shard_paths(data, split) for _ in iter_records(p))
+    return n if limit is None else min(n, limit)
+
+
+def vq_frames(data: Path, n_train: int, max_frames: int, seed: int, limit: int | None = None) -> np.ndarray:
+    """uint8 [N,C,h,w]: raster frames for the VQ-VAE, an even share of history and future frames
+    from every train scene (all of them when the split is small), read one scene at a time."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in _iter_split(data, "train", limit):
+        frames = np.concatenate([s.bev, s.bev_future]) if s.bev_future is not None and len(s.bev_future) else s.bev
+        k = int(np.clip(max_frames // max(n_train, 1), 1, len(frames)))
+        out.append(frames[np.sort(rng.choice(len(frames), k, replace=False))])
+    return np.concatenate(out)
+
+
+def sequence_batch(cfg: ModelConfig, vq: VQVAE, data: Path, limit: int | None, chunk: int = 1000) -> SequenceBatch:
+    """The train split as one SequenceBatch, built a chunk of scenes at a time so that only the
+    token ids, the BEV codes and the rewards stay in memory (not the rasters)."""
+    parts, buf = [], []
+    for s in _iter_split(data, "train", limit):
+        buf.append(s)
+        if len(buf) == chunk:
+            parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig()))
+            buf = []
+    if buf:
+        parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig()))
+    return SequenceBatch.concat(parts)
 
 
 def config_for_data(preset: Preset, sample, name: str) -> ModelConfig:
@@ -116,45 +165,98 @@ def check_parity(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, sampl
     return {"scenes": len(scenes), "equal": equal, "near_ties": near_ties, "max_action_logit_diff": max_diff}
 
 
-def run(data: Path, out: Path, preset_name: str, seed: int = 0, log=print) -> dict:
-    preset = PRESETS[preset_name]
+def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
+        steps: dict | None = None, log=print) -> dict:
+    """Trains `variants` on the same data and step budget, evaluates each (and constant velocity)
+    on the test split, and exports the last Stage-I/II variant (sac_bc when trained) to `out`;
+    the others go to out/ablations/<variant>/ (graphs and manifest)."""
+    preset = replace(PRESETS[preset_name], **(steps or {}))
+    unknown = set(variants) - set(VARIANTS)
+    if unknown or not variants:
+        raise SystemExit(f"unknown variants {sorted(unknown)}; expected some of {list(VARIANTS)}")
+    if "sac_bc" in variants and "bc" not in variants:
+        raise SystemExit("sac_bc fine-tunes the bc planner: train bc too")
     t0 = time.time()
-    torch.manual_seed(seed)
-    train = _read_split(data, "train", preset.max_train)
-    if not train:
-        raise SystemExit(f"no train scenes under {data}")
-    test = _read_split(data, "test", preset.eval_scenes) or _read_split(data, "val", preset.eval_scenes)
-    eval_split = "test" if _read_split(data, "test", 1) else "val"
-    if not test:
-        test, eval_split = train[: preset.eval_scenes], "train"
-    cfg = config_for_data(preset, train[0], out.name)
-    log(f"{len(train)} train scenes, {len(test)} {eval_split} scenes; {cfg.name}: M={cfg.bev_tokens}, "
-        f"T={cfg.horizon_steps}, H={cfg.history_steps}")
+    wall: dict[str, float] = {}
 
+    def lap(name: str, since: float) -> float:
+        wall[name] = round(time.time() - since, 1)
+        return time.time()
+
+    torch.manual_seed(seed)
+    n_train = _count_split(data, "train", preset.max_train)
+    if not n_train:
+        raise SystemExit(f"no train scenes under {data}")
+    eval_split = "test" if _count_split(data, "test", 1) else ("val" if _count_split(data, "val", 1) else "train")
+    test = _read_split(data, eval_split, preset.eval_scenes)
+    first = next(_iter_split(data, "train", 1))
+    cfg = config_for_data(preset, first, out.name)
+    log(f"{n_train} train scenes, {len(test)} {eval_split} scenes; {cfg.name}: M={cfg.bev_tokens}, "
+        f"T={cfg.horizon_steps}, H={cfg.history_steps}; variants {list(variants)}")
+
+    t = time.time()
     vq = VQVAE(cfg)
-    frames = np.concatenate([np.concatenate([s.bev, s.bev_future]) for s in train])
-    vq_stats = train_vqvae(cfg, vq, torch.from_numpy(frames.astype(np.float32) / 255.0), preset.vq_steps,
-                           batch=min(64, len(frames)), seed=seed, log=log)
-    sb = SequenceBatch.from_samples(cfg, vq, train, RewardConfig())
-    planner = Planner(cfg)
-    bc_stats = train_planner(planner, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, seed=seed, log=log)
-    metrics = {"constant_velocity": evaluate_baseline(test),
-               "bc": evaluate_planner(cfg, vq, TorchBackend(planner), test)}
-    critics, sac_stats = train_sac_bc(planner, sb, preset.sac_steps, batch=preset.batch, cfg=SACBCConfig(),
-                                      critics=CriticHeads.for_planner(planner), seed=seed, log=log)
-    metrics["sac_bc"] = evaluate_planner(cfg, vq, TorchBackend(planner), test)
+    frames = torch.from_numpy(vq_frames(data, n_train, preset.vq_frames, seed, preset.max_train))
+    vq_stats = train_vqvae(cfg, vq, frames, preset.vq_steps, batch=min(preset.vq_batch, len(frames)), seed=seed,
+                           log=log)
+    del frames
+    t = lap("vqvae", t)
+    sb = sequence_batch(cfg, vq, data, preset.max_train)
+    t = lap("sequences", t)
+    log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
+
+    metrics = {"constant_velocity": evaluate_baseline(test)}
+    planners: dict[str, Planner] = {}
+    losses: dict[str, dict] = {}
+    critics = None
+    for v in variants:
+        if v == "sac_bc":
+            continue
+        torch.manual_seed(seed)  # the same initial weights for every Stage-I variant
+        pl = Planner(cfg)
+        w = BCWeights(bev=0.0) if v == "traj_only" else BCWeights()
+        losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w, seed=seed,
+                                  log=lambda m, v=v: log(f"[{v}] {m}"))
+        t = lap(f"train_{v}", t)
+        planners[v] = pl
+        metrics[v] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
+        t = lap(f"eval_{v}", t)
+    if "sac_bc" in variants:
+        pl = Planner(cfg)
+        pl.load_state_dict(planners["bc"].state_dict())
+        critics, losses["sac_bc"] = train_sac_bc(pl, sb, preset.sac_steps, batch=preset.batch, cfg=SACBCConfig(),
+                                                 critics=CriticHeads.for_planner(pl), seed=seed,
+                                                 log=lambda m: log(f"[sac_bc] {m}"))
+        t = lap("train_sac_bc", t)
+        planners["sac_bc"] = pl
+        metrics["sac_bc"] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
+        t = lap("eval_sac_bc", t)
+    shipped = "sac_bc" if "sac_bc" in planners else list(planners)[-1]
+    planner = planners[shipped]
 
     out.mkdir(parents=True, exist_ok=True)
-    torch.save({"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planner.state_dict(),
-                "critics": critics.state_dict()}, out / "checkpoint.pt")
-    card = {"preset": preset_name, "seed": seed, "data": str(data), "train_scenes": len(train),
-            "eval_split": eval_split, "eval_scenes": len(test), "vq_steps": preset.vq_steps,
-            "bc_steps": preset.bc_steps, "sac_steps": preset.sac_steps, "batch": preset.batch,
-            "vqvae": vq_stats, "bc_final_losses": bc_stats, "sac_bc_final_losses": sac_stats,
-            "mean_logged_reward": float(sb.rewards.mean())}
-    export_model(cfg, vq, planner, out, extra={"training": {k: card[k] for k in ("preset", "train_scenes", "seed")}})
+    ck = {"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planner.state_dict(), "variant": shipped}
+    if critics is not None:
+        ck["critics"] = critics.state_dict()
+    torch.save(ck, out / "checkpoint.pt")
+    card = {"preset": preset_name, "seed": seed, "data": str(data), "train_scenes": n_train,
+            "eval_split": eval_split, "eval_scenes": len(test), "variants": list(variants), "shipped": shipped,
+            "vq_steps": preset.vq_steps, "bc_steps": preset.bc_steps, "sac_steps": preset.sac_steps,
+            "batch": preset.batch, "bc_lr": preset.bc_lr, "vqvae": vq_stats,
+            "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
+            "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
+            "threads": torch.get_num_threads()}
+    info = {k: card[k] for k in ("preset", "train_scenes", "seed")}
+    export_model(cfg, vq, planner, out, extra={"training": {**info, "variant": shipped}})
+    for v, pl in planners.items():
+        if v != shipped:
+            vcfg = replace(cfg, name=f"{cfg.name}-{v.replace('_', '-')}")
+            export_model(vcfg, vq, pl, out / "ablations" / v, extra={"training": {**info, "variant": v}})
+    t = lap("export", t)
     card["parity"] = check_parity(cfg, vq, planner, out, test[: preset.parity_scenes])
     card["open_loop"] = metrics
+    lap("parity", t)
+    card["wall_s"] = wall
     card["elapsed_s"] = round(time.time() - t0, 1)
     (out / "training.json").write_text(json.dumps(card, indent=1) + "\n")
     log(f"done in {card['elapsed_s']} s → {out}; parity {card['parity']}")
@@ -167,8 +269,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--variants", default="bc,sac_bc",
+                    help=f"comma-separated, of {','.join(VARIANTS)} (traj_only for the ablation table)")
+    for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes"):
+        ap.add_argument("--" + k.replace("_", "-"), type=int, default=None, help="override the preset's value")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     a = ap.parse_args(argv)
-    run(a.data, a.out, a.preset, a.seed)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes")
+            if getattr(a, k) is not None}
+    run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over)
 
 
 if __name__ == "__main__":

@@ -48,9 +48,14 @@ class CausalSelfAttention(nn.Module):
         q = q.view(b, s, self.h, self.d).transpose(1, 2)
         k = torch.cat([past_k, k.view(b, s, self.h, self.d).transpose(1, 2)], dim=2)
         v = torch.cat([past_v, v.view(b, s, self.h, self.d).transpose(1, 2)], dim=2)
-        att = (q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(self.d))
-        att = torch.where(mask.unsqueeze(1), att, torch.full_like(att, NEG))
-        y = F.softmax(att, dim=-1) @ v
+        if self.training:
+            # The fused kernel for training (same function; every row attends to itself at least).
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.unsqueeze(1))
+        else:
+            # The explicit form is what the ONNX graph exports and what parity is checked against.
+            att = (q @ k.transpose(-1, -2)) * (1.0 / math.sqrt(self.d))
+            att = torch.where(mask.unsqueeze(1), att, torch.full_like(att, NEG))
+            y = F.softmax(att, dim=-1) @ v
         y = y.transpose(1, 2).reshape(b, s, self.h * self.d)
         return self.proj(y), k, v
 

@@ -179,13 +179,16 @@ class SACBCTrainer:
         # The final hidden states (the planner returns logits only), caught at its last LayerNorm.
         hook = self.planner.ln_f.register_forward_hook(lambda _m, _i, out: kept.append(out))
         try:
+            # The output projection only where a loss is taken: the action slots, then the queries.
+            na = sb.a_pred_pos.numel()
+            at = torch.cat([sb.a_pred_pos, sb.q_pos]).unsqueeze(0).expand(b, -1)
             logits, _, _, aux = self.planner(ids, sb.steps[idx], sb.slots[idx], sb.types[idx], mask,
-                                             *self.planner.empty_cache(b))
+                                             *self.planner.empty_cache(b), at)
         finally:
             hook.remove()
         voc = sb.vocab
-        act_logits = logits[:, sb.a_pred_pos, voc.action_start:voc.action_start + voc.n_actions]
-        bev_logits = logits[:, sb.q_pos, voc.bev_start:voc.bev_start + voc.n_codes]
+        act_logits = logits[:, :na, voc.action_start:voc.action_start + voc.n_actions]
+        bev_logits = logits[:, na:, voc.bev_start:voc.bev_start + voc.n_codes]
         l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (ids[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
         return act_logits, kept[0][:, sb.a_pred_pos], l_bev, aux
 

@@ -42,18 +42,24 @@ def reconstruction_iou(vq: VQVAE, bev: torch.Tensor) -> list[float]:
     return [float(i / u) if u > 0 else 1.0 for i, u in zip(inter, union)]
 
 
+def _as_unit(x: torch.Tensor) -> torch.Tensor:
+    """Rasters as f32 in 0..1: uint8 0/255 frames are converted, float frames pass through."""
+    return x.float() / 255.0 if x.dtype == torch.uint8 else x
+
+
 def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, batch: int = 64,
                 lr: float = 2e-3, seed: int = 0, log=print) -> dict:
-    """frames: f32[N,C,H,W] in 0..1."""
+    """frames: [N,C,H,W], f32 in 0..1 or uint8 0/255 (kept as bytes; batches are converted)."""
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.AdamW(vq.parameters(), lr=lr, weight_decay=1e-4)
     vq.train()
     # Rare channels (centre lines, boxes) would otherwise be drowned by the empty background.
-    pos = frames.mean(dim=(0, 2, 3)).clamp(1e-3, 0.5)
+    probe = _as_unit(frames[torch.randint(0, frames.shape[0], (min(4096, frames.shape[0]),), generator=g)])
+    pos = probe.mean(dim=(0, 2, 3)).clamp(1e-3, 0.5)
     pos_weight = ((1 - pos) / pos).sqrt().view(1, -1, 1, 1)
     for it in range(steps):
         idx = torch.randint(0, frames.shape[0], (batch,), generator=g)
-        x = frames[idx]
+        x = _as_unit(frames[idx])
         if it == 0:
             # Seed the codebook from encoder outputs so that no code starts dead.
             with torch.no_grad():
@@ -72,9 +78,10 @@ def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, b
             log(f"vqvae {it}/{steps} rec {rec.item():.4f} commit {commit.item():.4f} {codebook_stats(codes, cfg.codebook_size)}")
     vq.eval()
     with torch.no_grad():
-        all_codes = torch.cat([vq.encode(frames[i:i + 256]) for i in range(0, frames.shape[0], 256)])
+        all_codes = torch.cat([vq.encode(_as_unit(frames[i:i + 256])) for i in range(0, frames.shape[0], 256)])
     stats = codebook_stats(all_codes, cfg.codebook_size)
-    stats["iou"] = dict(zip(cfg.raster.channels, reconstruction_iou(vq, frames[:512])))
+    stats["iou"] = dict(zip(cfg.raster.channels, reconstruction_iou(vq, _as_unit(frames[:2048]))))
+    stats["frames"] = int(frames.shape[0])
     return stats
 
 
@@ -91,13 +98,13 @@ def scheduled_sampling_p(it: int, steps: int, warmup: float = 0.0, p_max: float 
     return float(min(p_max, p_max * (it - start) / max(steps - 1 - start, 1e-9)))
 
 
-def _encode_frames(vq: VQVAE, frames: np.ndarray) -> np.ndarray:
-    """[N,S,C,h,w] uint8 rasters → [N,S,M] codes."""
-    x = frames.astype(np.float32) / 255.0
-    n, s = x.shape[:2]
+def _encode_frames(vq: VQVAE, frames: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """[N,S,C,h,w] uint8 rasters → [N,S,M] codes (converted to float a chunk at a time)."""
+    n, s = frames.shape[:2]
+    flat = frames.reshape(n * s, *frames.shape[2:])
     with torch.no_grad():
-        flat = torch.from_numpy(x.reshape(n * s, *x.shape[2:]))
-        codes = torch.cat([vq.encode(flat[i:i + 256]) for i in range(0, n * s, 256)])
+        codes = torch.cat([vq.encode(torch.from_numpy(flat[i:i + chunk].astype(np.float32) / 255.0))
+                           for i in range(0, n * s, chunk)])
     return codes.numpy().reshape(n, s, -1)
 
 
@@ -158,6 +165,23 @@ class SequenceBatch:
     def __len__(self) -> int:
         return self.ids.shape[0]
 
+    @classmethod
+    def concat(cls, parts: list["SequenceBatch"]) -> "SequenceBatch":
+        """One batch from several built on the same configuration (e.g. one per shard)."""
+        if not parts:
+            raise ValueError("no parts to concatenate")
+        out = cls.__new__(cls)
+        out.__dict__.update(parts[0].__dict__)
+        out.ids = torch.cat([p.ids for p in parts])
+        out.steps = parts[0].steps[:1].expand_as(out.ids)
+        out.slots = parts[0].slots[:1].expand_as(out.ids)
+        out.types = parts[0].types[:1].expand_as(out.ids)
+        out.actions = torch.cat([p.actions for p in parts])
+        for name in ("future_codes", "rewards"):
+            vals = [getattr(p, name) for p in parts]
+            setattr(out, name, None if any(v is None for v in vals) else torch.cat(vals))
+        return out
+
 
 def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights, p_sample: float,
             g: torch.Generator) -> tuple[torch.Tensor, dict]:
@@ -167,21 +191,24 @@ def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights
     empty = planner.empty_cache(b)
     args = (sb.steps[idx], sb.slots[idx], sb.types[idx], mask, *empty)
     voc = sb.vocab
+    # The output projection runs only where a loss is taken: the queries, then the action slots.
+    nq = sb.q_pos.numel()
+    at = torch.cat([sb.q_pos, sb.a_pred_pos]).unsqueeze(0).expand(b, -1)
     if p_sample > 0:
         # Scheduled sampling (Eq. 6): a gradient-free pass predicts every V and A; each real
         # input token is replaced by the prediction with probability p.
         with torch.no_grad():
-            logits, *_ = planner(ids, *args)
-            pv = logits[:, sb.q_pos, voc.bev_start:voc.bev_start + voc.n_codes].argmax(-1) + voc.bev_start
-            pa = logits[:, sb.a_pred_pos, voc.action_start:voc.action_start + voc.n_actions].argmax(-1) + voc.action_start
+            logits, *_ = planner(ids, *args, at)
+            pv = logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes].argmax(-1) + voc.bev_start
+            pa = logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions].argmax(-1) + voc.action_start
             rv = torch.rand(pv.shape, generator=g) < p_sample
             ra = torch.rand(pa.shape, generator=g) < p_sample
             ids[:, sb.v_target_pos] = torch.where(rv, pv, ids[:, sb.v_target_pos])
             ids[:, sb.a_target_pos] = torch.where(ra, pa, ids[:, sb.a_target_pos])
-    logits, _, _, aux = planner(ids, *args)
+    logits, _, _, aux = planner(ids, *args, at)
     tgt = sb.ids[idx]
-    bev_logits = logits[:, sb.q_pos, voc.bev_start:voc.bev_start + voc.n_codes]
-    act_logits = logits[:, sb.a_pred_pos, voc.action_start:voc.action_start + voc.n_actions]
+    bev_logits = logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes]
+    act_logits = logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions]
     l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (tgt[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
     l_traj = F.cross_entropy(act_logits.reshape(-1, voc.n_actions), (tgt[:, sb.a_target_pos] - voc.action_start).reshape(-1))
     loss = w.traj * l_traj + w.bev * l_bev + w.balance * aux

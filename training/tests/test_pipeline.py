@@ -28,7 +28,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     assert _write_split(data, "train", 0, 3) >= 8
     assert _write_split(data, "test", 20_000_000, 1) >= 3
     out = tmp_path / "models" / "dap-tiny"
-    main(["--data", str(data), "--out", str(out), "--preset", "tiny"])
+    main(["--data", str(data), "--out", str(out), "--preset", "tiny", "--variants", "traj_only,bc,sac_bc"])
     card = json.loads((out / "training.json").read_text())
     man = json.loads((out / "manifest.json").read_text())
     assert man["name"] == "dap-tiny" and man["horizon_steps"] == 8
@@ -36,7 +36,12 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     par = card["parity"]
     assert par["scenes"] == 2 and par["equal"] + par["near_ties"] == 2 and par["equal"] >= 1
     ol = card["open_loop"]
-    for name in ("constant_velocity", "bc", "sac_bc"):
+    assert card["shipped"] == "sac_bc" and man["training"]["variant"] == "sac_bc"
+    for v in ("traj_only", "bc"):
+        abl = json.loads((out / "ablations" / v / "manifest.json").read_text())
+        assert abl["training"]["variant"] == v and abl["name"].startswith("dap-tiny-")
+    assert set(card["wall_s"]) >= {"vqvae", "train_traj_only", "train_bc", "train_sac_bc", "export"}
+    for name in ("constant_velocity", "traj_only", "bc", "sac_bc"):
         assert np.isfinite(ol[name]["ade"]) and "l2_avg" in ol[name] and "collision_rate" in ol[name]
     assert 0.0 <= ol["sac_bc"]["bev_token_acc"] <= 1.0
     for k in ("critic", "actor", "bc", "cql"):
