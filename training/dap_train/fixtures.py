@@ -4,6 +4,8 @@ greedy tokens and logits; shared κ–a tokenizer test vectors.
 
     python -m dap_train.fixtures --model-out ../models/dap-fixture --fixtures-out ../tests/fixtures
     python -m dap_train.fixtures ... --from-checkpoint   # re-export after a code change, no training
+    python -m dap_train.fixtures --model-out ../models/dap-small --fixtures-out ../tests/fixtures/dap-small \
+        --scenes ../data --split test   # parity scenes of a pipeline-trained model, from simulator data
 """
 from __future__ import annotations
 
@@ -114,27 +116,55 @@ def write_fixtures(cfg: ModelConfig, vq: VQVAE, planner: Planner, model_out: Pat
     """Exports the graphs and writes the fixture scenes with the reference decoder's tokens."""
     manifest = export_model(cfg, vq, planner, model_out, extra=card)
     print(f"exported {model_out} ({manifest['model']['parameters']} parameters)")
-    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
     fx = [make_scene(cfg, FIXTURE_SEED_BASE + i)[0] for i in range(N_FIXTURE_SCENES)]
+    write_parity(cfg, vq, planner, model_out, fixtures_out, [(f"fixture-{i:02d}", s) for i, s in enumerate(fx)])
+    (fixtures_out / "action_tokens.json").write_text(json.dumps(action_vectors(cfg, np.random.default_rng(7))) + "\n")
+
+
+def write_parity(cfg: ModelConfig, vq: VQVAE, planner: Planner, model_dir: Path, fixtures_out: Path,
+                 scenes: list[tuple[str, object]]) -> None:
+    """parity.json and parity_logits.f32 under `fixtures_out`: `scenes` ((id, decode.Scene)) with
+    the PyTorch reference decoder's greedy tokens and logits for the exported `model_dir`."""
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+    fx = [s for _, s in scenes]
     codes = encode_scene_codes(vq, fx)
     dec = decode(TorchBackend(planner), lay, tok, fx, codes)
     fixtures_out.mkdir(parents=True, exist_ok=True)
     logits = bytearray()
     out = []
-    for i, (s, d) in enumerate(zip(fx, dec)):
-        j = scene_to_json(s, f"fixture-{i:02d}", cfg)
+    for i, ((sid, s), d) in enumerate(zip(scenes, dec)):
+        j = scene_to_json(s, sid, cfg)
         j["expected"] = {"history_codes": codes[i].tolist(), "bev_tokens": d.bev_tokens.tolist(),
                          "action_tokens": d.action_tokens.tolist(), "min_margin": d.min_margin}
         out.append(j)
         logits += d.bev_logits.astype("<f4").tobytes() + d.action_logits.astype("<f4").tobytes()
-        print(f"fixture-{i:02d}: actions {d.action_tokens.tolist()} min top-2 margin {d.min_margin:.2e}")
+        print(f"{sid}: actions {d.action_tokens.tolist()} min top-2 margin {d.min_margin:.2e}")
     (fixtures_out / "parity.json").write_text(json.dumps({
-        "model_dir": str(model_out.name), "planner_sha256": manifest["graphs"]["planner"]["sha256"],
+        "model_dir": str(model_dir.name), "planner_sha256": manifest["graphs"]["planner"]["sha256"],
         "logits_file": "parity_logits.f32",
         "logits_layout": "per scene: bev f32[T,M,K] then action f32[T,A], little-endian",
         "scenes": out}, indent=1) + "\n")
     (fixtures_out / "parity_logits.f32").write_bytes(bytes(logits))
-    (fixtures_out / "action_tokens.json").write_text(json.dumps(action_vectors(cfg, np.random.default_rng(7))) + "\n")
+
+
+def simulator_scenes(data: Path, split: str, n: int) -> list[tuple[str, object]]:
+    """`n` scenes of a generated split, spread over its scenario families (round robin)."""
+    from .data.scene_format import read_scenes, shard_paths
+
+    by_family: dict[str, list] = {}
+    for p in shard_paths(data, split):
+        for s in read_scenes(p):
+            by_family.setdefault(s.family, []).append(s)
+        if sum(min(len(v), n) for v in by_family.values()) >= n * max(len(by_family), 1) and len(by_family) >= 4:
+            break
+    picked, i = [], 0
+    while len(picked) < n and any(i < len(v) for v in by_family.values()):
+        for fam in sorted(by_family):
+            if i < len(by_family[fam]) and len(picked) < n:
+                picked.append(by_family[fam][i * 7 % len(by_family[fam])])
+        i += 1
+    return [(s.scene_id, s.to_scene()) for s in picked]
 
 
 def main() -> None:
@@ -148,7 +178,17 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--from-checkpoint", action="store_true",
                     help="re-export and regenerate the fixtures from model-out/checkpoint.pt, without training")
+    ap.add_argument("--scenes", type=Path, default=None,
+                    help="with --from-checkpoint: parity scenes from this generated data folder (its --split) "
+                         "for a pipeline-trained model, whose graphs are kept as they are")
+    ap.add_argument("--split", default="test")
     a = ap.parse_args()
+    if a.scenes is not None:
+        from .pipeline import load_model
+
+        cfg, vq, planner = load_model(a.model_out)
+        write_parity(cfg, vq, planner, a.model_out, a.fixtures_out, simulator_scenes(a.scenes, a.split, N_FIXTURE_SCENES))
+        return
     if a.from_checkpoint:
         cfg, vq, planner = load_checkpoint(a.model_out)
         card = json.loads((a.model_out / "training.json").read_text())

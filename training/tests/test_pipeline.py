@@ -46,6 +46,13 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     assert 0.0 <= ol["sac_bc"]["bev_token_acc"] <= 1.0
     for k in ("critic", "actor", "bc", "cql"):
         assert np.isfinite(card["sac_bc_final_losses"][k])
+    # The model card is rendered from the run's record.
+    from dap_train import model_card
+
+    model_card.main([str(out)])
+    text = (out / "MODEL_CARD.md").read_text()
+    assert "| constant velocity |" in text and "DAP traj-only" in text and "L2@4s" in text
+    assert f"{card['train_scenes']:,} training scenes" in text
     cfg, vq, pl = load_model(out)
     assert cfg.name == "dap-tiny" and cfg.horizon_steps == 8
     # The evaluation command on the saved model.

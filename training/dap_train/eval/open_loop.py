@@ -148,13 +148,28 @@ def future_codes(vq, samples) -> np.ndarray:
     return _encode_frames(vq, np.stack([s.bev_future for s in samples]))
 
 
+def _with_families(trajs, samples, bev_pred=None, bev_gt=None) -> dict:
+    """evaluate() over all scenes, plus `by_family`: the same per scenario family."""
+    out = evaluate(trajs, samples, bev_pred, bev_gt)
+    fams = sorted({getattr(s, "family", "") for s in samples})
+    if len(fams) > 1:
+        out["by_family"] = {}
+        for f in fams:
+            idx = [i for i, s in enumerate(samples) if s.family == f]
+            sub = [samples[i] for i in idx]
+            out["by_family"][f] = evaluate(np.asarray(trajs)[idx], sub,
+                                           None if bev_pred is None else np.asarray(bev_pred)[idx],
+                                           None if bev_gt is None else np.asarray(bev_gt)[idx])
+    return out
+
+
 def evaluate_planner(cfg, vq, backend, samples) -> dict:
     poses, bev = planner_predictions(cfg, vq, backend, samples)
-    return evaluate(poses, samples, bev, future_codes(vq, samples))
+    return _with_families(poses, samples, bev, future_codes(vq, samples))
 
 
 def evaluate_baseline(samples) -> dict:
-    return evaluate(np.stack([constant_velocity(s) for s in samples]), samples)
+    return _with_families(np.stack([constant_velocity(s) for s in samples]), samples)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,0 +1,153 @@
+"""Writes MODEL_CARD.md of a pipeline-trained model from what the run recorded.
+
+    python -m dap_train.model_card models/dap-small [--latency bench.json] [--closed-loop table.md]
+        [--data-info DATA/train.json] [--notes notes.md]
+
+Every figure in the card comes from a file: OUT/training.json (the pipeline's record: data,
+steps, wall times, VQ-VAE statistics, open-loop metrics of every variant and of constant
+velocity), OUT/manifest.json (architecture, parameters, FLOPs), the `dap-cli bench --json`
+summary of the Rust server on this model (--latency), a closed-loop table (--closed-loop) and
+hand-written notes (--notes: known limits and deviations), included verbatim.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+LABELS = {"constant_velocity": "constant velocity", "traj_only": "DAP traj-only (no BEV loss)",
+          "bc": "DAP BC (Stage I)", "sac_bc": "DAP SAC-BC (Stage II)"}
+COLUMNS = [("l2_1s", "L2@1s"), ("l2_2s", "L2@2s"), ("l2_3s", "L2@3s"), ("l2_4s", "L2@4s"),
+           ("l2_avg_1s", "avg@1s"), ("l2_avg_2s", "avg@2s"), ("l2_avg_3s", "avg@3s"), ("l2_avg_4s", "avg@4s"),
+           ("ade", "ADE"), ("fde", "FDE")]
+
+
+def _f(v, pct: bool = False) -> str:
+    if v is None:
+        return "–"
+    return f"{100 * v:.1f}%" if pct else f"{v:.2f}"
+
+
+def metrics_table(ol: dict, order: list[str]) -> str:
+    head = ["planner"] + [c for _, c in COLUMNS] + ["collision", "off-road", "BEV token acc."]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in order:
+        m = ol.get(name)
+        if m is None:
+            continue
+        cells = [LABELS.get(name, name)] + [_f(m.get(k)) for k, _ in COLUMNS]
+        cells += [_f(m.get("collision_rate"), True), _f(m.get("offroad_rate"), True),
+                  _f(m.get("bev_token_acc"), True)]
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def family_table(ol: dict, order: list[str]) -> str:
+    fams = sorted({f for n in order for f in ol.get(n, {}).get("by_family", {})})
+    if not fams:
+        return ""
+    head = ["planner"] + [f"{f} L2@4s" for f in fams] + [f"{f} collision" for f in fams]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in order:
+        bf = ol.get(name, {}).get("by_family")
+        if not bf:
+            continue
+        cells = [LABELS.get(name, name)] + [_f(bf.get(f, {}).get("l2_4s")) for f in fams]
+        cells += [_f(bf.get(f, {}).get("collision_rate"), True) for f in fams]
+        rows.append("| " + " | ".join(cells) + " |")
+    counts = ", ".join(f"{f} {ol[order[0]]['by_family'][f]['scenes']}" for f in fams
+                       if f in ol.get(order[0], {}).get("by_family", {}))
+    return "\n".join(rows) + (f"\n\nScenes per family: {counts}." if counts else "")
+
+
+def render(out: Path, latency: Path | None = None, closed_loop: Path | None = None, data_info: Path | None = None,
+           notes: Path | None = None) -> str:
+    card = json.loads((out / "training.json").read_text())
+    man = json.loads((out / "manifest.json").read_text())
+    m = man["model"]
+    ol = card["open_loop"]
+    order = ["constant_velocity"] + [v for v in ("traj_only", "bc", "sac_bc") if v in ol]
+    shipped = card.get("shipped", "sac_bc")
+    cv4, dap4 = ol["constant_velocity"]["l2_4s"], ol[shipped]["l2_4s"]
+    wall = card.get("wall_s", {})
+    lines = [f"# {man['name']} {man['version']}", ""]
+    lines += [f"DAP planner ({LABELS.get(shipped, shipped)}), trained by `dap_train.pipeline` on highway-env scenes. "
+              f"{m['parameters']:,} parameters: {m['n_layers']} layers, d_model {m['d_model']}, {m['n_heads']} heads, "
+              f"{m['n_experts']} experts (top-{m['expert_top_k']}) of width {m['d_expert']}; VQ-VAE codebook "
+              f"K = {man['codebook_size']}, M = {man['bev_tokens_per_step']} BEV tokens per step; "
+              f"H = {man['history_steps']} history frames, T = {man['horizon_steps']} steps of {man['dt_s']} s; "
+              f"{man['vocab']['action'][1]} κ–a action tokens ({len(man['actions']['kappa_centers'])} curvature × "
+              f"{len(man['actions']['accel_centers'])} acceleration bins). "
+              f"{m['flops_per_plan'] / 1e9:.2f} GFLOP per greedy plan (active experts).", ""]
+    lines += ["## Data", ""]
+    d = f"{card['train_scenes']:,} training scenes from `{card['data']}`; metrics on {card['eval_scenes']:,} " \
+        f"scenes of the `{card['eval_split']}` split (held out by seed)."
+    if data_info and data_info.exists():
+        info = json.loads(data_info.read_text())
+        fam = info.get("families") or info.get("by_family")
+        if fam:
+            d += " Train scenes per family: " + ", ".join(f"{k} {v:,}" for k, v in fam.items()) + "."
+    lines += [d + " The generator, the scenario families and the splits are described in `docs/DATA.md`.", ""]
+    lines += ["## Training", ""]
+    lines += ["```sh", "cd training",
+              f"$DAP_VENV/bin/python -m dap_train.pipeline --data {card['data']} --out ../models/{man['name']} "
+              f"--preset {card['preset']} --variants {','.join(card.get('variants', ['bc', 'sac_bc']))}"
+              + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch")),
+              "```", ""]
+    lines += [f"VQ-VAE {card['vq_steps']} steps; each Stage-I variant {card['bc_steps']} steps of batch "
+              f"{card['batch']} (AdamW, peak lr {card.get('bc_lr', 1e-3)}, cosine decay, weight decay 1e-4, gradient "
+              f"clip 1.0, scheduled sampling p from 0 to 1, MoE balance loss); SAC-BC {card['sac_steps']} steps "
+              f"on the BC planner. Seed {card['seed']}, {card.get('threads', '?')} torch threads (CPU).", ""]
+    if wall:
+        lines += ["Wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items())
+                  + f"; total {card['elapsed_s'] / 60:.1f} min.", ""]
+    vq = card["vqvae"]
+    lines += [f"VQ-VAE on {vq.get('frames', '?'):,} frames: perplexity {vq['perplexity']:.1f}, "
+              f"{vq['dead_codes']} dead codes of {man['codebook_size']}; reconstruction IoU "
+              + ", ".join(f"{k} {v:.2f}" for k, v in vq["iou"].items()) + ".", ""]
+    lines += ["## Open-loop metrics", ""]
+    lines += [f"`{card['eval_split']}` split, {card['eval_scenes']:,} scenes; metres for L2/ADE/FDE (`L2@h` at the "
+              "step, `avg@h` the ST-P3 mean up to h); the definitions are in `dap_train/eval/open_loop.py`. "
+              "Planner rows are the greedy decode in PyTorch, before post-tuning.", ""]
+    lines += [metrics_table(ol, order), ""]
+    gain = 1 - dap4 / cv4 if cv4 else float("nan")
+    lines += [f"L2 at 4 s: {dap4:.2f} m against {cv4:.2f} m for constant velocity, "
+              f"a {abs(100 * gain):.0f}% {'reduction' if gain >= 0 else 'increase'} "
+              f"(the target is a 30% reduction).", ""]
+    ft = family_table(ol, order)
+    if ft:
+        lines += ["Per scenario family:", "", ft, ""]
+    if latency and latency.exists():
+        b = json.loads(latency.read_text())
+        lines += ["## Serving latency", ""]
+        lines += [f"The Rust server (`dap-server`) on this model, `dap-cli bench` at concurrency "
+                  f"{b.get('concurrency', 1)}, {b.get('requests', '?')} requests: "
+                  + ", ".join(f"{k} {v}" for k, v in b.items() if k not in ("concurrency", "requests")
+                              and not isinstance(v, (dict, list))) + ".", ""]
+    if closed_loop and closed_loop.exists():
+        lines += ["## Closed-loop", "", closed_loop.read_text().strip(), ""]
+    par = card["parity"]
+    lines += ["## Parity", "", f"Greedy tokens of the exported planner in ONNX Runtime against PyTorch on "
+              f"{par['scenes']} scenes: {par['equal']} equal, {par['near_ties']} near ties; max |Δ action logit| "
+              f"{par['max_action_logit_diff']:.1e}. The Rust server's parity test on this model is "
+              "`tests/e2e_server.rs` (fixtures in `tests/fixtures/dap-small/`).", ""]
+    if notes and notes.exists():
+        lines += [notes.read_text().strip(), ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("model", type=Path)
+    ap.add_argument("--latency", type=Path)
+    ap.add_argument("--closed-loop", type=Path)
+    ap.add_argument("--data-info", type=Path)
+    ap.add_argument("--notes", type=Path)
+    a = ap.parse_args(argv)
+    text = render(a.model, a.latency, a.closed_loop, a.data_info, a.notes)
+    (a.model / "MODEL_CARD.md").write_text(text)
+    print(f"wrote {a.model / 'MODEL_CARD.md'}")
+
+
+if __name__ == "__main__":
+    main()
