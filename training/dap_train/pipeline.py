@@ -59,8 +59,9 @@ PRESETS = {
                               n_experts=2, expert_top_k=1, d_expert=32),
                    vq_steps=40, bc_steps=12, sac_steps=6, batch=4, eval_scenes=8, parity_scenes=2),
     # The shipped default: the 2-layer, 128-wide MoE planner (ModelConfig's defaults), sized for a
-    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 2 h of two cores.
-    "small": Preset(model={}, vq_steps=3000, bc_steps=1400, sac_steps=500, batch=32, eval_scenes=4000,
+    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 80 min of two cores
+    # (traj_only, bc and sac_bc together), a fraction of an epoch of 50 000 scenes.
+    "small": Preset(model={}, vq_steps=1200, bc_steps=500, sac_steps=200, batch=32, eval_scenes=1000,
                     parity_scenes=8),
 }
 

@@ -78,7 +78,8 @@ def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, b
             log(f"vqvae {it}/{steps} rec {rec.item():.4f} commit {commit.item():.4f} {codebook_stats(codes, cfg.codebook_size)}")
     vq.eval()
     with torch.no_grad():
-        all_codes = torch.cat([vq.encode(_as_unit(frames[i:i + 256])) for i in range(0, frames.shape[0], 256)])
+        n = min(frames.shape[0], 20_000)  # usage statistics on up to 20 000 frames
+        all_codes = torch.cat([vq.encode(_as_unit(frames[i:min(i + 256, n)])) for i in range(0, n, 256)])
     stats = codebook_stats(all_codes, cfg.codebook_size)
     stats["iou"] = dict(zip(cfg.raster.channels, reconstruction_iou(vq, _as_unit(frames[:2048]))))
     stats["frames"] = int(frames.shape[0])

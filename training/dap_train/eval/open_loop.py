@@ -124,7 +124,7 @@ def evaluate(trajs, samples, bev_pred=None, bev_gt=None) -> dict:
     return out
 
 
-def planner_predictions(cfg, vq, backend, samples, batch: int = 16):
+def planner_predictions(cfg, vq, backend, samples, batch: int = 64):
     """Greedy decode (decode.decode) of `samples`: ([B,T,3] poses, [B,T,M] BEV tokens)."""
     from ..action_tokens import ActionTokenizer
     from ..decode import decode, encode_scene_codes
