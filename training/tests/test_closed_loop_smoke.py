@@ -1,0 +1,107 @@
+"""Closed loop end to end: highway-env drives the real dap-server (release binary, fixture model)
+over PlanStream for a few short episodes, and a scripted planner that drives into a car scores
+NC = 0."""
+import json
+import math
+import socket
+import subprocess
+import time
+
+import pytest
+
+from conftest import ROOT
+from dap_eval import closed_loop, table
+from dap_eval.planners import ConstantVelocity, DapServer, Rammer, model_info
+from dap_eval.sim import run_episode
+from dap_train.config import RasterSpec
+
+SERVER = ROOT / "target" / "release" / "dap-server"
+FINITE = ("pdms", "nc", "dac", "ttc", "ep", "c", "progress_m", "mean_speed", "collision", "completed")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server():
+    if not SERVER.exists():
+        pytest.skip(f"{SERVER} is missing: build it with `cargo build --release` (scripts/test.sh does)")
+    addr = f"127.0.0.1:{free_port()}"
+    p = subprocess.Popen([SERVER, "--addr", addr, "--metrics-addr", f"127.0.0.1:{free_port()}",
+                          "--model-dir", ROOT / "models" / "dap-fixture"], stdout=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while True:
+            assert p.poll() is None, "dap-server exited"
+            try:
+                model_info(addr, timeout=1.0)
+                break
+            except Exception:
+                assert time.time() - t0 < 60, "dap-server did not answer GetModelInfo in 60 s"
+                time.sleep(0.2)
+        yield addr
+    finally:
+        p.kill()
+        p.wait()
+
+
+def test_closed_loop_runner_on_the_fixture_model(server, tmp_path):
+    args = closed_loop.parser().parse_args(
+        ["--planner", "dap", "--server", server, "--label", "dap-fixture", "--episodes", "1", "--max-seconds", "3",
+         "--workers", "2", "--out", str(tmp_path), "--quiet"])
+    summary = closed_loop.run(args)
+    assert summary["errors"] == 0, (tmp_path / "dap-fixture" / "episodes.jsonl").read_text()
+    recs = [json.loads(x) for x in (tmp_path / "dap-fixture" / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["family"] for r in recs) == ["highway", "intersection", "merge", "roundabout"]
+    for r in recs:
+        for k in FINITE:
+            assert math.isfinite(r[k]), (r["family"], k, r[k])
+        assert 0.0 <= r["pdms"] <= 1.0 and r["reference_progress_m"] is not None
+        assert r["plans"] >= 1 and r["plan_latency_ms"] > 0
+    for k in FINITE:
+        assert math.isfinite(summary["overall"][k]), k
+    assert summary["model_info"]["name"] == "dap-fixture"
+    md = table.table({"dap-fixture": recs})
+    assert md.count("\n| dap-fixture | 4 |") == 1
+
+
+def test_stream_plans_are_in_the_ego_frame(server):
+    """On the highway the fixture model plans forward at about the current speed."""
+    p = DapServer(server, label="dap-fixture")
+    seen = []
+    orig = p.plan
+
+    def spy(obs):
+        r = orig(obs)
+        seen.append((float(obs.ego_history[-1, 3]), r))
+        return r
+
+    p.plan = spy
+    try:
+        rec = run_episode(p, "highway", 30_000_001, RasterSpec(), max_seconds=2.0)
+    finally:
+        p.close()
+    assert rec["plans"] == len(seen) >= 4
+    for v, plan in seen:
+        assert plan.xyyaw.shape == (8, 3)
+        assert plan.t[0] == pytest.approx(0.5) and plan.t[-1] == pytest.approx(4.0)
+        assert 0.5 * v * 0.5 < plan.xyyaw[0, 0] < 2.0 * v * 0.5 + 1.0
+        assert abs(plan.xyyaw[0, 1]) < 1.0
+
+
+def test_a_planner_that_drives_into_a_car_scores_nc_zero():
+    rec = run_episode(Rammer(), "highway", 30_000_002, RasterSpec(), max_seconds=8.0, reference_progress_m=100.0)
+    assert rec["end"] == "collision" and rec["collision"] == 1.0
+    assert rec["collision_detail"]["at_fault"] and rec["collision_detail"]["other"] == "vehicle"
+    assert rec["nc"] == 0.0 and rec["pdms"] == 0.0
+
+
+def test_constant_velocity_on_a_straight_highway_keeps_its_lane():
+    rec = run_episode(ConstantVelocity(), "highway", 30_000_000, RasterSpec(), max_seconds=4.0,
+                      reference_progress_m=None)
+    assert rec["dac"] == 1.0 and rec["end"] == "time_limit"
+    assert rec["progress_m"] > 3.5 * rec["mean_speed"] * 0.9
+    assert math.isnan(rec["ep"])  # no reference: EP (and PDMS) undefined, not guessed
