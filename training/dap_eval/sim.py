@@ -85,12 +85,20 @@ class Planner:
 
 
 def route_polyline(network, route: list, lane_id: int) -> np.ndarray:
-    """The route's centre line in the data's world frame: each road of the route on the lane
-    id the route names, or else on the previous one (clamped to the road's lane count)."""
+    """The route's centre line in the data's world frame: the first road on `lane_id`, each
+    later road on the lane the route names, or else on the lane that starts nearest to where
+    the previous one ended (so that the line does not jump across lanes where roads meet)."""
     pts = []
-    for _from, _to, i in route:
+    for k, (_from, _to, i) in enumerate(route):
         n = len(network.graph[_from][_to])
-        lane_id = min(i if i is not None else lane_id, n - 1)
+        if k == 0:
+            lane_id = min(i if i is not None else lane_id, n - 1)
+        elif i is not None:
+            lane_id = min(i, n - 1)
+        else:
+            end = pts[-1][-1]
+            starts = [mirror_xy(network.get_lane((_from, _to, j)).position(0.0, 0.0)) for j in range(n)]
+            lane_id = int(np.argmin([np.hypot(*(s - end)) for s in starts]))
         lane = network.get_lane((_from, _to, lane_id))
         length = float(lane.length)
         if type(lane) is StraightLane:
@@ -199,17 +207,25 @@ def ego_in_one_lane(ego) -> bool:
     return abs(lat) <= max(float(lane.width_at(s)) - float(ego.WIDTH), 0.0) / 2.0 + 0.1
 
 
-def _other_of_collision(road, ego):
-    """The road user the ego collided with: the nearest crashed or hit one."""
-    best, bd = None, float("inf")
-    ex, ey, _ = pose_of(ego)
-    for v in list(road.vehicles) + list(road.objects):
-        if v is ego or not (getattr(v, "crashed", False) or getattr(v, "hit", False)):
-            continue
-        x, y, _ = pose_of(v)
+def _other_of_collision(road, ego, dt: float):
+    """The road user the ego collided with: the nearest one highway-env marked crashed or hit,
+    or else (a collision highway-env resolved by pushing the ego back, as against an
+    obstacle) the nearest whose box touches the ego's grown by its travel in one step."""
+    ex, ey, eyaw = pose_of(ego)
+    grow = 1.0 + abs(float(ego.speed)) * dt
+    grown = np.array([ex, ey, eyaw, float(ego.LENGTH) + 2 * grow, float(ego.WIDTH) + 2 * grow])
+    best, bd, touching = None, float("inf"), []
+    users = [v for v in list(road.vehicles) + list(road.objects) if v is not ego]
+    for v in users:
+        x, y, yaw = pose_of(v)
         d = math.hypot(x - ex, y - ey)
-        if d < bd:
-            best, bd = v, d
+        if getattr(v, "crashed", False) or getattr(v, "hit", False):
+            if d < bd:
+                best, bd = v, d
+        elif M.boxes_overlap(grown, np.array([[x, y, yaw, float(v.LENGTH), float(v.WIDTH)]]))[0]:
+            touching.append((d, v))
+    if best is None and touching:
+        best = min(touching, key=lambda dv: dv[0])[1]
     return best
 
 
@@ -283,7 +299,7 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
                 ttc_bad.append(M.ttc_violation(np.array([x, y, yaw, ego_box[0], ego_box[1]]), spd, others[:, 2:8]))
                 progress_s.append(M.project_on_polyline(route, (x, y), progress_s[-1] if progress_s else None))
                 if ego.crashed:
-                    other = _other_of_collision(road, ego)
+                    other = _other_of_collision(road, ego, dt)
                     if other is not None:
                         ox, oy, oyaw = pose_of(other)
                         kind = M.collision_type(np.array([x, y, yaw, ego_box[0], ego_box[1]]), spd,
