@@ -47,7 +47,8 @@ def _init(args: dict) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     _W["args"] = args
     _W["planner"] = make_planner(args["planner"], server=args.get("server"), label=args.get("label"),
-                                 model=args.get("model", ""), skip_post_tuning=args.get("skip_post_tuning", False))
+                                 model=args.get("model", ""), skip_post_tuning=args.get("skip_post_tuning", False),
+                                 **args.get("sampling", {}))
     _W["expert"] = make_planner("expert")
     _W["raster"] = RasterSpec.from_json(args["raster"])
 
@@ -105,6 +106,20 @@ def summarise(records: list[dict]) -> dict:
 
 
 def run(args) -> dict:
+    """Runs the episodes; with --model-dir, around a dap-server of its own."""
+    if args.planner == "dap" and args.model_dir and not args.server:
+        from .planners import start_server
+
+        proc, args.server = start_server(args.model_dir, args.server_bin)
+        try:
+            return _run_all(args)
+        finally:
+            proc.kill()
+            proc.wait()
+    return _run_all(args)
+
+
+def _run_all(args) -> dict:
     out_root = Path(args.out)
     label = args.label or {"cv": "constant-velocity"}.get(args.planner, args.planner)
     out_dir = out_root / label
@@ -120,10 +135,14 @@ def run(args) -> dict:
     ref_path = Path(args.reference) if args.reference else out_root / "expert" / "episodes.jsonl"
     reference = {} if args.planner == "expert" else load_reference(ref_path, args.max_seconds)
     fams = args.families.split(",") if args.families else list(FAMILIES)
+    sampling = {}
+    if args.num_samples > 1 or args.temperature > 0:
+        sampling = {"num_samples": args.num_samples, "temperature": args.temperature, "top_k": args.top_k,
+                    "top_p": args.top_p}
     jobs = episode_jobs(fams, args.episodes, args.seed_base)
     wargs = {"planner": args.planner, "server": args.server, "label": label, "model": args.model or "",
              "skip_post_tuning": args.skip_post_tuning, "raster": raster, "history_steps": history,
-             "max_seconds": args.max_seconds, "reference": reference}
+             "max_seconds": args.max_seconds, "reference": reference, "sampling": sampling}
     t0 = time.time()
     records = []
     ctx = mp.get_context("spawn")
@@ -140,7 +159,8 @@ def run(args) -> dict:
             f.write(json.dumps(r, allow_nan=True) + "\n")
     summary = summarise(records)
     summary.update({"label": label, "planner": args.planner, "server": args.server, "model_info": info,
-                    "skip_post_tuning": args.skip_post_tuning, "episodes_per_family": args.episodes,
+                    "skip_post_tuning": args.skip_post_tuning, "sampling": sampling or None,
+                    "model_dir": args.model_dir, "episodes_per_family": args.episodes,
                     "seed_base": args.seed_base, "max_seconds": args.max_seconds, "workers": args.workers,
                     "wall_s": round(time.time() - t0, 1), "reference": str(ref_path) if reference else None})
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
@@ -151,10 +171,16 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dap_eval.closed_loop", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--planner", default="dap", choices=["dap", "expert", "cv", "rammer"])
-    p.add_argument("--server", help="HOST:PORT of a dap-server (planner dap)")
+    p.add_argument("--server", help="HOST:PORT of a running dap-server (planner dap)")
+    p.add_argument("--model-dir", help="instead of --server: start dap-server with this model directory for the run")
+    p.add_argument("--server-bin", help="the dap-server binary for --model-dir (default <repo>/target/release/dap-server)")
     p.add_argument("--label", help="row name and output folder (default: the planner's name)")
     p.add_argument("--model", help="model name sent with each request (empty: the server's default)")
     p.add_argument("--skip-post-tuning", action="store_true", help="send skip_post_tuning=true (ablation row)")
+    p.add_argument("--num-samples", type=int, default=0, help="sampled candidates per plan (0/1: greedy, one plan)")
+    p.add_argument("--temperature", type=float, default=0.0, help="sampling temperature (0: greedy)")
+    p.add_argument("--top-k", type=int, default=0)
+    p.add_argument("--top-p", type=float, default=0.0)
     p.add_argument("--episodes", type=int, default=8, help="episodes per family")
     p.add_argument("--families", help="comma-separated subset of " + ",".join(FAMILIES))
     p.add_argument("--seed-base", type=int, default=SEED_BASE)

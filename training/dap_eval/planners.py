@@ -3,6 +3,7 @@ constant velocity, DAP through the gRPC server (one PlanStream session per episo
 scripted planner that drives into the nearest vehicle ahead (for the tests)."""
 from __future__ import annotations
 
+import hashlib
 import math
 import queue
 import sys
@@ -111,6 +112,38 @@ def model_info(server: str, timeout: float = 30.0) -> dict:
                        "orientation": "row0_front_col0_left"}}
 
 
+def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.0):
+    """Starts dap-server (default <repo>/target/release/dap-server) on free loopback ports with
+    `model_dir`; returns (process, "127.0.0.1:PORT") once it answers GetModelInfo."""
+    import socket
+    import subprocess
+    import time
+
+    def free_port() -> int:
+        with socket.socket() as so:
+            so.bind(("127.0.0.1", 0))
+            return so.getsockname()[1]
+
+    exe = Path(binary) if binary else ROOT / "target" / "release" / "dap-server"
+    if not exe.exists():
+        raise FileNotFoundError(f"{exe} is missing: build it with `cargo build --release`")
+    addr = f"127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([str(exe), "--addr", addr, "--metrics-addr", f"127.0.0.1:{free_port()}",
+                             "--model-dir", str(model_dir)], stdout=subprocess.DEVNULL)
+    t0 = time.time()
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"dap-server exited with status {proc.returncode} (model dir {model_dir})")
+        try:
+            model_info(addr, timeout=1.0)
+            return proc, addr
+        except Exception:
+            if time.time() - t0 > timeout:
+                proc.kill()
+                raise RuntimeError(f"dap-server did not answer in {timeout:.0f} s")
+            time.sleep(0.2)
+
+
 class DapServer(Planner):
     """DAP through the server: one PlanStream session per episode. The first message carries
     the H-frame history, every later one the newest ego state and raster; poses are in the
@@ -119,15 +152,18 @@ class DapServer(Planner):
     needs_raster = True
 
     def __init__(self, server: str, label: str = "dap", model: str = "", skip_post_tuning: bool = False,
-                 return_bev_forecast: bool = False, timeout_s: float = 30.0):
+                 return_bev_forecast: bool = False, decode_bev_forecast: bool = False, timeout_s: float = 30.0,
+                 num_samples: int = 0, temperature: float = 0.0, top_k: int = 0, top_p: float = 0.0):
         import grpc
 
         self.pb, pbg = load_stubs()
         self.label = label
         self.model = model
         self.skip_post_tuning = skip_post_tuning
-        self.return_bev_forecast = return_bev_forecast
+        self.return_bev_forecast = return_bev_forecast or decode_bev_forecast
+        self.decode_bev_forecast = decode_bev_forecast
         self.timeout_s = timeout_s
+        self.sampling = dict(num_samples=num_samples, temperature=temperature, top_k=top_k, top_p=top_p)
         self.channel = grpc.insecure_channel(server)
         grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
         self.stub = pbg.PlannerStub(self.channel)
@@ -136,6 +172,8 @@ class DapServer(Planner):
 
     def begin(self, episode_id: str) -> None:
         self.episode_id = episode_id
+        self._tick = 0
+        self._seed = int.from_bytes(hashlib.sha256(episode_id.encode()).digest()[:6], "little")
         self._q = queue.Queue()
         self._first = True
         q = self._q
@@ -169,9 +207,15 @@ class DapServer(Planner):
         else:
             egos = [self._ego(obs.ego_history[-1], obs.t)]
             bevs = [self._raster(obs.bev_history[-1])]
+        self._tick += 1
+        sampling = None
+        if self.sampling["num_samples"] > 1 or self.sampling["temperature"] > 0:
+            # A seed per episode and tick: reproducible, and not the same draw at every tick.
+            sampling = pb.SamplingOptions(seed=self._seed * 1000 + self._tick, **self.sampling)
         req = pb.PlanRequest(scene_id=self.episode_id, command=int(obs.command), ego_history=egos, bev_history=bevs,
-                             skip_post_tuning=self.skip_post_tuning, model=self.model,
-                             return_bev_forecast=self.return_bev_forecast)
+                             skip_post_tuning=self.skip_post_tuning, model=self.model, sampling=sampling,
+                             return_bev_forecast=self.return_bev_forecast,
+                             decode_bev_forecast=self.decode_bev_forecast)
         self._q.put(req)
         resp = next(self._responses)
         pts = resp.trajectory.points
@@ -181,6 +225,10 @@ class DapServer(Planner):
         extra = {"server_ms": round(1e3 * resp.timing.total_s, 3)}
         if self.return_bev_forecast:
             extra["bev_forecast"] = [list(f.tokens) for f in resp.bev_forecast]
+        if self.decode_bev_forecast:
+            extra["bev_forecast_raster"] = [
+                np.frombuffer(f.raster.data, np.uint8).reshape(f.raster.channels, f.raster.height, f.raster.width)
+                for f in resp.bev_forecast]
         return Plan(t, xyyaw, speed, extra)
 
     def end(self) -> None:
@@ -199,7 +247,7 @@ class DapServer(Planner):
 
 
 def make_planner(kind: str, server: str | None = None, label: str | None = None, model: str = "",
-                 skip_post_tuning: bool = False) -> Planner:
+                 skip_post_tuning: bool = False, **sampling) -> Planner:
     if kind == "expert":
         p = Expert()
     elif kind in ("cv", "constant-velocity"):
@@ -209,7 +257,7 @@ def make_planner(kind: str, server: str | None = None, label: str | None = None,
     elif kind == "dap":
         if not server:
             raise ValueError("the dap planner needs --server HOST:PORT")
-        p = DapServer(server, label=label or "dap", model=model, skip_post_tuning=skip_post_tuning)
+        p = DapServer(server, label=label or "dap", model=model, skip_post_tuning=skip_post_tuning, **sampling)
     else:
         raise ValueError(f"unknown planner {kind!r}: expert, cv, dap or rammer")
     if label:

@@ -49,9 +49,11 @@ def server():
 
 
 def test_closed_loop_runner_on_the_fixture_model(server, tmp_path):
+    """Two simulator processes share one server (the runner starts its own with --model-dir)."""
     args = closed_loop.parser().parse_args(
-        ["--planner", "dap", "--server", server, "--label", "dap-fixture", "--episodes", "1", "--max-seconds", "3",
-         "--workers", "2", "--out", str(tmp_path), "--quiet"])
+        ["--planner", "dap", "--model-dir", str(ROOT / "models" / "dap-fixture"), "--server-bin", str(SERVER),
+         "--label", "dap-fixture", "--episodes", "1", "--max-seconds", "3", "--workers", "2", "--out", str(tmp_path),
+         "--quiet"])
     summary = closed_loop.run(args)
     assert summary["errors"] == 0, (tmp_path / "dap-fixture" / "episodes.jsonl").read_text()
     recs = [json.loads(x) for x in (tmp_path / "dap-fixture" / "episodes.jsonl").read_text().splitlines()]
@@ -63,9 +65,18 @@ def test_closed_loop_runner_on_the_fixture_model(server, tmp_path):
         assert r["plans"] >= 1 and r["plan_latency_ms"] > 0
     for k in FINITE:
         assert math.isfinite(summary["overall"][k]), k
-    assert summary["model_info"]["name"] == "dap-fixture"
+    assert summary["model_info"]["name"] == "dap-fixture" and summary["model_dir"].endswith("dap-fixture")
     md = table.table({"dap-fixture": recs})
     assert md.count("\n| dap-fixture | 4 |") == 1
+
+
+def test_sampled_candidates_run_in_closed_loop(server):
+    p = DapServer(server, label="k4", num_samples=4, temperature=1.0)
+    try:
+        rec = run_episode(p, "merge", 30_000_001, RasterSpec(), max_seconds=1.0, reference_progress_m=30.0)
+    finally:
+        p.close()
+    assert rec["plans"] == 2 and math.isfinite(rec["pdms"])
 
 
 def test_stream_plans_are_in_the_ego_frame(server):
@@ -105,3 +116,19 @@ def test_constant_velocity_on_a_straight_highway_keeps_its_lane():
     assert rec["dac"] == 1.0 and rec["end"] == "time_limit"
     assert rec["progress_m"] > 3.5 * rec["mean_speed"] * 0.9
     assert math.isnan(rec["ep"])  # no reference: EP (and PDMS) undefined, not guessed
+
+
+def test_episodes_are_a_function_of_their_seed():
+    a, b = (run_episode(ConstantVelocity(), "merge", 30_000_003, RasterSpec(), max_seconds=3.0, reference_progress_m=50.0)
+            for _ in range(2))
+    for r in (a, b):
+        r.pop("wall_s")
+    assert a == b
+
+
+def test_render_writes_a_strip(server, tmp_path):
+    pytest.importorskip("PIL")
+    from dap_eval.render import render_episode
+
+    d = render_episode(server, "highway", 30_000_000, tmp_path, ticks=2)
+    assert (d / "strip.png").stat().st_size > 0 and (d / "tick-01.png").exists()
