@@ -18,6 +18,7 @@ from .sim import Observation, Plan, Planner
 
 ROOT = Path(__file__).resolve().parents[2]
 HORIZON_STEPS, STEP_S = 8, 0.5
+STREAM_TIMEOUT_S = 1800.0
 
 
 class Expert(Planner):
@@ -185,7 +186,8 @@ class DapServer(Planner):
                     return
                 yield m
 
-        self._responses = self.stub.PlanStream(requests())
+        # A deadline on the whole session, so that a stuck server fails the episode, not the run.
+        self._responses = self.stub.PlanStream(requests(), timeout=STREAM_TIMEOUT_S)
 
     def _ego(self, row, t: float):
         pb = self.pb
