@@ -122,7 +122,7 @@ def test_episodes_are_a_function_of_their_seed():
     a, b = (run_episode(ConstantVelocity(), "merge", 30_000_003, RasterSpec(), max_seconds=3.0, reference_progress_m=50.0)
             for _ in range(2))
     for r in (a, b):
-        r.pop("wall_s")
+        r.pop("wall_s"), r.pop("plan_latency_ms")
     assert a == b
 
 
