@@ -39,7 +39,7 @@ WORKDIR /srv/dap
 # The server looks for the library beside its binary (no ORT_DYLIB_PATH needed).
 COPY --from=ort /opt/libonnxruntime.so.1.31.1 /usr/local/bin/libonnxruntime.so.1.31.1
 COPY --from=build /src/target/release/dap-server /src/target/release/dap-cli /usr/local/bin/
-COPY models/dap-fixture /srv/dap/models/dap-fixture
+COPY models/dap-small /srv/dap/models/dap-small
 COPY deploy/dap.toml /etc/dap/dap.toml
 USER 10001:10001
 # The image's configuration file (listen on all interfaces, the shipped model); Kubernetes mounts

@@ -90,7 +90,7 @@ while read -r _ args; do
   done
 done <<<"$copies"
 for f in usr/local/bin/dap-server usr/local/bin/dap-cli "usr/local/bin/libonnxruntime.so.$ORT_VERSION" \
-         srv/dap/models/dap-fixture/manifest.json etc/dap/dap.toml; do
+         srv/dap/models/dap-small/manifest.json etc/dap/dap.toml; do
   [ -e "$root/$f" ] || fail "/$f missing from the runtime tree"
 done
 say "runtime tree: $(cd "$root" && find . -type f | wc -l) files, $(du -sh "$root" | cut -f1)"

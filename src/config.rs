@@ -108,10 +108,10 @@ impl Default for DrainConfig {
     }
 }
 
-/// The shipped default model: `models/dap-fixture` under the working directory, else under the
+/// The shipped default model: `models/dap-small` under the working directory, else under the
 /// source tree the binary was built from.
 pub fn default_model_dir() -> PathBuf {
-    let rel = Path::new("models").join("dap-fixture");
+    let rel = Path::new("models").join("dap-small");
     if rel.join("manifest.json").is_file() {
         return rel;
     }

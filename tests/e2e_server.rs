@@ -8,10 +8,16 @@ use tonic::Code;
 
 #[tokio::test]
 async fn parity_greedy_tokens_match_the_pytorch_reference() {
-    let server = start(&model_dir(), &[]).await;
+    for (model, fixture_dir) in parity_sets() {
+        greedy_parity(&model, &fixture_dir).await;
+    }
+}
+
+async fn greedy_parity(model: &std::path::Path, fixture_dir: &std::path::Path) {
+    let server = start(model, &[]).await;
     let mut c = PlannerClient::new(server.channel().await);
     let info = c.get_model_info(GetModelInfoRequest {}).await.expect("info").into_inner();
-    let fx = fixtures();
+    let fx = fixtures_in(fixture_dir);
     assert!(fx.scenes.len() >= 4, "need fixture scenes");
     let mut near_ties = Vec::new();
     for s in &fx.scenes {
@@ -39,7 +45,7 @@ async fn parity_greedy_tokens_match_the_pytorch_reference() {
         }
     }
     // Reported, not hidden: scenes whose argmax sits within 1e-3 of a tie still matched above.
-    eprintln!("parity: {} scenes matched; near ties: {near_ties:?}", fx.scenes.len());
+    eprintln!("parity ({}): {} scenes matched; near ties: {near_ties:?}", info.name, fx.scenes.len());
 }
 
 fn sampled(s: &PlanRequest, seed: u64) -> PlanRequest {

@@ -12,11 +12,17 @@ use dap::post_tune::PostTuneConfig;
 
 #[test]
 fn teacher_forced_logits_match_the_reference() {
-    let model = Model::load(&model_dir()).expect("model");
+    for (model, fixture_dir) in parity_sets() {
+        teacher_forced(&model, &fixture_dir);
+    }
+}
+
+fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
+    let model = Model::load(model_dir).expect("model");
     let env = runtime::environment(None).expect("ONNX Runtime");
     let mut ex = Executor::open(&model, env, &SessionOptions { intra_threads: 2, spinning: false }).expect("sessions");
-    let fx = fixtures();
-    let logits_path = root().join("tests/fixtures/parity_logits.f32");
+    let fx = fixtures_in(fixture_dir);
+    let logits_path = fixture_dir.join("parity_logits.f32");
     let raw = std::fs::read(&logits_path).expect("logits file");
     let reference: Vec<f32> = raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     let (t, m, k, a) = (model.layout.t, model.layout.m, model.vocab.n_codes, model.vocab.n_actions);
@@ -58,7 +64,7 @@ fn teacher_forced_logits_match_the_reference() {
         let hist: Vec<i64> = s.expected.as_ref().map(|e| serde_json::from_value(e["history_codes"].clone().into()).expect("codes")).map(|v: Vec<Vec<i64>>| v.concat()).unwrap_or_default();
         assert_eq!(out.history_codes, hist, "{}: VQ-VAE codes of the history", s.scene_id);
     }
-    eprintln!("teacher forcing: max |Δlogit| {worst:e} over {} scenes", fx.scenes.len());
+    eprintln!("teacher forcing ({}): max |Δlogit| {worst:e} over {} scenes", model_dir.display(), fx.scenes.len());
 }
 
 #[test]

@@ -10,7 +10,7 @@ data:
   dap.toml: |
     addr = "0.0.0.0:50051"
     metrics_addr = "0.0.0.0:9090"
-    model_dir = "/srv/dap/models/dap-fixture"
+    model_dir = "/srv/dap/models/dap-small"
 
     [scheduler]
     max_batch_size = 16

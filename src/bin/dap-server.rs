@@ -25,7 +25,7 @@ struct Args {
     /// Prometheus /metrics listen address, key `metrics_addr` [default: 127.0.0.1:9090].
     #[arg(long)]
     metrics_addr: Option<String>,
-    /// Model directory with manifest.json, key `model_dir` [default: models/dap-fixture].
+    /// Model directory with manifest.json, key `model_dir` [default: models/dap-small].
     #[arg(long)]
     model_dir: Option<PathBuf>,
     /// TOML configuration file; the environment (DAP_<KEY>, e.g. DAP_SCHEDULER__LANES) overrides

@@ -21,9 +21,23 @@ pub fn model_dir() -> PathBuf {
 }
 
 pub fn fixtures() -> SceneListJson {
-    let p = root().join("tests/fixtures/parity.json");
+    fixtures_in(&root().join("tests/fixtures"))
+}
+
+/// The parity scenes (`parity.json`) of a fixture folder.
+pub fn fixtures_in(dir: &Path) -> SceneListJson {
+    let p = dir.join("parity.json");
     let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// Every model whose parity with the PyTorch reference is checked, with its fixture folder:
+/// the small fixture model and the shipped default model (trained on simulator scenes).
+pub fn parity_sets() -> Vec<(PathBuf, PathBuf)> {
+    vec![
+        (model_dir(), root().join("tests/fixtures")),
+        (root().join("models/dap-small"), root().join("tests/fixtures/dap-small")),
+    ]
 }
 
 pub fn free_port() -> u16 {

@@ -119,11 +119,15 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
         lines += ["Per scenario family:", "", ft, ""]
     if latency and latency.exists():
         b = json.loads(latency.read_text())
+        lat = b.get("latency_ms", {})
         lines += ["## Serving latency", ""]
-        lines += [f"The Rust server (`dap-server`) on this model, `dap-cli bench` at concurrency "
-                  f"{b.get('concurrency', 1)}, {b.get('requests', '?')} requests: "
-                  + ", ".join(f"{k} {v}" for k, v in b.items() if k not in ("concurrency", "requests")
-                              and not isinstance(v, (dict, list))) + ".", ""]
+        lines += [f"The Rust server (`dap-server`, 2 CPU cores, `intra_threads = 2`) on this model, "
+                  f"`dap-cli bench --scenes tests/fixtures/dap-small/parity.json --requests {b.get('requests')} "
+                  f"--concurrency 1` ({b.get('load')}): client latency p50 {lat.get('p50', float('nan')):.1f} ms, "
+                  f"p90 {lat.get('p90', float('nan')):.1f} ms, p99 {lat.get('p99', float('nan')):.1f} ms; server "
+                  f"p50 {b.get('server_total_ms_p50', float('nan')):.1f} ms of which ONNX Runtime "
+                  f"{b.get('runtime_ms_p50', float('nan')):.1f} ms; {b.get('plans_per_s', float('nan')):.1f} plans/s, "
+                  f"{b.get('errors')} errors. The target is 40 ms or less at batch 1.", ""]
     if closed_loop and closed_loop.exists():
         lines += ["## Closed-loop", "", closed_loop.read_text().strip(), ""]
     par = card["parity"]
