@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from .action_tokens import ActionTokenizer
-from .config import ActionSpec, ModelConfig, RasterSpec
+from .config import ActionSpec, ModelConfig, RasterSpec, paper_scale
 from .decode import OrtBackend, TorchBackend, decode, encode_scene_codes
 from .eval.open_loop import evaluate_baseline, evaluate_planner
 from .export import export_model
@@ -54,6 +54,9 @@ class Preset:
     vq_batch: int = 64
 
 
+PAPER_KEYS = ("codebook_size", "code_dim", "vq_channels", "n_layers", "n_heads", "d_model", "n_experts",
+              "expert_top_k", "d_expert")
+
 PRESETS = {
     "tiny": Preset(model=dict(codebook_size=32, code_dim=8, vq_channels=(8, 8, 8), n_layers=1, n_heads=2, d_model=32,
                               n_experts=2, expert_top_k=1, d_expert=32),
@@ -63,6 +66,10 @@ PRESETS = {
     # (traj_only, bc and sac_bc together), a fraction of an epoch of 50 000 scenes.
     "small": Preset(model={}, vq_steps=1200, bc_steps=500, sac_steps=200, batch=32, eval_scenes=1000,
                     parity_scenes=8),
+    # The paper's scale (config.paper_scale, ~120 M parameters), for a GPU: the same command and
+    # code; the paper's learning rate. Not trained here.
+    "paper": Preset(model={k: getattr(paper_scale(), k) for k in PAPER_KEYS}, vq_steps=20_000, bc_steps=100_000,
+                    sac_steps=20_000, batch=64, bc_lr=1e-4, eval_scenes=4000, parity_scenes=8, vq_frames=600_000),
 }
 
 # Stage-I/II variants that `run` can train on the same data and budget (the ablation table):

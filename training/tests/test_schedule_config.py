@@ -53,3 +53,14 @@ def test_sequence_batch_takes_future_rasters_as_bev_targets(tiny_cfg):
     plain = SequenceBatch(cfg, vq, scenes, futs)
     assert plain.future_codes is None and plain.rewards is None
     assert torch.equal(plain.actions, sb.actions)
+
+
+def test_paper_preset_trains_the_paper_scale_model():
+    from dataclasses import replace
+
+    from dap_train.pipeline import PRESETS
+
+    cfg = replace(ModelConfig(), **PRESETS["paper"].model)
+    cfg.validate()
+    assert planner_parameter_count(cfg) == planner_parameter_count(paper_scale())
+    assert PRESETS["paper"].bc_lr == 1e-4
