@@ -10,9 +10,9 @@
 //! dropped from the queue and from running cohorts, freeing their rows.
 mod queue;
 
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;
 use std::time::Instant;
-
 
 use crate::config::{BatchingMode, SchedulerConfig};
 use crate::engine::graphs::SessionOptions;
@@ -107,8 +107,36 @@ struct Lane {
     turn: usize,
 }
 
+/// The message of a caught panic.
+fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_default()
+}
+
+/// Runs engine code with a panic turned into an error: only the batch it hit fails, and the
+/// lane, its sessions and the queue behind it keep serving.
+fn contain<T>(what: &str, f: impl FnOnce() -> Result<T, String>) -> Result<T, String> {
+    catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|p| Err(format!("{what} panicked: {}", panic_message(&*p))))
+}
+
 impl Lane {
+    /// Serves until the queue is closed and drained. A panic outside the contained engine
+    /// calls fails the running cohorts and restarts the loop; the queued requests stay queued.
     fn run(mut self) {
+        loop {
+            match catch_unwind(AssertUnwindSafe(|| self.serve())) {
+                Ok(()) => return,
+                Err(p) => {
+                    let msg = format!("executor lane panicked: {}", panic_message(&*p));
+                    tracing::error!(error = %msg, "executor lane restarted");
+                    for r in self.active.drain(..) {
+                        fail(r.jobs, &msg);
+                    }
+                }
+            }
+        }
+    }
+
+    fn serve(&mut self) {
         loop {
             let in_flight: usize = self.active.iter().map(Running::rows).sum();
             let cfg = &self.sh.cfg;
@@ -140,7 +168,8 @@ impl Lane {
         }
         let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
         let batch_id = self.sh.next_batch_id();
-        match self.ex.prepare(&self.model, inputs) {
+        let (ex, model) = (&mut self.ex, &self.model);
+        match contain("engine (encode)", || ex.prepare(model, inputs)) {
             Ok(batch) => {
                 self.sh.metrics.batch_size.observe(batch.cohort.rows.len() as f64);
                 self.active.push(Running { batch, jobs: jobs.into_iter().map(Some).collect(), admitted, batch_id });
@@ -172,7 +201,8 @@ impl Lane {
         let i = self.turn % self.active.len();
         self.turn = self.turn.wrapping_add(1);
         let r = &mut self.active[i];
-        let res = self.ex.advance(&self.model, &mut r.batch);
+        let (ex, model) = (&mut self.ex, &self.model);
+        let res = contain("engine (decode)", || ex.advance(model, &mut r.batch));
         if let Err(e) = res {
             let r = self.active.swap_remove(i);
             tracing::error!(error = %e, batch_id = r.batch_id, "batch failed");
@@ -190,8 +220,8 @@ impl Lane {
         let m = &self.sh.metrics;
         let started = r.admitted;
         let (batch_id, jobs) = (r.batch_id, r.jobs);
-        let f = &self.finishing;
-        match self.ex.finish(&self.model, r.batch, &f.post_tune, &f.candidates) {
+        let (ex, model, f) = (&mut self.ex, &self.model, &self.finishing);
+        match contain("engine (finish)", || ex.finish(model, r.batch, &f.post_tune, &f.candidates)) {
             Ok(outs) => {
                 if let Some(o) = outs.first() {
                     m.observe_batch(o.timing.forward_calls);
