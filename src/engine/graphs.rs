@@ -123,6 +123,16 @@ impl Graphs {
     }
 }
 
+/// Err naming the graph and output when any value is NaN or infinite.
+pub fn non_finite(graph: &str, output: &str, v: &[f32]) -> Result<(), String> {
+    let bad = v.iter().filter(|x| !x.is_finite()).count();
+    if bad == 0 {
+        Ok(())
+    } else {
+        Err(format!("{graph}: output {output} has {bad} non-finite values (NaN or Inf) of {}", v.len()))
+    }
+}
+
 fn ort_err(what: &str) -> impl Fn(ort::Error) -> String + '_ {
     move |e| format!("{what}: {e}")
 }
@@ -151,6 +161,7 @@ impl Graphs {
         let (_, data) = v.try_extract_tensor::<f32>().map_err(ort_err("bev_decoder output"))?;
         let data = data.to_vec();
         drop(out);
+        non_finite("bev_decoder", "bev", &data)?;
         let secs = t0.elapsed().as_secs_f64();
         self.observe("bev_decoder", secs);
         Ok((data, secs))
@@ -187,6 +198,9 @@ impl Graphs {
         };
         let (logits, present_key, present_value) = (get("logits")?, get("present_key")?, get("present_value")?);
         drop(out);
+        // A real guard, not a test hook: NaN or Inf logits would be sampled into a garbage
+        // trajectory (argmax and the sampler order NaN arbitrarily), so the batch fails instead.
+        non_finite("planner", "logits", &logits)?;
         let seconds = t0.elapsed().as_secs_f64();
         self.observe("planner", seconds);
         Ok(PlannerOutputs { logits, present_key, present_value, seconds })

@@ -112,6 +112,17 @@ pub struct PlanOutput {
     pub timing: EngineTiming,
 }
 
+/// Err when any value of a trajectory is NaN or infinite, or a speed is negative.
+fn check_finite(what: &str, pts: &[KinematicPoint]) -> Result<(), String> {
+    let ok = |p: &KinematicPoint| {
+        [p.x, p.y, p.yaw, p.speed, p.curvature, p.acceleration].iter().all(|v| v.is_finite()) && p.speed >= 0.0
+    };
+    match pts.iter().position(|p| !ok(p)) {
+        None => Ok(()),
+        Some(i) => Err(format!("{what}: point {i} is not finite or has a negative speed: {:?}", pts[i])),
+    }
+}
+
 /// Seed of candidate k of a request: distinct streams from one request seed.
 fn candidate_seed(seed: u64, k: usize) -> u64 {
     seed.wrapping_add((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
@@ -286,6 +297,9 @@ impl Executor {
                     })
                     .collect()
             };
+            // The last line of defence: never reply with a non-finite trajectory.
+            check_finite("raw trajectory", &raw)?;
+            check_finite("trajectory", &points)?;
             let score = out.log_prob - cc.collision_penalty * hits as f64;
             results[row.scene].candidates.push(Candidate {
                 points,
