@@ -12,7 +12,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let fds = protox::compile([proto], ["proto"])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("dap_descriptor.bin"), fds.encode_to_vec())?;
-    tonic_prost_build::configure().build_server(true).build_client(true).compile_fds(fds)?;
+    // A request that does not decode is INVALID_ARGUMENT, not tonic's INTERNAL (src/service/codec.rs).
+    tonic_prost_build::configure()
+        .build_server(true)
+        .build_client(true)
+        .codec_path("crate::service::codec::DapCodec")
+        .compile_fds(fds)?;
 
     let pin = std::fs::read_to_string("scripts/ort.pin")?;
     let get = |k: &str| {

@@ -1,5 +1,6 @@
 //! gRPC handlers: convert, validate, call the scheduler, convert back. The work lives below.
 pub mod auth;
+pub mod codec;
 pub mod session;
 pub mod status;
 pub mod tls;
