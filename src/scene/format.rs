@@ -3,7 +3,7 @@
 //! bytes left in the file before a buffer of that size is allocated.
 use std::fmt;
 use std::fs::File;
-use std::io::{BufReader, ErrorKind, Read};
+use std::io::{BufReader, Cursor, ErrorKind, Read};
 use std::path::Path;
 
 pub const MAGIC: &[u8; 8] = b"DAPSCENE";
@@ -71,7 +71,7 @@ pub struct RawRecord {
 
 /// Reads the records of one shard in order, holding one at a time.
 pub struct RecordReader {
-    file: BufReader<File>,
+    file: Box<dyn Read + Send>,
     path: String,
     size: u64,
     pos: u64,
@@ -107,7 +107,18 @@ impl RecordReader {
         let err = |m: String| SceneError { file: name.clone(), record: None, message: m };
         let f = File::open(p).map_err(|e| err(format!("cannot open: {e}")))?;
         let size = f.metadata().map_err(|e| err(format!("cannot stat: {e}")))?.len();
-        let mut file = BufReader::new(f);
+        Self::from_reader(name, size, Box::new(BufReader::new(f)))
+    }
+
+    /// A shard held in memory; `name` stands for the file in errors.
+    pub fn from_bytes(name: &str, bytes: Vec<u8>) -> Result<Self, SceneError> {
+        let size = bytes.len() as u64;
+        Self::from_reader(name.to_string(), size, Box::new(Cursor::new(bytes)))
+    }
+
+    /// `size` is the whole shard's length in bytes, against which record lengths are checked.
+    fn from_reader(name: String, size: u64, mut file: Box<dyn Read + Send>) -> Result<Self, SceneError> {
+        let err = |m: String| SceneError { file: name.clone(), record: None, message: m };
         let mut head = [0u8; FILE_HEADER_BYTES as usize];
         let n = read_full(&mut file, &mut head).map_err(|e| err(format!("cannot read: {e}")))?;
         if n < head.len() || &head[..8] != MAGIC {

@@ -257,6 +257,11 @@ impl SceneReader {
         Ok(SceneReader { records: format::RecordReader::open(path)? })
     }
 
+    /// A shard held in memory; `name` stands for the file in errors.
+    pub fn from_bytes(name: &str, bytes: Vec<u8>) -> Result<Self, SceneError> {
+        Ok(SceneReader { records: format::RecordReader::from_bytes(name, bytes)? })
+    }
+
     /// Scene `index` (0-based); the records before it are checked (framing and checksum) but
     /// not decoded.
     pub fn read_index(path: impl AsRef<Path>, index: usize) -> Result<Scene, SceneError> {
