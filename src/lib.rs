@@ -4,6 +4,7 @@ pub mod client;
 pub mod config;
 pub mod engine;
 pub mod error;
+pub mod fuzzing;
 pub mod metrics;
 pub mod post_tune;
 pub mod reload;
