@@ -118,6 +118,16 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
         ("timestamps out of order", |r| r.ego_history.swap(0, 1), "ego_history[0]"),
         ("num_samples 10^6", |r| r.sampling = Some(SamplingOptions { num_samples: 1_000_000, ..Default::default() }), "sampling.num_samples"),
         ("NaN temperature", |r| r.sampling = Some(SamplingOptions { temperature: f32::NAN, ..Default::default() }), "sampling.temperature"),
+        ("infinite temperature", |r| r.sampling = Some(SamplingOptions { temperature: f32::INFINITY, ..Default::default() }), "sampling.temperature"),
+        ("NaN top_p", |r| r.sampling = Some(SamplingOptions { top_p: f32::NAN, ..Default::default() }), "sampling.top_p"),
+        ("infinite top_p", |r| r.sampling = Some(SamplingOptions { top_p: f32::NEG_INFINITY, ..Default::default() }), "sampling.top_p"),
+        ("infinite speed", |r| r.ego_history[2].speed = f64::INFINITY, "ego_history[2].speed"),
+        ("NaN acceleration", |r| r.ego_history[1].acceleration = f64::NAN, "ego_history[1].acceleration"),
+        ("NaN timestamp", |r| r.ego_history[0].t = f64::NAN, "ego_history[0].t"),
+        ("timestamp off the 2 Hz grid", |r| r.ego_history[1].t += 0.2, "ego_history[1].t"),
+        ("negative command", |r| r.command = -1, "command"),
+        ("raster bytes one too many", |r| r.bev_history[3].data.push(0), "bev_history[3]"),
+        ("huge dimensions, empty data", |r| { let b = &mut r.bev_history[1]; b.channels = 1 << 16; b.height = 1 << 16; b.width = 1 << 16; b.data.clear(); }, "bev_history[1]"),
         ("empty message", |r| *r = PlanRequest::default(), "ego_history"),
         ("missing pose", |r| r.ego_history[2].pose = None, "ego_history[2].pose"),
         ("negative speed", |r| r.ego_history[3].speed = -1.0, "ego_history[3].speed"),
@@ -137,12 +147,20 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
     }
     let mut r = good.clone();
     r.model = "no-such-model".into();
-    assert_eq!(c.plan(r).await.expect_err("model").code(), Code::NotFound);
+    let e = c.plan(r).await.expect_err("model");
+    assert_eq!(e.code(), Code::NotFound);
+    assert!(e.message().starts_with("model") && e.message().contains("no-such-model"), "{e:?}");
+    // num_samples 0 means one candidate: a valid request.
+    let mut r = good.clone();
+    r.sampling = Some(SamplingOptions { num_samples: 0, ..Default::default() });
+    let ok = c.plan(r).await.expect("num_samples 0").into_inner();
+    assert!(ok.trajectory.is_some() && ok.candidates.is_empty());
     // Past the configured message limit (4 MiB by default): refused by the transport.
     let mut r = good.clone();
     r.bev_history[0].data = vec![0u8; 5 << 20];
     let e = c.plan(r).await.expect_err("oversized");
-    assert!(matches!(e.code(), Code::ResourceExhausted | Code::OutOfRange), "oversized: {e:?}");
+    assert_eq!(e.code(), Code::OutOfRange, "oversized: {e:?}");
+    assert!(e.message().contains("too large"), "oversized: {e:?}");
     let ok = c.plan(good.clone()).await.expect("after an oversized message");
     assert_eq!(ok.into_inner().scene_id, good.scene_id);
 }
@@ -161,4 +179,81 @@ async fn model_info_describes_the_manifest() {
     assert!(i.parameters > 0 && i.flops_per_plan > 0.0);
     let r = i.raster.expect("raster");
     assert_eq!(r.channels.len(), 5);
+}
+
+/// Passes request bytes through untouched, so that the test can send what no client would.
+mod raw {
+    use prost::bytes::{Buf, BufMut};
+    use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
+    use tonic::Status;
+
+    pub struct Bytes;
+    pub struct Enc;
+    pub struct Dec;
+
+    impl Encoder for Enc {
+        type Item = Vec<u8>;
+        type Error = Status;
+        fn encode(&mut self, item: Vec<u8>, dst: &mut EncodeBuf<'_>) -> Result<(), Status> {
+            dst.put_slice(&item);
+            Ok(())
+        }
+    }
+
+    impl Decoder for Dec {
+        type Item = Vec<u8>;
+        type Error = Status;
+        fn decode(&mut self, src: &mut DecodeBuf<'_>) -> Result<Option<Vec<u8>>, Status> {
+            Ok(Some(src.copy_to_bytes(src.remaining()).to_vec()))
+        }
+    }
+
+    impl Codec for Bytes {
+        type Encode = Vec<u8>;
+        type Decode = Vec<u8>;
+        type Encoder = Enc;
+        type Decoder = Dec;
+        fn encoder(&mut self) -> Enc {
+            Enc
+        }
+        fn decoder(&mut self) -> Dec {
+            Dec
+        }
+    }
+
+    pub async fn plan(ch: tonic::transport::Channel, bytes: Vec<u8>) -> Result<Vec<u8>, Status> {
+        let mut g = tonic::client::Grpc::new(ch);
+        g.ready().await.map_err(|e| Status::unknown(e.to_string()))?;
+        let path = tonic::codegen::http::uri::PathAndQuery::from_static("/dap.v1.Planner/Plan");
+        g.unary(tonic::Request::new(bytes), path, Bytes).await.map(|r| r.into_inner())
+    }
+}
+
+#[tokio::test]
+async fn malformed_protobuf_is_invalid_argument_and_the_server_keeps_serving() {
+    use prost::Message;
+    let server = start(&model_dir(), &[]).await;
+    let ch = server.channel().await;
+    let good = scene_request(&fixtures().scenes[0]);
+    let bytes = good.encode_to_vec();
+    let cases: Vec<(&str, Vec<u8>)> = vec![
+        ("truncated in the middle", bytes[..bytes.len() / 2].to_vec()),
+        ("truncated by one byte", bytes[..bytes.len() - 1].to_vec()),
+        ("a length past the end", vec![0x22, 0xff, 0xff, 0xff, 0xff, 0x0f, 0x00]),
+        ("an invalid wire type", vec![0x0f, 0x01]),
+        ("a varint that never ends", vec![0x10, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff]),
+    ];
+    for (what, b) in cases {
+        let e = raw::plan(ch.clone(), b).await.expect_err(what);
+        assert_eq!(e.code(), Code::InvalidArgument, "{what}: {e:?}");
+        assert!(e.message().starts_with("request: failed to decode"), "{what}: {:?}", e.message());
+        eprintln!("{what}: {}", e.message());
+        let ok = raw::plan(ch.clone(), bytes.clone()).await.unwrap_or_else(|e| panic!("after {what}: {e}"));
+        let resp = dap::proto::PlanResponse::decode(ok.as_slice()).expect("a PlanResponse");
+        assert_eq!(resp.scene_id, good.scene_id);
+    }
+    // Zero bytes are a valid, empty PlanRequest: refused by validation, naming the field.
+    let e = raw::plan(ch.clone(), Vec::new()).await.expect_err("empty");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("ego_history"), "{:?}", e.message());
 }
