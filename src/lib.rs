@@ -4,6 +4,8 @@ pub mod client;
 pub mod config;
 pub mod engine;
 pub mod error;
+#[cfg(feature = "fault-injection")]
+pub mod fault;
 pub mod fuzzing;
 pub mod metrics;
 pub mod post_tune;

@@ -41,6 +41,8 @@ fn teacher_forced_logits_match_the_reference() {
                 actions: serde_json::from_value(exp["action_tokens"].clone()).expect("actions"),
             }),
             record_logits: true,
+            #[cfg(feature = "fault-injection")]
+            fault: None,
             decode_bev: false,
         });
     }

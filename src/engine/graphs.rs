@@ -26,6 +26,9 @@ pub struct Graphs {
     pub planner: Session,
     /// Records each call's duration in `dap_forward_duration_seconds{graph}`.
     pub metrics: Option<Arc<Metrics>>,
+    /// The fault to inject into the next planner calls (tests only).
+    #[cfg(feature = "fault-injection")]
+    pub inject: Option<crate::fault::Fault>,
 }
 
 fn open(env: &ort::environment::Environment, dir: &Path, g: &GraphSpec, opt: &SessionOptions) -> Result<Session, ModelError> {
@@ -89,7 +92,14 @@ impl Graphs {
         check_dims(&p, "input past_key", dims(&planner, true, "past_key"), &kv)?;
         check_dims(&p, "output present_key", dims(&planner, false, "present_key"), &kv)?;
         check_dims(&p, "output logits", dims(&planner, false, "logits"), &[-1, -1, m.vocab.size as i64])?;
-        Ok(Self { bev_encoder, bev_decoder, planner, metrics: None })
+        Ok(Self {
+            bev_encoder,
+            bev_decoder,
+            planner,
+            metrics: None,
+            #[cfg(feature = "fault-injection")]
+            inject: None,
+        })
     }
 }
 
@@ -175,6 +185,10 @@ impl Graphs {
         kv_shape: [usize; 5],
     ) -> Result<PlannerOutputs, String> {
         let t0 = Instant::now();
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = self.inject {
+            f.before_call()?;
+        }
         let (b, s) = (inp.batch as i64, inp.seq as i64);
         let p = kv_shape[3] as i64;
         let bs = vec![b, s];
@@ -196,8 +210,13 @@ impl Graphs {
             let (_, d) = v.try_extract_tensor::<f32>().map_err(ort_err("planner output"))?;
             Ok(d.to_vec())
         };
-        let (logits, present_key, present_value) = (get("logits")?, get("present_key")?, get("present_value")?);
+        #[allow(unused_mut)]
+        let (mut logits, present_key, present_value) = (get("logits")?, get("present_key")?, get("present_value")?);
         drop(out);
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = self.inject {
+            f.after_call(&mut logits);
+        }
         // A real guard, not a test hook: NaN or Inf logits would be sampled into a garbage
         // trajectory (argmax and the sampler order NaN arbitrarily), so the batch fails instead.
         non_finite("planner", "logits", &logits)?;

@@ -67,6 +67,9 @@ pub struct PlanInput {
     pub record_logits: bool,
     /// Decode the best candidate's BEV tokens to probabilities (Candidate::bev_probs).
     pub decode_bev: bool,
+    /// The engine fault this request asks for (tests only).
+    #[cfg(feature = "fault-injection")]
+    pub fault: Option<crate::fault::Fault>,
 }
 
 #[derive(Debug, Clone)]
@@ -234,7 +237,16 @@ impl Executor {
     /// One planner call for every row of the batch.
     pub fn advance(&mut self, model: &Model, b: &mut InFlight) -> Result<(), String> {
         let t0 = Instant::now();
-        b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims())?;
+        #[cfg(feature = "fault-injection")]
+        {
+            self.graphs.inject = b.inputs.iter().find_map(|i| i.fault);
+        }
+        let r = b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims());
+        #[cfg(feature = "fault-injection")]
+        {
+            self.graphs.inject = None;
+        }
+        r?;
         b.decode_s += t0.elapsed().as_secs_f64();
         Ok(())
     }

@@ -119,5 +119,7 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
         forced: None,
         record_logits: false,
         decode_bev: req.decode_bev_forecast,
+        #[cfg(feature = "fault-injection")]
+        fault: crate::fault::Fault::from_scene_id(&req.scene_id),
     })
 }

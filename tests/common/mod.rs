@@ -55,9 +55,14 @@ impl Server {
 }
 
 pub fn server_command(model: &Path, extra: &[&str]) -> (Command, String, String) {
+    server_command_with(Path::new(env!("CARGO_BIN_EXE_dap-server")), model, extra)
+}
+
+/// As `server_command`, for another build of the server binary.
+pub fn server_command_with(bin: &Path, model: &Path, extra: &[&str]) -> (Command, String, String) {
     let addr = format!("127.0.0.1:{}", free_port());
     let metrics_addr = format!("127.0.0.1:{}", free_port());
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dap-server"));
+    let mut cmd = Command::new(bin);
     cmd.args(["--addr", &addr, "--metrics-addr", &metrics_addr, "--model-dir"])
         .arg(model)
         .args(extra)
