@@ -1,0 +1,202 @@
+//! Overload on loopback, bounded in time: the real server's capacity is measured closed-loop,
+//! then 10× that rate is offered open-loop for 30 s. The server must stay up, reject only with
+//! RESOURCE_EXHAUSTED, keep the accepted requests' p99 within what its bounded queue implies,
+//! give its memory back and serve at capacity again within 1 s of the load stopping.
+mod common;
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::*;
+use dap::proto::planner_client::PlannerClient;
+use dap::proto::PlanRequest;
+use tonic::transport::Channel;
+use tonic::Code;
+
+const QUEUE: usize = 16;
+const INFLIGHT: usize = 32;
+const CLIENT_TIMEOUT: Duration = Duration::from_secs(10);
+const OVERLOAD: Duration = Duration::from_secs(30);
+
+/// VmRSS of a process, in bytes.
+fn rss(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let kb = s.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok());
+    kb.expect("VmRSS in /proc/<pid>/status") * 1024
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+fn mib(b: u64) -> f64 {
+    b as f64 / (1 << 20) as f64
+}
+
+async fn plan(ch: Channel, req: PlanRequest) -> (f64, Code) {
+    let mut r = tonic::Request::new(req);
+    r.set_timeout(CLIENT_TIMEOUT);
+    let t0 = Instant::now();
+    let code = match PlannerClient::new(ch).plan(r).await {
+        Ok(_) => Code::Ok,
+        Err(e) => e.code(),
+    };
+    (t0.elapsed().as_secs_f64(), code)
+}
+
+/// `clients` closed loops for `dur`; the completion times (s from the start) and latencies of
+/// the successful requests, and every other code seen.
+async fn closed_loop(chs: &[Channel], reqs: &[PlanRequest], clients: usize, dur: Duration) -> (Vec<(f64, f64)>, Vec<Code>) {
+    let t0 = Instant::now();
+    let tasks: Vec<_> = (0..clients)
+        .map(|i| {
+            let (ch, reqs) = (chs[i % chs.len()].clone(), reqs.to_vec());
+            tokio::spawn(async move {
+                let (mut ok, mut other, mut n) = (Vec::new(), Vec::new(), i);
+                while t0.elapsed() < dur {
+                    let (lat, code) = plan(ch.clone(), reqs[n % reqs.len()].clone()).await;
+                    n += 1;
+                    match code {
+                        Code::Ok => ok.push((t0.elapsed().as_secs_f64(), lat)),
+                        c => other.push(c),
+                    }
+                }
+                (ok, other)
+            })
+        })
+        .collect();
+    let (mut ok, mut other) = (Vec::new(), Vec::new());
+    for t in tasks {
+        let (o, e) = t.await.expect("client task");
+        ok.extend(o);
+        other.extend(e);
+    }
+    (ok, other)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recovers() {
+    let (mut cmd, addr, metrics_addr) = server_command(&model_dir(), &[]);
+    cmd.env("DAP_SCHEDULER__MAX_QUEUE_SIZE", QUEUE.to_string())
+        .env("DAP_SCHEDULER__MAX_INFLIGHT_ROWS", INFLIGHT.to_string())
+        .env("DAP_SCHEDULER__MAX_BATCH_SIZE", "16");
+    let child = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::inherit()).spawn().expect("spawn");
+    let mut server = wait_serving(Server { child, addr, metrics_addr }).await;
+    let pid = server.child.id();
+    let mut chs = Vec::new();
+    for _ in 0..4 {
+        chs.push(server.channel().await);
+    }
+    let reqs: Vec<PlanRequest> = fixtures().scenes.iter().map(scene_request).collect();
+
+    // Warm up, then the baseline memory.
+    let _ = closed_loop(&chs, &reqs, 4, Duration::from_millis(800)).await;
+    let rss_before = rss(pid);
+
+    // Capacity: closed loop with as many clients as a batch has rows.
+    let cap_dur = Duration::from_secs(3);
+    let (ok, other) = closed_loop(&chs, &reqs, 16, cap_dur).await;
+    assert!(other.is_empty(), "closed-loop phase saw errors {other:?}");
+    let capacity = ok.len() as f64 / cap_dur.as_secs_f64();
+    let mut closed: Vec<f64> = ok.iter().map(|o| o.1).collect();
+    closed.sort_by(f64::total_cmp);
+    let service_s = 1.0 / capacity;
+    assert!(capacity > 1.0, "capacity {capacity:.1} req/s");
+
+    // 10× capacity, open loop: requests are sent on schedule whatever the replies do.
+    let rate = 10.0 * capacity;
+    let results: Arc<Mutex<Vec<(f64, Code)>>> = Arc::default();
+    let peak = Arc::new(std::sync::atomic::AtomicU64::new(rss_before));
+    let sampler = {
+        let peak = peak.clone();
+        tokio::spawn(async move {
+            loop {
+                peak.fetch_max(rss(pid), std::sync::atomic::Ordering::Relaxed);
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        })
+    };
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    let mut sent = 0usize;
+    while t0.elapsed() < OVERLOAD {
+        let due = t0 + Duration::from_secs_f64(sent as f64 / rate);
+        tokio::time::sleep_until(due.into()).await;
+        let (ch, req, results) = (chs[sent % chs.len()].clone(), reqs[sent % reqs.len()].clone(), results.clone());
+        tasks.push(tokio::spawn(async move {
+            let r = plan(ch, req).await;
+            results.lock().unwrap_or_else(|p| p.into_inner()).push(r);
+        }));
+        sent += 1;
+    }
+    let offered = sent as f64 / t0.elapsed().as_secs_f64();
+
+    // Recovery: closed loop again from the moment the load stops; the first 0.5 s window at
+    // half the capacity or better must start within 1 s.
+    let (after, after_other) = closed_loop(&chs, &reqs, 16, Duration::from_secs(3)).await;
+    for t in tasks {
+        t.await.expect("open-loop task");
+    }
+    let times: Vec<f64> = after.iter().map(|o| o.0).collect();
+    let recovered_at = (0..=50)
+        .map(|i| i as f64 * 0.05)
+        .find(|w| times.iter().filter(|t| **t >= *w && **t < *w + 0.5).count() as f64 >= 0.5 * capacity * 0.5);
+
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    sampler.abort();
+    let rss_after = rss(pid);
+    let rss_peak = peak.load(std::sync::atomic::Ordering::Relaxed).max(rss_after);
+
+    let results = results.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    let mut accepted: Vec<f64> = results.iter().filter(|r| r.1 == Code::Ok).map(|r| r.0).collect();
+    accepted.sort_by(f64::total_cmp);
+    let rejected = results.iter().filter(|r| r.1 == Code::ResourceExhausted).count();
+    let late = results.iter().filter(|r| r.1 == Code::DeadlineExceeded).count();
+    let unexpected: Vec<Code> = results.iter().map(|r| r.1).filter(|c| !matches!(c, Code::Ok | Code::ResourceExhausted | Code::DeadlineExceeded)).collect();
+    let (p50, p99) = (quantile(&accepted, 0.5), quantile(&accepted, 0.99));
+    // A request accepted at the back of a full queue waits for the queue and the rows in flight
+    // ahead of it, each served at the measured per-request time; then its own batch. Margin 2×.
+    let bound = 2.0 * ((QUEUE + INFLIGHT) as f64 * service_s + quantile(&closed, 0.99));
+    eprintln!(
+        "overload: capacity {capacity:.1} req/s (closed loop, 16 clients, p50 {:.1} ms, p99 {:.1} ms, service {:.1} ms/req)",
+        quantile(&closed, 0.5) * 1e3,
+        quantile(&closed, 0.99) * 1e3,
+        service_s * 1e3
+    );
+    eprintln!(
+        "overload: offered {offered:.1} req/s for {} s ({sent} requests, {:.1}x capacity): accepted {} ({:.1} req/s), rejected RESOURCE_EXHAUSTED {rejected}, deadline {late}, other {}",
+        OVERLOAD.as_secs(),
+        offered / capacity,
+        accepted.len(),
+        accepted.len() as f64 / OVERLOAD.as_secs_f64(),
+        unexpected.len()
+    );
+    eprintln!("overload: accepted p50 {:.1} ms, p99 {:.1} ms (bound {:.1} ms)", p50 * 1e3, p99 * 1e3, bound * 1e3);
+    eprintln!(
+        "overload: RSS before {:.1} MiB, peak {:.1} MiB, after {:.1} MiB; recovered at {recovered_at:?} s after the load stopped ({} ok, {} errors in 3 s)",
+        mib(rss_before),
+        mib(rss_peak),
+        mib(rss_after),
+        after.len(),
+        after_other.len()
+    );
+
+    assert!(server.child.try_wait().expect("wait").is_none(), "the server exited under load");
+    assert!(offered >= 5.0 * capacity, "the client offered only {offered:.1} req/s against a capacity of {capacity:.1}");
+    assert!(unexpected.is_empty(), "codes other than OK, RESOURCE_EXHAUSTED, DEADLINE_EXCEEDED: {unexpected:?}");
+    assert_eq!(late, 0, "accepted requests ran past the {CLIENT_TIMEOUT:?} client deadline");
+    assert!(rejected > 0, "10x capacity was not shed");
+    assert!(!accepted.is_empty(), "nothing was served under overload");
+    assert!(p99 <= bound, "accepted p99 {p99:.3} s exceeds the queue bound {bound:.3} s");
+    let rec = recovered_at.unwrap_or(f64::INFINITY);
+    assert!(rec <= 1.0, "throughput did not recover within 1 s (at {rec} s)");
+    assert!(after_other.is_empty(), "closed-loop requests after the load failed: {after_other:?}");
+    // Bounded memory: the queue caps what is held, and it is given back afterwards.
+    assert!(rss_peak <= rss_before + (256 << 20), "RSS grew from {} to {} MiB", mib(rss_before), mib(rss_peak));
+    assert!(rss_after <= rss_before + (64 << 20), "RSS stayed at {} MiB (baseline {} MiB)", mib(rss_after), mib(rss_before));
+    let mut c = PlannerClient::new(server.channel().await);
+    c.plan(reqs[0].clone()).await.expect("a plan after the overload");
+}
