@@ -153,7 +153,8 @@ pub fn action_tokens(data: &[u8]) {
     match tok.detokenize(&ids, v0) {
         Some(pts) => {
             assert_eq!(pts.len(), ids.len());
-            if v0.is_finite() {
+            // Within the speeds validation accepts; beyond them (1e308 m/s) positions overflow.
+            if v0.is_finite() && v0 <= crate::service::validate::MAX_SPEED {
                 for p in &pts {
                     let all = [p.x, p.y, p.yaw, p.speed, p.curvature, p.acceleration];
                     assert!(all.iter().all(|v| v.is_finite()), "non-finite point {p:?} from {ids:?} at v0 {v0}");

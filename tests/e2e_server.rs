@@ -122,6 +122,8 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
         ("NaN top_p", |r| r.sampling = Some(SamplingOptions { top_p: f32::NAN, ..Default::default() }), "sampling.top_p"),
         ("infinite top_p", |r| r.sampling = Some(SamplingOptions { top_p: f32::NEG_INFINITY, ..Default::default() }), "sampling.top_p"),
         ("infinite speed", |r| r.ego_history[2].speed = f64::INFINITY, "ego_history[2].speed"),
+        ("speed 1e308", |r| r.ego_history[3].speed = 1e308, "ego_history[3].speed"),
+        ("pose 1e9 m away", |r| r.ego_history[0].pose.as_mut().map_or((), |p| p.y = 1e9), "ego_history[0].pose.y"),
         ("NaN acceleration", |r| r.ego_history[1].acceleration = f64::NAN, "ego_history[1].acceleration"),
         ("NaN timestamp", |r| r.ego_history[0].t = f64::NAN, "ego_history[0].t"),
         ("timestamp off the 2 Hz grid", |r| r.ego_history[1].t += 0.2, "ego_history[1].t"),

@@ -9,6 +9,11 @@ use crate::proto::{DrivingCommand, PlanRequest};
 /// Tolerance on history timestamps (s) and on the current pose being the frame origin.
 const T_TOL: f64 = 0.05;
 const ORIGIN_TOL: f64 = 1e-2;
+/// Largest ego speed accepted (m/s): the detokenizer integrates from it, and an absurd speed
+/// would make an absurd (at the extreme, infinite) trajectory.
+pub const MAX_SPEED: f64 = 100.0;
+/// Largest |x|, |y| of a history pose (m): 1.5 s of history at MAX_SPEED is 150 m.
+pub const MAX_COORD: f64 = 1000.0;
 
 fn finite(field: String, v: f64) -> Result<f64, PlanError> {
     if v.is_finite() {
@@ -45,6 +50,11 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
         let f = |name: &str| format!("ego_history[{i}].{name}");
         let p = e.pose.as_ref().ok_or_else(|| PlanError::invalid(f("pose"), "required"))?;
         let (x, y, yaw) = (finite(f("pose.x"), p.x)?, finite(f("pose.y"), p.y)?, finite(f("pose.yaw"), p.yaw)?);
+        for (name, v) in [("pose.x", x), ("pose.y", y)] {
+            if v.abs() > MAX_COORD {
+                return Err(PlanError::invalid(f(name), format!("expected |{name}| <= {MAX_COORD} m, got {v}")));
+            }
+        }
         let t = finite(f("t"), e.t)?;
         let want_t = (i as f64 - (h - 1) as f64) * m.dt_s;
         if (t - want_t).abs() > T_TOL {
@@ -54,8 +64,8 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
             ));
         }
         speed = finite(f("speed"), e.speed)?;
-        if speed < 0.0 {
-            return Err(PlanError::invalid(f("speed"), format!("expected >= 0, got {speed}")));
+        if !(0.0..=MAX_SPEED).contains(&speed) {
+            return Err(PlanError::invalid(f("speed"), format!("expected 0..={MAX_SPEED} m/s, got {speed}")));
         }
         finite(f("acceleration"), e.acceleration)?;
         poses.push([x, y, yaw]);
