@@ -16,7 +16,7 @@ targets=("$@")
 out=bench/out-fuzz
 mkdir -p "$out"
 # Build every target once (address sanitizer, debug assertions on: overflow panics count).
-cargo +nightly fuzz build --debug-assertions "${targets[@]}" >&2
+cargo +nightly fuzz build --debug-assertions >&2
 status=0
 row() { printf "%-14s %12s %10s %8s %8s %6s\n" "$@" | tee -a "$out/summary.txt"; }
 : > "$out/summary.txt"
@@ -30,11 +30,11 @@ for t in "${targets[@]}"; do
       > "$log" 2>&1; then
     status=1
   fi
-  execs=$(awk -F: '/stat::number_of_executed_units/ {gsub(/ /, "", $2); print $2}' "$log" | tail -1)
-  rate=$(awk -F: '/stat::average_exec_per_sec/ {gsub(/ /, "", $2); print $2}' "$log" | tail -1)
+  execs=$(awk '/stat::number_of_executed_units/ {print $2}' "$log" | tail -1)
+  rate=$(awk '/stat::average_exec_per_sec/ {print $2}' "$log" | tail -1)
   cov=$(grep -oE 'cov: [0-9]+' "$log" | tail -1 | awk '{print $2}')
   corpus=$(find "fuzz/corpus/$t" -type f | wc -l)
-  crash=$(grep -cE '^==[0-9]+==|panicked at|deadly signal|out-of-memory|timeout' "$log" || true)
+  crash=$(find "fuzz/artifacts/$t" -type f 2>/dev/null | wc -l)
   row "$t" "${execs:-?}" "${rate:-?}" "$corpus" "${cov:-?}" "$crash"
 done
 exit $status
