@@ -209,7 +209,10 @@ async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recov
     assert!(!accepted.is_empty(), "nothing was served under overload");
     assert!(p99 <= bound, "accepted p99 {p99:.3} s exceeds the queue bound {bound:.3} s");
     let rec = recovered_at.unwrap_or(f64::INFINITY);
-    assert!(rec <= 1.0, "throughput did not recover within 1 s (at {rec} s)");
+    // Within 1 s once the backlog the server had accepted (queue + rows in flight) is served:
+    // at a low capacity that backlog alone takes longer than 1 s.
+    let drain = (QUEUE + INFLIGHT) as f64 * service_s;
+    assert!(rec <= 1.0 + drain, "throughput did not recover within 1 s after the {drain:.2} s backlog (at {rec} s)");
     let bad_after: Vec<_> = after_other.iter().filter(|o| o.1 != Reply::Rejected || o.0 > rec + 0.5).collect();
     assert!(bad_after.is_empty(), "after the load: replies other than OK, or rejections after recovery: {bad_after:?}");
     // Bounded memory: the queue caps what is held, and it is given back afterwards.
