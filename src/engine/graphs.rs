@@ -26,6 +26,9 @@ pub struct Graphs {
     pub planner: Session,
     /// Records each call's duration in `dap_forward_duration_seconds{graph}`.
     pub metrics: Option<Arc<Metrics>>,
+    /// The fault to inject into the next planner calls (tests only).
+    #[cfg(feature = "fault-injection")]
+    pub inject: Option<crate::fault::Fault>,
 }
 
 fn open(env: &ort::environment::Environment, dir: &Path, g: &GraphSpec, opt: &SessionOptions) -> Result<Session, ModelError> {
@@ -89,7 +92,14 @@ impl Graphs {
         check_dims(&p, "input past_key", dims(&planner, true, "past_key"), &kv)?;
         check_dims(&p, "output present_key", dims(&planner, false, "present_key"), &kv)?;
         check_dims(&p, "output logits", dims(&planner, false, "logits"), &[-1, -1, m.vocab.size as i64])?;
-        Ok(Self { bev_encoder, bev_decoder, planner, metrics: None })
+        Ok(Self {
+            bev_encoder,
+            bev_decoder,
+            planner,
+            metrics: None,
+            #[cfg(feature = "fault-injection")]
+            inject: None,
+        })
     }
 }
 
@@ -123,6 +133,16 @@ impl Graphs {
     }
 }
 
+/// Err naming the graph and output when any value is NaN or infinite.
+pub fn non_finite(graph: &str, output: &str, v: &[f32]) -> Result<(), String> {
+    let bad = v.iter().filter(|x| !x.is_finite()).count();
+    if bad == 0 {
+        Ok(())
+    } else {
+        Err(format!("{graph}: output {output} has {bad} non-finite values (NaN or Inf) of {}", v.len()))
+    }
+}
+
 fn ort_err(what: &str) -> impl Fn(ort::Error) -> String + '_ {
     move |e| format!("{what}: {e}")
 }
@@ -151,6 +171,7 @@ impl Graphs {
         let (_, data) = v.try_extract_tensor::<f32>().map_err(ort_err("bev_decoder output"))?;
         let data = data.to_vec();
         drop(out);
+        non_finite("bev_decoder", "bev", &data)?;
         let secs = t0.elapsed().as_secs_f64();
         self.observe("bev_decoder", secs);
         Ok((data, secs))
@@ -164,6 +185,10 @@ impl Graphs {
         kv_shape: [usize; 5],
     ) -> Result<PlannerOutputs, String> {
         let t0 = Instant::now();
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = self.inject {
+            f.before_call()?;
+        }
         let (b, s) = (inp.batch as i64, inp.seq as i64);
         let p = kv_shape[3] as i64;
         let bs = vec![b, s];
@@ -185,8 +210,16 @@ impl Graphs {
             let (_, d) = v.try_extract_tensor::<f32>().map_err(ort_err("planner output"))?;
             Ok(d.to_vec())
         };
-        let (logits, present_key, present_value) = (get("logits")?, get("present_key")?, get("present_value")?);
+        #[allow(unused_mut)]
+        let (mut logits, present_key, present_value) = (get("logits")?, get("present_key")?, get("present_value")?);
         drop(out);
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = self.inject {
+            f.after_call(&mut logits);
+        }
+        // A real guard, not a test hook: NaN or Inf logits would be sampled into a garbage
+        // trajectory (argmax and the sampler order NaN arbitrarily), so the batch fails instead.
+        non_finite("planner", "logits", &logits)?;
         let seconds = t0.elapsed().as_secs_f64();
         self.observe("planner", seconds);
         Ok(PlannerOutputs { logits, present_key, present_value, seconds })

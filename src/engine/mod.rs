@@ -67,6 +67,9 @@ pub struct PlanInput {
     pub record_logits: bool,
     /// Decode the best candidate's BEV tokens to probabilities (Candidate::bev_probs).
     pub decode_bev: bool,
+    /// The engine fault this request asks for (tests only).
+    #[cfg(feature = "fault-injection")]
+    pub fault: Option<crate::fault::Fault>,
 }
 
 #[derive(Debug, Clone)]
@@ -110,6 +113,17 @@ pub struct PlanOutput {
     /// [H*M] BEV codes of the history rasters.
     pub history_codes: Vec<i64>,
     pub timing: EngineTiming,
+}
+
+/// Err when any value of a trajectory is NaN or infinite, or a speed is negative.
+fn check_finite(what: &str, pts: &[KinematicPoint]) -> Result<(), String> {
+    let ok = |p: &KinematicPoint| {
+        [p.x, p.y, p.yaw, p.speed, p.curvature, p.acceleration].iter().all(|v| v.is_finite()) && p.speed >= 0.0
+    };
+    match pts.iter().position(|p| !ok(p)) {
+        None => Ok(()),
+        Some(i) => Err(format!("{what}: point {i} is not finite or has a negative speed: {:?}", pts[i])),
+    }
 }
 
 /// Seed of candidate k of a request: distinct streams from one request seed.
@@ -223,7 +237,16 @@ impl Executor {
     /// One planner call for every row of the batch.
     pub fn advance(&mut self, model: &Model, b: &mut InFlight) -> Result<(), String> {
         let t0 = Instant::now();
-        b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims())?;
+        #[cfg(feature = "fault-injection")]
+        {
+            self.graphs.inject = b.inputs.iter().find_map(|i| i.fault);
+        }
+        let r = b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims());
+        #[cfg(feature = "fault-injection")]
+        {
+            self.graphs.inject = None;
+        }
+        r?;
         b.decode_s += t0.elapsed().as_secs_f64();
         Ok(())
     }
@@ -286,6 +309,9 @@ impl Executor {
                     })
                     .collect()
             };
+            // The last line of defence: never reply with a non-finite trajectory.
+            check_finite("raw trajectory", &raw)?;
+            check_finite("trajectory", &points)?;
             let score = out.log_prob - cc.collision_penalty * hits as f64;
             results[row.scene].candidates.push(Candidate {
                 points,
