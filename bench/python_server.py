@@ -9,7 +9,6 @@ import argparse
 import json
 import queue
 import sys
-import tempfile
 import threading
 import time
 from concurrent import futures
@@ -18,7 +17,6 @@ from pathlib import Path
 import grpc
 import numpy as np
 import onnxruntime as ort
-from grpc_tools import protoc
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "training"))
@@ -26,17 +24,7 @@ from dap_train.action_tokens import ActionTokenizer  # noqa: E402
 from dap_train.config import ActionSpec, ModelConfig, RasterSpec  # noqa: E402
 from dap_train.decode import OrtBackend, Scene, decode  # noqa: E402
 from dap_train.layout import Layout  # noqa: E402
-
-
-def load_stubs():
-    out = Path(tempfile.mkdtemp(prefix="dap-pb-"))
-    rc = protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"--python_out={out}", f"--grpc_python_out={out}",
-                      str(ROOT / "proto/dap/v1/planner.proto")])
-    if rc != 0:
-        raise SystemExit("protoc failed")
-    sys.path.insert(0, str(out))
-    from dap.v1 import planner_pb2, planner_pb2_grpc  # type: ignore
-    return planner_pb2, planner_pb2_grpc
+from dap_eval.planners import load_stubs  # noqa: E402
 
 
 def config_from_manifest(m: dict) -> ModelConfig:

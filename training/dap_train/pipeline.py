@@ -114,8 +114,13 @@ def _read_split(data: Path, split: str, limit: int | None = None) -> list:
 def _count_split(data: Path, split: str, limit: int | None = None) -> int:
     from .data.scene_format import iter_records, shard_paths
 
-    n = sum(1 for p in shard_paths(data, split) for _ in iter_records(p))
-    return n if limit is None else min(n, limit)
+    n = 0
+    for p in shard_paths(data, split):
+        for _ in iter_records(p):
+            n += 1
+            if limit is not None and n >= limit:
+                return n
+    return n
 
 
 def vq_frames(data: Path, n_train: int, max_frames: int, seed: int, limit: int | None = None) -> np.ndarray:

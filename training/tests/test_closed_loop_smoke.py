@@ -3,15 +3,12 @@ over PlanStream for a few short episodes, and a scripted planner that drives int
 NC = 0."""
 import json
 import math
-import socket
-import subprocess
-import time
 
 import pytest
 
 from conftest import ROOT
 from dap_eval import closed_loop, table
-from dap_eval.planners import ConstantVelocity, DapServer, Rammer, model_info
+from dap_eval.planners import ConstantVelocity, DapServer, Rammer, start_server
 from dap_eval.sim import run_episode
 from dap_train.config import RasterSpec
 
@@ -19,29 +16,12 @@ SERVER = ROOT / "target" / "release" / "dap-server"
 FINITE = ("pdms", "nc", "dac", "ttc", "ep", "c", "progress_m", "mean_speed", "collision", "completed")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server():
     if not SERVER.exists():
         pytest.skip(f"{SERVER} is missing: build it with `cargo build --release` (scripts/test.sh does)")
-    addr = f"127.0.0.1:{free_port()}"
-    p = subprocess.Popen([SERVER, "--addr", addr, "--metrics-addr", f"127.0.0.1:{free_port()}",
-                          "--model-dir", ROOT / "models" / "dap-fixture"], stdout=subprocess.DEVNULL)
+    p, addr = start_server(ROOT / "models" / "dap-fixture", SERVER)
     try:
-        t0 = time.time()
-        while True:
-            assert p.poll() is None, "dap-server exited"
-            try:
-                model_info(addr, timeout=1.0)
-                break
-            except Exception:
-                assert time.time() - t0 < 60, "dap-server did not answer GetModelInfo in 60 s"
-                time.sleep(0.2)
         yield addr
     finally:
         p.kill()

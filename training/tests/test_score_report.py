@@ -2,39 +2,25 @@
 plans (the real server and CLI binaries from `cargo build --release`) and must agree to 1e-6."""
 import csv
 import json
-import socket
 import subprocess
-import time
 
 import pytest
 
 from conftest import ROOT
+from dap_eval.planners import start_server
 from dap_train.eval import score_check as open_loop
 
 BIN = ROOT / "target" / "release"
 SHARD = str(ROOT / "tests" / "fixtures" / "scenes" / "sample.dapscene")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server():
     for b in ("dap-server", "dap-cli"):
         assert (BIN / b).exists(), f"{BIN / b} is missing: run `cargo build --release` first (scripts/test.sh does)"
-    url = f"http://127.0.0.1:{free_port()}"
-    p = subprocess.Popen([BIN / "dap-server", "--addr", url[7:], "--metrics-addr", f"127.0.0.1:{free_port()}",
-                          "--model-dir", ROOT / "models" / "dap-fixture"], stdout=subprocess.DEVNULL)
+    p, addr = start_server(ROOT / "models" / "dap-fixture", BIN / "dap-server")
     try:
-        t0 = time.time()
-        while subprocess.run([BIN / "dap-cli", "health", "--server", url], capture_output=True).returncode != 0:
-            assert p.poll() is None, "dap-server exited"
-            assert time.time() - t0 < 60, "dap-server did not become SERVING in 60 s"
-            time.sleep(0.1)
-        yield url
+        yield f"http://{addr}"
     finally:
         p.kill()
         p.wait()
