@@ -7,6 +7,7 @@ pub mod error;
 #[cfg(feature = "fault-injection")]
 pub mod fault;
 pub mod fuzzing;
+pub mod memory;
 pub mod metrics;
 pub mod post_tune;
 pub mod reload;

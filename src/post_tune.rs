@@ -11,7 +11,11 @@
 //! least-squares straight line through the start (the chord) is used. Beyond τ ∈ [0, 1] the
 //! reference continues along its end tangents; it is sampled as a dense polyline for projection.
 //!
-//! Paths shorter than 1 cm (a stationary car) keep their positions; only their yaw is limited.
+//! Paths shorter than 1 cm (a stationary car) keep their positions. A car cannot turn in place:
+//! where the span around a waypoint is under 20 cm its heading is held from the step before (the start
+//! yaw 0 for a car that has not moved yet), and the longitudinal smoothing moves a waypoint by
+//! at most the mean of its two raw steps, so a stopped car does not creep. Both make a second
+//! pass over a tuned path change it little (tests/properties.rs).
 
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
@@ -136,8 +140,11 @@ impl PostTuneConfig {
 }
 
 type P2 = [f64; 2];
-/// Shorter paths (m) count as stationary; shorter heading spans keep the raw yaw.
+/// Shorter paths (m) count as stationary.
 const MIN_LEN_M: f64 = 0.01;
+/// Over a shorter heading span (m) the heading is held: the direction of a few centimetres of
+/// motion is noise, and would turn with every millimetre a second pass moves the points.
+const MIN_HEADING_SPAN_M: f64 = 0.2;
 /// Reference polyline samples per unit τ; it spans τ ∈ [−0.5, 1.5].
 const REF_PER_TAU: usize = 128;
 
@@ -192,7 +199,14 @@ fn refine_xy(pts: &[P2], r: &Reference, lane: Option<&LaneMap<'_>>, cfg: &PostTu
     let s_raw: Vec<f64> = frames.iter().map(|f| f.0).collect();
     // Eq. post-long with s₀ = 0 fixed.
     let s_new = smooth_fixed_start(&s_raw, &vec![1.0; s_raw.len()], cfg.w_s1, cfg.w_s2)?;
-    let (mut s_prev, lim, ls) = (0.0_f64, cfg.anchor_max_offset_m, cfg.max_long_shift_m);
+    let (mut s_prev, lim) = (0.0_f64, cfg.anchor_max_offset_m);
+    // The shift bound of waypoint i: max_long_shift_m, and at most the mean of its raw steps.
+    let step = |i: usize| (s_raw[i] - if i == 0 { 0.0 } else { s_raw[i - 1] }).abs();
+    let n = s_raw.len();
+    let shift_bound = |i: usize| {
+        let local = if i + 1 < n { 0.5 * (step(i) + step(i + 1)) } else { step(i) };
+        cfg.max_long_shift_m.min(local)
+    };
     let mut out = Vec::with_capacity(pts.len());
     for (i, (&(s, l, n0), p)) in frames.iter().zip(pts).enumerate() {
         // The D₂ term rings past a step toward the lane; an anchored point stops at its centre.
@@ -203,6 +217,7 @@ fn refine_xy(pts: &[P2], r: &Reference, lane: Option<&LaneMap<'_>>, cfg: &PostTu
         };
         let dl = (l_new[i] - l).max(lo).min(hi);
         // Monotone s (the car does not reverse) takes precedence over the shift bound.
+        let ls = shift_bound(i);
         let s2 = s_new[i].max(s - ls).min(s + ls).max(s_prev);
         s_prev = s2;
         let ((q0, _), (q1, n1)) = (r.frame(s), r.frame(s2));
@@ -340,7 +355,8 @@ fn refine_yaw(p: &[P2], raw: &[Pose], cfg: &PostTuneConfig, dt: f64) -> Option<V
         let (a, b) = (at(i - 1), at((i + 1).min(n)));
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
         let h = match dy.atan2(dx) {
-            _ if dx.hypot(dy) < MIN_LEN_M => rp.yaw,
+            // No motion, no turn: the heading is held.
+            _ if dx.hypot(dy) < MIN_HEADING_SPAN_M => prev,
             // Motion against the raw heading means the car backs up; its yaw is the opposite.
             h if wrap(h - rp.yaw).abs() > FRAC_PI_2 => h + PI,
             h => h,

@@ -5,7 +5,8 @@
 //!
 //! scripts/test.sh builds it and sets DAP_REQUIRE_FAULT_TESTS=1, which turns a missing binary
 //! into a failure; a plain `cargo test` without it skips these tests with a message.
-//! A request with scene id `fault:<kind>` asks for the fault in its batch's planner calls.
+//! A request with scene id `fault:[<graph>:]<kind>` asks for the fault in its batch's calls of
+//! that graph (the planner by default; `bev_encoder`, `bev_decoder`).
 mod common;
 
 use std::path::PathBuf;
@@ -41,6 +42,10 @@ async fn start_faulty() -> Option<Server> {
 fn with_fault(good: &PlanRequest, kind: &str) -> PlanRequest {
     let mut r = good.clone();
     r.scene_id = format!("fault:{kind}");
+    if kind.starts_with("bev_decoder:") {
+        // The decoder runs for the forecast that a plan returns on request.
+        r.decode_bev_forecast = true;
+    }
     r
 }
 
@@ -98,6 +103,22 @@ async fn a_panic_in_the_engine_is_contained_and_nothing_queued_is_lost() {
 async fn a_nan_in_the_model_output_is_caught_not_returned() {
     let Some(server) = start_faulty().await else { return };
     fault_then_queued(&server, "nan", 2, "non-finite").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn faults_in_the_bev_encoder_and_decoder_fail_only_their_batch() {
+    let Some(mut server) = start_faulty().await else { return };
+    for (kind, want) in [
+        ("bev_encoder:ort-error", "bev_encoder: injected ONNX Runtime error"),
+        ("bev_encoder:nan", "codes outside"),
+        ("bev_encoder:panic", "panicked"),
+        ("bev_decoder:ort-error", "bev_decoder: injected ONNX Runtime error"),
+        ("bev_decoder:nan", "non-finite"),
+        ("bev_decoder:panic", "panicked"),
+    ] {
+        fault_then_queued(&server, kind, 2, want).await;
+    }
+    assert!(server.child.try_wait().expect("wait").is_none(), "the server died");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -102,40 +102,49 @@ fn lane_ridge(h: usize, w: usize, mpp: f64, ego: (usize, usize), offset: f64, si
 proptest! {
     #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
-    /// Post-tuning an already post-tuned trajectory of a moving car moves it little: within
-    /// 0.15 m and 0.1 rad (the smoothing is a regularised solve, not a projection, so not
-    /// exactly idempotent). A car that stays within a metre is left out: its yaw keeps turning
-    /// by up to ~0.12 rad per pass (docs/RELIABILITY.md, "Limits").
+    /// Post-tuning an already post-tuned trajectory moves it little: within 0.15 m and 0.1 rad
+    /// (the smoothing is a regularised solve, not a projection, so not exactly idempotent), with
+    /// and without a lane. It fails: the second pass's longitudinal and lateral smoothing moves
+    /// a hard-braking path again (0.31 m at 10 m/s braking at 5.75 m/s²), and a slow or sharply
+    /// turning one (0.30 m and 0.23 rad from standstill); docs/RELIABILITY.md, "Limits".
     #[test]
-    #[ignore = "fails: re-tuning low-speed paths moves points by up to 0.53 m (docs/RELIABILITY.md, Limits)"]
+    #[ignore = "fails: a second pass moves hard-braking, slow or sharply turning paths by up to ~0.3 m (docs/RELIABILITY.md, Limits)"]
     fn post_tuning_is_idempotent_within_tolerance(
         v0 in 0.0f64..25.0,
         tokens in prop::collection::vec(0u32..680, 8),
         offset in -3.0f64..3.0,
         with_lane in any::<bool>(),
     ) {
-        let m = model();
-        let dt = m.manifest.dt_s;
-        let raw = m.tokenizer.detokenize(&tokens, v0).ok_or_else(|| TestCaseError::fail("tokens"))?;
-        let raw: Vec<Pose> = raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect();
-        let last = raw.last().map_or(0.0, |p| p.x.hypot(p.y));
-        prop_assume!(last >= 1.0);
-        let r = &m.manifest.raster;
-        let (h, w) = (r.height as usize, r.width as usize);
-        let data = lane_ridge(h, w, r.meters_per_pixel, (r.ego_row as usize, r.ego_col as usize), offset, 1.5);
-        let map = LaneMap { data: &data, height: h, width: w, meters_per_pixel: r.meters_per_pixel, ego_row: r.ego_row as usize, ego_col: r.ego_col as usize };
-        let lane = with_lane.then_some(&map);
-        let cfg = PostTuneConfig::default();
-        let once = post_tune(&raw, lane, &cfg, dt);
-        let twice = post_tune(&once, lane, &cfg, dt);
-        prop_assert_eq!(once.len(), raw.len());
-        for (a, b) in once.iter().zip(&twice) {
-            prop_assert!(a.x.is_finite() && a.y.is_finite() && a.yaw.is_finite());
-            let d = (a.x - b.x).hypot(a.y - b.y);
-            let dyaw = dap::tokens::action::wrap(a.yaw - b.yaw).abs();
-            prop_assert!(d <= 0.15 && dyaw <= 0.1, "re-tuning moved {:?} to {:?} ({} m, {} rad)", a, b, d, dyaw);
-        }
+        retune_moves_little(&raw_path(v0, &tokens), offset, with_lane)?;
     }
+}
+
+fn raw_path(v0: f64, tokens: &[u32]) -> Vec<Pose> {
+    let m = model();
+    let raw = m.tokenizer.detokenize(tokens, v0).unwrap_or_default();
+    raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect()
+}
+
+fn retune_moves_little(raw: &[Pose], offset: f64, with_lane: bool) -> Result<(), TestCaseError> {
+    let m = model();
+    let dt = m.manifest.dt_s;
+    prop_assert_eq!(raw.len(), 8, "the tokens detokenize");
+    let r = &m.manifest.raster;
+    let (h, w) = (r.height as usize, r.width as usize);
+    let data = lane_ridge(h, w, r.meters_per_pixel, (r.ego_row as usize, r.ego_col as usize), offset, 1.5);
+    let map = LaneMap { data: &data, height: h, width: w, meters_per_pixel: r.meters_per_pixel, ego_row: r.ego_row as usize, ego_col: r.ego_col as usize };
+    let lane = with_lane.then_some(&map);
+    let cfg = PostTuneConfig::default();
+    let once = post_tune(raw, lane, &cfg, dt);
+    let twice = post_tune(&once, lane, &cfg, dt);
+    prop_assert_eq!(once.len(), raw.len());
+    for (a, b) in once.iter().zip(&twice) {
+        prop_assert!(a.x.is_finite() && a.y.is_finite() && a.yaw.is_finite());
+        let d = (a.x - b.x).hypot(a.y - b.y);
+        let dyaw = dap::tokens::action::wrap(a.yaw - b.yaw).abs();
+        prop_assert!(d <= 0.15 && dyaw <= 0.1, "re-tuning moved {:?} to {:?} ({} m, {} rad)", a, b, d, dyaw);
+    }
+    Ok(())
 }
 
 /// A valid request: a history driven by (κ, a) at speed v0 (reversed into the frame at t = 0),

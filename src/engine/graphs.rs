@@ -26,7 +26,7 @@ pub struct Graphs {
     pub planner: Session,
     /// Records each call's duration in `dap_forward_duration_seconds{graph}`.
     pub metrics: Option<Arc<Metrics>>,
-    /// The fault to inject into the next planner calls (tests only).
+    /// The fault to inject into the next calls of its graph (tests only).
     #[cfg(feature = "fault-injection")]
     pub inject: Option<crate::fault::Fault>,
 }
@@ -151,12 +151,23 @@ impl Graphs {
     /// bev f32[B,C,H,W] → tokens i64[B,M].
     pub fn encode(&mut self, bev: Vec<f32>, shape: [usize; 4]) -> Result<(Vec<i64>, f64), String> {
         let t0 = Instant::now();
+        #[cfg(feature = "fault-injection")]
+        let fault = crate::fault::Fault::on(self.inject, crate::fault::Graph::BevEncoder);
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = fault {
+            f.before_call()?;
+        }
         let x = Tensor::from_array((shape.map(|d| d as i64).to_vec(), bev)).map_err(ort_err("bev_encoder input"))?;
         let out = self.bev_encoder.run(ort::inputs!["bev" => x]).map_err(ort_err("bev_encoder"))?;
         let v = out.get("tokens").ok_or("bev_encoder: no output tokens")?;
         let (_, data) = v.try_extract_tensor::<i64>().map_err(ort_err("bev_encoder output"))?;
-        let data = data.to_vec();
+        #[allow(unused_mut)]
+        let mut data = data.to_vec();
         drop(out);
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = fault {
+            f.corrupt_codes(&mut data);
+        }
         let secs = t0.elapsed().as_secs_f64();
         self.observe("bev_encoder", secs);
         Ok((data, secs))
@@ -165,12 +176,23 @@ impl Graphs {
     /// tokens i64[B,M] → per-channel probabilities f32[B,C,H,W].
     pub fn decode_bev(&mut self, tokens: Vec<i64>, batch: usize, m: usize) -> Result<(Vec<f32>, f64), String> {
         let t0 = Instant::now();
+        #[cfg(feature = "fault-injection")]
+        let fault = crate::fault::Fault::on(self.inject, crate::fault::Graph::BevDecoder);
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = fault {
+            f.before_call()?;
+        }
         let x = Tensor::from_array((vec![batch as i64, m as i64], tokens)).map_err(ort_err("bev_decoder input"))?;
         let out = self.bev_decoder.run(ort::inputs!["tokens" => x]).map_err(ort_err("bev_decoder"))?;
         let v = out.get("bev").ok_or("bev_decoder: no output bev")?;
         let (_, data) = v.try_extract_tensor::<f32>().map_err(ort_err("bev_decoder output"))?;
-        let data = data.to_vec();
+        #[allow(unused_mut)]
+        let mut data = data.to_vec();
         drop(out);
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = fault {
+            f.corrupt_f32(&mut data);
+        }
         non_finite("bev_decoder", "bev", &data)?;
         let secs = t0.elapsed().as_secs_f64();
         self.observe("bev_decoder", secs);
@@ -186,7 +208,9 @@ impl Graphs {
     ) -> Result<PlannerOutputs, String> {
         let t0 = Instant::now();
         #[cfg(feature = "fault-injection")]
-        if let Some(f) = self.inject {
+        let fault = crate::fault::Fault::on(self.inject, crate::fault::Graph::Planner);
+        #[cfg(feature = "fault-injection")]
+        if let Some(f) = fault {
             f.before_call()?;
         }
         let (b, s) = (inp.batch as i64, inp.seq as i64);
@@ -214,8 +238,8 @@ impl Graphs {
         let (mut logits, present_key, present_value) = (get("logits")?, get("present_key")?, get("present_value")?);
         drop(out);
         #[cfg(feature = "fault-injection")]
-        if let Some(f) = self.inject {
-            f.after_call(&mut logits);
+        if let Some(f) = fault {
+            f.corrupt_f32(&mut logits);
         }
         // A real guard, not a test hook: NaN or Inf logits would be sampled into a garbage
         // trajectory (argmax and the sampler order NaN arbitrarily), so the batch fails instead.

@@ -189,6 +189,10 @@ impl Executor {
             }
         }
         let mut encode_runtime_s = 0.0;
+        #[cfg(feature = "fault-injection")]
+        {
+            self.graphs.inject = inputs.iter().find_map(|i| i.fault);
+        }
         if !todo.is_empty() {
             let mut bev = Vec::with_capacity(todo.len() * frame);
             for &(i, f) in &todo {
@@ -259,6 +263,10 @@ impl Executor {
         let r = &m.raster;
         let frame = r.bytes();
         let rows = b.cohort.rows;
+        #[cfg(feature = "fault-injection")]
+        {
+            self.graphs.inject = b.inputs.iter().find_map(|i| i.fault);
+        }
         let collisions = candidates::predicted_collisions(&mut self.graphs, model, &b.inputs, &rows, cc)?;
         // Candidate scoring (a bev_decoder call when K > 1) is not post-tuning.
         let t2 = Instant::now();

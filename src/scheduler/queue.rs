@@ -1,6 +1,6 @@
 //! The bounded request queue shared by the lanes.
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -34,6 +34,8 @@ pub(super) struct Shared {
     queue: Mutex<Queue>,
     ready: Condvar,
     batch_ids: AtomicU64,
+    /// Set when a batch is taken; cleared when an idle lane trims the heap (src/memory.rs).
+    trim_pending: AtomicBool,
     pub cfg: SchedulerConfig,
     pub metrics: Arc<Metrics>,
 }
@@ -68,6 +70,7 @@ impl Shared {
             queue: Mutex::new(Queue { jobs: VecDeque::new(), closed: false }),
             ready: Condvar::new(),
             batch_ids: AtomicU64::new(1),
+            trim_pending: AtomicBool::new(false),
             cfg,
             metrics,
         }
@@ -144,8 +147,21 @@ impl Shared {
             if q.closed {
                 return None;
             }
+            if self.trim_pending.load(Ordering::Relaxed) {
+                // Work was served since the last trim: once the queue has stayed empty for
+                // IDLE_TRIM, give the freed heap back (outside the lock), then wait as usual.
+                let (g, res) = self.ready.wait_timeout(q, crate::memory::IDLE_TRIM).ok()?;
+                q = g;
+                if res.timed_out() && q.jobs.is_empty() && self.trim_pending.swap(false, Ordering::Relaxed) {
+                    drop(q);
+                    crate::memory::release_free_memory();
+                    q = self.queue.lock().ok()?;
+                }
+                continue;
+            }
             q = self.ready.wait(q).ok()?;
         }
+        self.trim_pending.store(true, Ordering::Relaxed);
         Some(self.take(&mut q, cap))
     }
 

@@ -1,0 +1,40 @@
+//! Giving freed heap memory back to the operating system once a burst of load is over.
+//!
+//! glibc's allocator keeps the pages of freed blocks (request buffers, batch tensors) in its
+//! per-thread arenas, so the resident set stays at its peak long after an overload. The lanes
+//! call [`release_free_memory`] once after they have been idle for [`IDLE_TRIM`] following work
+//! (src/scheduler/queue.rs); under steady load the queue never idles that long and it is not
+//! called. On other platforms it does nothing.
+use std::time::Duration;
+
+/// How long a lane waits with an empty queue, after serving, before it trims the heap.
+pub const IDLE_TRIM: Duration = Duration::from_millis(200);
+
+/// Returns the free pages of every malloc arena to the OS (`malloc_trim(0)`); true when glibc
+/// reports that memory was released.
+pub fn release_free_memory() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: malloc_trim takes no pointers and only walks the allocator's own arenas
+        // under their locks; it is safe to call from any thread at any time.
+        unsafe { libc::malloc_trim(0) != 0 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn trimming_after_freeing_is_harmless_and_repeatable() {
+        let blocks: Vec<Vec<u8>> = (0..64).map(|i| vec![i as u8; 1 << 16]).collect();
+        assert_eq!(blocks.iter().map(|b| usize::from(b[0])).sum::<usize>(), (0..64).sum::<usize>());
+        drop(blocks);
+        super::release_free_memory();
+        super::release_free_memory();
+        let again = vec![7u8; 1 << 20];
+        assert!(again.iter().all(|&b| b == 7));
+    }
+}
