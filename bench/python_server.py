@@ -34,7 +34,7 @@ def config_from_manifest(m: dict) -> ModelConfig:
                        dt_s=m["dt_s"], raster=RasterSpec(channels=tuple(r["channels"]), height=r["height"],
                                                          width=r["width"], meters_per_pixel=r["meters_per_pixel"],
                                                          ego_row=r["ego_row"], ego_col=r["ego_col"]),
-                       actions=ActionSpec(), codebook_size=m["codebook_size"], n_layers=d["n_layers"],
+                       actions=ActionSpec.from_manifest(m["actions"]), codebook_size=m["codebook_size"], n_layers=d["n_layers"],
                        n_heads=d["n_heads"], d_model=d["d_model"], n_experts=d["n_experts"],
                        expert_top_k=d["expert_top_k"], d_expert=d["d_expert"],
                        vq_channels=(0,) * stages(r["height"], r["width"], m["bev_tokens_per_step"]))

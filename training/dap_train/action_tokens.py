@@ -4,8 +4,13 @@ Conventions (shared with the Rust server, src/tokens/action.rs, checked on share
 - `kappa_accel(poses, dt)` is Eq. 2–3 over N poses: pair j describes the segment j → j+1, and
   the last pair copies the one before it (a_{N-1} = a_{N-2}, κ_{N-1} = κ_{N-2}).
 - History: the H history poses give H tokens, A_{-H+1} … A_0, in order.
-- Future: the T+1 poses p_0 … p_T give pairs 0 … T-1, which are A_1 … A_T (A_{t+1} moves the
-  ego from p_t to p_{t+1}).
+- Future (`tokenize_future`, Eq. 2–3): the T+1 poses p_0 … p_T give pairs 0 … T-1, which are
+  A_1 … A_T (A_{t+1} moves the ego from p_t to p_{t+1}).
+- Future training targets (`fit_future`): A_1 … A_T chosen step by step in closed loop against
+  `detokenize` itself, each the token whose integrated pose lands nearest the logged one given
+  where the earlier tokens left the ego. Eq. 2–3 quantises each step on its own, so its
+  rounding errors add up along the horizon (3.3 m at 4 s on the test split for the exact
+  tokens); the closed-loop fit keeps the tokens of the logged future within 0.4 m of it.
 - `detokenize` integrates A_1 … A_T from the pose at t = 0 and the current speed.
 """
 from __future__ import annotations
@@ -13,6 +18,8 @@ from __future__ import annotations
 import bisect
 import math
 from typing import Sequence
+
+import numpy as np
 
 from .config import ActionSpec
 
@@ -94,6 +101,33 @@ class ActionTokenizer:
     def tokenize_future(self, current: Sequence[float], future: Sequence[Sequence[float]]) -> list[int]:
         """A_1 … A_T from p_0 and the T future poses."""
         return self.tokenize([current, *future])[: len(future)]
+
+    def fit_future(self, v0: float, future: Sequence[Sequence[float]], yaw_weight: float = 4.0,
+                   speed_weight: float = 0.05) -> list[int]:
+        """A_1 … A_T for the logged future poses (x, y, yaw[, speed]) from the origin at speed v0:
+        at each step the token minimising ‖p̂ − p‖² + w_yaw·Δyaw² + w_v·Δv² of the pose that
+        `detokenize` reaches from the state the earlier tokens left (same integration rule)."""
+        k = np.repeat(np.asarray(self.kappa_centers, np.float64), self.n_accel)
+        a = np.tile(np.asarray(self.accel_centers, np.float64), self.n_kappa)
+        x = y = yaw = 0.0
+        v = max(float(v0), 0.0)
+        out = []
+        for p in future:
+            v_next = np.maximum(0.0, v + a * self.dt)
+            v_mid = 0.5 * (v + v_next)
+            dyaw = k * self.dt * np.maximum(v_mid, self.spec.eps_speed)
+            heading = yaw + 0.5 * dyaw
+            nx = x + v_mid * self.dt * np.cos(heading)
+            ny = y + v_mid * self.dt * np.sin(heading)
+            nyaw = yaw + dyaw
+            dy = np.arctan2(np.sin(nyaw - p[2]), np.cos(nyaw - p[2]))
+            err = (nx - p[0]) ** 2 + (ny - p[1]) ** 2 + yaw_weight * dy ** 2
+            if len(p) > 3:
+                err = err + speed_weight * (v_next - p[3]) ** 2
+            j = int(np.argmin(err))  # token j = iκ·A + ia, the packing of Eq. 4
+            out.append(j)
+            x, y, yaw, v = float(nx[j]), float(ny[j]), wrap(float(nyaw[j])), float(v_next[j])
+        return out
 
     def detokenize(self, tokens: Sequence[int], v0: float) -> list[dict]:
         """Integrates A_1 … A_T from the origin pose (0, 0, 0) at speed v0.

@@ -40,7 +40,14 @@ class RasterSpec:
 
 @dataclass(frozen=True)
 class ActionSpec:
-    """κ–a discretisation (paper Eq. 2–3): piecewise curvature grid, uniform acceleration grid."""
+    """κ–a discretisation (paper Eq. 2–3): piecewise curvature grid, uniform acceleration grid.
+
+    With `centred` (the default) every grid has a bin centred on zero: the curvature centres are
+    0, ±fine_step … ±fine_limit, then ±(fine_limit + coarse_step) … ±coarse_limit, with the edges
+    halfway between them, and the acceleration range is a whole number of steps around 0
+    (−6.25 … 4.25 gives the centres −6.0 … 4.0), so that driving straight at constant speed is
+    one token. `centred=False` is the earlier grid, whose edges (not centres) sit on zero; the
+    models exported with it (dap-fixture) keep it through their saved configuration."""
 
     # Curvature (1/m): fine steps around zero, coarse outside.
     kappa_fine_limit: float = 0.02
@@ -48,22 +55,46 @@ class ActionSpec:
     kappa_coarse_limit: float = 0.2
     kappa_coarse_step: float = 0.02
     # Acceleration (m/s²): uniform bins of width accel_step on [accel_min, accel_max].
-    accel_min: float = -6.0
-    accel_max: float = 4.0
+    accel_min: float = -6.25
+    accel_max: float = 4.25
     accel_step: float = 0.5
     # ε of Eq. 3 (m/s): the speed floor under which curvature is not amplified.
     eps_speed: float = 0.5
+    centred: bool = True
+
+    @classmethod
+    def legacy(cls) -> "ActionSpec":
+        """The grid without zero-centred bins (edges on zero), as dap-fixture was exported."""
+        return cls(accel_min=-6.0, accel_max=4.0, centred=False)
+
+    @classmethod
+    def from_manifest(cls, a: dict) -> "ActionSpec":
+        """The spec whose grid a manifest's `actions` section describes (default or legacy)."""
+        for spec in (cls(), cls.legacy()):
+            if (len(spec.kappa_edges()) == len(a["kappa_edges"])
+                    and all(math.isclose(x, y, abs_tol=1e-12) for x, y in zip(spec.kappa_edges(), a["kappa_edges"]))
+                    and math.isclose(spec.accel_min, a["accel_min"]) and math.isclose(spec.accel_step, a["accel_step"])
+                    and len(spec.accel_centers()) == len(a["accel_centers"])):
+                return spec
+        raise ValueError("manifest actions: the grid is neither the default nor the legacy κ–a grid")
 
     def kappa_edges(self) -> list[float]:
         n_fine = round(self.kappa_fine_limit / self.kappa_fine_step)
         n_coarse = round((self.kappa_coarse_limit - self.kappa_fine_limit) / self.kappa_coarse_step)
         pos = [i * self.kappa_fine_step for i in range(n_fine + 1)]
         pos += [self.kappa_fine_limit + (i + 1) * self.kappa_coarse_step for i in range(n_coarse)]
+        if self.centred:
+            # `pos` are the non-negative centres; the edges lie halfway between neighbours.
+            pos = [0.5 * (pos[i] + pos[i + 1]) for i in range(len(pos) - 1)] + [pos[-1] + 0.5 * self.kappa_coarse_step]
+            return [-p for p in reversed(pos)] + pos
         return [-p for p in reversed(pos[1:])] + pos
 
     def kappa_centers(self) -> list[float]:
         e = self.kappa_edges()
-        return [0.5 * (e[i] + e[i + 1]) for i in range(len(e) - 1)]
+        c = [0.5 * (e[i] + e[i + 1]) for i in range(len(e) - 1)]
+        if self.centred:
+            c[len(c) // 2] = 0.0  # exactly zero, not a rounding residue
+        return c
 
     @property
     def accel_bins(self) -> int:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .action_tokens import ActionTokenizer, kappa_accel
-from .config import ModelConfig
+from .config import ActionSpec, ModelConfig
 from .decode import TorchBackend, decode, encode_scene_codes
 from .export import export_model
 from .layout import Layout
@@ -34,7 +34,7 @@ FIXTURE_SEED_BASE = 1_000_000  # fixture scenes are held out from the training s
 
 
 def fixture_config() -> ModelConfig:
-    return ModelConfig(name="dap-fixture", version="0.1.0")
+    return ModelConfig(name="dap-fixture", version="0.1.0", actions=ActionSpec.legacy())
 
 
 def scene_to_json(scene, scene_id: str, cfg: ModelConfig) -> dict:

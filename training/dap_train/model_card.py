@@ -60,6 +60,18 @@ def family_table(ol: dict, order: list[str]) -> str:
     return "\n".join(rows) + (f"\n\nScenes per family: {counts}." if counts else "")
 
 
+def _ss_text(warmup: float) -> str:
+    if not warmup:
+        return "rising linearly from 0 to 1"
+    return f"0 for the first {100 * warmup:.0f}% of the steps, then rising linearly to 1"
+
+
+def _warmup_text(critic_warmup) -> str:
+    if not critic_warmup:
+        return ""
+    return f" (its first {100 * critic_warmup:.0f}% train the critics and the BC term with the actor term off)"
+
+
 def render(out: Path, latency: Path | None = None, closed_loop: Path | None = None, data_info: Path | None = None,
            notes: Path | None = None) -> str:
     card = json.loads((out / "training.json").read_text())
@@ -96,8 +108,10 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
               "```", ""]
     lines += [f"VQ-VAE {card['vq_steps']} steps; each Stage-I variant {card['bc_steps']} steps of batch "
               f"{card['batch']} (AdamW, peak lr {card.get('bc_lr', 1e-3)}, cosine decay, weight decay 1e-4, gradient "
-              f"clip 1.0, scheduled sampling p from 0 to 1, MoE balance loss); SAC-BC {card['sac_steps']} steps "
-              f"on the BC planner. Seed {card['seed']}, {card.get('threads', '?')} torch threads (CPU).", ""]
+              f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0))}, MoE balance loss); SAC-BC "
+              f"{card['sac_steps']} steps on the BC planner{_warmup_text(card.get('critic_warmup'))}. The future "
+              f"action targets are fitted in closed loop to the logged poses (`docs/DATA.md`, \"Action tokens of a "
+              f"sample\"). Seed {card['seed']}, {card.get('threads', '?')} torch threads (CPU).", ""]
     if wall:
         lines += ["Wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items())
                   + f"; total {card['elapsed_s'] / 60:.1f} min.", ""]

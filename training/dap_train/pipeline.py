@@ -47,6 +47,7 @@ class Preset:
     sac_steps: int
     batch: int
     bc_lr: float = 1e-3
+    ss_warmup: float = 0.0  # the teacher-forced fraction of Stage I before scheduled sampling ramps up
     max_train: int | None = None
     eval_scenes: int = 64
     parity_scenes: int = 4
@@ -62,10 +63,11 @@ PRESETS = {
                               n_experts=2, expert_top_k=1, d_expert=32),
                    vq_steps=40, bc_steps=12, sac_steps=6, batch=4, eval_scenes=8, parity_scenes=2),
     # The shipped default: the 2-layer, 128-wide MoE planner (ModelConfig's defaults), sized for a
-    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 80 min of two cores
-    # (traj_only, bc and sac_bc together), a fraction of an epoch of 50 000 scenes.
-    "small": Preset(model={}, vq_steps=1200, bc_steps=500, sac_steps=200, batch=32, eval_scenes=1000,
-                    parity_scenes=8),
+    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 75 min of two cores
+    # (traj_only, bc and sac_bc together, 73 min measured), about half an epoch of 50 000 scenes.
+    # Scheduled sampling stays teacher-forced for the first quarter of Stage I.
+    "small": Preset(model={}, vq_steps=1200, bc_steps=800, sac_steps=300, batch=32, eval_scenes=1000,
+                    parity_scenes=8, ss_warmup=0.25),
     # The paper's scale (config.paper_scale, ~120 M parameters), for a GPU: the same command and
     # code; the paper's learning rate. Not trained here.
     "paper": Preset(model={k: getattr(paper_scale(), k) for k in PAPER_KEYS}, vq_steps=20_000, bc_steps=100_000,
@@ -82,7 +84,10 @@ def config_from_dict(d: dict) -> ModelConfig:
     d = dict(d)
     r = dict(d.pop("raster"))
     r["channels"] = tuple(r["channels"])
-    a = ActionSpec(**d.pop("actions"))
+    # A configuration saved before the grid had `centred` used the legacy grid.
+    a = dict(d.pop("actions"))
+    a.setdefault("centred", False)
+    a = ActionSpec(**a)
     return ModelConfig(**{**d, "raster": RasterSpec(**r), "actions": a, "vq_channels": tuple(d["vq_channels"])})
 
 
@@ -229,7 +234,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         pl = Planner(cfg)
         w = BCWeights(bev=0.0) if v == "traj_only" else BCWeights()
         losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w, seed=seed,
-                                  log=lambda m, v=v: log(f"[{v}] {m}"))
+                                  ss_warmup=preset.ss_warmup, log=lambda m, v=v: log(f"[{v}] {m}"))
         t = lap(f"train_{v}", t)
         planners[v] = pl
         metrics[v] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
@@ -255,7 +260,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     card = {"preset": preset_name, "seed": seed, "data": str(data), "train_scenes": n_train,
             "eval_split": eval_split, "eval_scenes": len(test), "variants": list(variants), "shipped": shipped,
             "vq_steps": preset.vq_steps, "bc_steps": preset.bc_steps, "sac_steps": preset.sac_steps,
-            "batch": preset.batch, "bc_lr": preset.bc_lr, "vqvae": vq_stats,
+            "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup,
+            "critic_warmup": SACBCConfig().critic_warmup, "vqvae": vq_stats,
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
             "threads": torch.get_num_threads()}

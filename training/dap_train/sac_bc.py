@@ -22,7 +22,9 @@ planner emits A_t. On the logged (teacher-forced) sequence, at every future step
   total       L = L_SAC + λ L_BC (+ λ_bev · the BEV cross-entropy, which keeps the BEV tokens
               supervised as in Stage I, and the MoE balance loss; 0 turns either off).
 
-Every expectation is a mean over the batch and the T steps. Optimiser: AdamW (lr 1e-4, weight
+For the first `critic_warmup` fraction of the steps the actor term is off (the critics and the
+AWAC-weighted BC term train alone), so that the policy does not chase the argmax of untrained
+Q heads. Every expectation is a mean over the batch and the T steps. Optimiser: AdamW (lr 1e-4, weight
 decay 1e-4) over the planner and both critics, gradients clipped at norm 1.0 (§4).
 """
 from __future__ import annotations
@@ -55,6 +57,9 @@ class SACBCConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
+    # The first fraction of the steps trains the critics (and the BC term) with the actor term off,
+    # so that the policy is not pushed towards the argmax of freshly initialised Q heads.
+    critic_warmup: float = 0.5
 
 
 class QHead(nn.Module):
@@ -192,7 +197,7 @@ class SACBCTrainer:
         l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (ids[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
         return act_logits, kept[0][:, sb.a_pred_pos], l_bev, aux
 
-    def losses(self, sb: SequenceBatch, idx: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    def losses(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True) -> tuple[torch.Tensor, dict]:
         c = self.cfg
         if sb.rewards is None:
             raise ValueError("SAC-BC needs a SequenceBatch with per-step rewards")
@@ -214,16 +219,17 @@ class SACBCTrainer:
         w = awac_weights(q_min, logits.detach(), actions, c.lambda_awac, c.awac_max_weight)
         nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none").view_as(w)
         l_bc = (w * nll).mean()
-        l_sac = c.lambda_critic * l_critic + c.lambda_actor * l_actor
+        l_sac = c.lambda_critic * l_critic + (c.lambda_actor * l_actor if actor else 0.0 * l_actor)
         total = l_sac + c.lambda_bc * l_bc + c.lambda_bev * l_bev + c.lambda_balance * aux
         parts = {"total": total.item(), "sac": l_sac.item(), "critic": l_critic.item(), "td": td.mean().item(),
                  "cql": cql.mean().item(), "actor": l_actor.item(), "bc": l_bc.item(), "bev": l_bev.item(),
                  "awac_w": w.mean().item(), "q_data": q_data.mean().item(), "target": y.mean().item()}
         return total, parts
 
-    def step(self, sb: SequenceBatch, idx: torch.Tensor) -> dict:
+    def step(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True) -> dict:
+        """One update; with `actor` False the actor term is left out (the critic warm-up)."""
         self.planner.train()
-        loss, parts = self.losses(sb, idx)
+        loss, parts = self.losses(sb, idx, actor)
         self.opt.zero_grad()
         loss.backward()
         parts["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self._params, self.cfg.grad_clip))
@@ -239,7 +245,7 @@ def train_sac_bc(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 1
     parts: dict = {}
     for it in range(steps):
         idx = torch.randint(0, len(sb), (min(batch, len(sb)),), generator=g)
-        parts = tr.step(sb, idx)
+        parts = tr.step(sb, idx, actor=it >= cfg.critic_warmup * steps)
         if it % max(1, steps // 5) == 0 or it == steps - 1:
             log(f"sac-bc {it}/{steps} " + " ".join(f"{k} {v:.4f}" for k, v in parts.items()))
     planner.eval()

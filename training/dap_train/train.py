@@ -128,7 +128,8 @@ class SequenceBatch:
         ids = []
         for i, s in enumerate(scenes):
             prefix = lay.prefix(s.command, codes[i].tolist(), tok.tokenize_history(s.poses.tolist()))
-            fut_actions = tok.tokenize_future((0.0, 0.0, 0.0), futures[i][:, :3].tolist())
+            # `futures` rows are x, y, yaw, speed; the ego starts at the request's current speed.
+            fut_actions = tok.fit_future(float(s.speeds[-1]), futures[i].tolist())
             # Without rendered future frames the BEV targets repeat the current frame's codes.
             fut_codes = future_bev[i] if future_bev is not None else np.repeat(codes[i][-1:], cfg.horizon_steps, 0)
             seq = full_sequence(lay, prefix, fut_codes, np.array(fut_actions))
@@ -217,13 +218,15 @@ def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights
 
 
 def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 16, lr: float = 1e-3,
-                  w: BCWeights = BCWeights(), seed: int = 0, log=print) -> dict:
+                  w: BCWeights = BCWeights(), seed: int = 0, ss_warmup: float = 0.0, log=print) -> dict:
+    """Stage I: `steps` AdamW updates (cosine decay from `lr`) with scheduled sampling whose p is 0
+    for the first `ss_warmup` fraction of the steps and then rises linearly to 1."""
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.AdamW(planner.parameters(), lr=lr, weight_decay=1e-4)
     planner.train()
     stats: dict = {}
     for it in range(steps):
-        p = scheduled_sampling_p(it, steps)  # rises from 0 to 1
+        p = scheduled_sampling_p(it, steps, warmup=ss_warmup)  # rises from 0 to 1
         idx = torch.randint(0, len(sb), (batch,), generator=g)
         lr_t = lr * 0.5 * (1 + math.cos(math.pi * it / steps))
         for group in opt.param_groups:

@@ -92,3 +92,44 @@ def test_committed_vectors_match_the_current_code():
     committed = json.loads((ROOT / "tests/fixtures/action_tokens.json").read_text())
     fresh = action_vectors(fixture_config(), np.random.default_rng(7))
     assert committed["cases"] == json.loads(json.dumps(fresh["cases"]))
+
+
+def test_centred_grid_has_zero_bins_and_legacy_grid_does_not():
+    spec = ActionSpec()
+    assert 0.0 in spec.kappa_centers() and 0.0 in spec.accel_centers()
+    tok = ActionTokenizer(spec, DT)
+    k, a = tok.unpack(tok.pack(0.0, 0.0))
+    assert (k, a) == (0.0, 0.0)
+    legacy = ActionSpec.legacy()
+    assert 0.0 not in legacy.kappa_centers() and 0.0 in legacy.kappa_edges()
+    assert fixture_config().actions == legacy  # dap-fixture keeps the grid it was exported with
+    edges = spec.kappa_edges()
+    assert edges == sorted(edges) and edges[0] == pytest.approx(-edges[-1])
+
+
+def _fit_error(tok, v0, future, tokens):
+    pts = tok.detokenize(tokens, v0)
+    return max(math.hypot(p["x"] - f[0], p["y"] - f[1]) for p, f in zip(pts, future))
+
+
+def test_fit_future_drives_straight_at_constant_speed_with_one_token():
+    tok = ActionTokenizer(ActionSpec(), DT)
+    future = [(15.0 * DT * (i + 1), 0.0, 0.0, 15.0) for i in range(8)]
+    toks = tok.fit_future(15.0, future)
+    assert toks == [tok.pack(0.0, 0.0)] * 8
+    assert _fit_error(tok, 15.0, future, toks) < 1e-9
+
+
+def test_fit_future_does_not_accumulate_error_where_eq3_does():
+    tok = ActionTokenizer(ActionSpec(), DT)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        r = float(rng.uniform(25, 400)) * (1 if rng.random() < 0.5 else -1)
+        v0, acc = float(rng.uniform(3, 30)), float(rng.uniform(-1.5, 1.5))
+        poses = arc(r, v0, 9, accel=acc)
+        future = [(x, y, wrap(th)) for x, y, th in poses[1:]]
+        fit = tok.fit_future(v0, future)
+        eq3 = tok.tokenize_future(poses[0], future)
+        e_fit, e_eq3 = _fit_error(tok, v0, future, fit), _fit_error(tok, v0, future, eq3)
+        assert e_fit <= e_eq3 + 1e-9
+        assert e_fit < 0.5, (r, v0, acc, e_fit)
