@@ -69,11 +69,6 @@ impl Fault {
         Some(Self { graph, kind })
     }
 
-    /// The fault for a call of `graph`, if this one targets it.
-    pub fn on(fault: Option<Self>, graph: Graph) -> Option<Self> {
-        fault.filter(|f| f.graph == graph)
-    }
-
     /// Applied before the call: an error, a panic or a sleep.
     pub fn before_call(self) -> Result<(), String> {
         let g = self.graph.name();

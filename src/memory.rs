@@ -1,8 +1,8 @@
 //! Giving freed heap memory back to the operating system once a burst of load is over.
 //!
 //! glibc's allocator keeps the pages of freed blocks (request buffers, batch tensors) in its
-//! per-thread arenas, so the resident set stays at its peak long after an overload. The lanes
-//! call [`release_free_memory`] once after they have been idle for [`IDLE_TRIM`] following work
+//! per-thread arenas, so the resident set stays at its peak long after an overload. A lane
+//! calls [`release_free_memory`] once every lane has been idle for [`IDLE_TRIM`] following work
 //! (src/scheduler/queue.rs); under steady load the queue never idles that long and it is not
 //! called. On other platforms it does nothing.
 use std::time::Duration;

@@ -12,10 +12,11 @@
 //! reference continues along its end tangents; it is sampled as a dense polyline for projection.
 //!
 //! Paths shorter than 1 cm (a stationary car) keep their positions. A car cannot turn in place:
-//! where the span around a waypoint is under 20 cm its heading is held from the step before (the start
-//! yaw 0 for a car that has not moved yet), and the longitudinal smoothing moves a waypoint by
-//! at most the mean of its two raw steps, so a stopped car does not creep. Both make a second
-//! pass over a tuned path change it little (tests/properties.rs).
+//! where the span around a waypoint is under 20 cm its heading is held from the step before
+//! (the start yaw 0 for a car that has not moved yet), and the longitudinal smoothing moves a
+//! waypoint by at most the mean of its two raw steps, so a stopped car does not creep. A second
+//! pass over a tuned path still moves hard-braking, slow or sharply turning paths
+//! (tests/properties.rs, the ignored idempotence property).
 
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, PI, TAU};

@@ -126,6 +126,17 @@ pub struct PlannerOutputs {
 }
 
 impl Graphs {
+    /// The armed fault if it targets `graph`, after its before-call effect (an error, a panic
+    /// or a sleep); the caller corrupts the output with it (tests only).
+    #[cfg(feature = "fault-injection")]
+    fn fault_before(&self, graph: crate::fault::Graph) -> Result<Option<crate::fault::Fault>, String> {
+        let fault = self.inject.filter(|f| f.graph == graph);
+        if let Some(f) = fault {
+            f.before_call()?;
+        }
+        Ok(fault)
+    }
+
     fn observe(&self, graph: &str, seconds: f64) {
         if let Some(m) = &self.metrics {
             m.forward_duration.with_label_values(&[graph]).observe(seconds);
@@ -152,11 +163,7 @@ impl Graphs {
     pub fn encode(&mut self, bev: Vec<f32>, shape: [usize; 4]) -> Result<(Vec<i64>, f64), String> {
         let t0 = Instant::now();
         #[cfg(feature = "fault-injection")]
-        let fault = crate::fault::Fault::on(self.inject, crate::fault::Graph::BevEncoder);
-        #[cfg(feature = "fault-injection")]
-        if let Some(f) = fault {
-            f.before_call()?;
-        }
+        let fault = self.fault_before(crate::fault::Graph::BevEncoder)?;
         let x = Tensor::from_array((shape.map(|d| d as i64).to_vec(), bev)).map_err(ort_err("bev_encoder input"))?;
         let out = self.bev_encoder.run(ort::inputs!["bev" => x]).map_err(ort_err("bev_encoder"))?;
         let v = out.get("tokens").ok_or("bev_encoder: no output tokens")?;
@@ -177,11 +184,7 @@ impl Graphs {
     pub fn decode_bev(&mut self, tokens: Vec<i64>, batch: usize, m: usize) -> Result<(Vec<f32>, f64), String> {
         let t0 = Instant::now();
         #[cfg(feature = "fault-injection")]
-        let fault = crate::fault::Fault::on(self.inject, crate::fault::Graph::BevDecoder);
-        #[cfg(feature = "fault-injection")]
-        if let Some(f) = fault {
-            f.before_call()?;
-        }
+        let fault = self.fault_before(crate::fault::Graph::BevDecoder)?;
         let x = Tensor::from_array((vec![batch as i64, m as i64], tokens)).map_err(ort_err("bev_decoder input"))?;
         let out = self.bev_decoder.run(ort::inputs!["tokens" => x]).map_err(ort_err("bev_decoder"))?;
         let v = out.get("bev").ok_or("bev_decoder: no output bev")?;
@@ -208,11 +211,7 @@ impl Graphs {
     ) -> Result<PlannerOutputs, String> {
         let t0 = Instant::now();
         #[cfg(feature = "fault-injection")]
-        let fault = crate::fault::Fault::on(self.inject, crate::fault::Graph::Planner);
-        #[cfg(feature = "fault-injection")]
-        if let Some(f) = fault {
-            f.before_call()?;
-        }
+        let fault = self.fault_before(crate::fault::Graph::Planner)?;
         let (b, s) = (inp.batch as i64, inp.seq as i64);
         let p = kv_shape[3] as i64;
         let bs = vec![b, s];

@@ -190,9 +190,7 @@ impl Executor {
         }
         let mut encode_runtime_s = 0.0;
         #[cfg(feature = "fault-injection")]
-        {
-            self.graphs.inject = inputs.iter().find_map(|i| i.fault);
-        }
+        self.arm_faults(&inputs);
         if !todo.is_empty() {
             let mut bev = Vec::with_capacity(todo.len() * frame);
             for &(i, f) in &todo {
@@ -238,13 +236,19 @@ impl Executor {
         })
     }
 
+    /// Arms the fault a request of this batch asks for (tests only). Every entry point that
+    /// calls a graph (prepare, advance, finish) arms it from its own batch, so none inherits the
+    /// fault of another.
+    #[cfg(feature = "fault-injection")]
+    fn arm_faults(&mut self, inputs: &[PlanInput]) {
+        self.graphs.inject = inputs.iter().find_map(|i| i.fault);
+    }
+
     /// One planner call for every row of the batch.
     pub fn advance(&mut self, model: &Model, b: &mut InFlight) -> Result<(), String> {
         let t0 = Instant::now();
         #[cfg(feature = "fault-injection")]
-        {
-            self.graphs.inject = b.inputs.iter().find_map(|i| i.fault);
-        }
+        self.arm_faults(&b.inputs);
         let r = b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims());
         #[cfg(feature = "fault-injection")]
         {
@@ -264,9 +268,7 @@ impl Executor {
         let frame = r.bytes();
         let rows = b.cohort.rows;
         #[cfg(feature = "fault-injection")]
-        {
-            self.graphs.inject = b.inputs.iter().find_map(|i| i.fault);
-        }
+        self.arm_faults(&b.inputs);
         let collisions = candidates::predicted_collisions(&mut self.graphs, model, &b.inputs, &rows, cc)?;
         // Candidate scoring (a bev_decoder call when K > 1) is not post-tuning.
         let t2 = Instant::now();

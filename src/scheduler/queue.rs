@@ -1,6 +1,6 @@
 //! The bounded request queue shared by the lanes.
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -36,6 +36,9 @@ pub(super) struct Shared {
     batch_ids: AtomicU64,
     /// Set when a batch is taken; cleared when an idle lane trims the heap (src/memory.rs).
     trim_pending: AtomicBool,
+    /// Lanes waiting in `next_batch`, i.e. with nothing in flight; the heap is trimmed only
+    /// when every lane is, so that no lane's running batch meets the trim.
+    idle_lanes: AtomicUsize,
     pub cfg: SchedulerConfig,
     pub metrics: Arc<Metrics>,
 }
@@ -71,6 +74,7 @@ impl Shared {
             ready: Condvar::new(),
             batch_ids: AtomicU64::new(1),
             trim_pending: AtomicBool::new(false),
+            idle_lanes: AtomicUsize::new(0),
             cfg,
             metrics,
         }
@@ -128,6 +132,15 @@ impl Shared {
     /// Blocks for a first job, then waits for more only while `cap` rows are not queued and the
     /// oldest job has waited less than max_queue_delay. None: closed and drained.
     pub fn next_batch(&self, cap: usize) -> Option<Vec<Job>> {
+        // A lane calls this only with nothing in flight; it counts as idle until it returns.
+        struct Idle<'a>(&'a AtomicUsize);
+        impl Drop for Idle<'_> {
+            fn drop(&mut self) {
+                self.0.fetch_sub(1, Ordering::Relaxed);
+            }
+        }
+        self.idle_lanes.fetch_add(1, Ordering::Relaxed);
+        let _idle = Idle(&self.idle_lanes);
         let delay = Duration::from_millis(self.cfg.max_queue_delay_ms);
         let mut q = self.queue.lock().ok()?;
         loop {
@@ -149,10 +162,12 @@ impl Shared {
             }
             if self.trim_pending.load(Ordering::Relaxed) {
                 // Work was served since the last trim: once the queue has stayed empty for
-                // IDLE_TRIM, give the freed heap back (outside the lock), then wait as usual.
+                // IDLE_TRIM with every lane idle, give the freed heap back (outside the lock),
+                // then wait as usual.
                 let (g, res) = self.ready.wait_timeout(q, crate::memory::IDLE_TRIM).ok()?;
                 q = g;
-                if res.timed_out() && q.jobs.is_empty() && self.trim_pending.swap(false, Ordering::Relaxed) {
+                let all_idle = self.idle_lanes.load(Ordering::Relaxed) >= self.cfg.lanes;
+                if res.timed_out() && q.jobs.is_empty() && all_idle && self.trim_pending.swap(false, Ordering::Relaxed) {
                     drop(q);
                     crate::memory::release_free_memory();
                     q = self.queue.lock().ok()?;
