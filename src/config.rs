@@ -51,6 +51,10 @@ pub struct SchedulerConfig {
     pub intra_threads: usize,
     /// Let ONNX Runtime's threads spin while idle (faster hand-off, burns CPU).
     pub spinning: bool,
+    /// ONNX Runtime's CPU memory arena. Off by default: the arena keeps what the largest
+    /// batches needed and never gives it back (about 96 MiB more at idle, and the RSS stays
+    /// high after a burst); the system allocator costs no measurable throughput here.
+    pub cpu_mem_arena: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -149,6 +153,7 @@ impl Default for SchedulerConfig {
             lanes: 1,
             intra_threads: 2,
             spinning: false,
+            cpu_mem_arena: false,
         }
     }
 }

@@ -17,6 +17,8 @@ const QUEUE: usize = 16;
 const INFLIGHT: usize = 16;
 const CLIENT_TIMEOUT: Duration = Duration::from_secs(10);
 const OVERLOAD: Duration = Duration::from_secs(30);
+/// How far above its baseline the server's RSS may stay once the load is gone (measured: +15 MiB).
+const RSS_RETURN_MIB: u64 = 32;
 
 /// VmRSS of a process, in bytes.
 fn rss(pid: u32) -> u64 {
@@ -217,9 +219,16 @@ async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recov
     assert!(bad_after.is_empty(), "after the load: replies other than OK, or rejections after recovery: {bad_after:?}");
     // Bounded memory: the queue caps what is held, and it is given back afterwards.
     assert!(rss_peak <= rss_before + (256 << 20), "RSS grew from {} to {} MiB", mib(rss_before), mib(rss_peak));
-    // No growth once the load is gone. The RSS does not fall back to the baseline: the
-    // allocator keeps the freed request buffers (docs/RELIABILITY.md, "Limits").
+    // Given back once the load is gone: ONNX Runtime's arena is off by default (it would keep
+    // the largest batches' memory) and the lanes trim the heap when idle, so the RSS returns to
+    // within RSS_RETURN_MIB of its baseline (docs/RELIABILITY.md, "Overload").
     assert!(rss_after <= rss_peak, "RSS kept growing after the load: {} MiB", mib(rss_after));
+    assert!(
+        rss_after <= rss_before + (RSS_RETURN_MIB << 20),
+        "RSS did not return near its baseline: {:.1} MiB before, {:.1} MiB after (allowed +{RSS_RETURN_MIB} MiB)",
+        mib(rss_before),
+        mib(rss_after)
+    );
     let mut c = PlannerClient::new(server.channel().await);
     c.plan(reqs[0].clone()).await.expect("a plan after the overload");
 }

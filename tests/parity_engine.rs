@@ -20,7 +20,7 @@ fn teacher_forced_logits_match_the_reference() {
 fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
     let model = Model::load(model_dir).expect("model");
     let env = runtime::environment(None).expect("ONNX Runtime");
-    let mut ex = Executor::open(&model, env, &SessionOptions { intra_threads: 2, spinning: false }).expect("sessions");
+    let mut ex = Executor::open(&model, env, &SessionOptions { intra_threads: 2, ..SessionOptions::default() }).expect("sessions");
     let fx = fixtures_in(fixture_dir);
     let logits_path = fixture_dir.join("parity_logits.f32");
     let raw = std::fs::read(&logits_path).expect("logits file");

@@ -212,7 +212,7 @@ proptest! {
         let mut guard = EXECUTOR.lock().unwrap_or_else(|p| p.into_inner());
         if guard.is_none() {
             let env = runtime::environment(None).map_err(TestCaseError::fail)?;
-            *guard = Some(Executor::open(m, env, &SessionOptions { intra_threads: 1, spinning: false }).map_err(|e| TestCaseError::fail(e.to_string()))?);
+            *guard = Some(Executor::open(m, env, &SessionOptions { intra_threads: 1, ..SessionOptions::default() }).map_err(|e| TestCaseError::fail(e.to_string()))?);
         }
         let ex = guard.as_mut().ok_or_else(|| TestCaseError::fail("executor"))?;
         let outs = ex.plan(m, &[input], &PostTuneConfig::default()).map_err(TestCaseError::fail)?;

@@ -17,6 +17,15 @@ use crate::metrics::Metrics;
 pub struct SessionOptions {
     pub intra_threads: usize,
     pub spinning: bool,
+    /// ONNX Runtime's CPU memory arena (kept at its peak) instead of the system allocator
+    /// (`scheduler.cpu_mem_arena`).
+    pub cpu_mem_arena: bool,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self { intra_threads: 1, spinning: false, cpu_mem_arena: false }
+    }
 }
 
 /// The sessions of one executor lane; `Session::run` takes `&mut self`, so each lane owns its own.
@@ -39,7 +48,9 @@ fn open(env: &ort::environment::Environment, dir: &Path, g: &GraphSpec, opt: &Se
     let builder = builder.with_intra_threads(opt.intra_threads.max(1)).map_err(|e| err(e.to_string()))?;
     let builder = builder.with_inter_threads(1).map_err(|e| err(e.to_string()))?;
     let builder = builder.with_intra_op_spinning(opt.spinning).map_err(|e| err(e.to_string()))?;
-    let mut builder = builder.with_inter_op_spinning(opt.spinning).map_err(|e| err(e.to_string()))?;
+    let builder = builder.with_inter_op_spinning(opt.spinning).map_err(|e| err(e.to_string()))?;
+    let cpu = ort::ep::CPU::default().with_arena_allocator(opt.cpu_mem_arena).build();
+    let mut builder = builder.with_execution_providers([cpu]).map_err(|e| err(e.to_string()))?;
     let session = builder.commit_from_memory(&bytes).map_err(|e| err(format!("not a loadable ONNX graph: {e}")))?;
     let ins: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
     let outs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();

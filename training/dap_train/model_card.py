@@ -101,11 +101,16 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
             d += " Train scenes per family: " + ", ".join(f"{k} {v:,}" for k, v in fam.items()) + "."
     lines += [d + " The generator, the scenario families and the splits are described in `docs/DATA.md`.", ""]
     lines += ["## Training", ""]
-    lines += ["```sh", "cd training",
-              f"$DAP_VENV/bin/python -m dap_train.pipeline --data {card['data']} --out ../models/{man['name']} "
-              f"--preset {card['preset']} --variants {','.join(card.get('variants', ['bc', 'sac_bc']))}"
-              + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch")),
-              "```", ""]
+    cmd = (f"$DAP_VENV/bin/python -m dap_train.pipeline --data {card['data']} --out ../models/{man['name']} "
+           f"--preset {card['preset']} --variants {','.join(card.get('variants', ['bc', 'sac_bc']))}"
+           + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch")))
+    lines += ["```sh", "cd training", cmd, "```", ""]
+    if card.get("stage1_from"):
+        lines += [f"This model's VQ-VAE and Stage-I planners come from an earlier run of that command with the "
+                  f"same code, data and seed (`{card['stage1_from']}`, "
+                  f"{(card.get('stage1_elapsed_s') or 0) / 60:.1f} min in all); Stage II, the evaluation and the "
+                  f"export were run again on them with `--stage1-from` (`dap_train.pipeline`). The one command "
+                  f"above trains every stage from scratch.", ""]
     lines += [f"VQ-VAE {card['vq_steps']} steps; each Stage-I variant {card['bc_steps']} steps of batch "
               f"{card['batch']} (AdamW, peak lr {card.get('bc_lr', 1e-3)}, cosine decay, weight decay 1e-4, gradient "
               f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0))}, MoE balance loss); SAC-BC "

@@ -183,11 +183,44 @@ def check_parity(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, sampl
     return {"scenes": len(scenes), "equal": equal, "near_ties": near_ties, "max_action_logit_diff": max_diff}
 
 
+def load_stage1(run_dir: Path, variants: tuple[str, ...]) -> tuple[ModelConfig, VQVAE, dict, dict]:
+    """The configuration, VQ-VAE and Stage-I planners (`variants` other than sac_bc) of an earlier
+    run in `run_dir` (its checkpoint.pt `stage1` entry), and that run's training.json."""
+    path = Path(run_dir) / "checkpoint.pt"
+    try:
+        ck = torch.load(path, weights_only=True)
+    except (OSError, RuntimeError) as e:
+        raise SystemExit(f"{path}: cannot read the Stage-I checkpoint: {e}") from e
+    stage1 = ck.get("stage1") or {}
+    want = [v for v in variants if v != "sac_bc"]
+    missing = [v for v in want if v not in stage1]
+    if missing:
+        raise SystemExit(f"{path}: no Stage-I weights for {missing} (it holds {sorted(stage1)})")
+    cfg = config_from_dict(ck["config"])
+    vq = VQVAE(cfg)
+    vq.load_state_dict(ck["vqvae"])
+    planners = {}
+    for v in want:
+        planners[v] = Planner(cfg)
+        planners[v].load_state_dict(stage1[v])
+    card_path = Path(run_dir) / "training.json"
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"{card_path}: cannot read the earlier run's record: {e}") from e
+    return cfg, vq.eval(), {v: p.eval() for v, p in planners.items()}, card
+
+
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
-        steps: dict | None = None, log=print) -> dict:
+        steps: dict | None = None, log=print, stage1_from: Path | None = None) -> dict:
     """Trains `variants` on the same data and step budget, evaluates each (and constant velocity)
     on the test split, and exports the last Stage-I/II variant (sac_bc when trained) to `out`;
-    the others go to out/ablations/<variant>/ (graphs and manifest)."""
+    the others go to out/ablations/<variant>/ (graphs and manifest).
+
+    With `stage1_from` (an earlier run's output folder) the VQ-VAE and the Stage-I planners are
+    that run's (its checkpoint's `stage1` weights) instead of being trained again: only the
+    sequences, Stage II, the evaluation and the export run. The record keeps the earlier run's
+    VQ-VAE statistics, Stage-I losses and wall times, and names the folder."""
     preset = replace(PRESETS[preset_name], **(steps or {}))
     unknown = set(variants) - set(VARIANTS)
     if unknown or not variants:
@@ -208,35 +241,51 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     eval_split = "test" if _count_split(data, "test", 1) else ("val" if _count_split(data, "val", 1) else "train")
     test = _read_split(data, eval_split, preset.eval_scenes)
     first = next(_iter_split(data, "train", 1))
-    cfg = config_for_data(preset, first, out.name)
+    earlier: dict | None = None
+    if stage1_from is not None:
+        cfg, vq, planners, earlier = load_stage1(stage1_from, variants)
+        cfg = replace(cfg, name=out.name)
+        if earlier.get("train_scenes") != n_train:
+            raise SystemExit(f"{stage1_from}: its Stage I saw {earlier.get('train_scenes')} train scenes, "
+                             f"{data} has {n_train}")
+        vq_stats = earlier["vqvae"]
+        wall.update({k: v for k, v in earlier.get("wall_s", {}).items()
+                     if k == "vqvae" or (k.startswith("train_") and k != "train_sac_bc")})
+        log(f"Stage I from {stage1_from}: VQ-VAE and {sorted(planners)}")
+    else:
+        cfg = config_for_data(preset, first, out.name)
+        planners = {}
     log(f"{n_train} train scenes, {len(test)} {eval_split} scenes; {cfg.name}: M={cfg.bev_tokens}, "
         f"T={cfg.horizon_steps}, H={cfg.history_steps}; variants {list(variants)}")
 
     t = time.time()
-    vq = VQVAE(cfg)
-    frames = torch.from_numpy(vq_frames(data, n_train, preset.vq_frames, seed, preset.max_train))
-    vq_stats = train_vqvae(cfg, vq, frames, preset.vq_steps, batch=min(preset.vq_batch, len(frames)), seed=seed,
-                           log=log)
-    del frames
-    t = lap("vqvae", t)
+    if earlier is None:
+        vq = VQVAE(cfg)
+        frames = torch.from_numpy(vq_frames(data, n_train, preset.vq_frames, seed, preset.max_train))
+        vq_stats = train_vqvae(cfg, vq, frames, preset.vq_steps, batch=min(preset.vq_batch, len(frames)),
+                               seed=seed, log=log)
+        del frames
+        t = lap("vqvae", t)
     sb = sequence_batch(cfg, vq, data, preset.max_train)
     t = lap("sequences", t)
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
 
     metrics = {"constant_velocity": evaluate_baseline(test)}
-    planners: dict[str, Planner] = {}
-    losses: dict[str, dict] = {}
+    losses: dict[str, dict] = dict(earlier["final_losses"]) if earlier else {}
+    losses.pop("sac_bc", None)
     critics = None
     for v in variants:
         if v == "sac_bc":
             continue
-        torch.manual_seed(seed)  # the same initial weights for every Stage-I variant
-        pl = Planner(cfg)
-        w = BCWeights(bev=0.0) if v == "traj_only" else BCWeights()
-        losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w, seed=seed,
-                                  ss_warmup=preset.ss_warmup, log=lambda m, v=v: log(f"[{v}] {m}"))
-        t = lap(f"train_{v}", t)
-        planners[v] = pl
+        if v not in planners:
+            torch.manual_seed(seed)  # the same initial weights for every Stage-I variant
+            pl = Planner(cfg)
+            w = BCWeights(bev=0.0) if v == "traj_only" else BCWeights()
+            losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w,
+                                      seed=seed, ss_warmup=preset.ss_warmup, log=lambda m, v=v: log(f"[{v}] {m}"))
+            t = lap(f"train_{v}", t)
+            planners[v] = pl
+        pl = planners[v]
         metrics[v] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
         t = lap(f"eval_{v}", t)
     if "sac_bc" in variants:
@@ -253,7 +302,9 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     planner = planners[shipped]
 
     out.mkdir(parents=True, exist_ok=True)
-    ck = {"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planner.state_dict(), "variant": shipped}
+    ck = {"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planner.state_dict(), "variant": shipped,
+          # Every Stage-I planner, so that Stage II can be trained again on them (--stage1-from).
+          "stage1": {v: p.state_dict() for v, p in planners.items() if v != "sac_bc"}}
     if critics is not None:
         ck["critics"] = critics.state_dict()
     torch.save(ck, out / "checkpoint.pt")
@@ -265,6 +316,11 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
             "threads": torch.get_num_threads()}
+    if earlier is not None:
+        card["stage1_from"] = str(stage1_from)
+        for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup"):
+            card[k] = earlier.get(k, card[k])
+        card["stage1_elapsed_s"] = earlier.get("elapsed_s")
     info = {k: card[k] for k in ("preset", "train_scenes", "seed")}
     export_model(cfg, vq, planner, out, extra={"training": {**info, "variant": shipped}})
     for v, pl in planners.items():
@@ -293,12 +349,14 @@ def main(argv: list[str] | None = None) -> None:
     for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes"):
         ap.add_argument("--" + k.replace("_", "-"), type=int, default=None, help="override the preset's value")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    ap.add_argument("--stage1-from", type=Path, default=None,
+                    help="an earlier run's output folder: reuse its VQ-VAE and Stage-I planners, train Stage II")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes")
             if getattr(a, k) is not None}
-    run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over)
+    run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over, stage1_from=a.stage1_from)
 
 
 if __name__ == "__main__":

@@ -63,3 +63,40 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["planner"]["scenes"] == 3 and np.isfinite(res["planner"]["ade"])
     assert set(res) == {"constant_velocity", "planner"}
+
+
+def test_stage2_again_on_an_earlier_stage1(tmp_path):
+    """--stage1-from reuses the VQ-VAE and the Stage-I planners of an earlier run (weights
+    unchanged, not retrained) and trains Stage II again; a run without them is refused."""
+    import pytest
+    import torch
+
+    from dap_train.pipeline import main
+
+    data = tmp_path / "data"
+    data.mkdir()
+    _write_split(data, "train", 0, 2)
+    _write_split(data, "test", 20_000_000, 1)
+    first = tmp_path / "first"
+    main(["--data", str(data), "--out", str(first), "--preset", "tiny", "--variants", "bc,sac_bc"])
+    again = tmp_path / "again"
+    main(["--data", str(data), "--out", str(again), "--preset", "tiny", "--variants", "bc,sac_bc",
+          "--sac-steps", "3", "--stage1-from", str(first)])
+    a = torch.load(first / "checkpoint.pt", weights_only=True)
+    b = torch.load(again / "checkpoint.pt", weights_only=True)
+    assert set(b["stage1"]) == {"bc"}
+    for k, v in a["stage1"]["bc"].items():
+        assert torch.equal(v, b["stage1"]["bc"][k]), k
+    for k, v in a["vqvae"].items():
+        assert torch.equal(v, b["vqvae"][k]), k
+    # Stage II did run: the shipped planner moved away from the reused BC weights.
+    assert any(not torch.equal(v, b["planner"][k]) for k, v in b["stage1"]["bc"].items())
+    card = json.loads((again / "training.json").read_text())
+    first_card = json.loads((first / "training.json").read_text())
+    assert card["stage1_from"] == str(first) and card["sac_steps"] == 3
+    assert card["wall_s"]["train_bc"] == first_card["wall_s"]["train_bc"] and "train_sac_bc" in card["wall_s"]
+    assert card["vqvae"] == first_card["vqvae"] and card["final_losses"]["bc"] == first_card["final_losses"]["bc"]
+    assert json.loads((again / "manifest.json").read_text())["name"] == "again"
+    with pytest.raises(SystemExit, match="no Stage-I weights for \\['traj_only'\\]"):
+        main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny",
+              "--variants", "traj_only,bc,sac_bc", "--stage1-from", str(first)])
