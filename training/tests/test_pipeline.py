@@ -63,6 +63,14 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["planner"]["scenes"] == 3 and np.isfinite(res["planner"]["ade"])
     assert set(res) == {"constant_velocity", "planner"}
+    # The steering diagnostics on the saved model, and on its BC ablation's graph.
+    from dap_train.eval import steering
+
+    for extra in ([], ["--graph", str(out / "ablations" / "bc" / "planner.onnx")]):
+        steering.main(["--data", str(data), "--model", str(out), "--limit", "3", *extra])
+        st = json.loads(capsys.readouterr().out)
+        assert st["all"]["scenes"] == 3 and st["all"]["steps"] == 3 * 8
+        assert 0.0 <= st["all"]["greedy_turn"] <= 1.0 and st["all"]["target_turn"] is not None
 
 
 def test_stage2_again_on_an_earlier_stage1(tmp_path):
