@@ -319,7 +319,7 @@ impl Layer {
             .filter(|v| !v.is_table())
             .ok_or_else(|| format!("{key}: unknown configuration key"))?;
         let value = match (&*slot, value) {
-            // `w_lane = 1` means 1.0.
+            // `max_lat_accel_mps2 = 2` means 2.0.
             (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
             (old, new) if old.same_type(&new) => new,
             (old, new) => return Err(format!("{key}: expected {}, got {} {new}", old.type_str(), new.type_str())),
@@ -395,12 +395,12 @@ mod tests {
         std::fs::write(&p, "[scheduler]\nmax_batch_size = \"many\"\n").unwrap();
         let e = Config::load(Some(&p)).unwrap_err();
         assert!(e.contains("scheduler.max_batch_size: expected integer"), "{e}");
-        std::fs::write(&p, "[scheduler]\nmax_batch_size = -3\nbatching = \"wave\"\n[post_tune]\nw_lane = 2\n").unwrap();
+        std::fs::write(&p, "[scheduler]\nmax_batch_size = -3\nbatching = \"wave\"\n[post_tune]\nmax_lat_accel_mps2 = 2.5\n").unwrap();
         let e = Config::load(Some(&p)).unwrap_err();
         assert!(e.contains("scheduler.max_batch_size: ") && e.contains("-3"), "{e}");
-        std::fs::write(&p, "[scheduler]\nbatching = \"wave\"\n[post_tune]\nw_lane = 2\n").unwrap();
+        std::fs::write(&p, "[scheduler]\nbatching = \"wave\"\n[post_tune]\nmax_lat_accel_mps2 = 2.5\n").unwrap();
         let c = Config::load(Some(&p)).unwrap();
-        assert_eq!((c.scheduler.batching, c.post_tune.w_lane), (BatchingMode::Wave, 2.0));
+        assert_eq!((c.scheduler.batching, c.post_tune.max_lat_accel_mps2), (BatchingMode::Wave, 2.5));
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -416,7 +416,7 @@ mod tests {
             ("DAP_SCHEDULER__MAX_BATCH_SIZE", "8"),
             ("DAP_SCHEDULER__BATCHING", "wave"),
             ("DAP_SCHEDULER__SPINNING", "true"),
-            ("DAP_POST_TUNE__W_LANE", "3"),
+            ("DAP_POST_TUNE__MAX_LAT_ACCEL_MPS2", "3"),
             ("DAP_TLS__CERT", "/etc/tls/tls.crt"),
             ("DAP_CONFIG", "ignored.toml"),
             ("DAP_VENV", "/not/a/key"),
@@ -426,7 +426,7 @@ mod tests {
         assert_eq!(c.scheduler.max_batch_size, 8);
         assert_eq!(c.scheduler.batching, BatchingMode::Wave);
         assert!(c.scheduler.spinning);
-        assert_eq!(c.post_tune.w_lane, 3.0);
+        assert_eq!(c.post_tune.max_lat_accel_mps2, 3.0);
         assert_eq!(c.tls.cert, Path::new("/etc/tls/tls.crt"));
         // Every key's variable is accepted with its own default value.
         let vars: Vec<(String, String)> = keys()

@@ -196,11 +196,11 @@ pub fn post_tune(data: &[u8]) {
     let map = LaneMap { data: &data, height: h, width: w, meters_per_pixel: mpp, ego_row, ego_col };
     let mut cfg = PostTuneConfig::default();
     if inp.u8() % 2 == 1 {
-        cfg.w_l1 = inp.f64_in(0.0, 10.0);
-        cfg.w_l2 = inp.f64_in(0.0, 10.0);
-        cfg.w_s2 = inp.f64_in(0.0, 10.0);
+        cfg.max_lat_accel_mps2 = inp.f64_in(0.0, 10.0);
+        cfg.max_long_accel_mps2 = inp.f64_in(0.0, 10.0);
+        cfg.max_long_shift_m = inp.f64_in(0.0, 10.0);
         cfg.anchor_steps = u32::from(inp.u16() % 200);
-        cfg.yaw_smoothing = inp.f64_in(0.0, 10.0);
+        cfg.max_yaw_accel_rad_s2 = inp.f64_in(0.0, 10.0);
     }
     let dt = if inp.u8() == 0 { inp.any_f64() } else { 0.5 };
     let use_map = inp.u8() % 4 != 0;

@@ -1,25 +1,49 @@
 //! Trajectory post-tuning (paper §3.3): lane anchors by gradient ascent on the lane-centre
-//! likelihood map P, regularised least squares on the Frenet offset ℓ (Eq. post-lat) and on the
-//! arc length s (Eq. post-long), then yaw recomputed from (x, y) and smoothed under a rate limit.
+//! likelihood map P, least squares on the Frenet offset ℓ (Eq. post-lat) and on the arc length s
+//! (Eq. post-long), then yaw recomputed from (x, y) under a rate limit.
 //!
-//! Reference line: the Frenet frame of the raw path itself gives ℓ = 0 everywhere, which hides a
+//! The tuner is a projection: post-tuning a post-tuned trajectory returns it unchanged
+//! (tests/properties.rs). The paper's Eq. post-lat and post-long penalise the first and second
+//! differences of ℓ and s; a penalised solve is not a projection (a second pass smooths again,
+//! 0.31 m on a hard-braking path), so here the penalties are turned into bounds: the nearest
+//! offsets, arc lengths and yaws (in least squares) whose second differences, from the fixed
+//! start, stay within an acceleration bound (lateral, longitudinal, yaw) times dt². A path that
+//! meets the bounds comes back as it is; one that does not is moved onto them, and a second
+//! pass finds it there. Each such solve is a small convex QP, solved exactly by a dual
+//! active-set method (`project`). Each waypoint's correction is bounded too (laterally by
+//! anchor_max_offset_m, along the path by max_long_shift_m and its raw steps); where the
+//! acceleration bound cannot be met within that, ℓ is left as it is and s is only made
+//! monotone. The first-difference penalties have no counterpart: they
+//! would bound the speed along the path (the paper's w_s,1 > 0 slows the car) and the drift
+//! across the reference, neither of which is the tuner's to change.
+//!
+//! Reference line: the Frenet frame of the path itself gives ℓ = 0 everywhere, which hides a
 //! zig-zag. The frame is instead taken from a least-squares quadratic r(τ) = a₁τ + a₂τ² fitted
-//! to the raw waypoints, with τ the raw cumulative arc length normalised to [0, 1] and no
-//! constant term, so the curve passes through the fixed start (0, 0) and ℓ₀ = s₀ = 0. A
-//! quadratic follows constant-curvature turns closely but cannot follow alternating wiggles, so
-//! they show up in ℓ. With fewer than three waypoints, or when the quadratic has a cusp, the
+//! to the waypoints, with τ the cumulative arc length normalised to [0, 1] and no constant
+//! term, so the curve passes through the fixed start (0, 0) and ℓ₀ = s₀ = 0. A quadratic
+//! follows constant-curvature turns closely but cannot follow alternating wiggles, so they show
+//! up in ℓ. With fewer than three waypoints, or when the quadratic has a cusp, the
 //! least-squares straight line through the start (the chord) is used. Beyond τ ∈ [0, 1] the
 //! reference continues along its end tangents; it is sampled as a dense polyline for projection.
+//! The frame depends on the points it is fitted to, so one refinement of a path is not yet a
+//! fixed point: the refinement is repeated on its own result until it leaves the points in
+//! place (`settle`), and a path that does not settle keeps its raw positions.
+//!
+//! The lane: after the smoothing, each waypoint looks for a lane centre along its normal, and
+//! an anchored waypoint moves to it, as far as the lateral bound allows and not past it; the
+//! other waypoints stay where the smoothing left them. There is no weight trading the lane
+//! centre against the path: every pass would strike that compromise again, a little nearer
+//! the lane.
 //!
 //! Paths shorter than 1 cm (a stationary car) keep their positions. A car cannot turn in place:
 //! where the span around a waypoint is under 20 cm its heading is held from the step before
 //! (the start yaw 0 for a car that has not moved yet), and the longitudinal smoothing moves a
-//! waypoint by at most the mean of its two raw steps, so a stopped car does not creep. A second
-//! pass over a tuned path still moves hard-braking, slow or sharply turning paths
-//! (tests/properties.rs, the ignored idempotence property).
+//! waypoint by at most the mean of its two raw steps, so a stopped car does not creep. The yaw
+//! takes one gear for the whole trajectory, forward or backing up, whichever is nearer the
+//! input yaw.
 
 use serde::{Deserialize, Serialize};
-use std::f64::consts::{FRAC_PI_2, PI, TAU};
+use std::f64::consts::{PI, TAU};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pose {
@@ -68,45 +92,44 @@ impl LaneMap<'_> {
     }
 }
 
-/// Weights of the post-tuner; lives in the server config.
+/// Bounds and search settings of the post-tuner; lives in the server config.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PostTuneConfig {
     /// Run the post-tuner; when false the raw trajectory is returned (non-finite values held).
     pub enabled: bool,
-    /// Data weight pulling an anchored waypoint's offset onto its lane anchor (> 0).
-    pub w_lane: f64,
-    /// Lateral first-difference weight w_ℓ,1 (Eq. post-lat).
-    pub w_l1: f64,
-    /// Lateral second-difference weight w_ℓ,2 (Eq. post-lat).
-    pub w_l2: f64,
-    /// Longitudinal first-difference weight w_s,1 (Eq. post-long); > 0 slows the car, hence 0.
-    pub w_s1: f64,
-    /// Longitudinal second-difference weight w_s,2 (Eq. post-long).
-    pub w_s2: f64,
-    /// Maximum gradient-ascent iterations per waypoint in the lane anchor search (<= 1000).
+    /// Bound (m/s², > 0) on the lateral acceleration about the reference line, |D₂ℓ| <=
+    /// max_lat_accel_mps2 * dt² (Eq. post-lat's D₂ penalty as a bound); the turn the reference
+    /// follows is not counted.
+    pub max_lat_accel_mps2: f64,
+    /// Bound (m/s², > 0) on the longitudinal acceleration: |D₂s| <= max_long_accel_mps2 * dt²
+    /// (Eq. post-long's D₂ penalty as a bound).
+    pub max_long_accel_mps2: f64,
+    /// Maximum ascent iterations per waypoint in the lane anchor search (<= 1000).
     pub anchor_steps: u32,
-    /// Initial anchor search step (m); halved whenever a step fails to increase P.
+    /// Initial anchor search step (m); halved whenever a step either way fails to increase P.
     pub anchor_step_m: f64,
-    /// Largest lateral distance (m) of an anchor, and of any lateral correction, from the raw path.
+    /// Largest lateral distance (m) of a lane anchor from its waypoint, and of a smoothing
+    /// correction from the waypoint it corrects.
     pub anchor_max_offset_m: f64,
     /// Minimum P at the ascent's end for a waypoint to get an anchor, in [0, 1].
     pub anchor_min_likelihood: f64,
-    /// Largest change (m) of a waypoint's arc length s by the longitudinal smoothing.
+    /// Largest change (m) of a waypoint's arc length s by the longitudinal smoothing (keeping s
+    /// monotone takes precedence).
     pub max_long_shift_m: f64,
     /// Yaw rate limit (rad/s): |Δyaw| <= max_yaw_rate_rad_s * dt per step, from the start yaw 0.
     pub max_yaw_rate_rad_s: f64,
-    /// Second-difference weight of the soft yaw smoothing.
-    pub yaw_smoothing: f64,
+    /// Bound (rad/s², > 0) on the yaw acceleration: |D₂yaw| <= max_yaw_accel_rad_s2 * dt².
+    pub max_yaw_accel_rad_s2: f64,
 }
 
 impl Default for PostTuneConfig {
     #[rustfmt::skip]
     fn default() -> Self {
         Self {
-            enabled: true, w_lane: 1.0, w_l1: 0.1, w_l2: 0.5, w_s1: 0.0, w_s2: 1.0,
+            enabled: true, max_lat_accel_mps2: 2.0, max_long_accel_mps2: 6.0,
             anchor_steps: 30, anchor_step_m: 0.25, anchor_max_offset_m: 1.5, anchor_min_likelihood: 0.3,
-            max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, yaw_smoothing: 0.5,
+            max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, max_yaw_accel_rad_s2: 2.0,
         }
     }
 }
@@ -116,18 +139,15 @@ impl PostTuneConfig {
         // (key, value, lower bound, lower bound exclusive, upper bound)
         let inf = f64::INFINITY;
         let checks = [
-            ("w_lane", self.w_lane, 0.0, true, inf),
-            ("w_l1", self.w_l1, 0.0, false, inf),
-            ("w_l2", self.w_l2, 0.0, false, inf),
-            ("w_s1", self.w_s1, 0.0, false, inf),
-            ("w_s2", self.w_s2, 0.0, false, inf),
+            ("max_lat_accel_mps2", self.max_lat_accel_mps2, 0.0, true, inf),
+            ("max_long_accel_mps2", self.max_long_accel_mps2, 0.0, true, inf),
             ("anchor_steps", f64::from(self.anchor_steps), 0.0, false, 1000.0),
             ("anchor_step_m", self.anchor_step_m, 0.0, true, inf),
             ("anchor_max_offset_m", self.anchor_max_offset_m, 0.0, false, inf),
             ("anchor_min_likelihood", self.anchor_min_likelihood, 0.0, false, 1.0),
             ("max_long_shift_m", self.max_long_shift_m, 0.0, false, inf),
             ("max_yaw_rate_rad_s", self.max_yaw_rate_rad_s, 0.0, true, inf),
-            ("yaw_smoothing", self.yaw_smoothing, 0.0, false, inf),
+            ("max_yaw_accel_rad_s2", self.max_yaw_accel_rad_s2, 0.0, true, inf),
         ];
         for (key, v, lo, strict, hi) in checks {
             if !(v.is_finite() && (v > lo || (!strict && v == lo)) && v <= hi) {
@@ -177,89 +197,140 @@ pub fn post_tune(raw: &[Pose], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig,
 
 fn tune(raw: &[Pose], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64) -> Option<Vec<Pose>> {
     let pts: Vec<P2> = raw.iter().map(|p| [p.x, p.y]).collect();
-    let moved = match Reference::fit(&pts) {
-        Some(r) => refine_xy(&pts, &r, lane, cfg)?,
-        None => pts,
-    };
+    let moved = settle(&pts, lane, cfg, dt).unwrap_or(pts);
     let yaw = refine_yaw(&moved, raw, cfg, dt)?;
     Some(moved.iter().zip(yaw).map(|(p, yaw)| Pose { x: p[0], y: p[1], yaw }).collect())
 }
 
-fn refine_xy(pts: &[P2], r: &Reference, lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig) -> Option<Vec<P2>> {
-    let frames: Vec<(f64, f64, P2)> = pts.iter().map(|&p| r.project(p)).collect();
-    let anchors: Vec<Option<f64>> =
-        pts.iter().zip(&frames).map(|(p, f)| lane.and_then(|m| lane_anchor(m, *p, f.2, cfg))).collect();
-    // No lane evidence: unit pull toward the raw offset (Δℓ = 0).
-    let target: Vec<f64> = frames.iter().zip(&anchors).map(|(f, a)| f.1 + a.unwrap_or(0.0)).collect();
-    let weight: Vec<f64> = anchors.iter().map(|a| if a.is_some() { cfg.w_lane } else { 1.0 }).collect();
-    // Eq. post-lat, regularising the refined offset ℓ' = ℓ + Δℓ rather than Δℓ alone:
-    //   min ‖ℓ' − ℓ_lane‖²_W + w₁‖D₁ℓ'‖² + w₂‖D₂ℓ'‖²  ⇔  (W + w₁D₁ᵀD₁ + w₂D₂ᵀD₂) ℓ' = W ℓ_target.
-    // Its data term is the paper's ‖Δℓ − (ℓ_lane − ℓ)‖²; the paper's D·Δℓ form equals it when
-    // the raw ℓ is smooth, but without anchors it yields Δℓ = 0 and cannot remove a raw zig-zag.
-    let l_new = smooth_fixed_start(&target, &weight, cfg.w_l1, cfg.w_l2)?;
-    let s_raw: Vec<f64> = frames.iter().map(|f| f.0).collect();
-    // Eq. post-long with s₀ = 0 fixed.
-    let s_new = smooth_fixed_start(&s_raw, &vec![1.0; s_raw.len()], cfg.w_s1, cfg.w_s2)?;
-    let (mut s_prev, lim) = (0.0_f64, cfg.anchor_max_offset_m);
-    // The shift bound of waypoint i: max_long_shift_m, and at most the mean of its raw steps.
-    let step = |i: usize| (s_raw[i] - if i == 0 { 0.0 } else { s_raw[i - 1] }).abs();
-    let n = s_raw.len();
-    let shift_bound = |i: usize| {
-        let local = if i + 1 < n { 0.5 * (step(i) + step(i + 1)) } else { step(i) };
-        cfg.max_long_shift_m.min(local)
-    };
-    let mut out = Vec::with_capacity(pts.len());
-    for (i, (&(s, l, n0), p)) in frames.iter().zip(pts).enumerate() {
-        // The D₂ term rings past a step toward the lane; an anchored point stops at its centre.
-        let (lo, hi) = match anchors[i] {
-            Some(u) if u < 0.0 => (u, lim),
-            Some(u) if u > 0.0 => (-lim, u),
-            _ => (-lim, lim),
-        };
-        let dl = (l_new[i] - l).max(lo).min(hi);
-        // Monotone s (the car does not reverse) takes precedence over the shift bound.
-        let ls = shift_bound(i);
-        let s2 = s_new[i].max(s - ls).min(s + ls).max(s_prev);
-        s_prev = s2;
-        let ((q0, _), (q1, n1)) = (r.frame(s), r.frame(s2));
-        // As a displacement of the raw point, so Δs = Δℓ = 0 returns it exactly.
-        let d = |k: usize| q1[k] - q0[k] + (l + dl) * n1[k] - l * n0[k];
-        out.push([p[0] + d(0), p[1] + d(1)]);
+/// Most refinements per trajectory (see [`settle`]).
+const MAX_PASSES: usize = 8;
+
+/// Movement (m) below which a refinement counts as leaving the points where they are.
+const SETTLED_M: f64 = 1e-3;
+
+/// The refined points: the first points that a refinement leaves where they are, refining the
+/// raw points, then the result, and so on. Each refinement fits its reference line to its own
+/// input, and the bounds are stated in that frame; the frame fitted to the raw points is not
+/// the one a second pass fits to the refined ones, so a single refinement is not yet a fixed
+/// point. Returning only a point that has been refined once more and not moved (by more than
+/// [`SETTLED_M`]) makes the tuner idempotent: a second pass repeats that last refinement.
+/// `None` (keep the raw points) where the path has no reference or does not settle within
+/// [`MAX_PASSES`] refinements.
+fn settle(pts: &[P2], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64) -> Option<Vec<P2>> {
+    let mut cur = pts.to_vec();
+    for _ in 0..MAX_PASSES {
+        let next = refine_xy(&cur, &Reference::fit(&cur)?, lane, cfg, dt);
+        let moved = cur.iter().zip(&next).map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1])).fold(0.0, f64::max);
+        if moved <= SETTLED_M {
+            return Some(cur);
+        }
+        cur = next;
     }
-    Some(out)
+    None
 }
 
-/// Lateral offset u of the lane anchor from `p` along the unit normal `n`: gradient ascent on P
-/// bounded to |u| <= anchor_max_offset_m; `None` where P stays below the acceptance threshold.
+/// One refinement of the points in the frame `r`: (1) the offsets ℓ and arc lengths s are
+/// projected onto their bounds (kept where the bounds cannot be met near the input), then (2)
+/// anchored waypoints move toward their lane centres as far as the lateral bound allows, every
+/// other offset held where (1) left it.
+fn refine_xy(pts: &[P2], r: &Reference, lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64) -> Vec<P2> {
+    let n = pts.len();
+    let frames: Vec<(f64, f64, P2)> = pts.iter().map(|&p| r.project(p)).collect();
+    let (s_raw, l_raw): (Vec<f64>, Vec<f64>) = frames.iter().map(|f| (f.0, f.1)).unzip();
+    let ones = vec![1.0; n];
+    // Eq. post-lat with its D₂ penalty as a bound: the nearest offsets whose second differences
+    // from the fixed start ℓ₀ = 0 stay within max_lat_accel_mps2 * dt², each within
+    // anchor_max_offset_m of the input. The bound is on the refined offset ℓ + Δℓ, not on Δℓ as
+    // in the paper's literal form, which would leave a raw zig-zag in place.
+    let c_l = cfg.max_lat_accel_mps2 * dt * dt;
+    let lim = cfg.anchor_max_offset_m;
+    let mut lat = diff_rows(n, 2, -c_l, c_l);
+    let lat_bounds = lat.len();
+    lat.extend(box_rows(n, |i| (l_raw[i] - lim, l_raw[i] + lim)));
+    let l_smooth = project(&l_raw, &ones, &lat).unwrap_or_else(|| l_raw.clone());
+    // Eq. post-long likewise, with s₀ = 0 fixed and s monotone (the car does not reverse); each
+    // waypoint moves by at most max_long_shift_m and the mean of its raw steps, so a stopped car
+    // does not creep. Where the acceleration bound cannot be met within the shift bound, s is
+    // only made monotone, within the shift bound if it can be.
+    let c_s = cfg.max_long_accel_mps2 * dt * dt;
+    let mut long = diff_rows(n, 2, -c_s, c_s);
+    let accel = long.len();
+    long.extend(diff_rows(n, 1, 0.0, f64::INFINITY));
+    let mono = long.len();
+    let step = |i: usize| (s_raw[i] - if i == 0 { 0.0 } else { s_raw[i - 1] }).abs();
+    long.extend(box_rows(n, |i| {
+        let local = if i + 1 < n { 0.5 * (step(i) + step(i + 1)) } else { step(i) };
+        let b = cfg.max_long_shift_m.min(local);
+        (s_raw[i] - b, s_raw[i] + b)
+    }));
+    let s_new = [&long[..], &long[accel..], &long[accel..mono]]
+        .iter()
+        .find_map(|rows| project(&s_raw, &ones, rows))
+        .unwrap_or_else(|| s_raw.clone());
+    let place = |i: usize, s2: f64, l2: f64| {
+        let ((q0, n0), (q1, n1), l, p) = (r.frame(s_raw[i]), r.frame(s2), l_raw[i], pts[i]);
+        // As a displacement of the raw point, so Δs = Δℓ = 0 returns it exactly.
+        let d = |k: usize| q1[k] - q0[k] + l2 * n1[k] - l * n0[k];
+        [p[0] + d(0), p[1] + d(1)]
+    };
+    let smooth: Vec<P2> = (0..n).map(|i| place(i, s_new[i], l_smooth[i])).collect();
+    let Some(m) = lane else { return smooth };
+    // (2) The lane: anchors searched from the smoothed points. An anchored offset moves toward
+    // its lane centre and not past it, the others stay. There is no trade-off weight between
+    // the lane and the path: a compromise would be struck again by every later pass.
+    let anchors: Vec<Option<f64>> = (0..n).map(|i| lane_anchor(m, smooth[i], r.frame(s_new[i]).1, cfg)).collect();
+    if anchors.iter().all(Option::is_none) {
+        return smooth;
+    }
+    let target: Vec<f64> = l_smooth.iter().zip(&anchors).map(|(l, a)| l + a.unwrap_or(0.0)).collect();
+    lat.truncate(lat_bounds);
+    lat.extend(box_rows(n, |i| (l_smooth[i].min(target[i]), l_smooth[i].max(target[i]))));
+    let l_new = project(&target, &ones, &lat).unwrap_or(l_smooth);
+    (0..n).map(|i| place(i, s_new[i], l_new[i])).collect()
+}
+
+/// Lateral offset u of the lane anchor from `p` along the unit normal `n`: the ridge of P found
+/// by an ascent along the normal and refined to sub-pixel; `None` where P stays below the
+/// acceptance threshold or the centre lies anchor_max_offset_m or farther away.
 fn lane_anchor(m: &LaneMap<'_>, p: P2, n: P2, cfg: &PostTuneConfig) -> Option<f64> {
     let f = |u: f64| m.sample(p[0] + u * n[0], p[1] + u * n[1]);
     let (lim, d) = (cfg.anchor_max_offset_m, m.meters_per_pixel);
+    // Bilinear P peaks on grid lines, up to half a pixel from the centre the refinement finds,
+    // so the ascent may go a pixel past the bound; stopped at its own bound, it has not found
+    // the ridge.
+    let reach = lim + d;
     let (mut u, mut fu, mut step) = (0.0_f64, f(0.0), cfg.anchor_step_m);
+    // First the way P's slope over a pixel points, then whichever way P rises, halving the step
+    // where it rises neither way, so P's scale does not set the step and the ascent ends on the
+    // grid line of the local maximum itself, wherever along the normal it started (a second
+    // pass starts nearer).
+    let mut dir = (f(0.5 * d) - f(-0.5 * d)).signum();
     for _ in 0..cfg.anchor_steps {
-        let g = f(u + 0.5 * d) - f(u - 0.5 * d);
-        if g == 0.0 || step < 1e-3 {
+        if step < 1e-3 {
             break;
         }
-        // Step along the gradient's sign with backtracking, so P's scale does not set the step.
-        let cand = (u + step.copysign(g)).clamp(-lim, lim);
-        let fc = f(cand);
-        if fc > fu {
-            (u, fu) = (cand, fc);
+        let (ahead, behind) = ((u + step * dir).clamp(-reach, reach), (u - step * dir).clamp(-reach, reach));
+        let (fa, fb) = (f(ahead), f(behind));
+        if fa > fu {
+            (u, fu) = (ahead, fa);
+        } else if fb > fu {
+            (u, fu, dir) = (behind, fb, -dir);
         } else {
             step *= 0.5;
         }
     }
-    if !(fu > 0.0 && fu >= cfg.anchor_min_likelihood) {
+    if !(fu > 0.0 && fu >= cfg.anchor_min_likelihood && u.abs() < reach) {
         return None;
     }
-    // Bilinear P peaks on grid lines; a log-parabola through samples one pixel apart recovers
-    // the sub-pixel ridge centre (exact for a Gaussian profile).
+    // A log-parabola through samples one pixel apart recovers the sub-pixel ridge centre
+    // (exact for a Gaussian profile).
     let (a, c) = (f(u - d), f(u + d));
     let den = a.ln() - 2.0 * fu.ln() + c.ln();
     if a > 1e-6 && c > 1e-6 && den < 0.0 {
-        u = (u + (0.5 * d * (a.ln() - c.ln()) / den).clamp(-d, d)).clamp(-lim, lim);
+        u += (0.5 * d * (a.ln() - c.ln()) / den).clamp(-d, d);
     }
-    Some(u)
+    // A centre at or past the bound is not taken (a second pass, starting nearer, would take it).
+    (u.abs() < lim).then_some(u)
 }
 
 /// Dense polyline of the reference line: points, unit left normals, arc length (0 at the start).
@@ -346,31 +417,41 @@ impl Reference {
     }
 }
 
-/// Yaw from finite differences of the refined points, softly smoothed, then rate-limited.
+/// Yaw from finite differences of the refined points, projected onto the yaw rate and yaw
+/// acceleration bounds. One gear for the whole trajectory: driving forward (yaw = heading of
+/// motion) or backing up (the opposite), whichever yaw lies nearer the input yaw. Comparing
+/// the projected yaws, not the raw headings, keeps a second pass in the same gear even where
+/// the rate limit leaves the yaw far behind the heading.
 fn refine_yaw(p: &[P2], raw: &[Pose], cfg: &PostTuneConfig, dt: f64) -> Option<Vec<f64>> {
     let n = p.len();
     let at = |i: usize| if i == 0 { [0.0, 0.0] } else { p.get(i - 1).copied().unwrap_or([0.0; 2]) };
-    let (mut prev, mut unwrapped) = (0.0, Vec::with_capacity(n));
-    for (i, rp) in (1..=n).zip(raw) {
-        // Central difference inside, the last segment's heading at the end.
-        let (a, b) = (at(i - 1), at((i + 1).min(n)));
-        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let h = match dy.atan2(dx) {
-            // No motion, no turn: the heading is held.
-            _ if dx.hypot(dy) < MIN_HEADING_SPAN_M => prev,
-            // Motion against the raw heading means the car backs up; its yaw is the opposite.
-            h if wrap(h - rp.yaw).abs() > FRAC_PI_2 => h + PI,
-            h => h,
-        };
-        prev += wrap(h - prev);
-        unwrapped.push(prev);
-    }
-    let mut yaw = smooth_fixed_start(&unwrapped, &vec![1.0; n], 0.0, cfg.yaw_smoothing)?;
-    let (lim, mut prev) = (cfg.max_yaw_rate_rad_s * dt, 0.0_f64);
-    for v in yaw.iter_mut() {
-        *v = prev + (*v - prev).clamp(-lim, lim);
-        prev = *v;
-    }
+    // Central difference inside, the last segment's heading at the end; None: no motion.
+    let heading: Vec<Option<f64>> = (1..=n)
+        .map(|i| {
+            let (a, b) = (at(i - 1), at((i + 1).min(n)));
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            (dx.hypot(dy) >= MIN_HEADING_SPAN_M).then(|| dy.atan2(dx))
+        })
+        .collect();
+    let (rate, accel) = (cfg.max_yaw_rate_rad_s * dt, cfg.max_yaw_accel_rad_s2 * dt * dt);
+    let mut rows = diff_rows(n, 1, -rate, rate);
+    rows.extend(diff_rows(n, 2, -accel, accel));
+    let gear = |flip: f64| {
+        // No motion, no turn: the heading is held (the start yaw 0 before the car moves).
+        let mut prev = 0.0;
+        let unwrapped: Vec<f64> = heading
+            .iter()
+            .map(|h| {
+                prev += h.map_or(0.0, |h| wrap(h + flip - prev));
+                prev
+            })
+            .collect();
+        let yaw = project(&unwrapped, &vec![1.0; n], &rows)?;
+        let miss = yaw.iter().zip(raw).map(|(y, r)| 1.0 - (y - r.yaw).cos()).sum::<f64>();
+        Some((miss, yaw))
+    };
+    let (fwd, back) = (gear(0.0)?, gear(PI)?);
+    let yaw = if back.0 < fwd.0 { back.1 } else { fwd.1 };
     Some(yaw.into_iter().map(wrap).collect())
 }
 
@@ -380,52 +461,153 @@ fn wrap(a: f64) -> f64 {
     r - if r > PI { TAU } else { 0.0 }
 }
 
-/// Minimises Σ wᵢ(xᵢ − tᵢ)² + w₁‖D₁[0; x]‖² + w₂‖D₂[0; x]‖², the leading 0 being the fixed start.
-fn smooth_fixed_start(t: &[f64], w: &[f64], w1: f64, w2: f64) -> Option<Vec<f64>> {
+/// One bound lo <= Σ coef·x[idx] <= hi on at most three unknowns (unused terms have coef 0).
+#[derive(Debug, Clone, Copy)]
+struct Slab {
+    idx: [usize; 3],
+    coef: [f64; 3],
+    lo: f64,
+    hi: f64,
+}
+
+/// Rows of the k-th difference (k = 1 or 2) of [0; x], the leading 0 being the fixed start,
+/// each bounded to [lo, hi].
+fn diff_rows(n: usize, k: usize, lo: f64, hi: f64) -> Vec<Slab> {
+    let stencil: &[f64] = if k == 1 { &[-1.0, 1.0] } else { &[1.0, -2.0, 1.0] };
+    // Row r spans extended indices r..=r+k; extended index e > 0 is unknown e − 1.
+    (0..(n + 1).saturating_sub(k))
+        .map(|r| {
+            let (mut idx, mut coef) = ([0; 3], [0.0; 3]);
+            for (j, &c) in stencil.iter().enumerate().filter(|&(j, _)| r + j > 0) {
+                (idx[j], coef[j]) = (r + j - 1, c);
+            }
+            Slab { idx, coef, lo, hi }
+        })
+        .collect()
+}
+
+/// Rows bounding each unknown to [lo(i), hi(i)].
+fn box_rows(n: usize, bound: impl Fn(usize) -> (f64, f64)) -> Vec<Slab> {
+    (0..n).map(|i| (i, bound(i))).map(|(i, (lo, hi))| Slab { idx: [i; 3], coef: [1.0, 0.0, 0.0], lo, hi }).collect()
+}
+
+/// Weighted Euclidean projection of `t` onto the intersection of the slabs:
+/// argmin Σ wᵢ(xᵢ − tᵢ)² subject to every row, by the dual active-set method of Goldfarb and
+/// Idnani: from the unconstrained minimum `t`, the most violated bound is added to the active
+/// set, dropping any whose multiplier would change sign, until none is violated. Exact up to
+/// rounding and finite; a `t` that meets every row comes back unchanged. `None` where the rows
+/// have no common point.
+fn project(t: &[f64], w: &[f64], rows: &[Slab]) -> Option<Vec<f64>> {
     let n = t.len();
-    (w.len() == n).then_some(())?;
-    // Band storage a[i][d] = A[i][i − d], half-bandwidth 2 (D₂ᵀD₂ is pentadiagonal).
-    let mut a: Vec<[f64; 3]> = w.iter().map(|&wi| [wi, 0.0, 0.0]).collect();
-    let b: Vec<f64> = w.iter().zip(t).map(|(wi, ti)| wi * ti).collect();
-    // Extended index e ∈ 0..=n is unknown e − 1; the fixed start is 0 and adds nothing to b.
-    let mut add = |row: &[(usize, f64)], wt: f64| {
-        for &(ei, ci) in row {
-            for &(ej, cj) in row.iter().filter(|&&(ej, _)| ej >= 1 && ej <= ei) {
-                if let Some(r) = a.get_mut(ei - 1).and_then(|r| r.get_mut(ei - ej)) {
-                    *r += wt * ci * cj;
+    let valid = |r: &Slab| r.idx.iter().all(|&i| i < n) && r.lo <= r.hi;
+    (w.len() == n && w.iter().all(|&v| v.is_finite() && v > 0.0) && rows.iter().all(valid)).then_some(())?;
+    let h: Vec<f64> = w.iter().map(|v| 1.0 / v).collect();
+    // Side `up` of row k: σ·dₖᵀx >= σ·b with σ = 1, b = lo below and σ = −1, b = hi above.
+    let dot = |k: usize, x: &[f64]| (0..3).map(|j| rows[k].coef[j] * x[rows[k].idx[j]]).sum::<f64>();
+    let hnorm: Vec<f64> =
+        rows.iter().map(|r| (0..3).map(|j| r.coef[j] * r.coef[j] * h[r.idx[j]]).sum::<f64>().sqrt()).collect();
+    let side = |k: usize, up: bool| if up { (-1.0, rows[k].hi) } else { (1.0, rows[k].lo) };
+    let slack = |k: usize, up: bool, x: &[f64]| {
+        let (sg, b) = side(k, up);
+        sg * (dot(k, x) - b)
+    };
+    // n₁ᵀ H n₂ of two sides.
+    let inner = |(k1, u1): (usize, bool), (k2, u2): (usize, bool)| {
+        let (r1, r2) = (&rows[k1], &rows[k2]);
+        let mut s = 0.0;
+        for i in 0..3 {
+            for j in (0..3).filter(|&j| r1.idx[i] == r2.idx[j]) {
+                s += r1.coef[i] * r2.coef[j] * h[r1.idx[i]];
+            }
+        }
+        s * side(k1, u1).0 * side(k2, u2).0
+    };
+    let scale = 1.0 + t.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+    let tol = 1e-12 * scale;
+    let mut x = t.to_vec();
+    let (mut act, mut u): (Vec<(usize, bool)>, Vec<f64>) = (vec![], vec![]);
+    for _ in 0..4 * rows.len() + 8 {
+        // The most violated side, by its distance in the W-norm.
+        let worst = (0..rows.len())
+            .filter(|&k| hnorm[k] > 0.0)
+            .flat_map(|k| [(k, false), (k, true)])
+            .filter(|&(k, up)| side(k, up).1.is_finite())
+            .map(|(k, up)| (slack(k, up, &x) / hnorm[k], (k, up)))
+            .filter(|&(s, _)| s < -tol)
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        let Some((_, p)) = worst else { return Some(x) };
+        let mut up = 0.0;
+        loop {
+            let q = act.len();
+            // r = M⁻¹ N_Aᵀ H n⁺ with M = N_Aᵀ H N_A; z = H (n⁺ − N_A r).
+            let mut m: Vec<f64> = (0..q * q).map(|e| inner(act[e / q], act[e % q])).collect();
+            let mut r: Vec<f64> = act.iter().map(|&a| inner(a, p)).collect();
+            cholesky_solve(&mut m, &mut r, q)?;
+            let mut z = vec![0.0; n];
+            for (coef, c) in std::iter::once((1.0, p)).chain(r.iter().map(|&rj| -rj).zip(act.iter().copied())) {
+                let (row, sg) = (&rows[c.0], side(c.0, c.1).0);
+                for j in 0..3 {
+                    z[row.idx[j]] += coef * sg * row.coef[j] * h[row.idx[j]];
+                }
+            }
+            let zn = side(p.0, p.1).0 * dot(p.0, &z);
+            let full = if zn > 1e-12 * inner(p, p) { -slack(p.0, p.1, &x) / zn } else { f64::INFINITY };
+            let (mut part, mut drop) = (f64::INFINITY, None);
+            for (j, (&rj, &uj)) in r.iter().zip(&u).enumerate() {
+                if rj > 0.0 && uj / rj < part {
+                    (part, drop) = (uj / rj, Some(j));
+                }
+            }
+            let step = full.min(part);
+            if !step.is_finite() {
+                return None;
+            }
+            if full.is_finite() {
+                x.iter_mut().zip(&z).for_each(|(xi, zi)| *xi += step * zi);
+            }
+            u.iter_mut().zip(&r).for_each(|(uj, rj)| *uj = (*uj - step * rj).max(0.0));
+            up += step;
+            match drop {
+                Some(j) if part < full => {
+                    act.remove(j);
+                    u.remove(j);
+                }
+                _ => {
+                    act.push(p);
+                    u.push(up);
+                    break;
                 }
             }
         }
-    };
-    (1..=n).for_each(|e| add(&[(e - 1, -1.0), (e, 1.0)], w1));
-    (1..n).for_each(|e| add(&[(e - 1, 1.0), (e, -2.0), (e + 1, 1.0)], w2));
-    solve_band2(a, b)
+        if !x.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+    }
+    None
 }
 
-/// Cholesky solve of a symmetric positive-definite pentadiagonal system in band storage.
-fn solve_band2(mut a: Vec<[f64; 3]>, mut b: Vec<f64>) -> Option<Vec<f64>> {
-    let n = b.len();
-    (a.len() == n).then_some(())?;
-    for i in 0..n {
-        for d in (0..=i.min(2)).rev() {
-            let j = i - d;
-            let sum = a[i][d] - (i.saturating_sub(2)..j).map(|k| a[i][i - k] * a[j][j - k]).sum::<f64>();
-            if d > 0 {
-                a[i][d] = sum / a[j][0];
-            } else if sum > 1e-12 {
-                a[i][0] = sum.sqrt();
+/// Solves the q × q symmetric positive-definite system `m` y = `b` in place (b becomes y);
+/// `None` for a (numerically) singular `m`.
+fn cholesky_solve(m: &mut [f64], b: &mut [f64], q: usize) -> Option<()> {
+    for i in 0..q {
+        for j in 0..=i {
+            let s = m[i * q + j] - (0..j).map(|k| m[i * q + k] * m[j * q + k]).sum::<f64>();
+            if i > j {
+                m[i * q + j] = s / m[j * q + j];
+            } else if s > 1e-14 * m[i * q + i].abs().max(f64::MIN_POSITIVE) {
+                m[i * q + i] = s.sqrt();
             } else {
                 return None;
             }
         }
     }
-    for i in 0..n {
-        b[i] = (b[i] - (i.saturating_sub(2)..i).map(|k| a[i][i - k] * b[k]).sum::<f64>()) / a[i][0];
+    for i in 0..q {
+        b[i] = (b[i] - (0..i).map(|k| m[i * q + k] * b[k]).sum::<f64>()) / m[i * q + i];
     }
-    for i in (0..n).rev() {
-        b[i] = (b[i] - (i + 1..(i + 3).min(n)).map(|k| a[k][k - i] * b[k]).sum::<f64>()) / a[i][0];
+    for i in (0..q).rev() {
+        b[i] = (b[i] - (i + 1..q).map(|k| m[k * q + i] * b[k]).sum::<f64>()) / m[i * q + i];
     }
-    b.iter().all(|v| v.is_finite()).then_some(b)
+    Some(())
 }
 
 #[cfg(test)]
@@ -565,35 +747,123 @@ mod tests {
         assert!(out[7].yaw > 1.0, "the turn is followed as far as the limit allows: {out:?}");
     }
 
+    /// Poses driven from the origin at speed v0 with constant acceleration a and curvature k,
+    /// integrated like the detokenizer (speed held at 0 once the car stops).
+    fn drive(v0: f64, a: f64, k: f64) -> Vec<Pose> {
+        let (mut x, mut y, mut yaw, mut v) = (0.0_f64, 0.0_f64, 0.0_f64, v0);
+        (0..8)
+            .map(|_| {
+                let v1 = (v + a * DT).max(0.0);
+                let (dist, dyaw) = (0.5 * (v + v1) * DT, k * 0.5 * (v + v1) * DT);
+                (x, y) = (x + dist * (yaw + 0.5 * dyaw).cos(), y + dist * (yaw + 0.5 * dyaw).sin());
+                (yaw, v) = (yaw + dyaw, v1);
+                pose(x, y, yaw)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn hard_braking_and_strong_acceleration_pass_unchanged() {
+        // 10 m/s braking at 5.75 m/s² to a stop, straight and in a bend; 2 m/s accelerating at
+        // 4 m/s² (both within the default bounds).
+        for raw in [drive(10.0, -5.75, 0.0), drive(10.0, -5.75, 0.02), drive(2.0, 4.0, 0.0), drive(2.0, 4.0, 0.03)] {
+            let out = tuned(&raw, None);
+            assert!(max_shift(&out, &raw) < 1e-9, "{raw:?} moved to {out:?}");
+        }
+        // Braking at 9 m/s² exceeds the longitudinal bound: smoothed, by at most the shift bound.
+        let raw = drive(12.0, -9.0, 0.0);
+        let out = tuned(&raw, None);
+        let shift = max_shift(&out, &raw);
+        assert!(shift > 0.05 && shift <= 1.0 + 1e-9, "{shift} m: {out:?}");
+    }
+
+    #[test]
+    fn a_second_pass_changes_nothing() {
+        let (line, offset) = (ridge(|_, y| y), ridge(|_, y| y + 1.0));
+        let cases: [(Vec<Pose>, Option<&[f32]>); 6] = [
+            (zigzag(), None),
+            (zigzag(), Some(&line)),
+            (straight(), Some(&offset)),
+            (drive(12.0, -9.0, 0.05), None),
+            (drive(0.0, 1.5, 0.2), Some(&line)),
+            (drive(6.0, 0.0, -0.15), Some(&offset)),
+        ];
+        for (raw, lane) in cases {
+            let once = tuned(&raw, lane);
+            assert!(max_shift(&once, &raw) > 0.01, "the first pass must move the path: {raw:?}");
+            let twice = tuned(&once, lane);
+            let dyaw = once.iter().zip(&twice).map(|(a, b)| wrap(a.yaw - b.yaw).abs()).fold(0.0, f64::max);
+            assert!(max_shift(&twice, &once) < 1e-12 && dyaw < 1e-12, "{once:?} moved to {twice:?}");
+        }
+    }
+
+    #[test]
+    fn a_car_backing_up_keeps_its_yaw() {
+        // Reversing along −x with the car facing +x (yaw 0): the yaw stays 0, not π.
+        let back: Vec<Pose> = (1..=8).map(|i| pose(-2.0 * i as f64, 0.05 * (i % 2) as f64, 0.0)).collect();
+        let out = tuned(&back, None);
+        assert!(out.iter().all(|p| p.yaw.abs() < 0.05 && p.x < 0.0), "{out:?}");
+        // The same points driven forward (facing −x): the yaw turns toward π at the rate limit.
+        let fwd: Vec<Pose> = back.iter().map(|p| pose(p.x, p.y, PI)).collect();
+        let out = tuned(&fwd, None);
+        assert!(out[7].yaw.abs() > 2.0, "{out:?}");
+    }
+
     #[test]
     fn validate_names_bad_keys() {
         assert!(PostTuneConfig::default().validate().is_ok());
         let err = |cfg: PostTuneConfig| cfg.validate().err().unwrap_or_default();
-        let e = err(PostTuneConfig { w_l1: -1.0, ..Default::default() });
-        assert!(e.starts_with("post_tune.w_l1:") && e.ends_with("got -1"), "{e}");
-        assert!(err(PostTuneConfig { w_s2: f64::NAN, ..Default::default() }).starts_with("post_tune.w_s2:"));
+        let e = err(PostTuneConfig { max_lat_accel_mps2: -1.0, ..Default::default() });
+        assert!(e.starts_with("post_tune.max_lat_accel_mps2:") && e.ends_with("got -1"), "{e}");
+        let e = err(PostTuneConfig { max_long_accel_mps2: f64::NAN, ..Default::default() });
+        assert!(e.starts_with("post_tune.max_long_accel_mps2:"), "{e}");
+        let e = err(PostTuneConfig { max_yaw_accel_rad_s2: 0.0, ..Default::default() });
+        assert!(e.starts_with("post_tune.max_yaw_accel_rad_s2:") && e.contains("> 0"), "{e}");
         let e = err(PostTuneConfig { max_yaw_rate_rad_s: 0.0, ..Default::default() });
         assert!(e.starts_with("post_tune.max_yaw_rate_rad_s:"), "{e}");
-        let cfg = PostTuneConfig { w_l2: f64::INFINITY, ..Default::default() };
+        let cfg = PostTuneConfig { max_lat_accel_mps2: f64::INFINITY, ..Default::default() };
         assert!(cfg.validate().is_err() && post_tune(&zigzag(), None, &cfg, DT) == zigzag());
     }
 
+    /// Rows of a small problem: D₂ and D₁ bounds from the fixed start and a box.
+    fn some_rows(n: usize) -> Vec<Slab> {
+        let mut rows = diff_rows(n, 2, -0.4, 0.4);
+        rows.extend(diff_rows(n, 1, -1.0, f64::INFINITY));
+        rows.extend(box_rows(n, |i| (-2.0 - i as f64, 2.5)));
+        rows
+    }
+    fn meets(rows: &[Slab], x: &[f64], tol: f64) -> bool {
+        rows.iter().all(|r| {
+            let v: f64 = (0..3).map(|j| r.coef[j] * x[r.idx[j]]).sum();
+            v >= r.lo - tol && v <= r.hi + tol
+        })
+    }
+
     #[test]
-    fn band_solver_zeroes_the_gradient() {
-        let (t, w, w1, w2) = ([1.0, -2.0, 0.5, 3.0, 0.0], [1.0, 2.0, 1.0, 0.5, 1.0], 0.3, 0.7);
-        let x = smooth_fixed_start(&t, &w, w1, w2).unwrap_or_default();
-        assert_eq!(x.len(), 5);
-        let e: Vec<f64> = std::iter::once(0.0).chain(x.iter().copied()).collect();
-        // Half-gradient of the objective, accumulated term by term over the extended vector.
-        let mut g: Vec<f64> = (0..6).map(|i| if i == 0 { 0.0 } else { w[i - 1] * (e[i] - t[i - 1]) }).collect();
-        for k in 1..=5 {
-            let d = e[k] - e[k - 1];
-            (g[k], g[k - 1]) = (g[k] + w1 * d, g[k - 1] - w1 * d);
+    fn projection_is_the_nearest_point_that_meets_the_bounds() {
+        let (t, w) = ([1.0, -2.0, 0.5, 3.0, 0.0, -1.5], [1.0, 2.0, 1.0, 0.5, 1.0, 3.0]);
+        let rows = some_rows(t.len());
+        let x = project(&t, &w, &rows).unwrap_or_default();
+        assert!(x.len() == t.len() && meets(&rows, &x, 1e-12), "{x:?}");
+        assert!(!meets(&rows, &t, 0.0), "the target must violate a bound for the test to mean anything");
+        // Optimality of a projection onto a convex set: (t − x)ᵀW(z − x) <= 0 for every z in it.
+        let others = [
+            [0.0; 6],
+            [0.1, 0.3, 0.5, 0.6, 0.6, 0.4],
+            [-0.2, -0.7, -1.4, -2.2, -2.9, -3.4],
+            [0.3, 0.4, 0.3, 0.1, -0.1, -0.2],
+        ];
+        for z in &others {
+            assert!(meets(&rows, z, 0.0), "{z:?}");
+            let vi: f64 = (0..6).map(|i| (t[i] - x[i]) * w[i] * (z[i] - x[i])).sum();
+            assert!(vi <= 1e-9, "not the nearest point: {vi} for {z:?}");
         }
-        for k in 1..5 {
-            let d = w2 * (e[k + 1] - 2.0 * e[k] + e[k - 1]);
-            (g[k + 1], g[k], g[k - 1]) = (g[k + 1] + d, g[k] - 2.0 * d, g[k - 1] + d);
-        }
-        assert!(g[1..].iter().all(|v| v.abs() < 1e-9), "{g:?}");
+        // A point that meets the bounds comes back as it is; so does the projection.
+        assert_eq!(project(&x, &w, &rows), Some(x.clone()));
+        assert_eq!(project(&others[1], &w, &rows), Some(others[1].to_vec()));
+        // Bounds with no common point.
+        let mut clash = rows.clone();
+        clash.extend(box_rows(6, |_| (3.0, 4.0)));
+        assert_eq!(project(&t, &w, &clash), None);
     }
 }
