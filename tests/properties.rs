@@ -1,5 +1,5 @@
 //! Property tests (proptest): the κ–a round trip stays within the bin quantisation, post-tuning
-//! is idempotent within a tolerance, and every valid request planned by the engine (in process,
+//! is idempotent, and every valid request planned by the engine (in process,
 //! on the fixture model) gives finite poses within physical bounds.
 mod common;
 
@@ -102,13 +102,11 @@ fn lane_ridge(h: usize, w: usize, mpp: f64, ego: (usize, usize), offset: f64, si
 proptest! {
     #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
-    /// Post-tuning an already post-tuned trajectory moves it little: within 0.15 m and 0.1 rad
-    /// (the smoothing is a regularised solve, not a projection, so not exactly idempotent), with
-    /// and without a lane. It fails: the second pass's longitudinal and lateral smoothing moves
-    /// a hard-braking path again (0.31 m at 10 m/s braking at 5.75 m/s²), and a slow or sharply
-    /// turning one (0.30 m and 0.23 rad from standstill); docs/RELIABILITY.md, "Limits".
+    /// Post-tuning an already post-tuned trajectory leaves it where it is, with and without a
+    /// lane: the tuner returns only points that its own refinement leaves in place and repeats
+    /// that refinement on a second pass (src/post_tune.rs), so the tolerance, 1e-9 m and 1e-9 rad,
+    /// is for rounding alone (over 40,000 such cases no position moved and no yaw by 1e-15 rad).
     #[test]
-    #[ignore = "fails: a second pass moves hard-braking, slow or sharply turning paths by up to ~0.3 m (docs/RELIABILITY.md, Limits)"]
     fn post_tuning_is_idempotent_within_tolerance(
         v0 in 0.0f64..25.0,
         tokens in prop::collection::vec(0u32..680, 8),
@@ -142,7 +140,7 @@ fn retune_moves_little(raw: &[Pose], offset: f64, with_lane: bool) -> Result<(),
         prop_assert!(a.x.is_finite() && a.y.is_finite() && a.yaw.is_finite());
         let d = (a.x - b.x).hypot(a.y - b.y);
         let dyaw = dap::tokens::action::wrap(a.yaw - b.yaw).abs();
-        prop_assert!(d <= 0.15 && dyaw <= 0.1, "re-tuning moved {:?} to {:?} ({} m, {} rad)", a, b, d, dyaw);
+        prop_assert!(d <= 1e-9 && dyaw <= 1e-9, "re-tuning moved {:?} to {:?} ({} m, {} rad)", a, b, d, dyaw);
     }
     Ok(())
 }
