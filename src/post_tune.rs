@@ -29,11 +29,22 @@
 //! fixed point: the refinement is repeated on its own result until it leaves the points in
 //! place (`settle`), and a path that does not settle keeps its raw positions.
 //!
-//! The lane: after the smoothing, each waypoint looks for a lane centre along its normal, and
-//! an anchored waypoint moves to it, as far as the lateral bound allows and not past it; the
-//! other waypoints stay where the smoothing left them. There is no weight trading the lane
-//! centre against the path: every pass would strike that compromise again, a little nearer
-//! the lane.
+//! The lane: after the smoothing, each waypoint looks for a lane centre along its normal. A
+//! centre found within anchor_max_offset_m is the anchor; one that lies at or beyond it (a
+//! straight plan drifting off a curving or merging lane) gives an anchor at anchor_max_offset_m
+//! toward it, where P there is at least anchor_min_likelihood, and the next refinement, starting
+//! nearer, finds it nearer. An anchored waypoint moves to its anchor, as far as the lateral
+//! bound allows and not past it. The other waypoints yield: they keep their offsets in least
+//! squares with a small weight against the anchored ones, so they follow the anchored
+//! neighbours where the lateral bound ties them together (each by at most
+//! anchor_max_offset_m) instead of holding them off their lanes. There is no weight trading a
+//! lane centre against the path it anchors: every pass would strike that compromise again.
+//! Each refinement moves a waypoint laterally by at most anchor_max_offset_m from its input;
+//! over the passes of `settle` a waypoint goes as far as the lane centre it climbs to and not
+//! past it, so the total is bounded by the distance to that centre (and by MAX_PASSES times
+//! anchor_max_offset_m), not by anchor_max_offset_m from the raw path. A bound relative to the
+//! raw path would not be idempotent: a path held at it would be moved on by the next call,
+//! whose raw path it is.
 //!
 //! Paths shorter than 1 cm (a stationary car) keep their positions. A car cannot turn in place:
 //! where the span around a waypoint is under 20 cm its heading is held from the step before
@@ -109,10 +120,11 @@ pub struct PostTuneConfig {
     pub anchor_steps: u32,
     /// Initial anchor search step (m); halved whenever a step either way fails to increase P.
     pub anchor_step_m: f64,
-    /// Largest lateral distance (m) of a lane anchor from its waypoint, and of a smoothing
-    /// correction from the waypoint it corrects.
+    /// Largest lateral distance (m) of a lane anchor from its waypoint (a centre farther away
+    /// is anchored at this distance toward it), and of any lateral correction from the waypoint
+    /// it corrects, per refinement.
     pub anchor_max_offset_m: f64,
-    /// Minimum P at the ascent's end for a waypoint to get an anchor, in [0, 1].
+    /// Minimum P at the anchor for a waypoint to get one, in [0, 1].
     pub anchor_min_likelihood: f64,
     /// Largest change (m) of a waypoint's arc length s by the longitudinal smoothing (keeping s
     /// monotone takes precedence).
@@ -202,11 +214,19 @@ fn tune(raw: &[Pose], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64)
     Some(moved.iter().zip(yaw).map(|(p, yaw)| Pose { x: p[0], y: p[1], yaw }).collect())
 }
 
+/// Weight of an unanchored waypoint's offset against an anchored one's in the lane step: it
+/// yields to its anchored neighbours (within anchor_max_offset_m) where the lateral bound ties
+/// them together, rather than holding them off their lanes.
+const YIELD_WEIGHT: f64 = 1e-2;
+
 /// Most refinements per trajectory (see [`settle`]).
 const MAX_PASSES: usize = 8;
 
-/// Movement (m) below which a refinement counts as leaving the points where they are.
-const SETTLED_M: f64 = 1e-3;
+/// Movement (m) below which a refinement counts as leaving the points where they are. It
+/// does not loosen idempotence (a second call repeats the last refinement and returns the same
+/// points exactly); it is the centimetre jitter of a sub-pixel lane centre on a coarse raster
+/// (2 m pixels) that a tighter tolerance would turn into a path that never settles.
+const SETTLED_M: f64 = 0.05;
 
 /// The refined points: the first points that a refinement leaves where they are, refining the
 /// raw points, then the result, and so on. Each refinement fits its reference line to its own
@@ -283,15 +303,20 @@ fn refine_xy(pts: &[P2], r: &Reference, lane: Option<&LaneMap<'_>>, cfg: &PostTu
         return smooth;
     }
     let target: Vec<f64> = l_smooth.iter().zip(&anchors).map(|(l, a)| l + a.unwrap_or(0.0)).collect();
+    let weight: Vec<f64> = anchors.iter().map(|a| if a.is_some() { 1.0 } else { YIELD_WEIGHT }).collect();
     lat.truncate(lat_bounds);
-    lat.extend(box_rows(n, |i| (l_smooth[i].min(target[i]), l_smooth[i].max(target[i]))));
-    let l_new = project(&target, &ones, &lat).unwrap_or(l_smooth);
+    lat.extend(box_rows(n, |i| match anchors[i] {
+        Some(_) => (l_smooth[i].min(target[i]), l_smooth[i].max(target[i])),
+        None => (l_smooth[i] - lim, l_smooth[i] + lim),
+    }));
+    let l_new = project(&target, &weight, &lat).unwrap_or(l_smooth);
     (0..n).map(|i| place(i, s_new[i], l_new[i])).collect()
 }
 
 /// Lateral offset u of the lane anchor from `p` along the unit normal `n`: the ridge of P found
-/// by an ascent along the normal and refined to sub-pixel; `None` where P stays below the
-/// acceptance threshold or the centre lies anchor_max_offset_m or farther away.
+/// by an ascent along the normal and refined to sub-pixel, or ±anchor_max_offset_m toward a
+/// ridge at or beyond that distance; `None` where P at the anchor is below the acceptance
+/// threshold.
 fn lane_anchor(m: &LaneMap<'_>, p: P2, n: P2, cfg: &PostTuneConfig) -> Option<f64> {
     let f = |u: f64| m.sample(p[0] + u * n[0], p[1] + u * n[1]);
     let (lim, d) = (cfg.anchor_max_offset_m, m.meters_per_pixel);
@@ -319,7 +344,13 @@ fn lane_anchor(m: &LaneMap<'_>, p: P2, n: P2, cfg: &PostTuneConfig) -> Option<f6
             step *= 0.5;
         }
     }
-    if !(fu > 0.0 && fu >= cfg.anchor_min_likelihood && u.abs() < reach) {
+    // Stopped at the search bound, the ascent has not found the ridge but knows which way it
+    // lies: the anchor is taken at anchor_max_offset_m that way if P there is high enough.
+    if u.abs() >= reach {
+        let at = lim.copysign(u);
+        return (f(at) >= cfg.anchor_min_likelihood && f(at) > 0.0).then_some(at);
+    }
+    if !(fu > 0.0 && fu >= cfg.anchor_min_likelihood) {
         return None;
     }
     // A log-parabola through samples one pixel apart recovers the sub-pixel ridge centre
@@ -329,8 +360,13 @@ fn lane_anchor(m: &LaneMap<'_>, p: P2, n: P2, cfg: &PostTuneConfig) -> Option<f6
     if a > 1e-6 && c > 1e-6 && den < 0.0 {
         u += (0.5 * d * (a.ln() - c.ln()) / den).clamp(-d, d);
     }
-    // A centre at or past the bound is not taken (a second pass, starting nearer, would take it).
-    (u.abs() < lim).then_some(u)
+    // A centre at or past the bound is taken at the bound, where P is high enough; the next
+    // refinement, starting nearer, finds it nearer (see `settle`).
+    if u.abs() < lim {
+        return Some(u);
+    }
+    let at = lim.copysign(u);
+    (f(at) >= cfg.anchor_min_likelihood && f(at) > 0.0).then_some(at)
 }
 
 /// Dense polyline of the reference line: points, unit left normals, arc length (0 at the start).
