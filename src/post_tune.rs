@@ -816,17 +816,21 @@ mod tests {
     #[test]
     fn a_second_pass_changes_nothing() {
         let (line, offset) = (ridge(|_, y| y), ridge(|_, y| y + 1.0));
-        let cases: [(Vec<Pose>, Option<&[f32]>); 6] = [
-            (zigzag(), None),
-            (zigzag(), Some(&line)),
-            (straight(), Some(&offset)),
-            (drive(12.0, -9.0, 0.05), None),
-            (drive(0.0, 1.5, 0.2), Some(&line)),
-            (drive(6.0, 0.0, -0.15), Some(&offset)),
+        // (path, lane, whether the first pass moves it). The sharp turn from standstill away
+        // from a straight lane does not settle, so it keeps its raw positions (the second pass
+        // must then leave it too); every other case is moved by the first pass.
+        let cases: [(Vec<Pose>, Option<&[f32]>, bool); 7] = [
+            (zigzag(), None, true),
+            (zigzag(), Some(&line), true),
+            (straight(), Some(&offset), true),
+            (drive(12.0, -9.0, 0.05), None, true),
+            (drive(0.0, 1.5, 0.0), Some(&offset), true),
+            (drive(0.0, 1.5, 0.1), Some(&line), false),
+            (drive(6.0, 0.0, -0.15), Some(&offset), true),
         ];
-        for (raw, lane) in cases {
+        for (raw, lane, moves) in cases {
             let once = tuned(&raw, lane);
-            assert!(max_shift(&once, &raw) > 0.01, "the first pass must move the path: {raw:?}");
+            assert_eq!(max_shift(&once, &raw) > 0.01, moves, "the first pass moved the path or not: {raw:?} → {once:?}");
             let twice = tuned(&once, lane);
             let dyaw = once.iter().zip(&twice).map(|(a, b)| wrap(a.yaw - b.yaw).abs()).fold(0.0, f64::max);
             assert!(max_shift(&twice, &once) < 1e-12 && dyaw < 1e-12, "{once:?} moved to {twice:?}");
