@@ -5,6 +5,7 @@ mod common;
 
 use common::*;
 use dap::engine::decode::Forced;
+use dap::config::SchedulerConfig;
 use dap::engine::graphs::SessionOptions;
 use dap::engine::sample::SamplingParams;
 use dap::engine::{runtime, Executor, Model, PlanInput};
@@ -20,7 +21,7 @@ fn teacher_forced_logits_match_the_reference() {
 fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
     let model = Model::load(model_dir).expect("model");
     let env = runtime::environment(None).expect("ONNX Runtime");
-    let mut ex = Executor::open(&model, env, &SessionOptions { intra_threads: 2, ..SessionOptions::default() }).expect("sessions");
+    let mut ex = Executor::open(&model, env, &SessionOptions { intra_threads: 2, ..SessionOptions::from(&SchedulerConfig::default()) }).expect("sessions");
     let fx = fixtures_in(fixture_dir);
     let logits_path = fixture_dir.join("parity_logits.f32");
     let raw = std::fs::read(&logits_path).expect("logits file");

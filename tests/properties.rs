@@ -6,6 +6,7 @@ mod common;
 use std::sync::Mutex;
 
 use common::*;
+use dap::config::SchedulerConfig;
 use dap::engine::graphs::SessionOptions;
 use dap::engine::{runtime, Executor, Model};
 use dap::post_tune::{post_tune, LaneMap, Pose, PostTuneConfig};
@@ -104,7 +105,7 @@ proptest! {
 
     /// Post-tuning an already post-tuned trajectory leaves it where it is, with and without a
     /// lane: the tuner returns only points that its own refinement leaves in place and repeats
-    /// that refinement on a second pass (src/post_tune.rs), so the tolerance, 1e-9 m and 1e-9 rad,
+    /// that refinement on a second pass (src/post_tune/), so the tolerance, 1e-9 m and 1e-9 rad,
     /// is for rounding alone (over 40,000 such cases no position moved and no yaw by 1e-15 rad).
     #[test]
     fn post_tuning_is_idempotent_within_tolerance(
@@ -113,7 +114,7 @@ proptest! {
         offset in -3.0f64..3.0,
         with_lane in any::<bool>(),
     ) {
-        retune_moves_little(&raw_path(v0, &tokens), offset, with_lane)?;
+        retune_leaves_in_place(&raw_path(v0, &tokens), offset, with_lane)?;
     }
 }
 
@@ -123,7 +124,7 @@ fn raw_path(v0: f64, tokens: &[u32]) -> Vec<Pose> {
     raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect()
 }
 
-fn retune_moves_little(raw: &[Pose], offset: f64, with_lane: bool) -> Result<(), TestCaseError> {
+fn retune_leaves_in_place(raw: &[Pose], offset: f64, with_lane: bool) -> Result<(), TestCaseError> {
     let m = model();
     let dt = m.manifest.dt_s;
     prop_assert_eq!(raw.len(), 8, "the tokens detokenize");
@@ -210,7 +211,7 @@ proptest! {
         let mut guard = EXECUTOR.lock().unwrap_or_else(|p| p.into_inner());
         if guard.is_none() {
             let env = runtime::environment(None).map_err(TestCaseError::fail)?;
-            *guard = Some(Executor::open(m, env, &SessionOptions { intra_threads: 1, ..SessionOptions::default() }).map_err(|e| TestCaseError::fail(e.to_string()))?);
+            *guard = Some(Executor::open(m, env, &SessionOptions { intra_threads: 1, ..SessionOptions::from(&SchedulerConfig::default()) }).map_err(|e| TestCaseError::fail(e.to_string()))?);
         }
         let ex = guard.as_mut().ok_or_else(|| TestCaseError::fail("executor"))?;
         let outs = ex.plan(m, &[input], &PostTuneConfig::default()).map_err(TestCaseError::fail)?;

@@ -22,9 +22,9 @@ pub struct SessionOptions {
     pub cpu_mem_arena: bool,
 }
 
-impl Default for SessionOptions {
-    fn default() -> Self {
-        Self { intra_threads: 1, spinning: false, cpu_mem_arena: false }
+impl From<&crate::config::SchedulerConfig> for SessionOptions {
+    fn from(c: &crate::config::SchedulerConfig) -> Self {
+        Self { intra_threads: c.intra_threads, spinning: c.spinning, cpu_mem_arena: c.cpu_mem_arena }
     }
 }
 

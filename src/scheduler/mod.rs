@@ -46,7 +46,7 @@ impl Scheduler {
         finishing: Finishing,
         metrics: Arc<Metrics>,
     ) -> Result<Self, ModelError> {
-        let opt = SessionOptions { intra_threads: cfg.intra_threads, spinning: cfg.spinning, cpu_mem_arena: cfg.cpu_mem_arena };
+        let opt = SessionOptions::from(&cfg);
         let mut executors = Vec::with_capacity(cfg.lanes);
         for _ in 0..cfg.lanes {
             let mut ex = Executor::open(&model, env, &opt)?;
