@@ -91,13 +91,24 @@ def config_from_dict(d: dict) -> ModelConfig:
     return ModelConfig(**{**d, "raster": RasterSpec(**r), "actions": a, "vq_channels": tuple(d["vq_channels"])})
 
 
-def load_model(model_dir: Path) -> tuple[ModelConfig, VQVAE, Planner]:
+def _checkpoint(model_dir: Path) -> tuple[dict, ModelConfig, VQVAE]:
+    """A pipeline output's checkpoint.pt, its configuration and its VQ-VAE."""
     ck = torch.load(Path(model_dir) / "checkpoint.pt", weights_only=True)
     cfg = config_from_dict(ck["config"])
-    vq, pl = VQVAE(cfg), Planner(cfg)
+    vq = VQVAE(cfg)
     vq.load_state_dict(ck["vqvae"])
-    pl.load_state_dict(ck["planner"])
-    return cfg, vq.eval(), pl.eval()
+    return ck, cfg, vq.eval()
+
+
+def _planner(cfg: ModelConfig, state: dict) -> Planner:
+    pl = Planner(cfg)
+    pl.load_state_dict(state)
+    return pl.eval()
+
+
+def load_model(model_dir: Path) -> tuple[ModelConfig, VQVAE, Planner]:
+    ck, cfg, vq = _checkpoint(model_dir)
+    return cfg, vq, _planner(cfg, ck["planner"])
 
 
 def _iter_split(data: Path, split: str, limit: int | None = None):
@@ -188,7 +199,7 @@ def load_stage1(run_dir: Path, variants: tuple[str, ...]) -> tuple[ModelConfig, 
     run in `run_dir` (its checkpoint.pt `stage1` entry), and that run's training.json."""
     path = Path(run_dir) / "checkpoint.pt"
     try:
-        ck = torch.load(path, weights_only=True)
+        ck, cfg, vq = _checkpoint(run_dir)
     except (OSError, RuntimeError) as e:
         raise SystemExit(f"{path}: cannot read the Stage-I checkpoint: {e}") from e
     stage1 = ck.get("stage1") or {}
@@ -196,19 +207,12 @@ def load_stage1(run_dir: Path, variants: tuple[str, ...]) -> tuple[ModelConfig, 
     missing = [v for v in want if v not in stage1]
     if missing:
         raise SystemExit(f"{path}: no Stage-I weights for {missing} (it holds {sorted(stage1)})")
-    cfg = config_from_dict(ck["config"])
-    vq = VQVAE(cfg)
-    vq.load_state_dict(ck["vqvae"])
-    planners = {}
-    for v in want:
-        planners[v] = Planner(cfg)
-        planners[v].load_state_dict(stage1[v])
     card_path = Path(run_dir) / "training.json"
     try:
         card = json.loads(card_path.read_text())
     except (OSError, ValueError) as e:
         raise SystemExit(f"{card_path}: cannot read the earlier run's record: {e}") from e
-    return cfg, vq.eval(), {v: p.eval() for v, p in planners.items()}, card
+    return cfg, vq, {v: _planner(cfg, stage1[v]) for v in want}, card
 
 
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
@@ -240,7 +244,6 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         raise SystemExit(f"no train scenes under {data}")
     eval_split = "test" if _count_split(data, "test", 1) else ("val" if _count_split(data, "val", 1) else "train")
     test = _read_split(data, eval_split, preset.eval_scenes)
-    first = next(_iter_split(data, "train", 1))
     earlier: dict | None = None
     if stage1_from is not None:
         cfg, vq, planners, earlier = load_stage1(stage1_from, variants)
@@ -253,7 +256,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                      if k == "vqvae" or (k.startswith("train_") and k != "train_sac_bc")})
         log(f"Stage I from {stage1_from}: VQ-VAE and {sorted(planners)}")
     else:
-        cfg = config_for_data(preset, first, out.name)
+        cfg = config_for_data(preset, next(_iter_split(data, "train", 1)), out.name)
         planners = {}
     log(f"{n_train} train scenes, {len(test)} {eval_split} scenes; {cfg.name}: M={cfg.bev_tokens}, "
         f"T={cfg.horizon_steps}, H={cfg.history_steps}; variants {list(variants)}")

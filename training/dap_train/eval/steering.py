@@ -84,10 +84,10 @@ def evaluate(cfg, vq, backend, samples) -> dict:
     lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
     zero, na = zero_bin(cfg.actions), tok.n_accel
     scenes = [s.to_scene() for s in samples]
-    target = np.array([tok.fit_future(float(sc.speeds[-1]), s.future_xyyv().tolist())
-                       for s, sc in zip(samples, scenes)]) // na
     pred = np.array([d.action_tokens for d in decode(backend, lay, tok, scenes, encode_scene_codes(vq, scenes))]) // na
+    # The Stage-I sequences hold the fitted targets (their `actions`) and the teacher-forced inputs.
     sb = SequenceBatch.from_samples(cfg, vq, samples)
+    target = sb.actions.numpy() // na
     mass = straight_mass(teacher_forced_logits(backend, sb), tok.n_kappa, na, zero)
     fams = np.array([getattr(s, "family", "") for s in samples])
 
