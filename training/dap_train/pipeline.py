@@ -48,6 +48,7 @@ class Preset:
     batch: int
     bc_lr: float = 1e-3
     ss_warmup: float = 0.0  # the teacher-forced fraction of Stage I before scheduled sampling ramps up
+    bf16: bool = False  # Stage I under bfloat16 autocast (train.train_planner), where the CPU has it
     max_train: int | None = None
     eval_scenes: int = 64
     parity_scenes: int = 4
@@ -63,11 +64,12 @@ PRESETS = {
                               n_experts=2, expert_top_k=1, d_expert=32),
                    vq_steps=40, bc_steps=12, sac_steps=6, batch=4, eval_scenes=8, parity_scenes=2),
     # The shipped default: the 2-layer, 128-wide MoE planner (ModelConfig's defaults), sized for a
-    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 75 min of two cores
-    # (traj_only, bc and sac_bc together, 73 min measured), about half an epoch of 50 000 scenes.
-    # Scheduled sampling stays teacher-forced for the first quarter of Stage I.
-    "small": Preset(model={}, vq_steps=1200, bc_steps=800, sac_steps=300, batch=32, eval_scenes=1000,
-                    parity_scenes=8, ss_warmup=0.25),
+    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 100 min of two cores
+    # (traj_only, bc and sac_bc together), about one epoch of 50 000 scenes per Stage-I variant,
+    # which bfloat16 autocast makes affordable. Scheduled sampling stays teacher-forced for the
+    # first quarter of Stage I.
+    "small": Preset(model={}, vq_steps=1200, bc_steps=1600, sac_steps=300, batch=32, eval_scenes=1000,
+                    parity_scenes=8, ss_warmup=0.25, bf16=True),
     # The paper's scale (config.paper_scale, ~120 M parameters), for a GPU: the same command and
     # code; the paper's learning rate. Not trained here.
     "paper": Preset(model={k: getattr(paper_scale(), k) for k in PAPER_KEYS}, vq_steps=20_000, bc_steps=100_000,
@@ -285,7 +287,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             pl = Planner(cfg)
             w = BCWeights(bev=0.0) if v == "traj_only" else BCWeights()
             losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w,
-                                      seed=seed, ss_warmup=preset.ss_warmup, log=lambda m, v=v: log(f"[{v}] {m}"))
+                                      seed=seed, ss_warmup=preset.ss_warmup, bf16=preset.bf16, log=lambda m, v=v: log(f"[{v}] {m}"))
             t = lap(f"train_{v}", t)
             planners[v] = pl
         pl = planners[v]
@@ -314,14 +316,14 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     card = {"preset": preset_name, "seed": seed, "data": str(data), "train_scenes": n_train,
             "eval_split": eval_split, "eval_scenes": len(test), "variants": list(variants), "shipped": shipped,
             "vq_steps": preset.vq_steps, "bc_steps": preset.bc_steps, "sac_steps": preset.sac_steps,
-            "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup,
+            "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup, "bf16": preset.bf16,
             "critic_warmup": SACBCConfig().critic_warmup, "vqvae": vq_stats,
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
             "threads": torch.get_num_threads()}
     if earlier is not None:
         card["stage1_from"] = str(stage1_from)
-        for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup"):
+        for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup", "bf16"):
             card[k] = earlier.get(k, card[k])
         card["stage1_elapsed_s"] = earlier.get("elapsed_s")
     info = {k: card[k] for k in ("preset", "train_scenes", "seed")}
@@ -351,6 +353,8 @@ def main(argv: list[str] | None = None) -> None:
                     help=f"comma-separated, of {','.join(VARIANTS)} (traj_only for the ablation table)")
     for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes"):
         ap.add_argument("--" + k.replace("_", "-"), type=int, default=None, help="override the preset's value")
+    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                    help="Stage I under bfloat16 autocast (default: the preset's choice)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--stage1-from", type=Path, default=None,
                     help="an earlier run's output folder: reuse its VQ-VAE and Stage-I planners, train Stage II")
@@ -359,6 +363,8 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(a.threads)
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes")
             if getattr(a, k) is not None}
+    if a.bf16 is not None:
+        over["bf16"] = a.bf16
     run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over, stage1_from=a.stage1_from)
 
 

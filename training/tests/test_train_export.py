@@ -2,6 +2,7 @@ import hashlib
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from conftest import ROOT
@@ -11,7 +12,8 @@ from dap_train.export import export_model
 from dap_train.layout import Layout
 from dap_train.planner import Planner
 from dap_train.synthetic import make_scene
-from dap_train.train import SequenceBatch, bc_loss, BCWeights, codebook_stats, train_vqvae
+from dap_train.train import (SequenceBatch, bc_loss, BCWeights, bf16_supported, codebook_stats, train_planner,
+                             train_vqvae)
 from dap_train.vqvae import VQVAE
 
 
@@ -68,6 +70,26 @@ def test_bc_loss_decreases_and_scheduled_sampling_runs(tiny_cfg):
         losses.append(loss.item())
     assert losses[-1] < losses[0]
     assert BCWeights().traj > BCWeights().bev
+
+
+@pytest.mark.skipif(not bf16_supported(), reason="no native bfloat16 on this CPU")
+def test_bf16_stage1_learns_and_keeps_float32_weights(tiny_cfg):
+    cfg = tiny_cfg
+    samples = [make_scene(cfg, i) for i in range(8)]
+    vq = VQVAE(cfg).eval()
+    sb = SequenceBatch(cfg, vq, [s for s, _ in samples], [m["future"] for _, m in samples])
+    g = torch.Generator().manual_seed(0)
+
+    def loss_of(pl):
+        with torch.no_grad():
+            return bc_loss(pl.train(), sb, torch.arange(8), BCWeights(), 0.0, g)[0].item()
+
+    torch.manual_seed(0)
+    pl = Planner(cfg)
+    before = loss_of(pl)
+    train_planner(pl, sb, steps=30, batch=8, lr=3e-3, bf16=True, log=lambda m: None)
+    assert all(p.dtype == torch.float32 for p in pl.parameters()), "autocast must not cast the weights"
+    assert loss_of(pl) < 0.8 * before
 
 
 def test_export_onnx_matches_pytorch_and_manifest_checksums(tiny_cfg, tmp_path):
