@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 LABELS = {"constant_velocity": "constant velocity", "traj_only": "DAP traj-only (no BEV loss)",
@@ -66,6 +67,21 @@ def _ss_text(warmup: float) -> str:
     return f"0 for the first {100 * warmup:.0f}% of the steps, then rising linearly to 1"
 
 
+def _sac_overrides(card: dict) -> dict:
+    """The Stage-II settings of the run that differ from sac_bc.SACBCConfig's defaults."""
+    from .sac_bc import SACBCConfig
+
+    default = asdict(SACBCConfig())
+    return {k: v for k, v in (card.get("sac_bc_config") or {}).items() if k in default and default[k] != v}
+
+
+def _sac_text(card: dict) -> str:
+    over = _sac_overrides(card)
+    if not over:
+        return ""
+    return " (Stage-II settings changed from `SACBCConfig`'s defaults: " + ", ".join(f"{k} {v}" for k, v in over.items()) + ")"
+
+
 def _warmup_text(critic_warmup) -> str:
     if not critic_warmup:
         return ""
@@ -103,7 +119,10 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     lines += ["## Training", ""]
     cmd = (f"$DAP_VENV/bin/python -m dap_train.pipeline --data {card['data']} --out ../models/{man['name']} "
            f"--preset {card['preset']} --variants {','.join(card.get('variants', ['bc', 'sac_bc']))}"
-           + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch")))
+           + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch"))
+           + ("" if "bf16" not in card else " --bf16" if card["bf16"] else " --no-bf16")
+           + "".join(f" --sac {k}={v}" for k, v in _sac_overrides(card).items())
+           + f" --threads {card.get('threads', 2)}")
     lines += ["```sh", "cd training", cmd, "```", ""]
     if card.get("stage1_from"):
         lines += [f"This model's VQ-VAE and Stage-I planners come from an earlier run of that command with the "
@@ -113,8 +132,10 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
                   f"above trains every stage from scratch.", ""]
     lines += [f"VQ-VAE {card['vq_steps']} steps; each Stage-I variant {card['bc_steps']} steps of batch "
               f"{card['batch']} (AdamW, peak lr {card.get('bc_lr', 1e-3)}, cosine decay, weight decay 1e-4, gradient "
-              f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0))}, MoE balance loss); SAC-BC "
-              f"{card['sac_steps']} steps on the BC planner{_warmup_text(card.get('critic_warmup'))}. The future "
+              f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0))}, MoE balance loss"
+              f"{', bfloat16 autocast' if card.get('bf16') else ''}); SAC-BC "
+              f"{card['sac_steps']} steps on the BC planner{_warmup_text(card.get('critic_warmup'))}"
+              f"{_sac_text(card)}. The future "
               f"action targets are fitted in closed loop to the logged poses (`docs/DATA.md`, \"Action tokens of a "
               f"sample\"). Seed {card['seed']}, {card.get('threads', '?')} torch threads (CPU).", ""]
     if wall:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -217,8 +217,26 @@ def load_stage1(run_dir: Path, variants: tuple[str, ...]) -> tuple[ModelConfig, 
     return cfg, vq, {v: _planner(cfg, stage1[v]) for v in want}, card
 
 
+def sac_config(pairs: list[str]) -> SACBCConfig:
+    """SACBCConfig with `key=value` overrides (the command line's --sac), each checked against
+    the field's name and type."""
+    known = {f.name: f for f in fields(SACBCConfig)}
+    over = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in known:
+            raise SystemExit(f"--sac {pair!r}: expected KEY=VALUE with KEY one of {sorted(known)}")
+        kind = type(getattr(SACBCConfig(), key))
+        try:
+            over[key] = kind(value)
+        except ValueError:
+            raise SystemExit(f"--sac {pair!r}: {key} takes a value of type {kind.__name__}") from None
+    return SACBCConfig(**over)
+
+
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
-        steps: dict | None = None, log=print, stage1_from: Path | None = None) -> dict:
+        steps: dict | None = None, log=print, stage1_from: Path | None = None,
+        sac: SACBCConfig | None = None) -> dict:
     """Trains `variants` on the same data and step budget, evaluates each (and constant velocity)
     on the test split, and exports the last Stage-I/II variant (sac_bc when trained) to `out`;
     the others go to out/ablations/<variant>/ (graphs and manifest).
@@ -228,6 +246,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     sequences, Stage II, the evaluation and the export run. The record keeps the earlier run's
     VQ-VAE statistics, Stage-I losses and wall times, and names the folder."""
     preset = replace(PRESETS[preset_name], **(steps or {}))
+    sac = sac or SACBCConfig()
     unknown = set(variants) - set(VARIANTS)
     if unknown or not variants:
         raise SystemExit(f"unknown variants {sorted(unknown)}; expected some of {list(VARIANTS)}")
@@ -296,7 +315,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     if "sac_bc" in variants:
         pl = Planner(cfg)
         pl.load_state_dict(planners["bc"].state_dict())
-        critics, losses["sac_bc"] = train_sac_bc(pl, sb, preset.sac_steps, batch=preset.batch, cfg=SACBCConfig(),
+        critics, losses["sac_bc"] = train_sac_bc(pl, sb, preset.sac_steps, batch=preset.batch, cfg=sac,
                                                  critics=CriticHeads.for_planner(pl), seed=seed,
                                                  log=lambda m: log(f"[sac_bc] {m}"))
         t = lap("train_sac_bc", t)
@@ -317,7 +336,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "eval_split": eval_split, "eval_scenes": len(test), "variants": list(variants), "shipped": shipped,
             "vq_steps": preset.vq_steps, "bc_steps": preset.bc_steps, "sac_steps": preset.sac_steps,
             "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup, "bf16": preset.bf16,
-            "critic_warmup": SACBCConfig().critic_warmup, "vqvae": vq_stats,
+            "critic_warmup": sac.critic_warmup, "sac_bc_config": asdict(sac), "vqvae": vq_stats,
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
             "threads": torch.get_num_threads()}
@@ -355,6 +374,8 @@ def main(argv: list[str] | None = None) -> None:
         ap.add_argument("--" + k.replace("_", "-"), type=int, default=None, help="override the preset's value")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                     help="Stage I under bfloat16 autocast (default: the preset's choice)")
+    ap.add_argument("--sac", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a Stage-II setting of sac_bc.SACBCConfig (repeatable), e.g. --sac alpha=0.1")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--stage1-from", type=Path, default=None,
                     help="an earlier run's output folder: reuse its VQ-VAE and Stage-I planners, train Stage II")
@@ -365,7 +386,8 @@ def main(argv: list[str] | None = None) -> None:
             if getattr(a, k) is not None}
     if a.bf16 is not None:
         over["bf16"] = a.bf16
-    run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over, stage1_from=a.stage1_from)
+    run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over, stage1_from=a.stage1_from,
+        sac=sac_config(a.sac))
 
 
 if __name__ == "__main__":

@@ -22,6 +22,11 @@ planner emits A_t. On the logged (teacher-forced) sequence, at every future step
   total       L = L_SAC + λ L_BC (+ λ_bev · the BEV cross-entropy, which keeps the BEV tokens
               supervised as in Stage I, and the MoE balance loss; 0 turns either off).
 
+With `sampled_bev` > 0 the BEV input tokens of each sequence are replaced, with that probability,
+by the planner's own greedy predictions (a gradient-free pass, Stage I's scheduled sampling at the
+BEV tokens only), so that the states ctx_t are the ones the planner decodes from; the BEV
+cross-entropy keeps the logged tokens as its targets, and the actions stay logged.
+
 For the first `critic_warmup` fraction of the steps the actor term is off (the critics and the
 AWAC-weighted BC term train alone), so that the policy does not chase the argmax of untrained
 Q heads. Every expectation is a mean over the batch and the T steps. Optimiser: AdamW (lr 1e-4, weight
@@ -37,7 +42,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .planner import Planner
-from .train import SequenceBatch
+from .train import SequenceBatch, sampled_inputs
 
 
 @dataclass
@@ -60,6 +65,11 @@ class SACBCConfig:
     # The first fraction of the steps trains the critics (and the BC term) with the actor term off,
     # so that the policy is not pushed towards the argmax of freshly initialised Q heads.
     critic_warmup: float = 0.5
+    # Scheduled sampling as Stage I ends it: each logged BEV input token is replaced by the
+    # planner's own greedy prediction with this probability, so that the states Stage II trains on
+    # are the ones it decodes from; the action inputs stay logged, so every transition is the
+    # logged one. 0 keeps the sequences teacher-forced.
+    sampled_bev: float = 0.0
 
 
 class QHead(nn.Module):
@@ -175,9 +185,12 @@ class SACBCTrainer:
         self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self._params = params
 
-    def forward(self, sb: SequenceBatch, idx: torch.Tensor):
-        """Teacher-forced pass: (policy logits [B,T,A], hidden [B,T,d], BEV CE) at the action positions."""
-        ids = sb.ids[idx]
+    def forward(self, sb: SequenceBatch, idx: torch.Tensor, g: torch.Generator | None = None):
+        """One pass over rows `idx`: (policy logits [B,T,A], hidden [B,T,d], BEV CE, balance loss) at
+        the action positions; teacher-forced, or with the BEV inputs sampled (`sampled_bev`, drawn
+        from `g`)."""
+        tgt = sb.ids[idx]
+        ids = tgt if self.cfg.sampled_bev <= 0 else sampled_inputs(self.planner, sb, idx, self.cfg.sampled_bev, 0.0, g)
         b = ids.shape[0]
         mask = sb.mask.unsqueeze(0).expand(b, -1, -1)
         kept = []
@@ -194,16 +207,17 @@ class SACBCTrainer:
         voc = sb.vocab
         act_logits = logits[:, :na, voc.action_start:voc.action_start + voc.n_actions]
         bev_logits = logits[:, na:, voc.bev_start:voc.bev_start + voc.n_codes]
-        l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (ids[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
+        l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (tgt[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
         return act_logits, kept[0][:, sb.a_pred_pos], l_bev, aux
 
-    def losses(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True) -> tuple[torch.Tensor, dict]:
+    def losses(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True,
+               g: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
         c = self.cfg
         if sb.rewards is None:
             raise ValueError("SAC-BC needs a SequenceBatch with per-step rewards")
         actions = sb.actions[idx]  # [B,T]
         rewards = sb.rewards[idx]
-        logits, hidden, l_bev, aux = self.forward(sb, idx)
+        logits, hidden, l_bev, aux = self.forward(sb, idx, g)
         h = hidden.detach()
         q = self.critics(h)  # [2,B,T,A]
         with torch.no_grad():
@@ -226,10 +240,10 @@ class SACBCTrainer:
                  "awac_w": w.mean().item(), "q_data": q_data.mean().item(), "target": y.mean().item()}
         return total, parts
 
-    def step(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True) -> dict:
+    def step(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True, g: torch.Generator | None = None) -> dict:
         """One update; with `actor` False the actor term is left out (the critic warm-up)."""
         self.planner.train()
-        loss, parts = self.losses(sb, idx, actor)
+        loss, parts = self.losses(sb, idx, actor, g)
         self.opt.zero_grad()
         loss.backward()
         parts["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self._params, self.cfg.grad_clip))
@@ -245,7 +259,7 @@ def train_sac_bc(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 1
     parts: dict = {}
     for it in range(steps):
         idx = torch.randint(0, len(sb), (min(batch, len(sb)),), generator=g)
-        parts = tr.step(sb, idx, actor=it >= cfg.critic_warmup * steps)
+        parts = tr.step(sb, idx, actor=it >= cfg.critic_warmup * steps, g=g)
         if it % max(1, steps // 5) == 0 or it == steps - 1:
             log(f"sac-bc {it}/{steps} " + " ".join(f"{k} {v:.4f}" for k, v in parts.items()))
     planner.eval()

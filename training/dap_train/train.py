@@ -185,28 +185,40 @@ class SequenceBatch:
         return out
 
 
+@torch.no_grad()
+def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev: float, p_action: float,
+                   g: torch.Generator) -> torch.Tensor:
+    """Scheduled sampling (Eq. 6): the input ids of rows `idx`, where a gradient-free
+    teacher-forced pass predicts every future BEV token and action token, and each logged one is
+    replaced by its greedy prediction with probability p_bev (BEV) or p_action (actions)."""
+    ids = sb.ids[idx].clone()
+    if p_bev <= 0 and p_action <= 0:
+        return ids
+    b = ids.shape[0]
+    voc = sb.vocab
+    nq = sb.q_pos.numel()
+    at = torch.cat([sb.q_pos, sb.a_pred_pos]).unsqueeze(0).expand(b, -1)
+    logits, *_ = planner(ids, sb.steps[idx], sb.slots[idx], sb.types[idx], sb.mask.unsqueeze(0).expand(b, -1, -1),
+                         *planner.empty_cache(b), at)
+    pv = logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes].argmax(-1) + voc.bev_start
+    pa = logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions].argmax(-1) + voc.action_start
+    rv = torch.rand(pv.shape, generator=g) < p_bev
+    ra = torch.rand(pa.shape, generator=g) < p_action
+    ids[:, sb.v_target_pos] = torch.where(rv, pv, ids[:, sb.v_target_pos])
+    ids[:, sb.a_target_pos] = torch.where(ra, pa, ids[:, sb.a_target_pos])
+    return ids
+
+
 def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights, p_sample: float,
             g: torch.Generator) -> tuple[torch.Tensor, dict]:
-    ids = sb.ids[idx].clone()
+    ids = sampled_inputs(planner, sb, idx, p_sample, p_sample, g)
     b = ids.shape[0]
     mask = sb.mask.unsqueeze(0).expand(b, -1, -1)
-    empty = planner.empty_cache(b)
-    args = (sb.steps[idx], sb.slots[idx], sb.types[idx], mask, *empty)
+    args = (sb.steps[idx], sb.slots[idx], sb.types[idx], mask, *planner.empty_cache(b))
     voc = sb.vocab
     # The output projection runs only where a loss is taken: the queries, then the action slots.
     nq = sb.q_pos.numel()
     at = torch.cat([sb.q_pos, sb.a_pred_pos]).unsqueeze(0).expand(b, -1)
-    if p_sample > 0:
-        # Scheduled sampling (Eq. 6): a gradient-free pass predicts every V and A; each real
-        # input token is replaced by the prediction with probability p.
-        with torch.no_grad():
-            logits, *_ = planner(ids, *args, at)
-            pv = logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes].argmax(-1) + voc.bev_start
-            pa = logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions].argmax(-1) + voc.action_start
-            rv = torch.rand(pv.shape, generator=g) < p_sample
-            ra = torch.rand(pa.shape, generator=g) < p_sample
-            ids[:, sb.v_target_pos] = torch.where(rv, pv, ids[:, sb.v_target_pos])
-            ids[:, sb.a_target_pos] = torch.where(ra, pa, ids[:, sb.a_target_pos])
     logits, _, _, aux = planner(ids, *args, at)
     tgt = sb.ids[idx]
     bev_logits = logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes]

@@ -89,7 +89,7 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     main(["--data", str(data), "--out", str(first), "--preset", "tiny", "--variants", "bc,sac_bc"])
     again = tmp_path / "again"
     main(["--data", str(data), "--out", str(again), "--preset", "tiny", "--variants", "bc,sac_bc",
-          "--sac-steps", "3", "--stage1-from", str(first)])
+          "--sac-steps", "3", "--stage1-from", str(first), "--sac", "sampled_bev=0.5", "--sac", "alpha=0.1"])
     a = torch.load(first / "checkpoint.pt", weights_only=True)
     b = torch.load(again / "checkpoint.pt", weights_only=True)
     assert set(b["stage1"]) == {"bc"}
@@ -102,9 +102,21 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     card = json.loads((again / "training.json").read_text())
     first_card = json.loads((first / "training.json").read_text())
     assert card["stage1_from"] == str(first) and card["sac_steps"] == 3
+    assert card["sac_bc_config"]["sampled_bev"] == 0.5 and card["sac_bc_config"]["alpha"] == 0.1
+    assert first_card["sac_bc_config"]["sampled_bev"] == 0.0
+    from dap_train import model_card
+
+    model_card.main([str(again)])
+    text = (again / "MODEL_CARD.md").read_text()
+    assert "--sac alpha=0.1 --sac sampled_bev=0.5" in text and "--stage1-from" in text
+    model_card.main([str(first)])
+    assert "--sac " not in (first / "MODEL_CARD.md").read_text()
     assert card["wall_s"]["train_bc"] == first_card["wall_s"]["train_bc"] and "train_sac_bc" in card["wall_s"]
     assert card["vqvae"] == first_card["vqvae"] and card["final_losses"]["bc"] == first_card["final_losses"]["bc"]
     assert json.loads((again / "manifest.json").read_text())["name"] == "again"
+    for bad, why in (("sampled=1", "KEY one of"), ("n_step=0.5", "n_step takes a value of type int"), ("alpha", "KEY=VALUE")):
+        with pytest.raises(SystemExit, match=why):
+            main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--sac", bad])
     with pytest.raises(SystemExit, match="no Stage-I weights for \\['traj_only'\\]"):
         main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny",
               "--variants", "traj_only,bc,sac_bc", "--stage1-from", str(first)])

@@ -9,7 +9,7 @@ from dap_train.planner import Planner
 from dap_train.sac_bc import (CriticHeads, SACBCConfig, SACBCTrainer, actor_loss, advantage, awac_weights,
                               cql_penalty, n_step_targets, polyak_update, soft_value)
 from dap_train.synthetic import make_scene
-from dap_train.train import SequenceBatch
+from dap_train.train import SequenceBatch, sampled_inputs
 from dap_train.vqvae import VQVAE
 
 
@@ -97,3 +97,29 @@ def test_trainer_steps_on_a_planner(tiny_cfg):
     assert last["td"] < first["td"]
     assert any(not torch.equal(a, b) for a, b in zip(before, critics.target.parameters()))
     assert not pl.ln_f._forward_hooks, "the hidden-state hook is removed after each pass"
+
+
+def test_stage2_can_train_on_its_own_bev_predictions(tiny_cfg):
+    """sampled_bev replaces the BEV inputs (never the actions) by the planner's greedy predictions,
+    and the trainer still learns its critics on them."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg
+    samples = [make_scene(cfg, i) for i in range(6)]
+    vq, pl = VQVAE(cfg).eval(), Planner(cfg)
+    rewards = np.random.default_rng(0).uniform(0, 1, (6, cfg.horizon_steps)).astype(np.float32)
+    sb = SequenceBatch(cfg, vq, [s for s, _ in samples], [m["future"] for _, m in samples], rewards=rewards)
+    idx = torch.arange(6)
+    g = torch.Generator().manual_seed(0)
+    ids = sampled_inputs(pl, sb, idx, 1.0, 0.0, g)
+    assert torch.equal(ids[:, sb.a_target_pos], sb.ids[idx][:, sb.a_target_pos]), "actions stay logged"
+    assert not torch.equal(ids[:, sb.v_target_pos], sb.ids[idx][:, sb.v_target_pos])
+    voc = sb.vocab
+    assert int(ids[:, sb.v_target_pos].min()) >= voc.bev_start
+    assert int(ids[:, sb.v_target_pos].max()) < voc.bev_start + voc.n_codes
+    keep = sampled_inputs(pl, sb, idx, 0.0, 0.0, g)
+    assert torch.equal(keep, sb.ids[idx])
+    tr = SACBCTrainer(pl, CriticHeads.for_planner(pl), SACBCConfig(lr=3e-3, sampled_bev=1.0))
+    first = tr.step(sb, idx, g=g)
+    for _ in range(15):
+        last = tr.step(sb, idx, g=g)
+    assert math.isfinite(last["total"]) and last["td"] < first["td"]
