@@ -120,7 +120,8 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     cmd = (f"$DAP_VENV/bin/python -m dap_train.pipeline --data {card['data']} --out ../models/{man['name']} "
            f"--preset {card['preset']} --variants {','.join(card.get('variants', ['bc', 'sac_bc']))}"
            + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch"))
-           + ("" if "bf16" not in card else " --bf16" if card["bf16"] else " --no-bf16")
+           # A record without the key predates the option: that run trained in float32.
+           + (" --bf16" if card.get("bf16") else " --no-bf16")
            + "".join(f" --sac {k}={v}" for k, v in _sac_overrides(card).items())
            + f" --threads {card.get('threads', 2)}")
     lines += ["```sh", "cd training", cmd, "```", ""]

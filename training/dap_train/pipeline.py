@@ -64,12 +64,12 @@ PRESETS = {
                               n_experts=2, expert_top_k=1, d_expert=32),
                    vq_steps=40, bc_steps=12, sac_steps=6, batch=4, eval_scenes=8, parity_scenes=2),
     # The shipped default: the 2-layer, 128-wide MoE planner (ModelConfig's defaults), sized for a
-    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 100 min of two cores
-    # (traj_only, bc and sac_bc together), about one epoch of 50 000 scenes per Stage-I variant,
-    # which bfloat16 autocast makes affordable. Scheduled sampling stays teacher-forced for the
-    # first quarter of Stage I.
-    "small": Preset(model={}, vq_steps=1200, bc_steps=1600, sac_steps=300, batch=32, eval_scenes=1000,
-                    parity_scenes=8, ss_warmup=0.25, bf16=True),
+    # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 75 min of two cores
+    # (traj_only, bc and sac_bc together, 73 min measured), about half an epoch of 50 000 scenes.
+    # Scheduled sampling stays teacher-forced for the first quarter of Stage I. Twice the Stage-I
+    # steps under bfloat16 (--bc-steps 1600 --bf16, 101 min) scored the same (the model card).
+    "small": Preset(model={}, vq_steps=1200, bc_steps=800, sac_steps=300, batch=32, eval_scenes=1000,
+                    parity_scenes=8, ss_warmup=0.25),
     # The paper's scale (config.paper_scale, ~120 M parameters), for a GPU: the same command and
     # code; the paper's learning rate. Not trained here.
     "paper": Preset(model={k: getattr(paper_scale(), k) for k in PAPER_KEYS}, vq_steps=20_000, bc_steps=100_000,
