@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -220,13 +220,13 @@ def load_stage1(run_dir: Path, variants: tuple[str, ...]) -> tuple[ModelConfig, 
 def sac_config(pairs: list[str]) -> SACBCConfig:
     """SACBCConfig with `key=value` overrides (the command line's --sac), each checked against
     the field's name and type."""
-    known = {f.name: f for f in fields(SACBCConfig)}
+    defaults = asdict(SACBCConfig())
     over = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
-        if not sep or key not in known:
-            raise SystemExit(f"--sac {pair!r}: expected KEY=VALUE with KEY one of {sorted(known)}")
-        kind = type(getattr(SACBCConfig(), key))
+        if not sep or key not in defaults:
+            raise SystemExit(f"--sac {pair!r}: expected KEY=VALUE with KEY one of {sorted(defaults)}")
+        kind = type(defaults[key])
         try:
             over[key] = kind(value)
         except ValueError:

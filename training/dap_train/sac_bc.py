@@ -190,7 +190,7 @@ class SACBCTrainer:
         the action positions; teacher-forced, or with the BEV inputs sampled (`sampled_bev`, drawn
         from `g`)."""
         tgt = sb.ids[idx]
-        ids = tgt if self.cfg.sampled_bev <= 0 else sampled_inputs(self.planner, sb, idx, self.cfg.sampled_bev, 0.0, g)
+        ids = sampled_inputs(self.planner, sb, idx, self.cfg.sampled_bev, 0.0, g)
         b = ids.shape[0]
         mask = sb.mask.unsqueeze(0).expand(b, -1, -1)
         kept = []

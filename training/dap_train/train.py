@@ -185,6 +185,19 @@ class SequenceBatch:
         return out
 
 
+def _bev_and_action_logits(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, ids: torch.Tensor):
+    """The planner over rows `idx` with input `ids`: (BEV logits at the queries [B,nq,K], action
+    logits at the action slots [B,T,A], balance loss). The output projection runs only there."""
+    b = ids.shape[0]
+    voc = sb.vocab
+    nq = sb.q_pos.numel()
+    at = torch.cat([sb.q_pos, sb.a_pred_pos]).unsqueeze(0).expand(b, -1)
+    logits, _, _, aux = planner(ids, sb.steps[idx], sb.slots[idx], sb.types[idx],
+                                sb.mask.unsqueeze(0).expand(b, -1, -1), *planner.empty_cache(b), at)
+    return (logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes],
+            logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions], aux)
+
+
 @torch.no_grad()
 def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev: float, p_action: float,
                    g: torch.Generator) -> torch.Tensor:
@@ -194,14 +207,9 @@ def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev
     ids = sb.ids[idx].clone()
     if p_bev <= 0 and p_action <= 0:
         return ids
-    b = ids.shape[0]
-    voc = sb.vocab
-    nq = sb.q_pos.numel()
-    at = torch.cat([sb.q_pos, sb.a_pred_pos]).unsqueeze(0).expand(b, -1)
-    logits, *_ = planner(ids, sb.steps[idx], sb.slots[idx], sb.types[idx], sb.mask.unsqueeze(0).expand(b, -1, -1),
-                         *planner.empty_cache(b), at)
-    pv = logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes].argmax(-1) + voc.bev_start
-    pa = logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions].argmax(-1) + voc.action_start
+    bev_logits, act_logits, _ = _bev_and_action_logits(planner, sb, idx, ids)
+    pv = bev_logits.argmax(-1) + sb.vocab.bev_start
+    pa = act_logits.argmax(-1) + sb.vocab.action_start
     rv = torch.rand(pv.shape, generator=g) < p_bev
     ra = torch.rand(pa.shape, generator=g) < p_action
     ids[:, sb.v_target_pos] = torch.where(rv, pv, ids[:, sb.v_target_pos])
@@ -212,17 +220,9 @@ def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev
 def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights, p_sample: float,
             g: torch.Generator) -> tuple[torch.Tensor, dict]:
     ids = sampled_inputs(planner, sb, idx, p_sample, p_sample, g)
-    b = ids.shape[0]
-    mask = sb.mask.unsqueeze(0).expand(b, -1, -1)
-    args = (sb.steps[idx], sb.slots[idx], sb.types[idx], mask, *planner.empty_cache(b))
+    bev_logits, act_logits, aux = _bev_and_action_logits(planner, sb, idx, ids)
     voc = sb.vocab
-    # The output projection runs only where a loss is taken: the queries, then the action slots.
-    nq = sb.q_pos.numel()
-    at = torch.cat([sb.q_pos, sb.a_pred_pos]).unsqueeze(0).expand(b, -1)
-    logits, _, _, aux = planner(ids, *args, at)
     tgt = sb.ids[idx]
-    bev_logits = logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes]
-    act_logits = logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions]
     l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (tgt[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
     l_traj = F.cross_entropy(act_logits.reshape(-1, voc.n_actions), (tgt[:, sb.a_target_pos] - voc.action_start).reshape(-1))
     loss = w.traj * l_traj + w.bev * l_bev + w.balance * aux

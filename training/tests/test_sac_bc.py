@@ -77,13 +77,18 @@ def test_polyak_update_of_the_target_critics():
         assert torch.equal(a, b)
 
 
-def test_trainer_steps_on_a_planner(tiny_cfg):
+def _planner_and_rewarded_batch(cfg):
+    """A fresh planner and six synthetic sequences with random per-step rewards (seed 0)."""
     torch.manual_seed(0)
-    cfg = tiny_cfg
     samples = [make_scene(cfg, i) for i in range(6)]
     vq, pl = VQVAE(cfg).eval(), Planner(cfg)
     rewards = np.random.default_rng(0).uniform(0, 1, (6, cfg.horizon_steps)).astype(np.float32)
-    sb = SequenceBatch(cfg, vq, [s for s, _ in samples], [m["future"] for _, m in samples], rewards=rewards)
+    return pl, SequenceBatch(cfg, vq, [s for s, _ in samples], [m["future"] for _, m in samples], rewards=rewards)
+
+
+def test_trainer_steps_on_a_planner(tiny_cfg):
+    cfg = tiny_cfg
+    pl, sb = _planner_and_rewarded_batch(cfg)
     assert sb.actions.shape == (6, cfg.horizon_steps) and sb.rewards.shape == (6, cfg.horizon_steps)
     critics = CriticHeads.for_planner(pl)
     tr = SACBCTrainer(pl, critics, SACBCConfig(lr=3e-3))
@@ -102,12 +107,8 @@ def test_trainer_steps_on_a_planner(tiny_cfg):
 def test_stage2_can_train_on_its_own_bev_predictions(tiny_cfg):
     """sampled_bev replaces the BEV inputs (never the actions) by the planner's greedy predictions,
     and the trainer still learns its critics on them."""
-    torch.manual_seed(0)
     cfg = tiny_cfg
-    samples = [make_scene(cfg, i) for i in range(6)]
-    vq, pl = VQVAE(cfg).eval(), Planner(cfg)
-    rewards = np.random.default_rng(0).uniform(0, 1, (6, cfg.horizon_steps)).astype(np.float32)
-    sb = SequenceBatch(cfg, vq, [s for s, _ in samples], [m["future"] for _, m in samples], rewards=rewards)
+    pl, sb = _planner_and_rewarded_batch(cfg)
     idx = torch.arange(6)
     g = torch.Generator().manual_seed(0)
     ids = sampled_inputs(pl, sb, idx, 1.0, 0.0, g)
