@@ -61,10 +61,12 @@ def family_table(ol: dict, order: list[str]) -> str:
     return "\n".join(rows) + (f"\n\nScenes per family: {counts}." if counts else "")
 
 
-def _ss_text(warmup: float) -> str:
-    if not warmup:
-        return "rising linearly from 0 to 1"
-    return f"0 for the first {100 * warmup:.0f}% of the steps, then rising linearly to 1"
+def _ss_text(warmup: float, full: float = 1.0) -> str:
+    ramp = "rising linearly from 0 to 1" if not warmup else \
+        f"0 for the first {100 * warmup:.0f}% of the steps, then rising linearly to 1"
+    if full >= 1.0:
+        return ramp
+    return f"{ramp} at {100 * full:.0f}% of the steps and staying at 1 for the last {100 * (1 - full):.0f}%"
 
 
 def _sac_overrides(card: dict) -> dict:
@@ -121,6 +123,7 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
            f"--preset {card['preset']} --variants {','.join(card.get('variants', ['bc', 'sac_bc']))}"
            + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch"))
            # A record without the key predates the option: that run trained in float32.
+           + f" --ss-warmup {card.get('ss_warmup', 0.0)} --ss-full {card.get('ss_full', 1.0)}"
            + (" --bf16" if card.get("bf16") else " --no-bf16")
            + "".join(f" --sac {k}={v}" for k, v in _sac_overrides(card).items())
            + f" --threads {card.get('threads', 2)}")
@@ -133,7 +136,7 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
                   f"above trains every stage from scratch.", ""]
     lines += [f"VQ-VAE {card['vq_steps']} steps; each Stage-I variant {card['bc_steps']} steps of batch "
               f"{card['batch']} (AdamW, peak lr {card.get('bc_lr', 1e-3)}, cosine decay, weight decay 1e-4, gradient "
-              f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0))}, MoE balance loss"
+              f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0), card.get('ss_full', 1.0))}, MoE balance loss"
               f"{', bfloat16 autocast' if card.get('bf16') else ''}); SAC-BC "
               f"{card['sac_steps']} steps on the BC planner{_warmup_text(card.get('critic_warmup'))}"
               f"{_sac_text(card)}. The future "

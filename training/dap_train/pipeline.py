@@ -35,7 +35,7 @@ from .layout import Layout
 from .planner import Planner
 from .rewards import RewardConfig
 from .sac_bc import CriticHeads, SACBCConfig, train_sac_bc
-from .train import BCWeights, SequenceBatch, train_planner, train_vqvae
+from .train import BCWeights, SequenceBatch, scheduled_sampling_p, train_planner, train_vqvae
 from .vqvae import VQVAE
 
 
@@ -48,6 +48,7 @@ class Preset:
     batch: int
     bc_lr: float = 1e-3
     ss_warmup: float = 0.0  # the teacher-forced fraction of Stage I before scheduled sampling ramps up
+    ss_full: float = 1.0  # the fraction of Stage I by which p has reached 1; it stays at 1 after
     bf16: bool = False  # Stage I under bfloat16 autocast (train.train_planner), where the CPU has it
     max_train: int | None = None
     eval_scenes: int = 64
@@ -234,6 +235,10 @@ def sac_config(pairs: list[str]) -> SACBCConfig:
     return SACBCConfig(**over)
 
 
+# What a record written before an option existed trained with.
+_EARLIER_DEFAULTS = {"ss_full": 1.0, "bf16": False}
+
+
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
         steps: dict | None = None, log=print, stage1_from: Path | None = None,
         sac: SACBCConfig | None = None) -> dict:
@@ -252,6 +257,10 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         raise SystemExit(f"unknown variants {sorted(unknown)}; expected some of {list(VARIANTS)}")
     if "sac_bc" in variants and "bc" not in variants:
         raise SystemExit("sac_bc fine-tunes the bc planner: train bc too")
+    try:
+        scheduled_sampling_p(0, 2, warmup=preset.ss_warmup, full=preset.ss_full)
+    except ValueError as e:
+        raise SystemExit(f"--ss-warmup/--ss-full: {e}") from None
     t0 = time.time()
     wall: dict[str, float] = {}
 
@@ -306,7 +315,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             pl = Planner(cfg)
             w = BCWeights(bev=0.0) if v == "traj_only" else BCWeights()
             losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w,
-                                      seed=seed, ss_warmup=preset.ss_warmup, bf16=preset.bf16, log=lambda m, v=v: log(f"[{v}] {m}"))
+                                      seed=seed, ss_warmup=preset.ss_warmup, ss_full=preset.ss_full, bf16=preset.bf16,
+                                      log=lambda m, v=v: log(f"[{v}] {m}"))
             t = lap(f"train_{v}", t)
             planners[v] = pl
         pl = planners[v]
@@ -335,15 +345,16 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     card = {"preset": preset_name, "seed": seed, "data": str(data), "train_scenes": n_train,
             "eval_split": eval_split, "eval_scenes": len(test), "variants": list(variants), "shipped": shipped,
             "vq_steps": preset.vq_steps, "bc_steps": preset.bc_steps, "sac_steps": preset.sac_steps,
-            "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup, "bf16": preset.bf16,
+            "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup,
+            "ss_full": preset.ss_full, "bf16": preset.bf16,
             "critic_warmup": sac.critic_warmup, "sac_bc_config": asdict(sac), "vqvae": vq_stats,
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
             "threads": torch.get_num_threads()}
     if earlier is not None:
         card["stage1_from"] = str(stage1_from)
-        for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup", "bf16"):
-            card[k] = earlier.get(k, card[k])
+        for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup", "ss_full", "bf16"):
+            card[k] = earlier.get(k, _EARLIER_DEFAULTS.get(k, card[k]))
         card["stage1_elapsed_s"] = earlier.get("elapsed_s")
     info = {k: card[k] for k in ("preset", "train_scenes", "seed")}
     export_model(cfg, vq, planner, out, extra={"training": {**info, "variant": shipped}})
@@ -372,6 +383,9 @@ def main(argv: list[str] | None = None) -> None:
                     help=f"comma-separated, of {','.join(VARIANTS)} (traj_only for the ablation table)")
     for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes"):
         ap.add_argument("--" + k.replace("_", "-"), type=int, default=None, help="override the preset's value")
+    for k in ("ss_warmup", "ss_full"):
+        ap.add_argument("--" + k.replace("_", "-"), type=float, default=None,
+                        help="override the preset's scheduled-sampling schedule (fractions of the Stage-I steps)")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                     help="Stage I under bfloat16 autocast (default: the preset's choice)")
     ap.add_argument("--sac", action="append", default=[], metavar="KEY=VALUE",
@@ -384,6 +398,7 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(a.threads)
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes")
             if getattr(a, k) is not None}
+    over.update({k: getattr(a, k) for k in ("ss_warmup", "ss_full") if getattr(a, k) is not None})
     if a.bf16 is not None:
         over["bf16"] = a.bf16
     run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over, stage1_from=a.stage1_from,

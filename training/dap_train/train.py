@@ -86,17 +86,19 @@ def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, b
     return stats
 
 
-def scheduled_sampling_p(it: int, steps: int, warmup: float = 0.0, p_max: float = 1.0) -> float:
+def scheduled_sampling_p(it: int, steps: int, warmup: float = 0.0, p_max: float = 1.0, full: float = 1.0) -> float:
     """The scheduled-sampling ratio p of Eq. 6 at iteration `it` of `steps`: 0 for the first
     `warmup` fraction of training, then a linear ramp that reaches `p_max` (1 by default, pure
-    model-generated prefixes as at inference) at the last iteration. A single iteration is
-    teacher-forced (p = 0)."""
+    model-generated prefixes as at inference) once the `full` fraction of the steps is done (the
+    last iteration by default), and stays there. A single iteration is teacher-forced (p = 0)."""
+    if not 0.0 <= warmup < full <= 1.0:
+        raise ValueError(f"scheduled sampling: need 0 <= warmup < full <= 1, got warmup {warmup}, full {full}")
     if steps <= 1:
         return 0.0
-    start = warmup * (steps - 1)
+    start, end = warmup * (steps - 1), full * (steps - 1)
     if it <= start:
         return 0.0
-    return float(min(p_max, p_max * (it - start) / max(steps - 1 - start, 1e-9)))
+    return float(min(p_max, p_max * (it - start) / max(end - start, 1e-9)))
 
 
 def _encode_frames(vq: VQVAE, frames: np.ndarray, chunk: int = 256) -> np.ndarray:
@@ -238,10 +240,12 @@ def bf16_supported() -> bool:
 
 
 def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 16, lr: float = 1e-3,
-                  w: BCWeights = BCWeights(), seed: int = 0, ss_warmup: float = 0.0, bf16: bool = False,
-                  log=print) -> dict:
+                  w: BCWeights = BCWeights(), seed: int = 0, ss_warmup: float = 0.0, ss_full: float = 1.0,
+                  bf16: bool = False, log=print) -> dict:
     """Stage I: `steps` AdamW updates (cosine decay from `lr`) with scheduled sampling whose p is 0
-    for the first `ss_warmup` fraction of the steps and then rises linearly to 1.
+    for the first `ss_warmup` fraction of the steps, then rises linearly to 1, which it reaches once
+    the `ss_full` fraction is done and keeps to the end (so that the planner trains on its own
+    predictions while the learning rate is still useful).
 
     With `bf16` the forward passes run under bfloat16 autocast (mixed precision: the weights, the
     optimiser state and the losses stay float32), where the CPU supports it natively; about a
@@ -249,12 +253,13 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
     if bf16 and not bf16_supported():
         log("bfloat16 is not native on this CPU: training in float32")
         bf16 = False
+    scheduled_sampling_p(0, steps, warmup=ss_warmup, full=ss_full)  # refuses a bad schedule before any work
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.AdamW(planner.parameters(), lr=lr, weight_decay=1e-4)
     planner.train()
     stats: dict = {}
     for it in range(steps):
-        p = scheduled_sampling_p(it, steps, warmup=ss_warmup)  # rises from 0 to 1
+        p = scheduled_sampling_p(it, steps, warmup=ss_warmup, full=ss_full)  # rises from 0 to 1
         idx = torch.randint(0, len(sb), (batch,), generator=g)
         lr_t = lr * 0.5 * (1 + math.cos(math.pi * it / steps))
         for group in opt.param_groups:

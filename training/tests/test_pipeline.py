@@ -86,7 +86,8 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     _write_split(data, "train", 0, 2)
     _write_split(data, "test", 20_000_000, 1)
     first = tmp_path / "first"
-    main(["--data", str(data), "--out", str(first), "--preset", "tiny", "--variants", "bc,sac_bc"])
+    main(["--data", str(data), "--out", str(first), "--preset", "tiny", "--variants", "bc,sac_bc",
+          "--ss-warmup", "0.25", "--ss-full", "0.5"])
     again = tmp_path / "again"
     main(["--data", str(data), "--out", str(again), "--preset", "tiny", "--variants", "bc,sac_bc",
           "--sac-steps", "3", "--stage1-from", str(first), "--sac", "sampled_bev=0.5", "--sac", "alpha=0.1"])
@@ -104,11 +105,13 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     assert card["stage1_from"] == str(first) and card["sac_steps"] == 3
     assert card["sac_bc_config"]["sampled_bev"] == 0.5 and card["sac_bc_config"]["alpha"] == 0.1
     assert first_card["sac_bc_config"]["sampled_bev"] == 0.0
+    assert first_card["ss_warmup"] == card["ss_warmup"] == 0.25 and first_card["ss_full"] == card["ss_full"] == 0.5
     from dap_train import model_card
 
     model_card.main([str(again)])
     text = (again / "MODEL_CARD.md").read_text()
     assert "--sac alpha=0.1 --sac sampled_bev=0.5" in text and "--stage1-from" in text
+    assert "--ss-warmup 0.25 --ss-full 0.5" in text and "staying at 1 for the last 50%" in text
     model_card.main([str(first)])
     assert "--sac " not in (first / "MODEL_CARD.md").read_text()
     assert card["wall_s"]["train_bc"] == first_card["wall_s"]["train_bc"] and "train_sac_bc" in card["wall_s"]
@@ -117,6 +120,10 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     for bad, why in (("sampled=1", "KEY one of"), ("n_step=0.5", "n_step takes a value of type int"), ("alpha", "KEY=VALUE")):
         with pytest.raises(SystemExit, match=why):
             main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--sac", bad])
+    with pytest.raises(SystemExit, match="--ss-full: .*warmup < full"):
+        main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--ss-warmup", "0.6",
+              "--ss-full", "0.4"])
+    assert not (tmp_path / "x").exists()
     with pytest.raises(SystemExit, match="no Stage-I weights for \\['traj_only'\\]"):
         main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny",
               "--variants", "traj_only,bc,sac_bc", "--stage1-from", str(first)])

@@ -17,6 +17,18 @@ def test_scheduled_sampling_rises_from_0_to_1():
     assert scheduled_sampling_p(0, 1) == 0.0
 
 
+def test_scheduled_sampling_can_reach_1_early_and_stay_there():
+    f = [scheduled_sampling_p(i, 11, warmup=0.2, full=0.5) for i in range(11)]
+    assert f[:3] == [0.0] * 3 and f[3] == pytest.approx(1 / 3) and f[4] == pytest.approx(2 / 3)
+    assert f[5:] == [1.0] * 6
+    # full = 1 is the plain ramp
+    assert [scheduled_sampling_p(i, 11, warmup=0.5, full=1.0) for i in range(11)] == \
+        [scheduled_sampling_p(i, 11, warmup=0.5) for i in range(11)]
+    for warmup, full in ((0.5, 0.5), (0.6, 0.4), (-0.1, 0.5), (0.0, 1.5)):
+        with pytest.raises(ValueError, match="warmup < full"):
+            scheduled_sampling_p(3, 11, warmup=warmup, full=full)
+
+
 def test_paper_scale_has_about_120m_parameters_without_allocating(tiny_cfg):
     cfg = paper_scale()
     cfg.validate()

@@ -72,6 +72,18 @@ def test_bc_loss_decreases_and_scheduled_sampling_runs(tiny_cfg):
     assert BCWeights().traj > BCWeights().bev
 
 
+def test_train_planner_follows_the_early_full_schedule(tiny_cfg):
+    cfg = tiny_cfg
+    samples = [make_scene(cfg, i) for i in range(4)]
+    sb = SequenceBatch(cfg, VQVAE(cfg).eval(), [s for s, _ in samples], [m["future"] for _, m in samples])
+    lines: list[str] = []
+    train_planner(Planner(cfg), sb, steps=10, batch=2, ss_warmup=0.2, ss_full=0.5, log=lines.append)
+    p = {int(m.split()[1].split("/")[0]): float(m.split()[2][2:]) for m in lines}
+    assert p[0] == 0.0 and p[2] == pytest.approx(0.2 / 2.7, abs=0.01) and p[4] == pytest.approx(2.2 / 2.7, abs=0.01) and p[6] == p[8] == p[9] == 1.0
+    with pytest.raises(ValueError, match="warmup < full"):
+        train_planner(Planner(cfg), sb, steps=10, ss_warmup=0.5, ss_full=0.5, log=lines.append)
+
+
 @pytest.mark.skipif(not bf16_supported(), reason="no native bfloat16 on this CPU")
 def test_bf16_stage1_learns_and_keeps_float32_weights(tiny_cfg):
     cfg = tiny_cfg
