@@ -10,6 +10,13 @@ export ORT_DYLIB_PATH DAP_VENV
 # A real Prometheus and promtool for tests/metrics_prometheus.rs (Debian's package, once).
 scripts/install-prometheus.sh
 
+echo "== Rust: cargo fmt --check (rustfmt.toml)"
+if cargo fmt --version >/dev/null 2>&1; then
+    cargo fmt --check
+else
+    echo "rustfmt is not installed with this toolchain: formatting not checked (rustup component add rustfmt)"
+fi
+
 echo "== Rust: the fault-injection server (tests/fault_injection.rs), in its own target dir so that target/release/dap-server stays feature-free"
 CARGO_TARGET_DIR=target/faults cargo build --release --locked --features fault-injection --bin dap-server
 export DAP_FAULT_SERVER="$PWD/target/faults/release/dap-server" DAP_REQUIRE_FAULT_TESTS=1

@@ -175,7 +175,8 @@ impl Config {
     pub fn load(file: Option<&Path>) -> Result<Self, String> {
         let Some(p) = file else { return Ok(Self::default()) };
         let text = std::fs::read_to_string(p).map_err(|e| format!("{}: cannot read: {e}", p.display()))?;
-        let table: toml::Table = toml::from_str(&text).map_err(|e| format!("{}: {}", p.display(), e.to_string().trim()))?;
+        let table: toml::Table =
+            toml::from_str(&text).map_err(|e| format!("{}: {}", p.display(), e.to_string().trim()))?;
         let mut layer = Layer::new(&Self::default())?;
         let mut leaves = Vec::new();
         flatten("", &toml::Value::Table(table), &mut leaves);
@@ -217,7 +218,9 @@ impl Config {
     /// Refuses invalid values, naming the key.
     pub fn validate(&self) -> Result<(), String> {
         let addr = |k: &str, v: &str| {
-            v.parse::<std::net::SocketAddr>().map(|_| ()).map_err(|e| format!("{k}: expected host:port, got {v:?} ({e})"))
+            v.parse::<std::net::SocketAddr>()
+                .map(|_| ())
+                .map_err(|e| format!("{k}: expected host:port, got {v:?} ({e})"))
         };
         addr("addr", &self.addr)?;
         addr("metrics_addr", &self.metrics_addr)?;
@@ -257,7 +260,12 @@ impl Config {
         if set(&t.client_ca) && !set(&t.cert) {
             return Err("tls.client_ca: mutual TLS needs tls.cert and tls.key".into());
         }
-        for (k, p) in [("tls.cert", &t.cert), ("tls.key", &t.key), ("tls.client_ca", &t.client_ca), ("auth.token_file", &self.auth.token_file)] {
+        for (k, p) in [
+            ("tls.cert", &t.cert),
+            ("tls.key", &t.key),
+            ("tls.client_ca", &t.client_ca),
+            ("auth.token_file", &self.auth.token_file),
+        ] {
             if set(p) && !p.is_file() {
                 return Err(format!("{k}: {} is not a readable file", p.display()));
             }
@@ -400,7 +408,11 @@ mod tests {
         std::fs::write(&p, "[scheduler]\nmax_batch_size = \"many\"\n").unwrap();
         let e = Config::load(Some(&p)).unwrap_err();
         assert!(e.contains("scheduler.max_batch_size: expected integer"), "{e}");
-        std::fs::write(&p, "[scheduler]\nmax_batch_size = -3\nbatching = \"wave\"\n[post_tune]\nmax_lat_accel_mps2 = 2.5\n").unwrap();
+        std::fs::write(
+            &p,
+            "[scheduler]\nmax_batch_size = -3\nbatching = \"wave\"\n[post_tune]\nmax_lat_accel_mps2 = 2.5\n",
+        )
+        .unwrap();
         let e = Config::load(Some(&p)).unwrap_err();
         assert!(e.contains("scheduler.max_batch_size: ") && e.contains("-3"), "{e}");
         std::fs::write(&p, "[scheduler]\nbatching = \"wave\"\n[post_tune]\nmax_lat_accel_mps2 = 2.5\n").unwrap();

@@ -64,7 +64,11 @@ impl Fault {
             "ort-error" => Kind::OrtError,
             "panic" => Kind::Panic,
             "nan" => Kind::Nan,
-            _ => kind.strip_prefix("sleep-")?.parse().ok().map(|ms: u64| Kind::Sleep(Duration::from_millis(ms.min(60_000))))?,
+            _ => kind
+                .strip_prefix("sleep-")?
+                .parse()
+                .ok()
+                .map(|ms: u64| Kind::Sleep(Duration::from_millis(ms.min(60_000))))?,
         };
         Some(Self { graph, kind })
     }

@@ -207,7 +207,10 @@ pub fn post_tune(data: &[u8]) {
     let out = tune(&raw, use_map.then_some(&map), &cfg, dt);
     assert_eq!(out.len(), raw.len(), "post-tuning must return one pose per input pose");
     for p in &out {
-        assert!(p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite(), "non-finite post-tuned pose {p:?} from {raw:?}");
+        assert!(
+            p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite(),
+            "non-finite post-tuned pose {p:?} from {raw:?}"
+        );
     }
 }
 
@@ -216,7 +219,8 @@ pub fn post_tune(data: &[u8]) {
 fn fix_crcs(bytes: &mut [u8]) {
     use crate::scene::format::{Crc32, FILE_HEADER_BYTES, RECORD_HEADER_BYTES};
     let crc = Crc32::default();
-    let le = |b: &[u8], at: usize| b.get(at..at + 4).map_or(0, |w| u32::from_le_bytes([w[0], w[1], w[2], w[3]]) as usize);
+    let le =
+        |b: &[u8], at: usize| b.get(at..at + 4).map_or(0, |w| u32::from_le_bytes([w[0], w[1], w[2], w[3]]) as usize);
     let (mut pos, rh) = (FILE_HEADER_BYTES as usize, RECORD_HEADER_BYTES as usize);
     while pos + rh <= bytes.len() {
         let (hl, bl) = (le(bytes, pos), le(bytes, pos + 4));
@@ -248,5 +252,9 @@ pub fn scene_file(data: &[u8]) {
 }
 
 /// The targets by name, as `fuzz/fuzz_targets/` and the corpus folders name them.
-pub const TARGETS: [(&str, fn(&[u8])); 4] =
-    [("plan_request", plan_request), ("action_tokens", action_tokens), ("post_tune", post_tune), ("scene_file", scene_file)];
+pub const TARGETS: [(&str, fn(&[u8])); 4] = [
+    ("plan_request", plan_request),
+    ("action_tokens", action_tokens),
+    ("post_tune", post_tune),
+    ("scene_file", scene_file),
+];

@@ -13,7 +13,13 @@ fn exercised() -> Metrics {
     m.request_duration.with_label_values(&["Plan", "INVALID_ARGUMENT"]).observe(0.0002);
     m.requests.with_label_values(&["Plan", "OK"]).inc();
     m.queue_wait.observe(0.002);
-    m.observe_plan(&EngineTiming { encode_s: 0.002, prefill_s: 0.003, decode_s: 0.02, post_tune_s: 4e-5, ..Default::default() });
+    m.observe_plan(&EngineTiming {
+        encode_s: 0.002,
+        prefill_s: 0.003,
+        decode_s: 0.02,
+        post_tune_s: 4e-5,
+        ..Default::default()
+    });
     m.forward_duration.with_label_values(&["planner"]).observe(0.0015);
     m.forward_duration.with_label_values(&["bev_encoder"]).observe(0.001);
     m.batch_size.observe(8.0);
@@ -78,7 +84,11 @@ fn metrics_text_parses_and_follows_the_conventions() {
 
     // 3. Naming: counters end in _total (and only counters), durations are in seconds.
     for (name, ty) in &types {
-        assert_eq!(ty == "counter", name.ends_with("_total"), "{name} ({ty}): counters, and only counters, end in _total");
+        assert_eq!(
+            ty == "counter",
+            name.ends_with("_total"),
+            "{name} ({ty}): counters, and only counters, end in _total"
+        );
         if name.contains("duration") || name.contains("wait") {
             assert!(name.ends_with("_seconds"), "{name}: durations are in base units (seconds)");
         }
@@ -113,8 +123,12 @@ fn metrics_text_parses_and_follows_the_conventions() {
     assert_eq!(types.len(), want.len(), "unexpected families: {:?}", types.keys());
 
     // 5. Every rejection reason is exported from the start, and every stage once observed.
-    let reasons: BTreeSet<_> =
-        scrape.samples.iter().filter(|s| s.metric == "dap_rejected_total").filter_map(|s| s.labels.get("reason")).collect();
+    let reasons: BTreeSet<_> = scrape
+        .samples
+        .iter()
+        .filter(|s| s.metric == "dap_rejected_total")
+        .filter_map(|s| s.labels.get("reason"))
+        .collect();
     assert_eq!(reasons, REJECT_REASONS.into_iter().collect());
     let stages: BTreeSet<_> = scrape
         .samples
@@ -137,14 +151,13 @@ fn histograms_are_cumulative_and_span_microseconds_to_seconds() {
         assert!(bounds.windows(2).all(|w| w[0] < w[1]), "{}: bucket bounds not increasing", s.metric);
         assert_eq!(bounds.last().copied(), Some(f64::INFINITY), "{}: no +Inf bucket", s.metric);
         assert!(buckets.windows(2).all(|w| w[0].count <= w[1].count), "{}: buckets not cumulative", s.metric);
-        let count = scrape
-            .samples
-            .iter()
-            .find(|c| c.metric == format!("{}_count", s.metric) && c.labels == s.labels)
-            .map(|c| match c.value {
-                Value::Untyped(v) | Value::Counter(v) | Value::Gauge(v) => v,
-                _ => f64::NAN,
-            });
+        let count =
+            scrape.samples.iter().find(|c| c.metric == format!("{}_count", s.metric) && c.labels == s.labels).map(
+                |c| match c.value {
+                    Value::Untyped(v) | Value::Counter(v) | Value::Gauge(v) => v,
+                    _ => f64::NAN,
+                },
+            );
         assert_eq!(count, buckets.last().map(|b| b.count), "{}: +Inf bucket differs from _count", s.metric);
         if s.metric.ends_with("_seconds") {
             assert!(bounds[0] <= 1e-4 && bounds[bounds.len() - 2] >= 5.0, "{}: buckets {bounds:?}", s.metric);

@@ -25,8 +25,16 @@ fn requests() -> Vec<PlanRequest> {
             r.return_bev_forecast = true;
             r.sampling = match i % 3 {
                 0 => None,
-                1 => Some(SamplingOptions { temperature: 1.0, top_k: 20, top_p: 0.95, seed: 100 + i as u64, num_samples: 1 }),
-                _ => Some(SamplingOptions { temperature: 0.8, top_k: 0, top_p: 0.0, seed: 7 + i as u64, num_samples: 3 }),
+                1 => Some(SamplingOptions {
+                    temperature: 1.0,
+                    top_k: 20,
+                    top_p: 0.95,
+                    seed: 100 + i as u64,
+                    num_samples: 1,
+                }),
+                _ => {
+                    Some(SamplingOptions { temperature: 0.8, top_k: 0, top_p: 0.0, seed: 7 + i as u64, num_samples: 3 })
+                }
             };
             r
         })
@@ -78,7 +86,10 @@ async fn concurrent_requests_batch_and_match_their_solo_runs() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn full_queue_answers_resource_exhausted_and_keeps_serving() {
     let dir = std::env::temp_dir().join(format!("dap-batching-q-{}", std::process::id()));
-    let cfg = config(&dir, "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 2\n[limits]\nmax_num_samples = 1\n");
+    let cfg = config(
+        &dir,
+        "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 2\n[limits]\nmax_num_samples = 1\n",
+    );
     let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
     let ch = server.channel().await;
     let good = scene_request(&fixtures().scenes[0]);
@@ -103,7 +114,10 @@ async fn full_queue_answers_resource_exhausted_and_keeps_serving() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn short_deadlines_expire_and_free_capacity() {
     let dir = std::env::temp_dir().join(format!("dap-batching-d-{}", std::process::id()));
-    let cfg = config(&dir, "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 64\n[limits]\nmax_num_samples = 1\n");
+    let cfg = config(
+        &dir,
+        "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 64\n[limits]\nmax_num_samples = 1\n",
+    );
     let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
     let ch = server.channel().await;
     let good = scene_request(&fixtures().scenes[1]);
@@ -160,7 +174,9 @@ async fn short_deadlines_expire_and_free_capacity() {
 async fn reqwest_metrics(addr: &str) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut s = tokio::net::TcpStream::connect(addr).await.expect("metrics connect");
-    s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes()).await.expect("write");
+    s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes())
+        .await
+        .expect("write");
     let mut buf = String::new();
     s.read_to_string(&mut buf).await.expect("read");
     buf

@@ -47,7 +47,10 @@ fn layers_and_refusals() {
     std::fs::write(&file, "[scheduler]\nlane = 2\n").unwrap();
     refused(&server(&["--config", f], &[]), &["scheduler.lane", "unknown"]);
     // A bad value in the environment, then one its field refuses, then an unknown key.
-    refused(&server(&[], &[("DAP_SCHEDULER__MAX_BATCH_SIZE", "big")]), &["scheduler.max_batch_size", "DAP_SCHEDULER__MAX_BATCH_SIZE"]);
+    refused(
+        &server(&[], &[("DAP_SCHEDULER__MAX_BATCH_SIZE", "big")]),
+        &["scheduler.max_batch_size", "DAP_SCHEDULER__MAX_BATCH_SIZE"],
+    );
     refused(&server(&[], &[("DAP_SCHEDULER__BATCHING", "sometimes")]), &["scheduler.batching"]);
     refused(&server(&[], &[("DAP_LIMITS__MAX_BYTES", "1")]), &["DAP_LIMITS__MAX_BYTES", "limits.max_bytes"]);
     // A valid type but an invalid value, and an invalid flag.

@@ -94,7 +94,10 @@ async fn health_serving_and_reflection_lists_the_planner() {
     assert_eq!(st.into_inner().status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
 
     let mut r = ServerReflectionClient::new(ch);
-    let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
     let mut stream = r.server_reflection_info(tokio_stream::iter(vec![req])).await.expect("reflection").into_inner();
     let msg = stream.message().await.expect("reply").expect("one reply");
     let names: Vec<String> = match msg.message_response {
@@ -112,21 +115,72 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
     let good = scene_request(&fixtures().scenes[0]);
     type Mutate = fn(&mut PlanRequest);
     let cases: Vec<(&str, Mutate, &str)> = vec![
-        ("too few ego entries", |r| { r.ego_history.pop(); }, "ego_history"),
-        ("too many rasters", |r| { let x = r.bev_history[0].clone(); r.bev_history.push(x); }, "bev_history"),
+        (
+            "too few ego entries",
+            |r| {
+                r.ego_history.pop();
+            },
+            "ego_history",
+        ),
+        (
+            "too many rasters",
+            |r| {
+                let x = r.bev_history[0].clone();
+                r.bev_history.push(x);
+            },
+            "bev_history",
+        ),
         ("raster shape", |r| r.bev_history[2].width /= 2, "bev_history[2]"),
-        ("raster bytes", |r| { r.bev_history[1].data.pop(); }, "bev_history[1]"),
+        (
+            "raster bytes",
+            |r| {
+                r.bev_history[1].data.pop();
+            },
+            "bev_history[1]",
+        ),
         ("NaN pose", |r| r.ego_history[1].pose.as_mut().map_or((), |p| p.x = f64::NAN), "ego_history[1].pose.x"),
-        ("infinite yaw", |r| r.ego_history[0].pose.as_mut().map_or((), |p| p.yaw = f64::INFINITY), "ego_history[0].pose.yaw"),
+        (
+            "infinite yaw",
+            |r| r.ego_history[0].pose.as_mut().map_or((), |p| p.yaw = f64::INFINITY),
+            "ego_history[0].pose.yaw",
+        ),
         ("unknown command", |r| r.command = 9, "command"),
-        ("negative temperature", |r| r.sampling = Some(SamplingOptions { temperature: -1.0, ..Default::default() }), "sampling.temperature"),
-        ("top_p above 1", |r| r.sampling = Some(SamplingOptions { top_p: 1.5, ..Default::default() }), "sampling.top_p"),
+        (
+            "negative temperature",
+            |r| r.sampling = Some(SamplingOptions { temperature: -1.0, ..Default::default() }),
+            "sampling.temperature",
+        ),
+        (
+            "top_p above 1",
+            |r| r.sampling = Some(SamplingOptions { top_p: 1.5, ..Default::default() }),
+            "sampling.top_p",
+        ),
         ("timestamps out of order", |r| r.ego_history.swap(0, 1), "ego_history[0]"),
-        ("num_samples 10^6", |r| r.sampling = Some(SamplingOptions { num_samples: 1_000_000, ..Default::default() }), "sampling.num_samples"),
-        ("NaN temperature", |r| r.sampling = Some(SamplingOptions { temperature: f32::NAN, ..Default::default() }), "sampling.temperature"),
-        ("infinite temperature", |r| r.sampling = Some(SamplingOptions { temperature: f32::INFINITY, ..Default::default() }), "sampling.temperature"),
-        ("NaN top_p", |r| r.sampling = Some(SamplingOptions { top_p: f32::NAN, ..Default::default() }), "sampling.top_p"),
-        ("infinite top_p", |r| r.sampling = Some(SamplingOptions { top_p: f32::NEG_INFINITY, ..Default::default() }), "sampling.top_p"),
+        (
+            "num_samples 10^6",
+            |r| r.sampling = Some(SamplingOptions { num_samples: 1_000_000, ..Default::default() }),
+            "sampling.num_samples",
+        ),
+        (
+            "NaN temperature",
+            |r| r.sampling = Some(SamplingOptions { temperature: f32::NAN, ..Default::default() }),
+            "sampling.temperature",
+        ),
+        (
+            "infinite temperature",
+            |r| r.sampling = Some(SamplingOptions { temperature: f32::INFINITY, ..Default::default() }),
+            "sampling.temperature",
+        ),
+        (
+            "NaN top_p",
+            |r| r.sampling = Some(SamplingOptions { top_p: f32::NAN, ..Default::default() }),
+            "sampling.top_p",
+        ),
+        (
+            "infinite top_p",
+            |r| r.sampling = Some(SamplingOptions { top_p: f32::NEG_INFINITY, ..Default::default() }),
+            "sampling.top_p",
+        ),
         ("infinite speed", |r| r.ego_history[2].speed = f64::INFINITY, "ego_history[2].speed"),
         ("speed 1e308", |r| r.ego_history[3].speed = 1e308, "ego_history[3].speed"),
         ("pose 1e9 m away", |r| r.ego_history[0].pose.as_mut().map_or((), |p| p.y = 1e9), "ego_history[0].pose.y"),
@@ -135,13 +189,36 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
         ("timestamp off the 2 Hz grid", |r| r.ego_history[1].t += 0.2, "ego_history[1].t"),
         ("negative command", |r| r.command = -1, "command"),
         ("raster bytes one too many", |r| r.bev_history[3].data.push(0), "bev_history[3]"),
-        ("huge dimensions, empty data", |r| { let b = &mut r.bev_history[1]; b.channels = 1 << 16; b.height = 1 << 16; b.width = 1 << 16; b.data.clear(); }, "bev_history[1]"),
+        (
+            "huge dimensions, empty data",
+            |r| {
+                let b = &mut r.bev_history[1];
+                b.channels = 1 << 16;
+                b.height = 1 << 16;
+                b.width = 1 << 16;
+                b.data.clear();
+            },
+            "bev_history[1]",
+        ),
         ("empty message", |r| *r = PlanRequest::default(), "ego_history"),
         ("missing pose", |r| r.ego_history[2].pose = None, "ego_history[2].pose"),
         ("negative speed", |r| r.ego_history[3].speed = -1.0, "ego_history[3].speed"),
-        ("current pose off the origin", |r| r.ego_history[3].pose.as_mut().map_or((), |p| p.x = 5.0), "ego_history[3].pose"),
+        (
+            "current pose off the origin",
+            |r| r.ego_history[3].pose.as_mut().map_or((), |p| p.x = 5.0),
+            "ego_history[3].pose",
+        ),
         // Dimensions whose product overflows 32 bits: refused before anything is allocated.
-        ("huge dimensions", |r| { let b = &mut r.bev_history[0]; b.channels = u32::MAX; b.height = u32::MAX; b.width = u32::MAX; }, "bev_history[0]"),
+        (
+            "huge dimensions",
+            |r| {
+                let b = &mut r.bev_history[0];
+                b.channels = u32::MAX;
+                b.height = u32::MAX;
+                b.width = u32::MAX;
+            },
+            "bev_history[0]",
+        ),
     ];
     for (what, mutate, field) in cases {
         let mut r = good.clone();
@@ -179,7 +256,8 @@ async fn model_info_describes_the_manifest() {
     let mut c = PlannerClient::new(server.channel().await);
     let i = c.get_model_info(GetModelInfoRequest {}).await.expect("info").into_inner();
     let m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(model_dir().join("manifest.json")).expect("manifest")).expect("json");
+        serde_json::from_str(&std::fs::read_to_string(model_dir().join("manifest.json")).expect("manifest"))
+            .expect("json");
     assert_eq!(i.name, m["name"].as_str().unwrap_or_default());
     assert_eq!(i.history_steps as u64, m["history_steps"].as_u64().unwrap_or(0));
     assert_eq!(i.horizon_steps, 8);

@@ -73,7 +73,10 @@ async fn fault_then_queued(server: &Server, kind: &str, n: usize, want: &str) {
     assert_eq!(e.code(), Code::Internal, "{kind}: {e:?}");
     assert!(e.message().contains(want), "{kind}: message {:?} should say {want:?}", e.message());
     for q in queued {
-        let r = q.await.expect("join").unwrap_or_else(|e| panic!("{kind}: a request queued behind the fault was lost: {e}"));
+        let r = q
+            .await
+            .expect("join")
+            .unwrap_or_else(|e| panic!("{kind}: a request queued behind the fault was lost: {e}"));
         let t = r.into_inner().trajectory.expect("trajectory");
         assert!(t.points.iter().all(|p| p.pose.as_ref().is_some_and(|q| q.x.is_finite() && q.y.is_finite())));
     }
@@ -154,7 +157,10 @@ async fn a_slow_call_does_not_break_the_deadlines_of_queued_requests() {
         let (res, took) = t.await.expect("join");
         let e = res.expect_err("a queued request past its deadline");
         assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
-        assert!(took < deadline + Duration::from_millis(250), "DEADLINE_EXCEEDED came after {took:?}, deadline {deadline:?}");
+        assert!(
+            took < deadline + Duration::from_millis(250),
+            "DEADLINE_EXCEEDED came after {took:?}, deadline {deadline:?}"
+        );
     }
     slow.await.expect("join").expect("the slow plan still completes");
     patient.await.expect("join").expect("the request queued without a deadline");

@@ -21,7 +21,12 @@ struct Logged {
 impl Logged {
     async fn start(extra: &[&str], rust_log: &str) -> Self {
         let (mut cmd, addr, metrics_addr) = server_command(&model_dir(), extra);
-        let mut child = cmd.env("RUST_LOG", rust_log).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("spawn dap-server");
+        let mut child = cmd
+            .env("RUST_LOG", rust_log)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn dap-server");
         let stderr = child.stderr.take().expect("stderr");
         let lines = Arc::new(Mutex::new(Vec::new()));
         let sink = lines.clone();
@@ -87,7 +92,8 @@ async fn json_logs_carry_the_request_span() {
     bad.ego_history.clear();
     let st = c.plan(bad).await.expect_err("invalid");
     assert_eq!(st.code(), tonic::Code::InvalidArgument);
-    let made = st.metadata().get("x-request-id").and_then(|v| v.to_str().ok()).expect("x-request-id on errors").to_string();
+    let made =
+        st.metadata().get("x-request-id").and_then(|v| v.to_str().ok()).expect("x-request-id on errors").to_string();
     wait_line(&logged.lines, |l| l.contains("plan refused"));
     let lines = logged.stop();
 
@@ -98,7 +104,8 @@ async fn json_logs_carry_the_request_span() {
         }
     }
     assert!(events.iter().any(|e| message(e) == "model loaded" && e["level"] == "INFO"), "{lines:#?}");
-    let done = events.iter().find(|e| message(e) == "plan done").unwrap_or_else(|| panic!("no plan done event: {lines:#?}"));
+    let done =
+        events.iter().find(|e| message(e) == "plan done").unwrap_or_else(|| panic!("no plan done event: {lines:#?}"));
     assert_eq!(done["level"], "DEBUG");
     let span = &done["span"];
     assert_eq!(span["name"], "plan");

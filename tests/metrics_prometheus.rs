@@ -84,7 +84,9 @@ fn check_against_responses(text: &str, t: &Tally, tokens_per_trajectory: u64) {
     }
     assert_eq!(s.get("dap_queue_wait_seconds_count", &[]), ok);
     assert!(close(s.get("dap_queue_wait_seconds_sum", &[]), t.queue_s), "queue wait sum vs Σ Timing.queue_s");
-    for (stage, sum) in [("encode", t.encode_s), ("prefill", t.prefill_s), ("decode", t.decode_s), ("post_tune", t.post_tune_s)] {
+    for (stage, sum) in
+        [("encode", t.encode_s), ("prefill", t.prefill_s), ("decode", t.decode_s), ("post_tune", t.post_tune_s)]
+    {
         assert_eq!(s.get("dap_stage_duration_seconds_count", &[("stage", stage)]), ok, "{stage}");
         let got = s.get("dap_stage_duration_seconds_sum", &[("stage", stage)]);
         assert!(close(got, sum), "stage {stage}: metric sum {got} vs Σ Timing {sum}");
@@ -103,12 +105,17 @@ fn check_against_responses(text: &str, t: &Tally, tokens_per_trajectory: u64) {
 async fn a_real_prometheus_scrapes_the_server_under_load_and_every_dashboard_query_returns_data() {
     let t_start = Instant::now();
     let dash_path = deploy().join("grafana/dashboards/dap-planner.json");
-    let dash: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&dash_path).expect("dashboard")).expect("dashboard JSON");
+    let dash: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&dash_path).expect("dashboard")).expect("dashboard JSON");
 
     // A small queue, so that a burst is shed as "overloaded".
     let dir = TempDir::new("obs-server");
     let cfg = dir.path().join("server.toml");
-    std::fs::write(&cfg, "[scheduler]\nmax_batch_size = 8\nmax_inflight_rows = 16\nmax_queue_size = 8\n[limits]\nmax_num_samples = 4\n").unwrap();
+    std::fs::write(
+        &cfg,
+        "[scheduler]\nmax_batch_size = 8\nmax_inflight_rows = 16\nmax_queue_size = 8\n[limits]\nmax_num_samples = 4\n",
+    )
+    .unwrap();
     let server = start(&model_dir(), &["--config", cfg.to_str().unwrap()]).await;
     let prom = Prometheus::start(&prometheus_config(&server.metrics_addr));
     prom.wait_for(&format!("up{{job=\"{JOB}\"}} == 1"), Duration::from_secs(20), |s| s.len() == 1);
@@ -145,7 +152,11 @@ async fn a_real_prometheus_scrapes_the_server_under_load_and_every_dashboard_que
     assert!(tally.problems.is_empty(), "{:#?}", &tally.problems[..tally.problems.len().min(10)]);
     assert!(tally.count("RESOURCE_EXHAUSTED") > 0, "the burst never filled the queue: {:?}", tally.codes);
     assert!(tally.count("OK") > 20, "{:?}", tally.codes);
-    let unexpected: Vec<_> = tally.codes.keys().filter(|c| !["OK", "INVALID_ARGUMENT", "RESOURCE_EXHAUSTED"].contains(&c.as_str())).collect();
+    let unexpected: Vec<_> = tally
+        .codes
+        .keys()
+        .filter(|c| !["OK", "INVALID_ARGUMENT", "RESOURCE_EXHAUSTED"].contains(&c.as_str()))
+        .collect();
     assert!(unexpected.is_empty(), "unexpected codes {:?}", tally.codes);
     assert!(tally.max_batch_single > 1, "no single-sample plan shared a batch: no batching across scenes");
 
@@ -160,7 +171,11 @@ async fn a_real_prometheus_scrapes_the_server_under_load_and_every_dashboard_que
     prom.wait_for(&format!("sum(dap_requests_total{{job=\"{JOB}\",method=\"Plan\"}})"), Duration::from_secs(10), |s| {
         s.len() == 1 && s[0].value == total
     });
-    prom.wait_for(&format!("job_method:dap_request_duration_seconds:p99_5m{{job=\"{JOB}\",method=\"Plan\"}}"), Duration::from_secs(10), finite);
+    prom.wait_for(
+        &format!("job_method:dap_request_duration_seconds:p99_5m{{job=\"{JOB}\",method=\"Plan\"}}"),
+        Duration::from_secs(10),
+        finite,
+    );
     let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64();
 
     // The checks.
@@ -170,8 +185,16 @@ async fn a_real_prometheus_scrapes_the_server_under_load_and_every_dashboard_que
     let rate = one(&prom, &format!("sum(rate(dap_requests_total{{{sel},method=\"Plan\"}}[{WINDOW}]))"), t);
     assert!(p99 > 0.0 && p99 >= p50 && rate > 0.0, "p99 {p99}, p50 {p50}, rate {rate}");
     // The rate while loaded (the 30 s window also averages in the idle time around the load).
-    let peak = one(&prom, &format!("max_over_time(sum(rate(dap_requests_total{{{sel},method=\"Plan\",code=\"OK\"}}[3s]))[{WINDOW}:1s])"), t);
-    let multi = one(&prom, &format!("sum(dap_batch_size_count{{{sel}}}) - sum(dap_batch_size_bucket{{{sel},le=~\"1|1.0\"}})"), t);
+    let peak = one(
+        &prom,
+        &format!("max_over_time(sum(rate(dap_requests_total{{{sel},method=\"Plan\",code=\"OK\"}}[3s]))[{WINDOW}:1s])"),
+        t,
+    );
+    let multi = one(
+        &prom,
+        &format!("sum(dap_batch_size_count{{{sel}}}) - sum(dap_batch_size_bucket{{{sel},le=~\"1|1.0\"}})"),
+        t,
+    );
     let batches = one(&prom, &format!("sum(dap_batch_size_count{{{sel}}})"), t);
     let mean_batch = one(&prom, &format!("sum(dap_batch_size_sum{{{sel}}}) / sum(dap_batch_size_count{{{sel}}})"), t);
     assert!(multi > 0.0, "dap_batch_size shows no batch of more than 1 row");
@@ -188,10 +211,20 @@ async fn a_real_prometheus_scrapes_the_server_under_load_and_every_dashboard_que
     // Every dashboard expression, and the selectors of its variables.
     let queries = dashboard::queries(&dash);
     assert!(queries.len() >= 15, "only {} dashboard queries", queries.len());
-    for needle in ["dap_stage_duration_seconds", "dap_requests_total", "dap_batch_size_bucket", "dap_queue_depth", "dap_rejected_total", "dap_forward_duration_seconds"] {
+    for needle in [
+        "dap_stage_duration_seconds",
+        "dap_requests_total",
+        "dap_batch_size_bucket",
+        "dap_queue_depth",
+        "dap_rejected_total",
+        "dap_forward_duration_seconds",
+    ] {
         assert!(queries.iter().any(|q| q.expr.contains(needle)), "no panel queries {needle}");
     }
-    assert!(queries.iter().any(|q| q.kind == "heatmap" && q.expr.contains("dap_batch_size_bucket")), "no batch-size heatmap");
+    assert!(
+        queries.iter().any(|q| q.kind == "heatmap" && q.expr.contains("dap_batch_size_bucket")),
+        "no batch-size heatmap"
+    );
     let mut failures = Vec::new();
     for q in &queries {
         let expr = dashboard::substitute(&q.expr, WINDOW);
@@ -229,7 +262,9 @@ async fn a_real_prometheus_scrapes_the_server_under_load_and_every_dashboard_que
 
     let stage_p99 = prom.query(&format!("job_stage:dap_stage_duration_seconds:p99_5m{{{sel}}}"), Some(t)).unwrap();
     let graph_p99 = prom.query(&format!("job_graph:dap_forward_duration_seconds:p99_5m{{{sel}}}"), Some(t)).unwrap();
-    let ms = |s: &[Sample], l: &str| s.iter().map(|x| format!("{} {:.3} ms", x.labels[l], x.value * 1e3)).collect::<Vec<_>>().join(", ");
+    let ms = |s: &[Sample], l: &str| {
+        s.iter().map(|x| format!("{} {:.3} ms", x.labels[l], x.value * 1e3)).collect::<Vec<_>>().join(", ")
+    };
     let mut client = tally.client_s.clone();
     client.sort_by(f64::total_cmp);
     eprintln!(

@@ -23,7 +23,10 @@ const RSS_RETURN_MIB: u64 = 32;
 /// VmRSS of a process, in bytes.
 fn rss(pid: u32) -> u64 {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    let kb = s.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok());
+    let kb = s
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok());
     kb.expect("VmRSS in /proc/<pid>/status") * 1024
 }
 
@@ -63,7 +66,12 @@ async fn plan(ch: Channel, req: PlanRequest) -> (f64, Reply) {
 
 /// `clients` closed loops for `dur`; the completion times (s from the start) and latencies of
 /// the successful requests, and the time and kind of every other reply.
-async fn closed_loop(chs: &[Channel], reqs: &[PlanRequest], clients: usize, dur: Duration) -> (Vec<(f64, f64)>, Vec<(f64, Reply)>) {
+async fn closed_loop(
+    chs: &[Channel],
+    reqs: &[PlanRequest],
+    clients: usize,
+    dur: Duration,
+) -> (Vec<(f64, f64)>, Vec<(f64, Reply)>) {
     let t0 = Instant::now();
     let tasks: Vec<_> = (0..clients)
         .map(|i| {
@@ -204,7 +212,10 @@ async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recov
     );
 
     assert!(server.child.try_wait().expect("wait").is_none(), "the server exited under load");
-    assert!(offered >= 5.0 * capacity, "the client offered only {offered:.1} req/s against a capacity of {capacity:.1}");
+    assert!(
+        offered >= 5.0 * capacity,
+        "the client offered only {offered:.1} req/s against a capacity of {capacity:.1}"
+    );
     assert!(unexpected.is_empty(), "replies other than OK, RESOURCE_EXHAUSTED and deadlines: {unexpected:?}");
     assert_eq!(late, 0, "accepted requests ran past the {CLIENT_TIMEOUT:?} client deadline");
     assert!(rejected > 0, "10x capacity was not shed");

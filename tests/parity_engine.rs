@@ -4,8 +4,8 @@
 mod common;
 
 use common::*;
-use dap::engine::decode::Forced;
 use dap::config::SchedulerConfig;
+use dap::engine::decode::Forced;
 use dap::engine::graphs::SessionOptions;
 use dap::engine::sample::SamplingParams;
 use dap::engine::{runtime, Executor, Model, PlanInput};
@@ -21,7 +21,12 @@ fn teacher_forced_logits_match_the_reference() {
 fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
     let model = Model::load(model_dir).expect("model");
     let env = runtime::environment(None).expect("ONNX Runtime");
-    let mut ex = Executor::open(&model, env, &SessionOptions { intra_threads: 2, ..SessionOptions::from(&SchedulerConfig::default()) }).expect("sessions");
+    let mut ex = Executor::open(
+        &model,
+        env,
+        &SessionOptions { intra_threads: 2, ..SessionOptions::from(&SchedulerConfig::default()) },
+    )
+    .expect("sessions");
     let fx = fixtures_in(fixture_dir);
     let logits_path = fixture_dir.join("parity_logits.f32");
     let raw = std::fs::read(&logits_path).expect("logits file");
@@ -36,7 +41,11 @@ fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
         let bev: Vec<u8> = req.bev_history.iter().flat_map(|b| b.data.clone()).collect();
         inputs.push(PlanInput {
             command: req.command as usize,
-            poses: req.ego_history.iter().map(|e| e.pose.clone().map(|p| [p.x, p.y, p.yaw]).unwrap_or_default()).collect(),
+            poses: req
+                .ego_history
+                .iter()
+                .map(|e| e.pose.clone().map(|p| [p.x, p.y, p.yaw]).unwrap_or_default())
+                .collect(),
             speed: req.ego_history.last().map_or(0.0, |e| e.speed),
             bev,
             sampling: SamplingParams::greedy(),
@@ -64,7 +73,12 @@ fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
         let d = got.iter().zip(r).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         worst = worst.max(d);
         assert!(d <= 1e-4, "{}: max |Δlogit| {d:e} > 1e-4", s.scene_id);
-        let hist: Vec<i64> = s.expected.as_ref().map(|e| serde_json::from_value(e["history_codes"].clone().into()).expect("codes")).map(|v: Vec<Vec<i64>>| v.concat()).unwrap_or_default();
+        let hist: Vec<i64> = s
+            .expected
+            .as_ref()
+            .map(|e| serde_json::from_value(e["history_codes"].clone().into()).expect("codes"))
+            .map(|v: Vec<Vec<i64>>| v.concat())
+            .unwrap_or_default();
         assert_eq!(out.history_codes, hist, "{}: VQ-VAE codes of the history", s.scene_id);
     }
     eprintln!("teacher forcing ({}): max |Δlogit| {worst:e} over {} scenes", model_dir.display(), fx.scenes.len());
@@ -83,8 +97,14 @@ fn action_tokenizer_matches_python_vectors() {
         let want: Vec<u32> = serde_json::from_value(c["tokens"].clone()).expect("tokens");
         assert_eq!(tok.tokenize(&poses), want, "case {i}: tokens");
         let ka: Vec<(f64, f64)> = serde_json::from_value(c["kappa_accel"].clone()).expect("ka");
-        for (g, w) in dap::tokens::action::kappa_accel(&poses, model.manifest.dt_s, model.manifest.actions.eps_speed).iter().zip(&ka) {
-            assert!((g.0 - w.0).abs() <= 1e-9 * (1.0 + w.0.abs()) && (g.1 - w.1).abs() <= 1e-9 * (1.0 + w.1.abs()), "case {i}: κ–a");
+        for (g, w) in dap::tokens::action::kappa_accel(&poses, model.manifest.dt_s, model.manifest.actions.eps_speed)
+            .iter()
+            .zip(&ka)
+        {
+            assert!(
+                (g.0 - w.0).abs() <= 1e-9 * (1.0 + w.0.abs()) && (g.1 - w.1).abs() <= 1e-9 * (1.0 + w.1.abs()),
+                "case {i}: κ–a"
+            );
         }
         let v0 = c["v0"].as_f64().expect("v0");
         let det: Vec<[f64; 6]> = serde_json::from_value(c["detokenized"].clone()).expect("detok");

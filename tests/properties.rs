@@ -131,7 +131,14 @@ fn retune_leaves_in_place(raw: &[Pose], offset: f64, with_lane: bool) -> Result<
     let r = &m.manifest.raster;
     let (h, w) = (r.height as usize, r.width as usize);
     let data = lane_ridge(h, w, r.meters_per_pixel, (r.ego_row as usize, r.ego_col as usize), offset, 1.5);
-    let map = LaneMap { data: &data, height: h, width: w, meters_per_pixel: r.meters_per_pixel, ego_row: r.ego_row as usize, ego_col: r.ego_col as usize };
+    let map = LaneMap {
+        data: &data,
+        height: h,
+        width: w,
+        meters_per_pixel: r.meters_per_pixel,
+        ego_row: r.ego_row as usize,
+        ego_col: r.ego_col as usize,
+    };
     let lane = with_lane.then_some(&map);
     let cfg = PostTuneConfig::default();
     let once = post_tune(raw, lane, &cfg, dt);
@@ -178,13 +185,26 @@ fn request(v0: f64, kappa: f64, raster_seed: u64, sampling: SamplingOptions, com
                 .collect(),
         })
         .collect();
-    PlanRequest { scene_id: format!("prop-{raster_seed}"), command, ego_history, bev_history, sampling: Some(sampling), ..Default::default() }
+    PlanRequest {
+        scene_id: format!("prop-{raster_seed}"),
+        command,
+        ego_history,
+        bev_history,
+        sampling: Some(sampling),
+        ..Default::default()
+    }
 }
 
 fn sampling() -> impl Strategy<Value = SamplingOptions> {
-    (0.0f32..2.0, 0u32..50, 0.0f32..=1.0, any::<u64>(), 0u32..4).prop_map(|(temperature, top_k, top_p, seed, num_samples)| {
-        SamplingOptions { temperature, top_k, top_p, seed, num_samples }
-    })
+    (0.0f32..2.0, 0u32..50, 0.0f32..=1.0, any::<u64>(), 0u32..4).prop_map(
+        |(temperature, top_k, top_p, seed, num_samples)| SamplingOptions {
+            temperature,
+            top_k,
+            top_p,
+            seed,
+            num_samples,
+        },
+    )
 }
 
 static EXECUTOR: Mutex<Option<Executor>> = Mutex::new(None);

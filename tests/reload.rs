@@ -62,5 +62,7 @@ async fn sighup_switches_models_without_losing_requests() {
     tokio::time::sleep(Duration::from_millis(300)).await;
     assert_eq!(version(&mut info).await, "reloaded");
     assert!(PlannerClient::new(ch).plan(scene_request(&scenes[1])).await.is_ok());
-    eprintln!("reload: {before} -> reloaded with {pending_at_switch} of {N} requests still pending at the switch; none lost");
+    eprintln!(
+        "reload: {before} -> reloaded with {pending_at_switch} of {N} requests still pending at the switch; none lost"
+    );
 }

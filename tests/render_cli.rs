@@ -33,7 +33,8 @@ async fn render_draws_every_panel() {
     };
     for p in 0..PANELS {
         let x0 = panel_x(32, p);
-        let pixels: Vec<[u8; 3]> = (0..ph).flat_map(|y| (x0..x0 + pw).map(move |x| (x, y))).map(|(x, y)| px(x, y)).collect();
+        let pixels: Vec<[u8; 3]> =
+            (0..ph).flat_map(|y| (x0..x0 + pw).map(move |x| (x, y))).map(|(x, y)| px(x, y)).collect();
         let lit = pixels.iter().filter(|c| c.iter().any(|v| *v > 40)).count();
         let frac = lit as f64 / pixels.len() as f64;
         assert!(frac > 0.01 && frac < 0.99, "panel {p}: {frac:.3} of the pixels lit");

@@ -117,6 +117,7 @@ async fn score_balances_survives_a_dead_server_and_reports_bad_files() {
     let st = score_cmd(&[&a], &["/nonexistent.dapscene".into()], 1, out3.path()).status().expect("run");
     assert_eq!(st.code(), Some(1));
     assert!(report(out3.path())["failures"].to_string().contains("/nonexistent.dapscene"));
-    let st = Command::new(env!("CARGO_BIN_EXE_dap-cli")).args(["score", "--scenes", &path]).stderr(Stdio::null()).status();
+    let st =
+        Command::new(env!("CARGO_BIN_EXE_dap-cli")).args(["score", "--scenes", &path]).stderr(Stdio::null()).status();
     assert_eq!(st.expect("run").code(), Some(2));
 }

@@ -11,7 +11,8 @@ use tonic::transport::{Certificate, Channel, ClientTlsConfig, Identity};
 use tonic::Code;
 use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
 use tonic_reflection::pb::v1::{
-    server_reflection_client::ServerReflectionClient, server_reflection_request::MessageRequest, ServerReflectionRequest,
+    server_reflection_client::ServerReflectionClient, server_reflection_request::MessageRequest,
+    ServerReflectionRequest,
 };
 
 struct Pki {
@@ -62,7 +63,8 @@ impl Pki {
     }
 
     async fn channel(&self, addr: &str, with_client_cert: bool) -> Result<Channel, tonic::transport::Error> {
-        let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&self.ca_pem)).domain_name("localhost");
+        let mut tls =
+            ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&self.ca_pem)).domain_name("localhost");
         if with_client_cert {
             tls = tls.identity(Identity::from_pem(&self.client_cert, &self.client_key));
         }
@@ -84,8 +86,12 @@ async fn info(ch: Channel, token: Option<&str>) -> Result<String, tonic::Status>
 }
 
 async fn reflection(ch: Channel) -> Result<(), tonic::Status> {
-    let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
-    let mut stream = ServerReflectionClient::new(ch).server_reflection_info(tokio_stream::iter([req])).await?.into_inner();
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut stream =
+        ServerReflectionClient::new(ch).server_reflection_info(tokio_stream::iter([req])).await?.into_inner();
     stream.message().await?;
     Ok(())
 }

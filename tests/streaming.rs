@@ -35,7 +35,9 @@ async fn stream_session_matches_unary_plans_and_encodes_one_frame_per_tick() {
     let fx = fixtures();
     let base = scene_request(&fx.scenes[2]);
     // 23 frames: rasters cycle through the fixture scenes' frames.
-    let rasters: Vec<_> = (0..23).map(|k| fx.scenes[k % fx.scenes.len()].to_request(None).expect("scene").bev_history[k % H].clone()).collect();
+    let rasters: Vec<_> = (0..23)
+        .map(|k| fx.scenes[k % fx.scenes.len()].to_request(None).expect("scene").bev_history[k % H].clone())
+        .collect();
     let template = PlanRequest {
         scene_id: "stream".into(),
         command: 2,
@@ -55,7 +57,10 @@ async fn stream_session_matches_unary_plans_and_encodes_one_frame_per_tick() {
             .map(|j| {
                 let p = odom_pose(j);
                 let (dx, dy) = (p.x - p0.x, p.y - p0.y);
-                ego((j as f64 - k as f64) * DT, Pose2D { x: cs * dx + sn * dy, y: -sn * dx + cs * dy, yaw: p.yaw - p0.yaw })
+                ego(
+                    (j as f64 - k as f64) * DT,
+                    Pose2D { x: cs * dx + sn * dy, y: -sn * dx + cs * dy, yaw: p.yaw - p0.yaw },
+                )
             })
             .collect();
         r.bev_history = rasters[k + 1 - H..=k].to_vec();
@@ -86,7 +91,10 @@ async fn stream_session_matches_unary_plans_and_encodes_one_frame_per_tick() {
         assert_eq!(a.0, b.0, "tick {n}: action tokens");
         assert_eq!(a.1, b.1, "tick {n}: BEV tokens");
         for (p, q) in a.2.iter().zip(&b.2) {
-            assert!((p.0 - q.0).abs() < 1e-9 && (p.1 - q.1).abs() < 1e-9 && (p.2 - q.2).abs() < 1e-9, "tick {n}: poses");
+            assert!(
+                (p.0 - q.0).abs() < 1e-9 && (p.1 - q.1).abs() < 1e-9 && (p.2 - q.2).abs() < 1e-9,
+                "tick {n}: poses"
+            );
         }
         n += 1;
     }

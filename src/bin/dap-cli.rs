@@ -190,7 +190,9 @@ async fn run(cli: Cli) -> Result<bool, String> {
         }
         Cmd::Bench { server, scenes, requests, concurrency, warmup, rate, arrival_seed, json } => {
             let load = match rate {
-                Some(r) if r.is_finite() && r > 0.0 => dap::client::bench::Load::Poisson { rate: r, seed: arrival_seed },
+                Some(r) if r.is_finite() && r > 0.0 => {
+                    dap::client::bench::Load::Poisson { rate: r, seed: arrival_seed }
+                }
                 Some(r) => return Err(format!("--rate: expected a positive number, got {r}")),
                 None => dap::client::bench::Load::Closed { clients: concurrency.max(1) },
             };

@@ -10,9 +10,9 @@ use dap::config::Config;
 use dap::engine::{runtime, Model};
 use dap::metrics::Metrics;
 use dap::proto::planner_server::PlannerServer;
+use dap::reload::Reloadable;
 use dap::scheduler::{Finishing, Scheduler};
 use dap::service::auth::BearerAuth;
-use dap::reload::Reloadable;
 use dap::service::PlannerService;
 use tonic::service::interceptor::InterceptedService;
 
@@ -158,7 +158,8 @@ async fn run(cfg: Config) -> Result<(), String> {
                 let loaded = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
                     let model = Arc::new(Model::load(&c.model_dir).map_err(|e| e.to_string())?);
                     let env = runtime::environment(Some(&c.ort_dylib_path))?;
-                    let scheduler = Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone()).map_err(|e| e.to_string())?;
+                    let scheduler = Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone())
+                        .map_err(|e| e.to_string())?;
                     Ok(PlannerService { model, scheduler, metrics: m, limits: c.limits.clone() })
                 })
                 .await
@@ -171,7 +172,9 @@ async fn run(cfg: Config) -> Result<(), String> {
                         metrics.set_model(&mf.name, &mf.version);
                         planner.switch(svc);
                     }
-                    Err(e) => tracing::error!(error = %e, dir = %cfg.model_dir.display(), "model reload failed; keeping the current model"),
+                    Err(e) => {
+                        tracing::error!(error = %e, dir = %cfg.model_dir.display(), "model reload failed; keeping the current model")
+                    }
                 }
             }
         });
@@ -206,9 +209,12 @@ async fn run(cfg: Config) -> Result<(), String> {
         .add_service(reflection)
         .add_service(planner)
         // Without TCP_NODELAY, Nagle's algorithm and delayed ACKs add ~40 ms to small replies.
-        .serve_with_incoming_shutdown(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)), async {
-            let _ = stopped.await;
-        });
+        .serve_with_incoming_shutdown(
+            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+            async {
+                let _ = stopped.await;
+            },
+        );
     tokio::pin!(server);
     // Drain: on SIGTERM the Planner reports NOT_SERVING, the listener closes and open connections
     // get GOAWAY (no new RPCs), and every accepted request, queued or decoding, runs to its reply;

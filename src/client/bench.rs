@@ -171,7 +171,12 @@ pub async fn run(server: &str, scenes: &str, requests: usize, load: Load, warmup
         errors: s.errors,
         wall_s: wall,
         plans_per_s: s.client_s.len() as f64 / wall,
-        latency_ms: Percentiles { p50: ms(0.5), p90: ms(0.9), p99: ms(0.99), max: client.last().copied().unwrap_or(f64::NAN) * 1e3 },
+        latency_ms: Percentiles {
+            p50: ms(0.5),
+            p90: ms(0.9),
+            p99: ms(0.99),
+            max: client.last().copied().unwrap_or(f64::NAN) * 1e3,
+        },
         server_total_ms_p50: percentile(&sorted(s.total_s), 0.5) * 1e3,
         runtime_ms_p50: percentile(&sorted(s.runtime_s), 0.5) * 1e3,
         runtime_fraction_of_latency: mean(&s.fraction),

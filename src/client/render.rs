@@ -110,7 +110,9 @@ pub fn panel_x(scene_width: usize, i: usize) -> usize {
 
 fn traj(t: &Option<crate::proto::Trajectory>) -> Vec<[f64; 2]> {
     let pts = t.as_ref().map(|t| t.points.as_slice()).unwrap_or_default();
-    std::iter::once([0.0, 0.0]).chain(pts.iter().map(|p| p.pose.clone().map(|q| [q.x, q.y]).unwrap_or_default())).collect()
+    std::iter::once([0.0, 0.0])
+        .chain(pts.iter().map(|p| p.pose.clone().map(|q| [q.x, q.y]).unwrap_or_default()))
+        .collect()
 }
 
 /// Draws `scene` and the reply of a Plan call made with `decode_bev_forecast`.
@@ -137,7 +139,11 @@ pub fn draw(scene: &Scene, r: &PlanResponse) -> Result<Canvas, String> {
 }
 
 /// Plans `scene` on `planner` with the decoded forecast and writes the PNG to `out`.
-pub async fn render(planner: &mut super::score::balance::Planner, scene: &Scene, out: &std::path::Path) -> Result<(), String> {
+pub async fn render(
+    planner: &mut super::score::balance::Planner,
+    scene: &Scene,
+    out: &std::path::Path,
+) -> Result<(), String> {
     let mut req = scene.to_request(None);
     req.decode_bev_forecast = true;
     let a = planner.plan(req).await.map_err(|s| format!("{}: {:?}: {}", scene.scene_id, s.code(), s.message()))?;

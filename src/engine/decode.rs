@@ -141,7 +141,14 @@ impl Cohort {
         });
     }
 
-    fn call(&mut self, graphs: &mut Graphs, kv: KvDims, v_size: usize, new: &[&Tokens], n_logits: usize) -> Result<Vec<f32>, String> {
+    fn call(
+        &mut self,
+        graphs: &mut Graphs,
+        kv: KvDims,
+        v_size: usize,
+        new: &[&Tokens],
+        n_logits: usize,
+    ) -> Result<Vec<f32>, String> {
         let b = new.len();
         let s = new.first().map_or(0, |t| t.len());
         let mask1 = block_mask(self.past, new[0]);
@@ -170,7 +177,10 @@ impl Cohort {
         let (pk, pv) = (std::mem::take(&mut self.pk), std::mem::take(&mut self.pv));
         let out = graphs.plan_step(inp, pk, pv, [kv.layers, b, kv.heads, self.past, kv.head_dim])?;
         let cache = kv.layers * b * kv.heads * (self.past + s) * kv.head_dim;
-        if out.logits.len() != b * n_logits * v_size || out.present_key.len() != cache || out.present_value.len() != cache {
+        if out.logits.len() != b * n_logits * v_size
+            || out.present_key.len() != cache
+            || out.present_value.len() != cache
+        {
             return Err(format!(
                 "planner returned {} logits and {} cache values, expected {} and {cache}",
                 out.logits.len(),

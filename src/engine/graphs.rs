@@ -40,7 +40,12 @@ pub struct Graphs {
     pub inject: Option<crate::fault::Fault>,
 }
 
-fn open(env: &ort::environment::Environment, dir: &Path, g: &GraphSpec, opt: &SessionOptions) -> Result<Session, ModelError> {
+fn open(
+    env: &ort::environment::Environment,
+    dir: &Path,
+    g: &GraphSpec,
+    opt: &SessionOptions,
+) -> Result<Session, ModelError> {
     let (bytes, path) = read_graph(dir, g)?;
     let err = |e: String| ModelError::file(&path, e);
     let builder = Session::builder(env).map_err(|e| err(e.to_string()))?;
@@ -83,7 +88,12 @@ fn check_dims(path: &Path, what: &str, got: Option<Vec<i64>>, want: &[i64]) -> R
 }
 
 impl Graphs {
-    pub fn open(env: &ort::environment::Environment, dir: &Path, m: &Manifest, opt: &SessionOptions) -> Result<Self, ModelError> {
+    pub fn open(
+        env: &ort::environment::Environment,
+        dir: &Path,
+        m: &Manifest,
+        opt: &SessionOptions,
+    ) -> Result<Self, ModelError> {
         let g = &m.graphs;
         let r = &m.raster;
         let (c, h, w) = (r.num_channels() as i64, r.height as i64, r.width as i64);

@@ -164,7 +164,10 @@ impl Manifest {
         }
         let io = |g: &GraphSpec, name: &str, ins: &[&str], outs: &[&str]| {
             if g.inputs != ins || g.outputs != outs {
-                Err(format!("graphs.{name}: inputs {:?} / outputs {:?}, expected {ins:?} / {outs:?}", g.inputs, g.outputs))
+                Err(format!(
+                    "graphs.{name}: inputs {:?} / outputs {:?}, expected {ins:?} / {outs:?}",
+                    g.inputs, g.outputs
+                ))
             } else {
                 Ok(())
             }

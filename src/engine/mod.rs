@@ -34,7 +34,8 @@ impl Model {
     pub fn load(dir: &Path) -> Result<Self, ModelError> {
         let (manifest, _) = Manifest::load(dir)?;
         let vocab = manifest.vocab();
-        let layout = Layout { vocab, h: manifest.history_steps, t: manifest.horizon_steps, m: manifest.bev_tokens_per_step };
+        let layout =
+            Layout { vocab, h: manifest.history_steps, t: manifest.horizon_steps, m: manifest.bev_tokens_per_step };
         Ok(Self { tokenizer: manifest.action_tokenizer(), vocab, layout, dir: dir.to_path_buf(), manifest })
     }
 
@@ -260,7 +261,13 @@ impl Executor {
     }
 
     /// Detokenizes, scores the candidates and post-tunes; one output per scene, in order.
-    pub fn finish(&mut self, model: &Model, b: InFlight, pt: &PostTuneConfig, cc: &CandidateConfig) -> Result<Vec<PlanOutput>, String> {
+    pub fn finish(
+        &mut self,
+        model: &Model,
+        b: InFlight,
+        pt: &PostTuneConfig,
+        cc: &CandidateConfig,
+    ) -> Result<Vec<PlanOutput>, String> {
         let m = &model.manifest;
         let lay = &model.layout;
         let (h, mt) = (lay.h, lay.m);
@@ -293,7 +300,8 @@ impl Executor {
             } else {
                 // Lane-centre likelihood map from the current (last) raster.
                 let cur = &inp.bev[(h - 1) * frame..h * frame];
-                let lane: Vec<f32> = cur[lane_ch * plane..(lane_ch + 1) * plane].iter().map(|b| *b as f32 / 255.0).collect();
+                let lane: Vec<f32> =
+                    cur[lane_ch * plane..(lane_ch + 1) * plane].iter().map(|b| *b as f32 / 255.0).collect();
                 let map = LaneMap {
                     data: &lane,
                     height: r.height as usize,
@@ -363,7 +371,12 @@ impl Executor {
     }
 
     /// Plans a batch start to finish; an ONNX Runtime failure fails the whole batch.
-    pub fn plan(&mut self, model: &Model, inputs: &[PlanInput], pt: &PostTuneConfig) -> Result<Vec<PlanOutput>, String> {
+    pub fn plan(
+        &mut self,
+        model: &Model,
+        inputs: &[PlanInput],
+        pt: &PostTuneConfig,
+    ) -> Result<Vec<PlanOutput>, String> {
         let mut b = self.prepare(model, inputs.to_vec())?;
         while !b.done(model) {
             self.advance(model, &mut b)?;

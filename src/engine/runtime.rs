@@ -39,7 +39,8 @@ pub fn environment(explicit: Option<&str>) -> Result<&'static Environment, Strin
                  ORT_DYLIB_PATH to the path it prints (or place libonnxruntime.so.{ORT_VERSION} beside the binary)"
             )
         })?;
-        let builder = ort::init_from(&path).map_err(|e| format!("{}: cannot load ONNX Runtime: {e}", path.display()))?;
+        let builder =
+            ort::init_from(&path).map_err(|e| format!("{}: cannot load ONNX Runtime: {e}", path.display()))?;
         builder
             .with_name("dap")
             .build()

@@ -600,7 +600,11 @@ mod tests {
         ];
         for (raw, lane, moves) in cases {
             let once = tuned(&raw, lane);
-            assert_eq!(max_shift(&once, &raw) > 0.01, moves, "the first pass moved the path or not: {raw:?} → {once:?}");
+            assert_eq!(
+                max_shift(&once, &raw) > 0.01,
+                moves,
+                "the first pass moved the path or not: {raw:?} → {once:?}"
+            );
             let twice = tuned(&once, lane);
             let dyaw = once.iter().zip(&twice).map(|(a, b)| wrap(a.yaw - b.yaw).abs()).fold(0.0, f64::max);
             assert!(max_shift(&twice, &once) < 1e-12 && dyaw < 1e-12, "{once:?} moved to {twice:?}");

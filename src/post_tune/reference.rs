@@ -1,6 +1,6 @@
 //! The post-tuner's reference line: a least-squares quadratic through the fixed start, sampled
 //! as a dense polyline, and the Frenet frame (s, ℓ, normal) of points against it.
-use super::{P2, MIN_LEN_M};
+use super::{MIN_LEN_M, P2};
 
 /// Reference polyline samples per unit τ; it spans τ ∈ [−0.5, 1.5].
 const REF_PER_TAU: usize = 128;

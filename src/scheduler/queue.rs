@@ -167,7 +167,8 @@ impl Shared {
                 let (g, res) = self.ready.wait_timeout(q, crate::memory::IDLE_TRIM).ok()?;
                 q = g;
                 let all_idle = self.idle_lanes.load(Ordering::Relaxed) >= self.cfg.lanes;
-                if res.timed_out() && q.jobs.is_empty() && all_idle && self.trim_pending.swap(false, Ordering::Relaxed) {
+                if res.timed_out() && q.jobs.is_empty() && all_idle && self.trim_pending.swap(false, Ordering::Relaxed)
+                {
                     drop(q);
                     crate::memory::release_free_memory();
                     q = self.queue.lock().ok()?;

@@ -71,7 +71,13 @@ fn trajectory(dt: f64, pts: &[KinematicPoint], c: &Candidate) -> Trajectory {
 }
 
 impl PlannerService {
-    fn response(&self, req: &PlanRequest, out: PlanOutput, queue_s: f64, total_s: f64) -> Result<PlanResponse, PlanError> {
+    fn response(
+        &self,
+        req: &PlanRequest,
+        out: PlanOutput,
+        queue_s: f64,
+        total_s: f64,
+    ) -> Result<PlanResponse, PlanError> {
         let m = &self.model.manifest;
         let dt = m.dt_s;
         let mut cands = out.candidates.into_iter();
@@ -164,7 +170,8 @@ impl Drop for InflightGuard<'_> {
 
 #[tonic::async_trait]
 impl Planner for PlannerService {
-    type PlanStreamStream = std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<PlanResponse, Status>> + Send + 'static>>;
+    type PlanStreamStream =
+        std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<PlanResponse, Status>> + Send + 'static>>;
 
     async fn plan_stream(
         &self,

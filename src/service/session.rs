@@ -35,13 +35,23 @@ impl Session {
     pub fn tick(&mut self, mut msg: PlanRequest) -> Result<(PlanRequest, Vec<Vec<i64>>), PlanError> {
         let (ne, nb) = (msg.ego_history.len(), msg.bev_history.len());
         if ne != nb {
-            return Err(PlanError::invalid("ego_history", format!("{ne} ego states but {nb} rasters: send them in pairs")));
+            return Err(PlanError::invalid(
+                "ego_history",
+                format!("{ne} ego states but {nb} rasters: send them in pairs"),
+            ));
         }
         if ne == self.h {
             self.frames.clear();
         } else if ne != 1 || self.frames.is_empty() {
-            let want = if self.frames.is_empty() { format!("{} (the first message carries the full history)", self.h) } else { format!("1 or {}", self.h) };
-            return Err(PlanError::invalid("ego_history", format!("expected {want} entries in this stream message, got {ne}")));
+            let want = if self.frames.is_empty() {
+                format!("{} (the first message carries the full history)", self.h)
+            } else {
+                format!("1 or {}", self.h)
+            };
+            return Err(PlanError::invalid(
+                "ego_history",
+                format!("expected {want} entries in this stream message, got {ne}"),
+            ));
         }
         for (e, b) in std::mem::take(&mut msg.ego_history).into_iter().zip(std::mem::take(&mut msg.bev_history)) {
             if let Some(last) = self.frames.back() {
@@ -49,7 +59,10 @@ impl Session {
                 if !(e.t - want).abs().le(&T_TOL) {
                     return Err(PlanError::invalid(
                         "ego_history[0].t",
-                        format!("expected {want:.2} s on the session clock ({} s after the previous tick), got {}", self.dt, e.t),
+                        format!(
+                            "expected {want:.2} s on the session clock ({} s after the previous tick), got {}",
+                            self.dt, e.t
+                        ),
                     ));
                 }
             }

@@ -14,7 +14,8 @@ pub fn server_config(c: &TlsConfig) -> Result<Option<ServerTlsConfig>, String> {
     let identity = Identity::from_pem(read("tls.cert", &c.cert)?, read("tls.key", &c.key)?);
     let mut tls = ServerTlsConfig::new().identity(identity);
     if !c.client_ca.as_os_str().is_empty() {
-        tls = tls.client_ca_root(Certificate::from_pem(read("tls.client_ca", &c.client_ca)?)).client_auth_optional(false);
+        tls =
+            tls.client_ca_root(Certificate::from_pem(read("tls.client_ca", &c.client_ca)?)).client_auth_optional(false);
     }
     Ok(Some(tls))
 }

@@ -74,7 +74,10 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
         if last[0].abs() > ORIGIN_TOL || last[1].abs() > ORIGIN_TOL || last[2].abs() > ORIGIN_TOL {
             return Err(PlanError::invalid(
                 format!("ego_history[{}].pose", h - 1),
-                format!("expected the origin (0, 0, 0): poses are in the ego frame at t = 0, got ({}, {}, {})", last[0], last[1], last[2]),
+                format!(
+                    "expected the origin (0, 0, 0): poses are in the ego frame at t = 0, got ({}, {}, {})",
+                    last[0], last[1], last[2]
+                ),
             ));
         }
     }
@@ -107,7 +110,10 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
     let s = req.sampling.clone().unwrap_or_default();
     let temperature = s.temperature;
     if !temperature.is_finite() || temperature < 0.0 {
-        return Err(PlanError::invalid("sampling.temperature", format!("expected a finite value >= 0 (0 = greedy), got {temperature}")));
+        return Err(PlanError::invalid(
+            "sampling.temperature",
+            format!("expected a finite value >= 0 (0 = greedy), got {temperature}"),
+        ));
     }
     if !s.top_p.is_finite() || !(0.0..=1.0).contains(&s.top_p) {
         return Err(PlanError::invalid("sampling.top_p", format!("expected a value in [0, 1], got {}", s.top_p)));

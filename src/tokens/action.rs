@@ -21,10 +21,7 @@ pub fn node_speeds(poses: &[[f64; 3]], dt: f64) -> Vec<f64> {
     if n < 2 {
         return vec![0.0; n];
     }
-    let s: Vec<f64> = poses
-        .windows(2)
-        .map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]) / dt)
-        .collect();
+    let s: Vec<f64> = poses.windows(2).map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]) / dt).collect();
     let mut v = Vec::with_capacity(n);
     v.push(s[0]);
     for t in 1..n - 1 {

@@ -99,7 +99,8 @@ impl Prometheus {
     /// GET an API path; the `data` member of a successful reply.
     pub fn api(&self, path_and_query: &str) -> Result<serde_json::Value, String> {
         let (code, body) = http::get(&self.addr, path_and_query).map_err(|e| format!("GET {path_and_query}: {e}"))?;
-        let v: serde_json::Value = serde_json::from_str(&body).map_err(|e| format!("GET {path_and_query}: {e}: {body:.300}"))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&body).map_err(|e| format!("GET {path_and_query}: {e}: {body:.300}"))?;
         if code != 200 || v["status"] != "success" {
             return Err(format!("GET {path_and_query}: HTTP {code}: {} {}", v["errorType"], v["error"]));
         }

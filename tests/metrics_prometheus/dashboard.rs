@@ -14,7 +14,11 @@ fn collect(panels: &Value, out: &mut Vec<Query>) {
         let title = p["title"].as_str().unwrap_or("?").to_string();
         for t in p["targets"].as_array().into_iter().flatten() {
             if let Some(e) = t["expr"].as_str() {
-                out.push(Query { panel: title.clone(), kind: p["type"].as_str().unwrap_or("?").into(), expr: e.into() });
+                out.push(Query {
+                    panel: title.clone(),
+                    kind: p["type"].as_str().unwrap_or("?").into(),
+                    expr: e.into(),
+                });
             }
         }
         collect(&p["panels"], out);
@@ -37,7 +41,9 @@ pub fn variable_selectors(dash: &Value) -> Vec<(String, String, String)> {
         }
         let q = v["query"]["query"].as_str().or_else(|| v["query"].as_str()).unwrap_or("");
         let inner = q.strip_prefix("label_values(").and_then(|s| s.strip_suffix(')'));
-        let (sel, label) = inner.and_then(|s| s.rsplit_once(',')).unwrap_or_else(|| panic!("variable {}: unsupported query {q:?}", v["name"]));
+        let (sel, label) = inner
+            .and_then(|s| s.rsplit_once(','))
+            .unwrap_or_else(|| panic!("variable {}: unsupported query {q:?}", v["name"]));
         out.push((v["name"].as_str().unwrap_or("?").into(), sel.trim().into(), label.trim().into()));
     }
     out

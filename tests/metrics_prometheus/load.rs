@@ -116,7 +116,13 @@ pub async fn plan(c: &mut PlannerClient<Channel>, req: PlanRequest, id: &str, ta
 pub fn request(scenes: &[PlanRequest], client: usize, i: usize) -> PlanRequest {
     let mut r = scenes[(client + i) % scenes.len()].clone();
     if i % 4 == 3 {
-        r.sampling = Some(SamplingOptions { temperature: 1.0, top_k: 0, top_p: 0.0, seed: (client * 1000 + i) as u64, num_samples: 2 });
+        r.sampling = Some(SamplingOptions {
+            temperature: 1.0,
+            top_k: 0,
+            top_p: 0.0,
+            seed: (client * 1000 + i) as u64,
+            num_samples: 2,
+        });
     }
     r
 }

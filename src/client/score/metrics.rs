@@ -73,9 +73,12 @@ fn collides(scene: &Scene, poses: &[Pose]) -> bool {
             return false;
         };
         let ego = Obb { x: p.x, y: p.y, yaw: p.yaw, length: scene.ego_length, width: scene.ego_width };
-        scene.truth.agents.iter().filter_map(|a| a.boxes.get(k).copied().flatten()).any(|b| {
-            obb_overlap(&ego, &Obb { x: b.x, y: b.y, yaw: b.yaw, length: b.length, width: b.width })
-        })
+        scene
+            .truth
+            .agents
+            .iter()
+            .filter_map(|a| a.boxes.get(k).copied().flatten())
+            .any(|b| obb_overlap(&ego, &Obb { x: b.x, y: b.y, yaw: b.yaw, length: b.length, width: b.width }))
     })
 }
 
@@ -138,7 +141,8 @@ mod tests {
 
     #[test]
     fn constant_speed_straight_line_is_comfortable() {
-        let poses: Vec<Pose> = (1..=8).map(|k| Pose { t: k as f64 * 0.5, x: k as f64 * 5.0, y: 0.0, yaw: 0.0 }).collect();
+        let poses: Vec<Pose> =
+            (1..=8).map(|k| Pose { t: k as f64 * 0.5, x: k as f64 * 5.0, y: 0.0, yaw: 0.0 }).collect();
         let c = comfort_values(&poses, 0.5);
         assert_eq!(c, [0.0; 6]);
         // Braking from 10 m/s to 0 in one step: −20 m/s².

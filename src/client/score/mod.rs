@@ -123,7 +123,8 @@ async fn work(mut planner: Planner, rx: Arc<Mutex<mpsc::Receiver<Item>>>, tx: mp
                     match metrics::score(&scene, &pred) {
                         Err(e) => Done::Failed { at: key, error: format!("{}: {e}", scene.scene_id) },
                         Ok(m) => {
-                            let (scene_id, family, command) = (scene.scene_id.clone(), scene.family.clone(), scene.command);
+                            let (scene_id, family, command) =
+                                (scene.scene_id.clone(), scene.family.clone(), scene.command);
                             Done::Row { row: Row { key, scene_id, family, command, latency_s: a.latency_s, m }, pred }
                         }
                     }
@@ -237,7 +238,12 @@ pub async fn run(o: Options) -> Result<bool, String> {
     let o4 = &j["overall"];
     eprintln!(
         "scored {} scenes, {} failed · L2@4s {} · collision {} · off-road {} → {}",
-        j["scored"], j["failed"], o4["l2_4s"], o4["collision_rate"], o4["off_road_rate"], rj.display()
+        j["scored"],
+        j["failed"],
+        o4["l2_4s"],
+        o4["collision_rate"],
+        o4["off_road_rate"],
+        rj.display()
     );
     if let Some(kb) = peak_rss_kb() {
         eprintln!("peak RSS (VmHWM): {kb} kB");

@@ -188,7 +188,8 @@ impl Report {
     }
 
     pub fn json(&self) -> Value {
-        let groups = |g: &BTreeMap<String, Agg>| g.iter().map(|(k, a)| (k.clone(), a.json())).collect::<serde_json::Map<_, _>>();
+        let groups =
+            |g: &BTreeMap<String, Agg>| g.iter().map(|(k, a)| (k.clone(), a.json())).collect::<serde_json::Map<_, _>>();
         let mut lat = self.latencies.clone();
         lat.sort_by(f64::total_cmp);
         let ms = |q: f64| if lat.is_empty() { Value::Null } else { json!(percentile(&lat, q) * 1e3) };
@@ -211,17 +212,37 @@ impl Report {
     }
 
     pub fn markdown(&self) -> String {
-        let cols = ["scenes", "l2_1s", "l2_2s", "l2_3s", "l2_4s", "l2_avg_4s", "ade", "fde", "ahe", "collision_rate", "off_road_rate", "comfort_rate"];
+        let cols = [
+            "scenes",
+            "l2_1s",
+            "l2_2s",
+            "l2_3s",
+            "l2_4s",
+            "l2_avg_4s",
+            "ade",
+            "fde",
+            "ahe",
+            "collision_rate",
+            "off_road_rate",
+            "comfort_rate",
+        ];
         let mut s = String::from("# Open-loop score\n\n");
-        s += &format!("Scored {} scenes, {} failed. Definitions: docs/SCORING.md.\n\n", self.keys.len(), self.failures.len());
+        s += &format!(
+            "Scored {} scenes, {} failed. Definitions: docs/SCORING.md.\n\n",
+            self.keys.len(),
+            self.failures.len()
+        );
         s += &format!("| group | {} |\n|{}\n", cols.join(" | "), "---|".repeat(cols.len() + 1));
         let mut line = |name: &str, a: &Agg| {
             let j = a.json();
-            let cells: Vec<String> = cols.iter().map(|c| match &j[*c] {
-                Value::Number(n) if n.is_u64() => n.to_string(),
-                Value::Number(n) => format!("{:.4}", n.as_f64().unwrap_or(f64::NAN)),
-                _ => "–".into(),
-            }).collect();
+            let cells: Vec<String> = cols
+                .iter()
+                .map(|c| match &j[*c] {
+                    Value::Number(n) if n.is_u64() => n.to_string(),
+                    Value::Number(n) => format!("{:.4}", n.as_f64().unwrap_or(f64::NAN)),
+                    _ => "–".into(),
+                })
+                .collect();
             s += &format!("| {name} | {} |\n", cells.join(" | "));
         };
         line("all", &self.overall);
