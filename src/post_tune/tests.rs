@@ -1,0 +1,218 @@
+//! Unit tests of the post-tuner: smoothing, lane centring within its bound, the endpoint and yaw-rate limits, degenerate inputs and idempotence.
+
+use super::*;
+
+// 100 x 64 map at 0.5 m/px with the ego at (90, 32): x ∈ [−4.5, 45] m, y ∈ [−15.5, 16] m.
+const DT: f64 = 0.5;
+const MPP: f64 = 0.5;
+
+fn ridge(dist: impl Fn(f64, f64) -> f64) -> Vec<f32> {
+    let xy = |k: usize| ((90.0 - (k / 64) as f64) * MPP, (32.0 - (k % 64) as f64) * MPP);
+    (0..6400).map(|k| (-dist(xy(k).0, xy(k).1).powi(2) / (2.0 * MPP * MPP)).exp() as f32).collect()
+}
+fn map(data: &[f32]) -> LaneMap<'_> {
+    LaneMap { data, height: 100, width: 64, meters_per_pixel: MPP, ego_row: 90, ego_col: 32 }
+}
+fn pose(x: f64, y: f64, yaw: f64) -> Pose {
+    Pose { x, y, yaw }
+}
+fn tuned(raw: &[Pose], lane: Option<&[f32]>) -> Vec<Pose> {
+    let out = post_tune(raw, lane.map(map).as_ref(), &PostTuneConfig::default(), DT);
+    assert_eq!(out.len(), raw.len());
+    out
+}
+fn zigzag() -> Vec<Pose> {
+    (0..8).map(|i| pose(5.0 * (i + 1) as f64, if i % 2 == 0 { 0.3 } else { -0.3 }, 0.0)).collect()
+}
+fn straight() -> Vec<Pose> {
+    (1..=8).map(|i| pose(5.0 * i as f64, 0.0, 0.0)).collect()
+}
+/// Σ (D₂ y)² including the fixed start at the origin.
+fn d2(p: &[Pose]) -> f64 {
+    let y: Vec<f64> = std::iter::once(0.0).chain(p.iter().map(|q| q.y)).collect();
+    y.windows(3).map(|w| (w[2] - 2.0 * w[1] + w[0]).powi(2)).sum()
+}
+fn max_shift(a: &[Pose], b: &[Pose]) -> f64 {
+    a.iter().zip(b).map(|(p, q)| (p.x - q.x).hypot(p.y - q.y)).fold(0.0, f64::max)
+}
+fn finite(p: &[Pose]) -> bool {
+    p.iter().all(|q| q.x.is_finite() && q.y.is_finite() && q.yaw.is_finite())
+}
+
+#[test]
+fn zigzag_without_map_is_smoothed() {
+    let (raw, out) = (zigzag(), tuned(&zigzag(), None));
+    assert!(d2(&out) <= 0.5 * d2(&raw), "{} vs {}", d2(&out), d2(&raw));
+}
+
+#[test]
+fn zigzag_with_lane_moves_to_centre() {
+    let data = ridge(|_, y| y);
+    let (raw, out, plain) = (zigzag(), tuned(&zigzag(), Some(&data)), tuned(&zigzag(), None));
+    let off = |p: &[Pose]| p.iter().map(|q| q.y.abs()).sum::<f64>();
+    assert!(off(&out) < 0.5 * off(&plain) && off(&out) < 0.5 * off(&raw), "{} {}", off(&out), off(&plain));
+    assert!(out[7].y.abs() < raw[7].y.abs() && d2(&out) <= 0.5 * d2(&raw));
+}
+
+#[test]
+fn lane_centred_paths_pass_unchanged() {
+    let line = ridge(|_, y| y);
+    assert!(max_shift(&tuned(&straight(), Some(&line)), &straight()) < 0.05);
+    assert!(max_shift(&tuned(&straight(), None), &straight()) < 0.05);
+    let r = 80.0;
+    let arc: Vec<Pose> =
+        (1..=8).map(|i| 5.0 * i as f64 / r).map(|a| pose(r * a.sin(), r * (1.0 - a.cos()), a)).collect();
+    let bend = ridge(|x, y| x.hypot(y - r) - r);
+    assert!(max_shift(&tuned(&arc, Some(&bend)), &arc) < 0.05);
+    assert!(max_shift(&tuned(&arc, None), &arc) < 0.05);
+}
+
+#[test]
+fn offset_path_is_pulled_toward_lane_not_beyond() {
+    let out = tuned(&straight(), Some(&ridge(|_, y| y + 1.0)));
+    assert!(out.iter().all(|p| p.y < 0.0 && p.y > -1.02), "{out:?}");
+    assert!(out[7].y < -0.8, "{out:?}");
+}
+
+#[test]
+fn endpoint_does_not_jump() {
+    let raw: Vec<Pose> = (0..8)
+        .map(|i| i as f64)
+        .map(|t| pose(4.5 * (t + 1.0) + 0.1 * t * t, 0.04 * (t + 1.0).powi(2) + 0.15 * (1.3 * t).sin(), 0.1 * t))
+        .collect();
+    let (a, b) = (tuned(&raw, None)[7], raw[7]);
+    assert!((a.x - b.x).hypot(a.y - b.y) < 0.5, "{a:?} {b:?}");
+    // With a lane, the endpoint moves by no more than its anchor's pull plus the smoothing.
+    let (a, pull) = (tuned(&raw, Some(&ridge(|_, y| y - 2.0)))[7], (b.y - 2.0).abs());
+    assert!((a.x - b.x).hypot(a.y - b.y) < pull + 0.2 && (a.y - 2.0).abs() < pull, "{a:?} {b:?}");
+}
+
+#[test]
+fn longitudinal_smoothing_keeps_s_monotone() {
+    let xs = [5.0, 12.0, 6.0, 15.0, 20.0, 26.0, 29.0, 35.0];
+    let raw: Vec<Pose> = xs.iter().map(|&x| pose(x, 0.0, 0.0)).collect();
+    let out = tuned(&raw, None);
+    assert!(out.windows(2).all(|w| w[1].x >= w[0].x) && out[0].x >= 0.0, "{out:?}");
+    let dv = |p: &[Pose]| p.windows(3).map(|w| (w[2].x - 2.0 * w[1].x + w[0].x).powi(2)).sum::<f64>();
+    assert!(dv(&out) < 0.5 * dv(&raw));
+}
+
+#[test]
+fn non_finite_and_degenerate_inputs() {
+    let cfg = PostTuneConfig::default();
+    let mut raw = zigzag();
+    (raw[0].yaw, raw[3].x, raw[5].y) = (f64::NAN, f64::NAN, f64::INFINITY);
+    let out = post_tune(&raw, None, &cfg, DT);
+    assert!(finite(&out) && out.len() == raw.len() && out[1] == raw[1] && out[3].y == raw[3].y);
+    let mut data = ridge(|_, y| y);
+    data.iter_mut().step_by(7).for_each(|v| *v = f32::NAN);
+    assert!(finite(&tuned(&zigzag(), Some(&data))));
+    assert!(finite(&post_tune(&zigzag(), None, &cfg, f64::NAN)));
+    let bad = LaneMap { data: &data[..10], meters_per_pixel: f64::NAN, ..map(&data) };
+    assert!(finite(&post_tune(&zigzag(), Some(&bad), &cfg, DT)));
+    assert!(post_tune(&[], None, &cfg, DT).is_empty());
+    let huge = [pose(1e300, -1e300, 0.0), pose(f64::MAX, f64::MAX, 1e300), pose(-f64::MAX, 0.0, -1e300)];
+    assert!(finite(&post_tune(&huge, Some(&map(&data)), &cfg, DT)));
+    let one = [pose(5.0, 0.1, 0.02)];
+    let out = tuned(&one, Some(&ridge(|_, y| y)));
+    assert!(finite(&out) && max_shift(&out, &one) < 0.2 && out[0].y.abs() < 0.05, "{out:?}");
+    let still = tuned(&[pose(0.0, 0.0, 0.0); 8], None);
+    assert!(still.iter().all(|p| p.x == 0.0 && p.y == 0.0 && p.yaw.abs() < 1e-12), "{still:?}");
+}
+
+#[test]
+fn yaw_rate_is_limited() {
+    let cfg = PostTuneConfig { max_yaw_rate_rad_s: 0.4, ..PostTuneConfig::default() };
+    let xy = [(5.0, 0.0), (9.0, 1.0), (11.0, 4.0), (11.5, 8.0), (10.0, 12.0), (7.0, 14.5), (3.0, 15.5), (-1., 15.)];
+    let raw: Vec<Pose> = xy.iter().enumerate().map(|(i, &(x, y))| pose(x, y, wrap(0.45 * i as f64))).collect();
+    let out = post_tune(&raw, None, &cfg, DT);
+    let mut prev = 0.0;
+    for p in &out {
+        assert!(wrap(p.yaw - prev).abs() <= cfg.max_yaw_rate_rad_s * DT + 1e-9, "{out:?}");
+        assert!(p.yaw > -PI && p.yaw <= PI);
+        prev = p.yaw;
+    }
+    assert!(out[7].yaw > 1.0, "the turn is followed as far as the limit allows: {out:?}");
+}
+
+/// Poses driven from the origin at speed v0 with constant acceleration a and curvature k,
+/// integrated like the detokenizer (speed held at 0 once the car stops).
+fn drive(v0: f64, a: f64, k: f64) -> Vec<Pose> {
+    let (mut x, mut y, mut yaw, mut v) = (0.0_f64, 0.0_f64, 0.0_f64, v0);
+    (0..8)
+        .map(|_| {
+            let v1 = (v + a * DT).max(0.0);
+            let (dist, dyaw) = (0.5 * (v + v1) * DT, k * 0.5 * (v + v1) * DT);
+            (x, y) = (x + dist * (yaw + 0.5 * dyaw).cos(), y + dist * (yaw + 0.5 * dyaw).sin());
+            (yaw, v) = (yaw + dyaw, v1);
+            pose(x, y, yaw)
+        })
+        .collect()
+}
+
+#[test]
+fn hard_braking_and_strong_acceleration_pass_unchanged() {
+    // 10 m/s braking at 5.75 m/s² to a stop, straight and in a bend; 2 m/s accelerating at
+    // 4 m/s² (both within the default bounds).
+    for raw in [drive(10.0, -5.75, 0.0), drive(10.0, -5.75, 0.02), drive(2.0, 4.0, 0.0), drive(2.0, 4.0, 0.03)] {
+        let out = tuned(&raw, None);
+        assert!(max_shift(&out, &raw) < 1e-9, "{raw:?} moved to {out:?}");
+    }
+    // Braking at 9 m/s² exceeds the longitudinal bound: smoothed, by at most the shift bound.
+    let raw = drive(12.0, -9.0, 0.0);
+    let out = tuned(&raw, None);
+    let shift = max_shift(&out, &raw);
+    assert!(shift > 0.05 && shift <= 1.0 + 1e-9, "{shift} m: {out:?}");
+}
+
+#[test]
+fn a_second_pass_changes_nothing() {
+    let (line, offset) = (ridge(|_, y| y), ridge(|_, y| y + 1.0));
+    // (path, lane, whether the first pass moves it). The sharp turn from standstill away
+    // from a straight lane does not settle, so it keeps its raw positions (the second pass
+    // must then leave it too); every other case is moved by the first pass.
+    let cases: [(Vec<Pose>, Option<&[f32]>, bool); 7] = [
+        (zigzag(), None, true),
+        (zigzag(), Some(&line), true),
+        (straight(), Some(&offset), true),
+        (drive(12.0, -9.0, 0.05), None, true),
+        (drive(0.0, 1.5, 0.0), Some(&offset), true),
+        (drive(0.0, 1.5, 0.1), Some(&line), false),
+        (drive(6.0, 0.0, -0.15), Some(&offset), true),
+    ];
+    for (raw, lane, moves) in cases {
+        let once = tuned(&raw, lane);
+        assert_eq!(max_shift(&once, &raw) > 0.01, moves, "the first pass moved the path or not: {raw:?} → {once:?}");
+        let twice = tuned(&once, lane);
+        let dyaw = once.iter().zip(&twice).map(|(a, b)| wrap(a.yaw - b.yaw).abs()).fold(0.0, f64::max);
+        assert!(max_shift(&twice, &once) < 1e-12 && dyaw < 1e-12, "{once:?} moved to {twice:?}");
+    }
+}
+
+#[test]
+fn a_car_backing_up_keeps_its_yaw() {
+    // Reversing along −x with the car facing +x (yaw 0): the yaw stays 0, not π.
+    let back: Vec<Pose> = (1..=8).map(|i| pose(-2.0 * i as f64, 0.05 * (i % 2) as f64, 0.0)).collect();
+    let out = tuned(&back, None);
+    assert!(out.iter().all(|p| p.yaw.abs() < 0.05 && p.x < 0.0), "{out:?}");
+    // The same points driven forward (facing −x): the yaw turns toward π at the rate limit.
+    let fwd: Vec<Pose> = back.iter().map(|p| pose(p.x, p.y, PI)).collect();
+    let out = tuned(&fwd, None);
+    assert!(out[7].yaw.abs() > 2.0, "{out:?}");
+}
+
+#[test]
+fn validate_names_bad_keys() {
+    assert!(PostTuneConfig::default().validate().is_ok());
+    let err = |cfg: PostTuneConfig| cfg.validate().err().unwrap_or_default();
+    let e = err(PostTuneConfig { max_lat_accel_mps2: -1.0, ..Default::default() });
+    assert!(e.starts_with("post_tune.max_lat_accel_mps2:") && e.ends_with("got -1"), "{e}");
+    let e = err(PostTuneConfig { max_long_accel_mps2: f64::NAN, ..Default::default() });
+    assert!(e.starts_with("post_tune.max_long_accel_mps2:"), "{e}");
+    let e = err(PostTuneConfig { max_yaw_accel_rad_s2: 0.0, ..Default::default() });
+    assert!(e.starts_with("post_tune.max_yaw_accel_rad_s2:") && e.contains("> 0"), "{e}");
+    let e = err(PostTuneConfig { max_yaw_rate_rad_s: 0.0, ..Default::default() });
+    assert!(e.starts_with("post_tune.max_yaw_rate_rad_s:"), "{e}");
+    let cfg = PostTuneConfig { max_lat_accel_mps2: f64::INFINITY, ..Default::default() };
+    assert!(cfg.validate().is_err() && post_tune(&zigzag(), None, &cfg, DT) == zigzag());
+}
