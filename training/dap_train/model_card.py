@@ -124,6 +124,8 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
            + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch"))
            # A record without the key predates the option: that run trained in float32.
            + f" --ss-warmup {card.get('ss_warmup', 0.0)} --ss-full {card.get('ss_full', 1.0)}"
+           + (f" --bc-tail-steps {card['bc_tail_steps']} --bc-tail-lr {card['bc_tail_lr']}"
+              if card.get("bc_tail_steps") else "")
            + (" --bf16" if card.get("bf16") else " --no-bf16")
            + "".join(f" --sac {k}={v}" for k, v in _sac_overrides(card).items())
            + f" --threads {card.get('threads', 2)}")
@@ -131,13 +133,17 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     if card.get("stage1_from"):
         lines += [f"This model's VQ-VAE and Stage-I planners come from an earlier run of that command with the "
                   f"same code, data and seed (`{card['stage1_from']}`, "
-                  f"{(card.get('stage1_elapsed_s') or 0) / 60:.1f} min in all); Stage II, the evaluation and the "
+                  f"{(card.get('stage1_elapsed_s') or 0) / 60:.1f} min in all); "
+                  + ("the Stage-I tail (`--bc-tail-steps`), " if card.get("bc_tail_steps") else "")
+                  + f"Stage II, the evaluation and the "
                   f"export were run again on them with `--stage1-from` (`dap_train.pipeline`). The one command "
                   f"above trains every stage from scratch.", ""]
     lines += [f"VQ-VAE {card['vq_steps']} steps; each Stage-I variant {card['bc_steps']} steps of batch "
               f"{card['batch']} (AdamW, peak lr {card.get('bc_lr', 1e-3)}, cosine decay, weight decay 1e-4, gradient "
               f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0), card.get('ss_full', 1.0))}, MoE balance loss"
-              f"{', bfloat16 autocast' if card.get('bf16') else ''}); SAC-BC "
+              + (f"; then {card['bc_tail_steps']} more steps at p = 1 with a constant lr {card['bc_tail_lr']}"
+                 if card.get("bc_tail_steps") else "")
+              + f"{', bfloat16 autocast' if card.get('bf16') else ''}); SAC-BC "
               f"{card['sac_steps']} steps on the BC planner{_warmup_text(card.get('critic_warmup'))}"
               f"{_sac_text(card)}. The future "
               f"action targets are fitted in closed loop to the logged poses (`docs/DATA.md`, \"Action tokens of a "

@@ -49,6 +49,8 @@ class Preset:
     bc_lr: float = 1e-3
     ss_warmup: float = 0.0  # the teacher-forced fraction of Stage I before scheduled sampling ramps up
     ss_full: float = 1.0  # the fraction of Stage I by which p has reached 1; it stays at 1 after
+    bc_tail_steps: int = 0  # after Stage I's schedule, this many more steps at p = 1 ...
+    bc_tail_lr: float = 3e-4  # ... with this constant learning rate (a warm restart)
     bf16: bool = False  # Stage I under bfloat16 autocast (train.train_planner), where the CPU has it
     max_train: int | None = None
     eval_scenes: int = 64
@@ -281,6 +283,9 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         if earlier.get("train_scenes") != n_train:
             raise SystemExit(f"{stage1_from}: its Stage I saw {earlier.get('train_scenes')} train scenes, "
                              f"{data} has {n_train}")
+        if preset.bc_tail_steps and earlier.get("bc_tail_steps"):
+            raise SystemExit(f"{stage1_from}: its Stage I already had {earlier['bc_tail_steps']} tail steps; "
+                             f"a second tail would not be what the recorded command trains")
         vq_stats = earlier["vqvae"]
         wall.update({k: v for k, v in earlier.get("wall_s", {}).items()
                      if k == "vqvae" or (k.startswith("train_") and k != "train_sac_bc")})
@@ -310,15 +315,20 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     for v in variants:
         if v == "sac_bc":
             continue
+        w = BCWeights(bev=0.0) if v == "traj_only" else BCWeights()
         if v not in planners:
             torch.manual_seed(seed)  # the same initial weights for every Stage-I variant
             pl = Planner(cfg)
-            w = BCWeights(bev=0.0) if v == "traj_only" else BCWeights()
             losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w,
                                       seed=seed, ss_warmup=preset.ss_warmup, ss_full=preset.ss_full, bf16=preset.bf16,
                                       log=lambda m, v=v: log(f"[{v}] {m}"))
             t = lap(f"train_{v}", t)
             planners[v] = pl
+        if preset.bc_tail_steps:
+            losses[v] = train_planner(planners[v], sb, preset.bc_tail_steps, batch=preset.batch, lr=preset.bc_tail_lr,
+                                      w=w, seed=seed + 1, bf16=preset.bf16, p_fixed=1.0, lr_constant=True,
+                                      log=lambda m, v=v: log(f"[{v} tail] {m}"))
+            t = lap(f"train_{v}_tail", t)
         pl = planners[v]
         metrics[v] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
         t = lap(f"eval_{v}", t)
@@ -346,7 +356,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "eval_split": eval_split, "eval_scenes": len(test), "variants": list(variants), "shipped": shipped,
             "vq_steps": preset.vq_steps, "bc_steps": preset.bc_steps, "sac_steps": preset.sac_steps,
             "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup,
-            "ss_full": preset.ss_full, "bf16": preset.bf16,
+            "ss_full": preset.ss_full, "bc_tail_steps": preset.bc_tail_steps, "bc_tail_lr": preset.bc_tail_lr,
+            "bf16": preset.bf16,
             "critic_warmup": sac.critic_warmup, "sac_bc_config": asdict(sac), "vqvae": vq_stats,
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
@@ -381,11 +392,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--variants", default="bc,sac_bc",
                     help=f"comma-separated, of {','.join(VARIANTS)} (traj_only for the ablation table)")
-    for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes"):
+    for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train", "eval_scenes"):
         ap.add_argument("--" + k.replace("_", "-"), type=int, default=None, help="override the preset's value")
     for k in ("ss_warmup", "ss_full"):
         ap.add_argument("--" + k.replace("_", "-"), type=float, default=None,
                         help="override the preset's scheduled-sampling schedule (fractions of the Stage-I steps)")
+    ap.add_argument("--bc-tail-lr", type=float, default=None,
+                    help="the constant learning rate of the --bc-tail-steps phase (at p = 1)")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                     help="Stage I under bfloat16 autocast (default: the preset's choice)")
     ap.add_argument("--sac", action="append", default=[], metavar="KEY=VALUE",
@@ -396,9 +409,8 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
-    over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "sac_steps", "batch", "max_train", "eval_scenes")
-            if getattr(a, k) is not None}
-    over.update({k: getattr(a, k) for k in ("ss_warmup", "ss_full") if getattr(a, k) is not None})
+    over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
+                                       "eval_scenes", "ss_warmup", "ss_full", "bc_tail_lr") if getattr(a, k) is not None}
     if a.bf16 is not None:
         over["bf16"] = a.bf16
     run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over, stage1_from=a.stage1_from,

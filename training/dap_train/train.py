@@ -241,11 +241,15 @@ def bf16_supported() -> bool:
 
 def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 16, lr: float = 1e-3,
                   w: BCWeights = BCWeights(), seed: int = 0, ss_warmup: float = 0.0, ss_full: float = 1.0,
-                  bf16: bool = False, log=print) -> dict:
+                  bf16: bool = False, p_fixed: float | None = None, lr_constant: bool = False, log=print) -> dict:
     """Stage I: `steps` AdamW updates (cosine decay from `lr`) with scheduled sampling whose p is 0
     for the first `ss_warmup` fraction of the steps, then rises linearly to 1, which it reaches once
     the `ss_full` fraction is done and keeps to the end (so that the planner trains on its own
     predictions while the learning rate is still useful).
+
+    `p_fixed` holds p at that value instead, and `lr_constant` keeps the learning rate at `lr`:
+    together, a further phase on the planner's own predictions after a full schedule (a warm
+    restart; the pipeline's --bc-tail-steps).
 
     With `bf16` the forward passes run under bfloat16 autocast (mixed precision: the weights, the
     optimiser state and the losses stay float32), where the CPU supports it natively; about a
@@ -259,9 +263,9 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
     planner.train()
     stats: dict = {}
     for it in range(steps):
-        p = scheduled_sampling_p(it, steps, warmup=ss_warmup, full=ss_full)  # rises from 0 to 1
+        p = p_fixed if p_fixed is not None else scheduled_sampling_p(it, steps, warmup=ss_warmup, full=ss_full)
         idx = torch.randint(0, len(sb), (batch,), generator=g)
-        lr_t = lr * 0.5 * (1 + math.cos(math.pi * it / steps))
+        lr_t = lr if lr_constant else lr * 0.5 * (1 + math.cos(math.pi * it / steps))
         for group in opt.param_groups:
             group["lr"] = lr_t
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -271,6 +275,6 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
         torch.nn.utils.clip_grad_norm_(planner.parameters(), 1.0)
         opt.step()
         if it % max(1, steps // 5) == 0 or it == steps - 1:
-            log(f"planner {it}/{steps} p={p:.2f} loss {loss.item():.3f} {stats}")
+            log(f"planner {it}/{steps} p={p:.2f} lr={lr_t:.2e} loss {loss.item():.3f} {stats}")
     planner.eval()
     return stats

@@ -120,6 +120,21 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     for bad, why in (("sampled=1", "KEY one of"), ("n_step=0.5", "n_step takes a value of type int"), ("alpha", "KEY=VALUE")):
         with pytest.raises(SystemExit, match=why):
             main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--sac", bad])
+    # A Stage-I tail at p = 1 on the earlier run's planners: they move, and the record and the card say so.
+    tail = tmp_path / "tail"
+    main(["--data", str(data), "--out", str(tail), "--preset", "tiny", "--variants", "bc", "--stage1-from", str(first),
+          "--bc-tail-steps", "2", "--bc-tail-lr", "0.002"])
+    c = torch.load(tail / "checkpoint.pt", weights_only=True)
+    assert any(not torch.equal(v, c["stage1"]["bc"][k]) for k, v in a["stage1"]["bc"].items())
+    tail_card = json.loads((tail / "training.json").read_text())
+    assert tail_card["bc_tail_steps"] == 2 and tail_card["bc_tail_lr"] == 0.002 and "train_bc_tail" in tail_card["wall_s"]
+    model_card.main([str(tail)])
+    text = (tail / "MODEL_CARD.md").read_text()
+    assert "--bc-tail-steps 2 --bc-tail-lr 0.002" in text and "then 2 more steps at p = 1" in text
+    assert "--bc-tail-steps" not in (first / "MODEL_CARD.md").read_text()
+    with pytest.raises(SystemExit, match="already had 2 tail steps"):
+        main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--variants", "bc",
+              "--stage1-from", str(tail), "--bc-tail-steps", "2"])
     with pytest.raises(SystemExit, match="--ss-full: .*warmup < full"):
         main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--ss-warmup", "0.6",
               "--ss-full", "0.4"])

@@ -82,6 +82,10 @@ def test_train_planner_follows_the_early_full_schedule(tiny_cfg):
     assert p[0] == 0.0 and p[2] == pytest.approx(0.2 / 2.7, abs=0.01) and p[4] == pytest.approx(2.2 / 2.7, abs=0.01) and p[6] == p[8] == p[9] == 1.0
     with pytest.raises(ValueError, match="warmup < full"):
         train_planner(Planner(cfg), sb, steps=10, ss_warmup=0.5, ss_full=0.5, log=lines.append)
+    # The tail phase: p held at 1 and the learning rate constant, on every step.
+    lines.clear()
+    train_planner(Planner(cfg), sb, steps=5, batch=2, lr=3e-4, p_fixed=1.0, lr_constant=True, log=lines.append)
+    assert len(lines) == 5 and all(" p=1.00 lr=3.00e-04 " in m for m in lines)
 
 
 @pytest.mark.skipif(not bf16_supported(), reason="no native bfloat16 on this CPU")
