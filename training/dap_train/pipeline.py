@@ -70,7 +70,8 @@ PRESETS = {
     # batch-1 Plan within 40 ms on two CPU cores; the step counts fit about 75 min of two cores
     # (traj_only, bc and sac_bc together, 73 min measured), about half an epoch of 50 000 scenes.
     # Scheduled sampling stays teacher-forced for the first quarter of Stage I. Twice the Stage-I
-    # steps under bfloat16 (--bc-steps 1600 --bf16, 101 min) scored the same (the model card).
+    # steps under bfloat16 (--bc-steps 1600 --bf16, 101 min) scored the same, and so did p reaching 1
+    # half-way (--ss-full 0.5) and a tail at p = 1 (--bc-tail-steps 300): the model card.
     "small": Preset(model={}, vq_steps=1200, bc_steps=800, sac_steps=300, batch=32, eval_scenes=1000,
                     parity_scenes=8, ss_warmup=0.25),
     # The paper's scale (config.paper_scale, ~120 M parameters), for a GPU: the same command and
