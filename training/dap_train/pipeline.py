@@ -264,6 +264,9 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         scheduled_sampling_p(0, 2, warmup=preset.ss_warmup, full=preset.ss_full)
     except ValueError as e:
         raise SystemExit(f"--ss-warmup/--ss-full: {e}") from None
+    if preset.bc_tail_steps < 0 or not preset.bc_tail_lr > 0:
+        raise SystemExit(f"--bc-tail-steps {preset.bc_tail_steps} / --bc-tail-lr {preset.bc_tail_lr}: expected "
+                         f"a step count >= 0 and a learning rate > 0")
     t0 = time.time()
     wall: dict[str, float] = {}
 

@@ -139,6 +139,9 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
         main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--ss-warmup", "0.6",
               "--ss-full", "0.4"])
     assert not (tmp_path / "x").exists()
+    for bad in (["--bc-tail-steps", "-1"], ["--bc-tail-steps", "2", "--bc-tail-lr", "0"]):
+        with pytest.raises(SystemExit, match="expected a step count >= 0 and a learning rate > 0"):
+            main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", *bad])
     with pytest.raises(SystemExit, match="no Stage-I weights for \\['traj_only'\\]"):
         main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny",
               "--variants", "traj_only,bc,sac_bc", "--stage1-from", str(first)])
