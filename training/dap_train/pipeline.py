@@ -35,7 +35,7 @@ from .layout import Layout
 from .planner import Planner
 from .rewards import RewardConfig
 from .sac_bc import CriticHeads, SACBCConfig, train_sac_bc
-from .train import BCWeights, SequenceBatch, scheduled_sampling_p, train_planner, train_vqvae
+from .train import BCWeights, SequenceBatch, check_schedule, train_planner, train_vqvae
 from .vqvae import VQVAE
 
 
@@ -261,7 +261,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     if "sac_bc" in variants and "bc" not in variants:
         raise SystemExit("sac_bc fine-tunes the bc planner: train bc too")
     try:
-        scheduled_sampling_p(0, 2, warmup=preset.ss_warmup, full=preset.ss_full)
+        check_schedule(preset.ss_warmup, preset.ss_full)
     except ValueError as e:
         raise SystemExit(f"--ss-warmup/--ss-full: {e}") from None
     if preset.bc_tail_steps < 0 or not preset.bc_tail_lr > 0:

@@ -86,13 +86,18 @@ def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, b
     return stats
 
 
+def check_schedule(warmup: float, full: float) -> None:
+    """Refuses a scheduled-sampling schedule whose ramp does not start before it ends."""
+    if not 0.0 <= warmup < full <= 1.0:
+        raise ValueError(f"scheduled sampling: need 0 <= warmup < full <= 1, got warmup {warmup}, full {full}")
+
+
 def scheduled_sampling_p(it: int, steps: int, warmup: float = 0.0, p_max: float = 1.0, full: float = 1.0) -> float:
     """The scheduled-sampling ratio p of Eq. 6 at iteration `it` of `steps`: 0 for the first
     `warmup` fraction of training, then a linear ramp that reaches `p_max` (1 by default, pure
     model-generated prefixes as at inference) once the `full` fraction of the steps is done (the
     last iteration by default), and stays there. A single iteration is teacher-forced (p = 0)."""
-    if not 0.0 <= warmup < full <= 1.0:
-        raise ValueError(f"scheduled sampling: need 0 <= warmup < full <= 1, got warmup {warmup}, full {full}")
+    check_schedule(warmup, full)
     if steps <= 1:
         return 0.0
     start, end = warmup * (steps - 1), full * (steps - 1)
@@ -257,7 +262,7 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
     if bf16 and not bf16_supported():
         log("bfloat16 is not native on this CPU: training in float32")
         bf16 = False
-    scheduled_sampling_p(0, steps, warmup=ss_warmup, full=ss_full)  # refuses a bad schedule before any work
+    check_schedule(ss_warmup, ss_full)
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.AdamW(planner.parameters(), lr=lr, weight_decay=1e-4)
     planner.train()
