@@ -54,7 +54,7 @@ make_venv() {
   rm -rf "$venv_dir"
   python3 -m venv "$venv_dir"
   "$venv_dir/bin/pip" install --quiet --upgrade pip >&2
-  "$venv_dir/bin/pip" install --quiet -r "$here/training/requirements.txt" >&2
+  "$venv_dir/bin/pip" install --quiet --no-cache-dir -r "$here/training/requirements.txt" >&2
   touch "$venv_dir/.complete"
 }
 

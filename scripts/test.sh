@@ -5,6 +5,13 @@
 # checkout.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Disk: a cold run needs about 1 GiB for target/ and, where the virtual environment is not yet
+# built, about 6 GiB for it (torch's PyPI wheel brings the CUDA libraries). Say so up front rather
+# than let a build die half-way with "No space left on device".
+avail_mib=$(( $(df -Pk . | awk 'NR == 2 { print $4 }') / 1024 ))
+if [ "$avail_mib" -lt 2048 ]; then
+    echo "warning: only $avail_mib MiB free on the checkout's file system; target/ needs about 1 GiB and a new virtual environment about 6 GiB (under ~/.cache/dap)" >&2
+fi
 eval "$(scripts/bootstrap.sh all)"
 export ORT_DYLIB_PATH DAP_VENV
 # A real Prometheus and promtool for tests/metrics_prometheus.rs (Debian's package, once).
