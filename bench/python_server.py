@@ -37,6 +37,7 @@ def config_from_manifest(m: dict) -> ModelConfig:
                        actions=ActionSpec.from_manifest(m["actions"]), codebook_size=m["codebook_size"], n_layers=d["n_layers"],
                        n_heads=d["n_heads"], d_model=d["d_model"], n_experts=d["n_experts"],
                        expert_top_k=d["expert_top_k"], d_expert=d["d_expert"],
+                       action_decode=m.get("decoding", {}).get("action", "argmax"),
                        vq_channels=(0,) * stages(r["height"], r["width"], m["bev_tokens_per_step"]))
 
 

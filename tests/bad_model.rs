@@ -94,3 +94,16 @@ fn missing_model_dir_is_named() {
     assert!(!ok);
     assert!(err.contains("manifest.json"), "{err}");
 }
+
+#[test]
+fn unknown_action_rule_is_named() {
+    let d = scratch("rule");
+    copy_model(&d);
+    let p = d.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");
+    m["decoding"] = serde_json::json!({"action": "beam"});
+    std::fs::write(&p, serde_json::to_string(&m).expect("ser")).expect("write");
+    let (ok, err) = run_expecting_exit(&d);
+    assert!(!ok);
+    assert!(err.contains("manifest.json") && err.contains("beam") && err.contains("expected"), "{err}");
+}

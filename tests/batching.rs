@@ -31,10 +31,16 @@ fn requests() -> Vec<PlanRequest> {
                     top_p: 0.95,
                     seed: 100 + i as u64,
                     num_samples: 1,
+                    ..Default::default()
                 }),
-                _ => {
-                    Some(SamplingOptions { temperature: 0.8, top_k: 0, top_p: 0.0, seed: 7 + i as u64, num_samples: 3 })
-                }
+                _ => Some(SamplingOptions {
+                    temperature: 0.8,
+                    top_k: 0,
+                    top_p: 0.0,
+                    seed: 7 + i as u64,
+                    num_samples: 3,
+                    ..Default::default()
+                }),
             };
             r
         })

@@ -3,7 +3,7 @@ mod common;
 
 use common::*;
 use dap::proto::planner_client::PlannerClient;
-use dap::proto::{GetModelInfoRequest, PlanRequest, SamplingOptions};
+use dap::proto::{ActionDecode, GetModelInfoRequest, PlanRequest, SamplingOptions};
 use tonic::Code;
 
 #[tokio::test]
@@ -35,6 +35,29 @@ async fn greedy_parity(model: &std::path::Path, fixture_dir: &std::path::Path) {
         assert_eq!(t.action_tokens, want_a, "{}: action tokens", s.scene_id);
         let got_v: Vec<Vec<u32>> = r.bev_forecast.iter().map(|f| f.tokens.clone()).collect();
         assert_eq!(got_v, want_v, "{}: BEV tokens", s.scene_id);
+        // The model's rule is the one GetModelInfo names; the other one, asked for by the
+        // request, gives the reference decoder's tokens under that rule.
+        let rule = exp["action_rule"].as_str().expect("action_rule");
+        assert_eq!(ActionDecode::try_from(info.action_decode).ok().map(rule_name), Some(rule), "GetModelInfo");
+        let other = &exp["other_rule"];
+        let other_rule = other["action_rule"].as_str().expect("other_rule.action_rule");
+        let mut req = scene_request(s);
+        req.return_bev_forecast = true;
+        let code = if other_rule == "expected" { ActionDecode::Expected } else { ActionDecode::Argmax };
+        req.sampling = Some(SamplingOptions { action_decode: code as i32, ..Default::default() });
+        let r2 = c.plan(req).await.unwrap_or_else(|e| panic!("{} ({other_rule}): {e}", s.scene_id)).into_inner();
+        let want_a2: Vec<u32> = serde_json::from_value(other["action_tokens"].clone()).expect("other action_tokens");
+        let want_v2: Vec<Vec<u32>> = serde_json::from_value(other["bev_tokens"].clone()).expect("other bev_tokens");
+        assert_eq!(r2.trajectory.map(|t| t.action_tokens), Some(want_a2), "{}: {other_rule} action tokens", s.scene_id);
+        let got_v2: Vec<Vec<u32>> = r2.bev_forecast.iter().map(|f| f.tokens.clone()).collect();
+        assert_eq!(got_v2, want_v2, "{}: {other_rule} BEV tokens", s.scene_id);
+        if other["min_margin"].as_f64().unwrap_or(0.0) < 1e-3 {
+            near_ties.push(format!(
+                "{} ({other_rule}, margin {:.1e})",
+                s.scene_id,
+                other["min_margin"].as_f64().unwrap_or(0.0)
+            ));
+        }
         let timing = r.timing.expect("timing");
         assert_eq!(timing.forward_calls, 2 * info.horizon_steps, "{}: exactly 2T planner calls", s.scene_id);
         assert_eq!(t.points.len(), info.horizon_steps as usize);
@@ -48,9 +71,18 @@ async fn greedy_parity(model: &std::path::Path, fixture_dir: &std::path::Path) {
     eprintln!("parity ({}): {} scenes matched; near ties: {near_ties:?}", info.name, fx.scenes.len());
 }
 
+fn rule_name(d: ActionDecode) -> &'static str {
+    match d {
+        ActionDecode::ModelDefault => "model_default",
+        ActionDecode::Argmax => "argmax",
+        ActionDecode::Expected => "expected",
+    }
+}
+
 fn sampled(s: &PlanRequest, seed: u64) -> PlanRequest {
     let mut r = s.clone();
-    r.sampling = Some(SamplingOptions { temperature: 1.5, top_k: 0, top_p: 0.0, seed, num_samples: 1 });
+    r.sampling =
+        Some(SamplingOptions { temperature: 1.5, top_k: 0, top_p: 0.0, seed, num_samples: 1, ..Default::default() });
     r.return_bev_forecast = true;
     r
 }
@@ -145,6 +177,11 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
             "ego_history[0].pose.yaw",
         ),
         ("unknown command", |r| r.command = 9, "command"),
+        (
+            "unknown action rule",
+            |r| r.sampling = Some(SamplingOptions { action_decode: 7, ..Default::default() }),
+            "sampling.action_decode",
+        ),
         (
             "negative temperature",
             |r| r.sampling = Some(SamplingOptions { temperature: -1.0, ..Default::default() }),

@@ -196,13 +196,14 @@ fn request(v0: f64, kappa: f64, raster_seed: u64, sampling: SamplingOptions, com
 }
 
 fn sampling() -> impl Strategy<Value = SamplingOptions> {
-    (0.0f32..2.0, 0u32..50, 0.0f32..=1.0, any::<u64>(), 0u32..4).prop_map(
-        |(temperature, top_k, top_p, seed, num_samples)| SamplingOptions {
+    (0.0f32..2.0, 0u32..50, 0.0f32..=1.0, any::<u64>(), 0u32..4, 0i32..3).prop_map(
+        |(temperature, top_k, top_p, seed, num_samples, action_decode)| SamplingOptions {
             temperature,
             top_k,
             top_p,
             seed,
             num_samples,
+            action_decode,
         },
     )
 }

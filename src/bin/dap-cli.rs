@@ -4,7 +4,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 use dap::client::read_request;
 use dap::proto::planner_client::PlannerClient;
-use dap::proto::{GetModelInfoRequest, SamplingOptions};
+use dap::proto::{ActionDecode, GetModelInfoRequest, SamplingOptions};
 
 #[derive(Parser)]
 #[command(name = "dap-cli", version, about = "Client of the DAP planner service")]
@@ -28,6 +28,9 @@ enum Cmd {
         temperature: f32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// How a greedy plan picks its action tokens (default: the model's rule).
+        #[arg(long, value_enum, default_value_t = Decode::Model)]
+        action_decode: Decode,
         /// Print the response as JSON.
         #[arg(long)]
         json: bool,
@@ -91,6 +94,9 @@ enum Cmd {
         /// Render the K worst scenes (by L2 at 4 s) to OUT/render/worst-NN.png.
         #[arg(long, default_value_t = 0)]
         render: usize,
+        /// How the greedy plans pick their action tokens (default: the model's rule).
+        #[arg(long, value_enum, default_value_t = Decode::Model)]
+        action_decode: Decode,
     },
     /// Draws one scene to a PNG: the current BEV with the ground-truth (green), post-tuned
     /// (red) and raw (blue) trajectories, the predicted BEV of the next three steps and the
@@ -111,6 +117,27 @@ enum Cmd {
     },
 }
 
+/// `sampling.action_decode` of the requests.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Decode {
+    /// The served model's rule (its manifest's `decoding.action`).
+    Model,
+    /// The most likely token of each step.
+    Argmax,
+    /// The token of the mean (curvature, acceleration) of each step.
+    Expected,
+}
+
+impl Decode {
+    fn proto(self) -> ActionDecode {
+        match self {
+            Decode::Model => ActionDecode::ModelDefault,
+            Decode::Argmax => ActionDecode::Argmax,
+            Decode::Expected => ActionDecode::Expected,
+        }
+    }
+}
+
 async fn run(cli: Cli) -> Result<bool, String> {
     match cli.cmd {
         Cmd::Render { server, scene, out } => {
@@ -127,7 +154,7 @@ async fn run(cli: Cli) -> Result<bool, String> {
             dap::client::render::render(&mut p, &s, &out).await?;
             println!("{}", out.display());
         }
-        Cmd::Score { server, scenes, concurrency, out, resume, deadline_s, attempts, quiet, render } => {
+        Cmd::Score { server, scenes, concurrency, out, resume, deadline_s, attempts, quiet, render, action_decode } => {
             if !(deadline_s.is_finite() && deadline_s > 0.0) {
                 return Err(format!("--deadline-s: expected a positive number, got {deadline_s}"));
             }
@@ -141,11 +168,18 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 attempts,
                 progress: !quiet,
                 render,
+                action_decode: action_decode.proto(),
             };
             return dap::client::score::run(o).await;
         }
-        Cmd::Plan { server, scene, temperature, seed, json } => {
-            let req = read_request(&scene, Some(SamplingOptions { temperature, seed, ..Default::default() }))?;
+        Cmd::Plan { server, scene, temperature, seed, action_decode, json } => {
+            let sampling = SamplingOptions {
+                temperature,
+                seed,
+                action_decode: action_decode.proto() as i32,
+                ..Default::default()
+            };
+            let req = read_request(&scene, Some(sampling))?;
             let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;
             let r = c.plan(req).await.map_err(|e| format!("{:?}: {}", e.code(), e.message()))?.into_inner();
             if json {

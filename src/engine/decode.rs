@@ -11,7 +11,8 @@
 //! leave. The K candidates of one scene share its prefill call; their cache is fanned out once.
 use super::graphs::{Graphs, PlannerInputs};
 use super::layout::{block_mask, Layout, Tokens};
-use super::sample::{log_prob, Sampler};
+use super::sample::{log_prob, ActionRule, Sampler};
+use crate::tokens::ActionTokenizer;
 
 /// Teacher-forced tokens: the decoder feeds these instead of its own samples.
 #[derive(Debug, Clone)]
@@ -201,8 +202,16 @@ impl Cohort {
         Ok(out.logits)
     }
 
-    /// Runs the next planner call for every row of the cohort.
-    pub fn advance(&mut self, graphs: &mut Graphs, lay: &Layout, kv: KvDims) -> Result<(), String> {
+    /// Runs the next planner call for every row of the cohort. Greedy rows pick their action
+    /// tokens by `rule` (the model's) unless their request chose one; `tok` is the model's grid.
+    pub fn advance(
+        &mut self,
+        graphs: &mut Graphs,
+        lay: &Layout,
+        kv: KvDims,
+        tok: &ActionTokenizer,
+        rule: ActionRule,
+    ) -> Result<(), String> {
         if self.done(lay) {
             return Ok(());
         }
@@ -266,6 +275,11 @@ impl Cohort {
                 }
                 let a = match &row.forced {
                     Some(f) => f.actions.get(s - 1).copied().unwrap_or(0),
+                    None if row.sampler.is_greedy() && row.sampler.action_rule(rule) == ActionRule::Expected => {
+                        tok.expected_token(l).ok_or_else(|| {
+                            format!("planner: {} action logits at step {s} do not fit the action grid", l.len())
+                        })?
+                    }
                     None => row.sampler.pick(l) as u32,
                 };
                 row.out.log_prob += log_prob(l, a as usize);

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
+use super::sample::ActionRule;
 use crate::error::ModelError;
 use crate::tokens::{ActionTokenizer, Vocab};
 
@@ -55,6 +56,15 @@ pub struct ActionSpec {
     pub eps_speed: f64,
 }
 
+/// `decoding`: how greedy plans pick their tokens.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DecodingSpec {
+    /// "argmax" or "expected" (`sample::ActionRule`).
+    #[serde(default)]
+    pub action: ActionRule,
+}
+
 #[derive(Debug, Clone, Deserialize)]
 pub struct ModelDims {
     pub n_layers: usize,
@@ -96,6 +106,9 @@ pub struct Manifest {
     pub raster: RasterSpec,
     pub vocab: VocabSpec,
     pub actions: ActionSpec,
+    /// Absent in manifests written before it existed: argmax.
+    #[serde(default)]
+    pub decoding: DecodingSpec,
     pub model: ModelDims,
     pub graphs: Graphs,
 }
@@ -221,4 +234,32 @@ pub fn read_graph(dir: &Path, g: &GraphSpec) -> Result<(Vec<u8>, PathBuf), Model
         return Err(ModelError::file(&path, format!("sha256 {got} does not match the manifest's {}", g.sha256)));
     }
     Ok((bytes, path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fixture_manifest() -> serde_json::Value {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/dap-fixture/manifest.json");
+        serde_json::from_str(&std::fs::read_to_string(&p).expect("fixture manifest")).expect("json")
+    }
+
+    #[test]
+    fn decoding_rule_is_read_and_defaults_to_argmax() {
+        let mut m = fixture_manifest();
+        m["decoding"] = serde_json::json!({"action": "expected"});
+        let got: Manifest = serde_json::from_value(m.clone()).expect("manifest");
+        assert_eq!(got.decoding.action, ActionRule::Expected);
+        // Manifests written before `decoding` existed keep the argmax rule.
+        m.as_object_mut().map(|o| o.remove("decoding"));
+        let got: Manifest = serde_json::from_value(m.clone()).expect("manifest");
+        assert_eq!(got.decoding.action, ActionRule::Argmax);
+        m["decoding"] = serde_json::json!({"action": "beam"});
+        let err = serde_json::from_value::<Manifest>(m.clone()).expect_err("unknown rule").to_string();
+        assert!(err.contains("beam") && err.contains("expected"), "{err}");
+        m["decoding"] = serde_json::json!({"action": "argmax", "beam_width": 4});
+        let err = serde_json::from_value::<Manifest>(m).expect_err("unknown field").to_string();
+        assert!(err.contains("beam_width"), "{err}");
+    }
 }

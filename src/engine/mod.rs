@@ -19,7 +19,7 @@ use decode::{Cohort, Forced, KvDims, Row};
 use graphs::{Graphs, SessionOptions};
 use layout::Layout;
 use manifest::Manifest;
-use sample::{Sampler, SamplingParams};
+use sample::{ActionRule, Sampler, SamplingParams};
 
 /// A loaded, checked model directory (immutable, shared by every lane).
 pub struct Model {
@@ -42,6 +42,11 @@ impl Model {
     pub fn kv_dims(&self) -> KvDims {
         let d = &self.manifest.model;
         KvDims { layers: d.n_layers, heads: d.n_heads, head_dim: d.head_dim }
+    }
+
+    /// How a greedy plan picks its action tokens when the request does not say.
+    pub fn action_rule(&self) -> ActionRule {
+        self.manifest.decoding.action
     }
 }
 
@@ -250,7 +255,8 @@ impl Executor {
         let t0 = Instant::now();
         #[cfg(feature = "fault-injection")]
         self.arm_faults(&b.inputs);
-        let r = b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims());
+        let r =
+            b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims(), &model.tokenizer, model.action_rule());
         #[cfg(feature = "fault-injection")]
         {
             self.graphs.inject = None;

@@ -2,6 +2,19 @@
 //! so that its tokens do not depend on what it is batched with.
 use rand_chacha::ChaCha8Rng;
 use rand_core::{RngCore, SeedableRng};
+use serde::Deserialize;
+
+/// How a greedy plan picks each action token (the manifest's `decoding.action`; a request may
+/// override it). BEV codes are always the argmax when greedy; sampled plans sample both.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionRule {
+    /// The most likely token. A manifest without `decoding` means this.
+    #[default]
+    Argmax,
+    /// The token of the mean (κ, a) under the step's distribution (ActionTokenizer::expected_token).
+    Expected,
+}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SamplingParams {
@@ -12,11 +25,13 @@ pub struct SamplingParams {
     /// 0 or 1: no cut.
     pub top_p: f32,
     pub seed: u64,
+    /// The greedy action rule; None: the model's (its manifest's `decoding.action`).
+    pub action_rule: Option<ActionRule>,
 }
 
 impl SamplingParams {
     pub fn greedy() -> Self {
-        Self { temperature: 0.0, top_k: 0, top_p: 0.0, seed: 0 }
+        Self { temperature: 0.0, top_k: 0, top_p: 0.0, seed: 0, action_rule: None }
     }
 }
 
@@ -51,6 +66,11 @@ impl Sampler {
 
     pub fn is_greedy(&self) -> bool {
         self.params.temperature <= 0.0
+    }
+
+    /// The action rule of a greedy pick, `model`'s unless the request chose one.
+    pub fn action_rule(&self, model: ActionRule) -> ActionRule {
+        self.params.action_rule.unwrap_or(model)
     }
 
     fn uniform(&mut self) -> f64 {
@@ -116,7 +136,7 @@ mod tests {
 
     #[test]
     fn top_k_one_is_greedy() {
-        let mut s = Sampler::new(SamplingParams { temperature: 1.0, top_k: 1, top_p: 0.0, seed: 3 });
+        let mut s = Sampler::new(SamplingParams { temperature: 1.0, top_k: 1, top_p: 0.0, seed: 3, action_rule: None });
         for _ in 0..20 {
             assert_eq!(s.pick(&[0.0, 1.0, 5.0, 4.9]), 2);
         }
@@ -124,7 +144,7 @@ mod tests {
 
     #[test]
     fn top_p_restricts_support() {
-        let mut s = Sampler::new(SamplingParams { temperature: 1.0, top_k: 0, top_p: 0.5, seed: 9 });
+        let mut s = Sampler::new(SamplingParams { temperature: 1.0, top_k: 0, top_p: 0.5, seed: 9, action_rule: None });
         // Index 0 holds > 50% of the mass, so the nucleus is {0}.
         for _ in 0..50 {
             assert_eq!(s.pick(&[5.0, 1.0, 1.0, 1.0]), 0);
@@ -135,7 +155,8 @@ mod tests {
     fn seeded_sampling_repeats_and_varies() {
         let logits: Vec<f32> = (0..50).map(|i| (i as f32 * 0.37).sin()).collect();
         let draw = |seed| {
-            let mut s = Sampler::new(SamplingParams { temperature: 1.0, top_k: 0, top_p: 0.0, seed });
+            let mut s =
+                Sampler::new(SamplingParams { temperature: 1.0, top_k: 0, top_p: 0.0, seed, action_rule: None });
             (0..30).map(|_| s.pick(&logits)).collect::<Vec<_>>()
         };
         assert_eq!(draw(1), draw(1));

@@ -13,12 +13,13 @@ use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
 use crate::config::Limits;
+use crate::engine::sample::ActionRule;
 use crate::engine::{Candidate, Model, PlanOutput};
 use crate::error::PlanError;
 use crate::metrics::Metrics;
 use crate::proto::{
-    planner_server::Planner, BevForecast, BevRaster, GetModelInfoRequest, ModelInfo, PlanRequest, PlanResponse, Pose2D,
-    RasterSpec, Timing, Trajectory, TrajectoryPoint,
+    planner_server::Planner, ActionDecode, BevForecast, BevRaster, GetModelInfoRequest, ModelInfo, PlanRequest,
+    PlanResponse, Pose2D, RasterSpec, Timing, Trajectory, TrajectoryPoint,
 };
 use crate::scheduler::Scheduler;
 use crate::telemetry;
@@ -263,6 +264,10 @@ impl Planner for PlannerService {
             experts: m.model.n_experts as u32,
             experts_top_k: m.model.expert_top_k as u32,
             vocab_size: m.vocab.size as u32,
+            action_decode: match m.decoding.action {
+                ActionRule::Argmax => ActionDecode::Argmax,
+                ActionRule::Expected => ActionDecode::Expected,
+            } as i32,
         };
         self.finish("GetModelInfo", start, Ok(info))
     }

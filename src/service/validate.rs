@@ -1,10 +1,10 @@
 //! Request validation: shapes, lengths, finiteness and enums, checked before anything is
 //! allocated from client-given sizes. Each error names the field's path and what was expected.
 use crate::config::Limits;
-use crate::engine::sample::SamplingParams;
+use crate::engine::sample::{ActionRule, SamplingParams};
 use crate::engine::{Model, PlanInput};
 use crate::error::PlanError;
-use crate::proto::{DrivingCommand, PlanRequest};
+use crate::proto::{ActionDecode, DrivingCommand, PlanRequest};
 
 /// Tolerance on history timestamps (s) and on the current pose being the frame origin.
 const T_TOL: f64 = 0.05;
@@ -122,13 +122,27 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
     if s.num_samples > max {
         return Err(PlanError::invalid("sampling.num_samples", format!("expected 0..{max}, got {}", s.num_samples)));
     }
+    let action_rule = match ActionDecode::try_from(s.action_decode) {
+        Ok(ActionDecode::ModelDefault) => None,
+        Ok(ActionDecode::Argmax) => Some(ActionRule::Argmax),
+        Ok(ActionDecode::Expected) => Some(ActionRule::Expected),
+        Err(_) => {
+            return Err(PlanError::invalid(
+                "sampling.action_decode",
+                format!(
+                    "expected ACTION_DECODE_MODEL_DEFAULT (0), ACTION_DECODE_ARGMAX (1) or ACTION_DECODE_EXPECTED (2), got {}",
+                    s.action_decode
+                ),
+            ))
+        }
+    };
     let seed = if s.seed == 0 { seed_from_scene(&req.scene_id) } else { s.seed };
     Ok(PlanInput {
         command,
         poses,
         speed,
         bev,
-        sampling: SamplingParams { temperature, top_k: s.top_k, top_p: s.top_p, seed },
+        sampling: SamplingParams { temperature, top_k: s.top_k, top_p: s.top_p, seed, action_rule },
         num_samples: s.num_samples.max(1) as usize,
         skip_post_tuning: req.skip_post_tuning,
         known_codes: Vec::new(),

@@ -118,6 +118,26 @@ impl ActionTokenizer {
         (self.kappa_index(kappa) * self.accel_centers.len() + self.accel_index(a)) as u32
     }
 
+    /// The "expected" action rule: the token of the mean action, pack(Σ p_S·κ_S, Σ p_S·a_S)
+    /// under p = softmax(logits) over the A action logits, in f64 (as the PyTorch reference,
+    /// `ActionTokenizer.expected_tokens`, computes it). None when `logits` is not A long or
+    /// holds a non-finite value.
+    pub fn expected_token(&self, logits: &[f32]) -> Option<u32> {
+        let na = self.accel_centers.len();
+        if na == 0 || logits.len() != self.num_tokens() || logits.iter().any(|x| !x.is_finite()) {
+            return None;
+        }
+        let max = logits.iter().fold(f32::NEG_INFINITY, |m, x| m.max(*x)) as f64;
+        let (mut total, mut kappa, mut accel) = (0.0f64, 0.0f64, 0.0f64);
+        for (i, x) in logits.iter().enumerate() {
+            let w = (*x as f64 - max).exp();
+            total += w;
+            kappa += w * self.kappa_centers[i / na];
+            accel += w * self.accel_centers[i % na];
+        }
+        Some(self.pack(kappa / total, accel / total))
+    }
+
     /// Bin centres of a token; None when it is out of range.
     pub fn unpack(&self, token: u32) -> Option<(f64, f64)> {
         let na = self.accel_centers.len();
@@ -202,6 +222,41 @@ mod tests {
         assert_eq!(t.pack(5.0, 100.0), 8);
         assert_eq!(t.pack(-5.0, -100.0), 0);
         assert!(t.unpack(9).is_none());
+    }
+
+    /// Logits [9] (3 κ × 3 a, token = iκ·3 + ia) from probabilities.
+    fn logits(p: [f64; 9]) -> Vec<f32> {
+        p.iter().map(|q| if *q > 0.0 { q.ln() as f32 } else { -1e4 }).collect()
+    }
+
+    #[test]
+    fn expected_token_is_the_token_of_the_mean_action() {
+        let t = tok();
+        // All mass on one token: that token.
+        let mut one = [0.0; 9];
+        one[7] = 1.0;
+        assert_eq!(t.expected_token(&logits(one)), Some(7));
+        // Half on (κ -0.105, a -1) and half on (κ 0.105, a 1): the mean (0, 0) is token 4,
+        // which has no mass at all; the argmax would be one of the two modes.
+        let mut two = [0.0; 9];
+        two[0] = 0.5;
+        two[8] = 0.5;
+        assert_eq!(t.expected_token(&logits(two)), Some(4));
+        // 0.6 on κ 0.105, 0.4 on κ -0.105 (a 0): mean κ 0.021 is past the 0.01 edge, so iκ = 2.
+        let mut skew = [0.0; 9];
+        skew[7] = 0.6;
+        skew[1] = 0.4;
+        assert_eq!(t.expected_token(&logits(skew)), Some(7));
+        // 0.55 / 0.45: mean κ 0.0105, still past the edge; 0.52 / 0.48: 0.0042, the centre bin.
+        let (mut a, mut b) = ([0.0; 9], [0.0; 9]);
+        (a[7], a[1], b[7], b[1]) = (0.55, 0.45, 0.52, 0.48);
+        assert_eq!(t.expected_token(&logits(a)), Some(7));
+        assert_eq!(t.expected_token(&logits(b)), Some(4));
+        // Not the grid's length, or not finite: no token.
+        assert_eq!(t.expected_token(&[0.0; 8]), None);
+        let mut nan = logits(one);
+        nan[3] = f32::NAN;
+        assert_eq!(t.expected_token(&nan), None);
     }
 
     #[test]

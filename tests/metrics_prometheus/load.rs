@@ -122,6 +122,7 @@ pub fn request(scenes: &[PlanRequest], client: usize, i: usize) -> PlanRequest {
             top_p: 0.0,
             seed: (client * 1000 + i) as u64,
             num_samples: 2,
+            ..Default::default()
         });
     }
     r

@@ -91,6 +91,31 @@ class ActionTokenizer:
             raise ValueError(f"action token {token} out of range 0..{self.num_tokens - 1}")
         return self.kappa_centers[token // self.n_accel], self.accel_centers[token % self.n_accel]
 
+    def expected_tokens(self, logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The "expected" decoding rule, per row of `logits` [B, A] (float32 action logits): the
+        token of the mean action, pack(Σ p_S·κ_S, Σ p_S·a_S) under p = softmax(logits) in float64,
+        and its margin in logit units: how far each mean sits from the nearest interior bin edge,
+        over Σ p_S·|c_S − mean|, which bounds how far a logit change of at most ε moves the mean
+        (ε times it, to first order). The smaller of the two; inf where both are certain."""
+        l = np.asarray(logits, np.float64)
+        p = np.exp(l - l.max(-1, keepdims=True))
+        p /= p.sum(-1, keepdims=True)
+        kc = np.repeat(np.asarray(self.kappa_centers, np.float64), self.n_accel)
+        ac = np.tile(np.asarray(self.accel_centers, np.float64), self.n_kappa)
+        ek, ea = p @ kc, p @ ac
+        k_edges = np.asarray(self.kappa_edges[1:-1], np.float64)
+        a_edges = self.spec.accel_min + self.spec.accel_step * np.arange(1, self.n_accel, dtype=np.float64)
+        tokens = np.array([self.pack(float(k), float(a)) for k, a in zip(ek, ea)], np.int64)
+        margins = np.full(len(l), np.inf)
+        for mean, centres, edges in ((ek, kc, k_edges), (ea, ac, a_edges)):
+            if not len(edges):
+                continue
+            dist = np.abs(mean[:, None] - edges[None]).min(1)
+            spread = (p * np.abs(centres[None] - mean[:, None])).sum(1)
+            with np.errstate(divide="ignore"):
+                margins = np.minimum(margins, np.where(spread > 0, dist / spread, np.inf))
+        return tokens, margins
+
     def tokenize(self, poses: Sequence[Sequence[float]]) -> list[int]:
         return [self.pack(k, a) for k, a in kappa_accel(poses, self.dt, self.spec.eps_speed)]
 

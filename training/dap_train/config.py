@@ -5,6 +5,9 @@ import math
 from dataclasses import asdict, dataclass, field
 
 
+ACTION_DECODE_RULES = ("expected", "argmax")
+
+
 @dataclass(frozen=True)
 class RasterSpec:
     """The semantic BEV raster, in the ego frame at t = 0.
@@ -135,6 +138,11 @@ class ModelConfig:
     expert_top_k: int = 2
     d_expert: int = 256
     n_commands: int = 4
+    # How a greedy plan picks each action token (the manifest's `decoding.action`, which the Rust
+    # server follows): "expected", the token of the mean (κ, a) under the step's distribution,
+    # or "argmax", its most likely token. The mean is the L2-optimal point estimate of the step;
+    # the most likely token of a spread-out distribution is often far from it.
+    action_decode: str = "expected"
 
     @property
     def latent_hw(self) -> tuple[int, int]:
@@ -158,6 +166,8 @@ class ModelConfig:
             raise ValueError("d_model must divide by n_heads")
         if not 1 <= self.expert_top_k <= self.n_experts:
             raise ValueError("expert_top_k must be in 1..n_experts")
+        if self.action_decode not in ACTION_DECODE_RULES:
+            raise ValueError(f"action_decode must be one of {ACTION_DECODE_RULES}, got {self.action_decode!r}")
         if not math.isclose(self.actions.accel_bins * self.actions.accel_step,
                             self.actions.accel_max - self.actions.accel_min):
             raise ValueError("acceleration range must be a whole number of steps")

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from .action_tokens import ActionTokenizer
+from .config import ACTION_DECODE_RULES
 from .layout import Layout, Tokens
 from .planner import Planner, block_mask
 from .vocab import TYPE_ACTION, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY
@@ -72,10 +73,18 @@ def _margin(logits: np.ndarray) -> float:
 
 
 def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], codes: np.ndarray,
-           forced: list[tuple[np.ndarray, np.ndarray]] | None = None) -> list[Decoded]:
+           forced: list[tuple[np.ndarray, np.ndarray]] | None = None,
+           action_rule: str | None = None) -> list[Decoded]:
     """Greedy decode of a batch; with `forced` = [(bev_tokens [T,M], action_tokens [T])] per row,
-    teacher-forced instead (the logits are those along the given tokens)."""
+    teacher-forced instead (the logits are those along the given tokens). BEV codes are the argmax;
+    action tokens follow `action_rule` (default: the configuration's `action_decode`), "argmax" or
+    "expected" (ActionTokenizer.expected_tokens). `min_margin` is the smallest top-2 logit gap of
+    the argmax picks and margin of the expected ones: under 1e-3, another backend's rounding may
+    legitimately pick another token."""
     cfg, voc = layout.cfg, layout.vocab
+    rule = action_rule or cfg.action_decode
+    if rule not in ACTION_DECODE_RULES:
+        raise ValueError(f"action_rule must be one of {ACTION_DECODE_RULES}, got {rule!r}")
     B, T, M = len(scenes), layout.T, layout.M
     L, nh, hd = cfg.n_layers, cfg.n_heads, cfg.head_dim
     pk = np.zeros((L, B, nh, 0, hd), np.float32)
@@ -126,10 +135,16 @@ def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], c
         hist_types, hist_steps = types, steps
         al = logits[:, 0, voc.action_start: voc.action_start + voc.n_actions]
         log_act[:, s - 1] = al
-        acts = al.argmax(-1) if forced is None else np.array([f[1][s - 1] for f in forced])
+        if forced is not None:
+            acts = np.array([f[1][s - 1] for f in forced])
+        elif rule == "expected":
+            acts, act_margin = tok.expected_tokens(al)
+        else:
+            acts = al.argmax(-1)
         out_act[:, s - 1] = acts
         for b in range(B):
-            margin[b] = min(margin[b], _margin(al[b]))
+            m = act_margin[b] if forced is None and rule == "expected" else _margin(al[b])
+            margin[b] = min(margin[b], m)
             prev_actions[b] = layout.action(s, int(acts[b]))
     return [Decoded(out_bev[b], out_act[b], log_bev[b], log_act[b], float(margin[b])) for b in range(B)]
 

@@ -111,6 +111,8 @@ def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra
         "actions": {"kappa_edges": a.kappa_edges(), "kappa_centers": a.kappa_centers(),
                     "accel_centers": a.accel_centers(), "accel_min": a.accel_min,
                     "accel_step": a.accel_step, "eps_speed": a.eps_speed},
+        # How a greedy plan picks its action tokens (config.ModelConfig.action_decode).
+        "decoding": {"action": cfg.action_decode},
         "model": {"n_layers": cfg.n_layers, "n_heads": cfg.n_heads, "d_model": cfg.d_model,
                   "head_dim": cfg.head_dim, "n_experts": cfg.n_experts, "expert_top_k": cfg.expert_top_k,
                   "d_expert": cfg.d_expert, "parameters": params,

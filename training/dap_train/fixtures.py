@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .action_tokens import ActionTokenizer, kappa_accel
-from .config import ActionSpec, ModelConfig
+from .config import ACTION_DECODE_RULES, ActionSpec, ModelConfig
 from .decode import TorchBackend, decode, encode_scene_codes
 from .export import export_model
 from .layout import Layout
@@ -34,7 +34,9 @@ FIXTURE_SEED_BASE = 1_000_000  # fixture scenes are held out from the training s
 
 
 def fixture_config() -> ModelConfig:
-    return ModelConfig(name="dap-fixture", version="0.1.0", actions=ActionSpec.legacy())
+    # The fixture model keeps the argmax rule, so that the server's parity is checked under both
+    # rules: argmax here, "expected" on dap-small.
+    return ModelConfig(name="dap-fixture", version="0.1.0", actions=ActionSpec.legacy(), action_decode="argmax")
 
 
 def scene_to_json(scene, scene_id: str, cfg: ModelConfig) -> dict:
@@ -124,22 +126,31 @@ def write_fixtures(cfg: ModelConfig, vq: VQVAE, planner: Planner, model_out: Pat
 def write_parity(cfg: ModelConfig, vq: VQVAE, planner: Planner, model_dir: Path, fixtures_out: Path,
                  scenes: list[tuple[str, object]]) -> None:
     """parity.json and parity_logits.f32 under `fixtures_out`: `scenes` ((id, decode.Scene)) with
-    the PyTorch reference decoder's greedy tokens and logits for the exported `model_dir`."""
+    the PyTorch reference decoder's greedy tokens and logits for the exported `model_dir`, under
+    the manifest's action rule (`decoding.action`; absent: argmax), and the tokens under the other
+    rule (`expected.other_rule`), which a request can ask for."""
     manifest = json.loads((model_dir / "manifest.json").read_text())
+    rule = manifest.get("decoding", {}).get("action", "argmax")
+    other = next(r for r in ACTION_DECODE_RULES if r != rule)
     lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
     fx = [s for _, s in scenes]
     codes = encode_scene_codes(vq, fx)
-    dec = decode(TorchBackend(planner), lay, tok, fx, codes)
+    dec = decode(TorchBackend(planner), lay, tok, fx, codes, action_rule=rule)
+    dec_other = decode(TorchBackend(planner), lay, tok, fx, codes, action_rule=other)
     fixtures_out.mkdir(parents=True, exist_ok=True)
     logits = bytearray()
     out = []
-    for i, ((sid, s), d) in enumerate(zip(scenes, dec)):
+    for i, ((sid, s), d, o) in enumerate(zip(scenes, dec, dec_other)):
         j = scene_to_json(s, sid, cfg)
         j["expected"] = {"history_codes": codes[i].tolist(), "bev_tokens": d.bev_tokens.tolist(),
-                         "action_tokens": d.action_tokens.tolist(), "min_margin": d.min_margin}
+                         "action_tokens": d.action_tokens.tolist(), "min_margin": d.min_margin,
+                         "action_rule": rule,
+                         "other_rule": {"action_rule": other, "bev_tokens": o.bev_tokens.tolist(),
+                                        "action_tokens": o.action_tokens.tolist(), "min_margin": o.min_margin}}
         out.append(j)
         logits += d.bev_logits.astype("<f4").tobytes() + d.action_logits.astype("<f4").tobytes()
-        print(f"{sid}: actions {d.action_tokens.tolist()} min top-2 margin {d.min_margin:.2e}")
+        print(f"{sid}: actions {d.action_tokens.tolist()} ({rule}, min margin {d.min_margin:.2e}); "
+              f"{other}: {o.action_tokens.tolist()} (min margin {o.min_margin:.2e})")
     (fixtures_out / "parity.json").write_text(json.dumps({
         "model_dir": str(model_dir.name), "planner_sha256": manifest["graphs"]["planner"]["sha256"],
         "logits_file": "parity_logits.f32",

@@ -133,3 +133,57 @@ def test_fit_future_does_not_accumulate_error_where_eq3_does():
         e_fit, e_eq3 = _fit_error(tok, v0, future, fit), _fit_error(tok, v0, future, eq3)
         assert e_fit <= e_eq3 + 1e-9
         assert e_fit < 0.5, (r, v0, acc, e_fit)
+
+
+def _grid_tokenizer():
+    return ActionTokenizer(ActionSpec(), DT)  # the centred grid of the shipped models
+
+
+def test_expected_token_is_the_quantised_mean_action():
+    tok = _grid_tokenizer()
+    rng = np.random.default_rng(3)
+    logits = rng.normal(0, 2, (64, tok.num_tokens)).astype(np.float32)
+    got, _ = tok.expected_tokens(logits)
+    for row, t in zip(logits, got):
+        p = np.exp(row.astype(np.float64) - row.max())
+        p /= p.sum()
+        k = sum(p[s] * tok.unpack(s)[0] for s in range(tok.num_tokens))
+        a = sum(p[s] * tok.unpack(s)[1] for s in range(tok.num_tokens))
+        assert t == tok.pack(k, a)
+    # Two equally likely modes, hard left braking and hard right accelerating: the mean is
+    # straight on at constant speed, a token with no mass, where argmax picks a mode.
+    left, right = tok.pack(-0.1, -3.0), tok.pack(0.1, 3.0)
+    two = np.full((1, tok.num_tokens), -1e4, np.float32)
+    two[0, [left, right]] = 0.0
+    t, m = tok.expected_tokens(two)
+    (k1, a1), (k2, a2) = tok.unpack(left), tok.unpack(right)
+    assert t[0] == tok.pack((k1 + k2) / 2, (a1 + a2) / 2) and t[0] not in (left, right)
+    assert abs(tok.unpack(int(t[0]))[0]) < 0.01 and abs(tok.unpack(int(t[0]))[1]) < 1.0
+    assert two[0].argmax() == left
+    # A certain distribution: its token, with an infinite margin.
+    one = np.full((1, tok.num_tokens), -1e4, np.float32)
+    one[0, right] = 0.0
+    t, m = tok.expected_tokens(one)
+    assert t[0] == right and m[0] > 1e3
+
+
+def test_expected_token_margin_bounds_what_a_logit_perturbation_can_change():
+    """A perturbation of every logit by less than the margin (max-norm) keeps the token; the margin
+    is what the parity checks use to tell a near tie from a real difference."""
+    tok = _grid_tokenizer()
+    rng = np.random.default_rng(11)
+    logits = rng.normal(0, 3, (400, tok.num_tokens))
+    tokens, margins = tok.expected_tokens(logits)
+    checked = 0
+    for row, t, m in zip(logits, tokens, margins):
+        if not np.isfinite(m) or m > 10:
+            continue
+        eps = 0.5 * m
+        for _ in range(5):
+            d = rng.choice([-eps, eps], tok.num_tokens)
+            assert tok.expected_tokens((row + d)[None])[0][0] == t
+        checked += 1
+        # A big enough push towards another bin does change it.
+    assert checked > 100
+    small = margins[np.isfinite(margins)].min()
+    assert small < 0.05, "no row near a bin edge: the bound was not exercised"

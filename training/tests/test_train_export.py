@@ -147,7 +147,20 @@ def test_committed_fixture_tokens_reproduce_in_pytorch_and_onnxruntime():
     onx = decode(OrtBackend(str(model_dir / "planner.onnx")), lay, tok, scenes, codes)
     for s, r, o in zip(fx["scenes"], ref, onx):
         want = s["expected"]
+        assert want["action_rule"] == cfg.action_decode == "argmax"
         assert r.action_tokens.tolist() == want["action_tokens"]
         assert r.bev_tokens.tolist() == want["bev_tokens"]
         assert o.action_tokens.tolist() == want["action_tokens"]
         assert o.bev_tokens.tolist() == want["bev_tokens"]
+    # The other rule, which a request can ask the server for.
+    other = fx["scenes"][0]["expected"]["other_rule"]["action_rule"]
+    assert other == "expected"
+    ref = decode(TorchBackend(pl), lay, tok, scenes, codes, action_rule=other)
+    onx = decode(OrtBackend(str(model_dir / "planner.onnx")), lay, tok, scenes, codes, action_rule=other)
+    differ = 0
+    for s, r, o in zip(fx["scenes"], ref, onx):
+        want = s["expected"]["other_rule"]
+        assert r.action_tokens.tolist() == want["action_tokens"] == o.action_tokens.tolist()
+        assert r.bev_tokens.tolist() == want["bev_tokens"] == o.bev_tokens.tolist()
+        differ += want["action_tokens"] != s["expected"]["action_tokens"]
+    assert differ > 0, "the two rules pick the same tokens on every fixture scene: the check would not tell them apart"

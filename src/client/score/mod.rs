@@ -15,6 +15,7 @@ use std::time::Duration;
 use serde_json::json;
 use tokio::sync::{mpsc, Mutex};
 
+use crate::proto::{ActionDecode, SamplingOptions};
 use crate::scene::{Scene, SceneReader};
 use balance::{Planner, RetryPolicy};
 use metrics::Pose;
@@ -31,6 +32,8 @@ pub struct Options {
     pub progress: bool,
     /// Render this many worst scenes (by L2 at 4 s) to OUT/render/.
     pub render: usize,
+    /// How the server picks the greedy plans' action tokens (recorded in the report).
+    pub action_decode: ActionDecode,
 }
 
 /// What the reader hands the workers.
@@ -107,7 +110,12 @@ fn poses(r: &crate::proto::PlanResponse) -> Vec<Pose> {
         .collect()
 }
 
-async fn work(mut planner: Planner, rx: Arc<Mutex<mpsc::Receiver<Item>>>, tx: mpsc::Sender<Done>) {
+async fn work(
+    mut planner: Planner,
+    rx: Arc<Mutex<mpsc::Receiver<Item>>>,
+    tx: mpsc::Sender<Done>,
+    sampling: Option<SamplingOptions>,
+) {
     loop {
         let item = {
             let mut guard = rx.lock().await;
@@ -116,7 +124,7 @@ async fn work(mut planner: Planner, rx: Arc<Mutex<mpsc::Receiver<Item>>>, tx: mp
         let out = match item {
             None => return,
             Some(Item::Failed { at, error }) => Done::Failed { at, error },
-            Some(Item::Scene { key, scene }) => match planner.plan(scene.to_request(None)).await {
+            Some(Item::Scene { key, scene }) => match planner.plan(scene.to_request(sampling.clone())).await {
                 Err(s) => Done::Failed { at: key, error: format!("{:?}: {}", s.code(), s.message()) },
                 Ok(a) => {
                     let pred = poses(&a.response);
@@ -174,7 +182,10 @@ pub fn peak_rss_kb() -> Option<u64> {
 pub async fn run(o: Options) -> Result<bool, String> {
     std::fs::create_dir_all(&o.out).map_err(|e| io_err(&o.out, e))?;
     let (csv_path, pred_path) = (o.out.join("scenes.csv"), o.out.join("predictions.jsonl"));
-    let mut report = Report::default();
+    let mut report = Report { action_decode: o.action_decode.as_str_name().to_string(), ..Report::default() };
+    // Default sampling (greedy) unless a rule is asked for.
+    let sampling = (o.action_decode != ActionDecode::ModelDefault)
+        .then(|| SamplingOptions { action_decode: o.action_decode as i32, ..Default::default() });
     let done = if o.resume { resume(&csv_path, &mut report)? } else { HashSet::new() };
     if !o.resume {
         for p in [&csv_path, &pred_path] {
@@ -203,7 +214,7 @@ pub async fn run(o: Options) -> Result<bool, String> {
     let reader = std::thread::spawn(move || read_all(paths, done, item_tx));
     let item_rx = Arc::new(Mutex::new(item_rx));
     for _ in 0..workers {
-        tokio::spawn(work(planner.clone(), item_rx.clone(), done_tx.clone()));
+        tokio::spawn(work(planner.clone(), item_rx.clone(), done_tx.clone(), sampling.clone()));
     }
     drop(done_tx);
     let mut worst: Vec<(f64, String)> = Vec::new();

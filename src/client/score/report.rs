@@ -162,6 +162,8 @@ pub struct Report {
     pub latencies: Vec<f64>,
     pub keys: Vec<String>,
     pub failures: Vec<Value>,
+    /// The request's `sampling.action_decode` (ACTION_DECODE_MODEL_DEFAULT: the model's rule).
+    pub action_decode: String,
 }
 
 pub fn command_name(c: i32) -> String {
@@ -195,6 +197,7 @@ impl Report {
         let ms = |q: f64| if lat.is_empty() { Value::Null } else { json!(percentile(&lat, q) * 1e3) };
         json!({
             "scored": self.keys.len(),
+            "action_decode": self.action_decode,
             "failed": self.failures.len(),
             "overall": self.overall.json(),
             "by_command": groups(&self.by_command),
@@ -228,9 +231,10 @@ impl Report {
         ];
         let mut s = String::from("# Open-loop score\n\n");
         s += &format!(
-            "Scored {} scenes, {} failed. Definitions: docs/SCORING.md.\n\n",
+            "Scored {} scenes, {} failed; greedy plans, action tokens by {}. Definitions: docs/SCORING.md.\n\n",
             self.keys.len(),
-            self.failures.len()
+            self.failures.len(),
+            self.action_decode
         );
         s += &format!("| group | {} |\n|{}\n", cols.join(" | "), "---|".repeat(cols.len() + 1));
         let mut line = |name: &str, a: &Agg| {
