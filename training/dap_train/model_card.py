@@ -18,6 +18,9 @@ from pathlib import Path
 
 LABELS = {"constant_velocity": "constant velocity", "traj_only": "DAP traj-only (no BEV loss)",
           "bc": "DAP BC (Stage I)", "sac_bc": "DAP SAC-BC (Stage II)"}
+RULE_TEXT = {"expected": "each action token the token of the mean (κ, a) under its step's distribution "
+                         "(the `expected` rule)",
+             "argmax": "each action token the most likely one (the `argmax` rule)"}
 COLUMNS = [("l2_1s", "L2@1s"), ("l2_2s", "L2@2s"), ("l2_3s", "L2@3s"), ("l2_4s", "L2@4s"),
            ("l2_avg_1s", "avg@1s"), ("l2_avg_2s", "avg@2s"), ("l2_avg_3s", "avg@3s"), ("l2_avg_4s", "avg@4s"),
            ("ade", "ADE"), ("fde", "FDE")]
@@ -98,6 +101,8 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     ol = card["open_loop"]
     order = ["constant_velocity"] + [v for v in ("traj_only", "bc", "sac_bc") if v in ol]
     shipped = card.get("shipped", "sac_bc")
+    # A record without the key predates the rule: its rows are argmax decodes.
+    rule = card.get("action_decode", "argmax")
     cv4, dap4 = ol["constant_velocity"]["l2_4s"], ol[shipped]["l2_4s"]
     wall = card.get("wall_s", {})
     lines = [f"# {man['name']} {man['version']}", ""]
@@ -158,7 +163,8 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     lines += ["## Open-loop metrics", ""]
     lines += [f"`{card['eval_split']}` split, {card['eval_scenes']:,} scenes; metres for L2/ADE/FDE (`L2@h` at the "
               "step, `avg@h` the ST-P3 mean up to h); the definitions are in `dap_train/eval/open_loop.py`. "
-              "Planner rows are the greedy decode in PyTorch, before post-tuning.", ""]
+              "Planner rows are the greedy decode in PyTorch, before post-tuning, with "
+              + RULE_TEXT[rule] + " (the manifest's `decoding.action`, which the server follows).", ""]
     lines += [metrics_table(ol, order), ""]
     gain = 1 - dap4 / cv4 if cv4 else float("nan")
     lines += [f"L2 at 4 s: {dap4:.2f} m against {cv4:.2f} m for constant velocity, "
@@ -167,6 +173,15 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     ft = family_table(ol, order)
     if ft:
         lines += ["Per scenario family:", "", ft, ""]
+    other = card.get("open_loop_other_rule")
+    if other and other.get("metrics"):
+        om = {"constant_velocity": ol["constant_velocity"], **other["metrics"]}
+        lines += [f"The same planners with {RULE_TEXT[other['action_decode']]} (a request's "
+                  f"`sampling.action_decode`, `dap-cli score --action-decode {other['action_decode']}`):", "",
+                  metrics_table(om, order), ""]
+        oft = family_table(om, order)
+        if oft:
+            lines += [oft.split("\n\nScenes per family")[0], ""]
     if latency and latency.exists():
         b = json.loads(latency.read_text())
         lat = b.get("latency_ms", {})

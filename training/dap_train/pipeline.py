@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from .action_tokens import ActionTokenizer
-from .config import ActionSpec, ModelConfig, RasterSpec, paper_scale
+from .config import ACTION_DECODE_RULES, ActionSpec, ModelConfig, RasterSpec, paper_scale
 from .decode import OrtBackend, TorchBackend, decode, encode_scene_codes
 from .eval.open_loop import evaluate_baseline, evaluate_planner
 from .export import export_model
@@ -313,6 +313,11 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
 
     metrics = {"constant_velocity": evaluate_baseline(test)}
+    # Each planner is also scored under the other action rule (config.ModelConfig.action_decode),
+    # which a request can ask the server for.
+    other_rule = next(r for r in ACTION_DECODE_RULES if r != cfg.action_decode)
+    other_cfg = replace(cfg, action_decode=other_rule)
+    other_metrics: dict[str, dict] = {}
     losses: dict[str, dict] = dict(earlier["final_losses"]) if earlier else {}
     losses.pop("sac_bc", None)
     critics = None
@@ -335,6 +340,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             t = lap(f"train_{v}_tail", t)
         pl = planners[v]
         metrics[v] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
+        other_metrics[v] = evaluate_planner(other_cfg, vq, TorchBackend(pl), test)
         t = lap(f"eval_{v}", t)
     if "sac_bc" in variants:
         pl = Planner(cfg)
@@ -345,6 +351,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         t = lap("train_sac_bc", t)
         planners["sac_bc"] = pl
         metrics["sac_bc"] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
+        other_metrics["sac_bc"] = evaluate_planner(other_cfg, vq, TorchBackend(pl), test)
         t = lap("eval_sac_bc", t)
     shipped = "sac_bc" if "sac_bc" in planners else list(planners)[-1]
     planner = planners[shipped]
@@ -380,6 +387,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     t = lap("export", t)
     card["parity"] = check_parity(cfg, vq, planner, out, test[: preset.parity_scenes])
     card["open_loop"] = metrics
+    card["action_decode"] = cfg.action_decode
+    card["open_loop_other_rule"] = {"action_decode": other_rule, "metrics": other_metrics}
     lap("parity", t)
     card["wall_s"] = wall
     card["elapsed_s"] = round(time.time() - t0, 1)

@@ -44,6 +44,11 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     for name in ("constant_velocity", "traj_only", "bc", "sac_bc"):
         assert np.isfinite(ol[name]["ade"]) and "l2_avg" in ol[name] and "collision_rate" in ol[name]
     assert 0.0 <= ol["sac_bc"]["bev_token_acc"] <= 1.0
+    # The action rule: the manifest names it, and every planner is scored under both rules.
+    assert man["decoding"] == {"action": "expected"} and card["action_decode"] == "expected"
+    other = card["open_loop_other_rule"]
+    assert other["action_decode"] == "argmax" and set(other["metrics"]) == {"traj_only", "bc", "sac_bc"}
+    assert all(np.isfinite(m["l2_4s"]) for m in other["metrics"].values())
     for k in ("critic", "actor", "bc", "cql"):
         assert np.isfinite(card["sac_bc_final_losses"][k])
     # The model card is rendered from the run's record.
@@ -53,6 +58,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     text = (out / "MODEL_CARD.md").read_text()
     assert "| constant velocity |" in text and "DAP traj-only" in text and "L2@4s" in text
     assert f"{card['train_scenes']:,} training scenes" in text
+    assert "(the `expected` rule)" in text and "(the `argmax` rule)" in text
     cfg, vq, pl = load_model(out)
     assert cfg.name == "dap-tiny" and cfg.horizon_steps == 8
     # The evaluation command on the saved model.
