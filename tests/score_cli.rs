@@ -121,3 +121,40 @@ async fn score_balances_survives_a_dead_server_and_reports_bad_files() {
         Command::new(env!("CARGO_BIN_EXE_dap-cli")).args(["score", "--scenes", &path]).stderr(Stdio::null()).status();
     assert_eq!(st.expect("run").code(), Some(2));
 }
+
+fn predictions(out: &Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(out.join("predictions.jsonl")).expect("predictions.jsonl");
+    let mut rows: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).expect("json line")).collect();
+    rows.sort_by(|a, b| a["key"].as_str().cmp(&b["key"].as_str()));
+    rows
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn score_asks_for_the_action_rule_and_records_it() {
+    // The fixture model's own rule is argmax: asking for argmax plans the same, asking for
+    // expected plans differently on some scene, and each report says what was asked for.
+    let s = start(&model_dir(), &[]).await;
+    let path = shard();
+    let mut runs = Vec::new();
+    for rule in [None, Some("argmax"), Some("expected")] {
+        let out = TempDir::new("score-rule");
+        let mut c = score_cmd(&[&s], &[path.clone()], 2, out.path());
+        if let Some(r) = rule {
+            c.args(["--action-decode", r]);
+        }
+        assert_eq!(c.status().expect("run dap-cli").code(), Some(0));
+        let r = report(out.path());
+        assert_eq!(r["scored"], 8);
+        let want = match rule {
+            None => "ACTION_DECODE_MODEL_DEFAULT",
+            Some("argmax") => "ACTION_DECODE_ARGMAX",
+            _ => "ACTION_DECODE_EXPECTED",
+        };
+        assert_eq!(r["action_decode"], want);
+        let md = std::fs::read_to_string(out.path().join("report.md")).expect("report.md");
+        assert!(md.contains(want), "{md}");
+        runs.push(predictions(out.path()));
+    }
+    assert_eq!(runs[0], runs[1], "the model's rule is argmax");
+    assert_ne!(runs[0], runs[2], "the expected rule plans differently on some scene");
+}
