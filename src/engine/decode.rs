@@ -277,7 +277,11 @@ impl Cohort {
                     Some(f) => f.actions.get(s - 1).copied().unwrap_or(0),
                     None if row.sampler.is_greedy() && row.sampler.action_rule(rule) == ActionRule::Expected => {
                         tok.expected_token(l).ok_or_else(|| {
-                            format!("planner: {} action logits at step {s} do not fit the action grid", l.len())
+                            format!(
+                                "planner: the action logits of step {s} are not {} finite values (got {})",
+                                tok.num_tokens(),
+                                l.len()
+                            )
                         })?
                     }
                     None => row.sampler.pick(l) as u32,
