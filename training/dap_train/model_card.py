@@ -165,6 +165,10 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
               "step, `avg@h` the ST-P3 mean up to h); the definitions are in `dap_train/eval/open_loop.py`. "
               "Planner rows are the greedy decode in PyTorch, before post-tuning, with "
               + RULE_TEXT[rule] + " (the manifest's `decoding.action`, which the server follows).", ""]
+    if card.get("rescored"):
+        lines += [f"These rows were scored again on the same weights with `python -m dap_train.pipeline --data "
+                  f"{card['data']} --out ../models/{man['name']} --rescore` "
+                  f"({card['rescored']['wall_s'] / 60:.1f} min), after the action rule was added.", ""]
     lines += [metrics_table(ol, order), ""]
     gain = 1 - dap4 / cv4 if cv4 else float("nan")
     lines += [f"L2 at 4 s: {dap4:.2f} m against {cv4:.2f} m for constant velocity, "

@@ -397,6 +397,58 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     return card
 
 
+def _with_decoding(manifest: dict, rule: str) -> dict:
+    """`manifest` with `decoding.action` = `rule`, in the place export_model writes it."""
+    out = {}
+    for k, v in manifest.items():
+        if k == "decoding":
+            continue
+        out[k] = v
+        if k == "actions":
+            out["decoding"] = {"action": rule}
+    return out
+
+
+def rescore(data: Path, out: Path, log=print) -> dict:
+    """Scores a finished run's planners again (out/checkpoint.pt: the shipped planner and its
+    Stage-I variants, the same weights) on the same split and number of scenes, under both
+    action rules, and rewrites its training.json record and the `decoding.action` of its
+    manifests (the graphs stay as they are). For a change of the evaluation or of the decoding
+    that needs no training."""
+    t0 = time.time()
+    card_path = out / "training.json"
+    try:
+        card = json.loads(card_path.read_text())
+        ck, cfg, vq = _checkpoint(out)
+    except (OSError, ValueError, RuntimeError, KeyError) as e:
+        raise SystemExit(f"{out}: cannot read the run to rescore (training.json, checkpoint.pt): {e}") from e
+    test = _read_split(data, card["eval_split"], card["eval_scenes"])
+    if len(test) != card["eval_scenes"]:
+        raise SystemExit(f"{data}: {len(test)} {card['eval_split']} scenes, the run was scored on {card['eval_scenes']}")
+    stage1 = ck.get("stage1") or {}
+    planners = {v: _planner(cfg, stage1[v]) for v in card["variants"] if v != card["shipped"] and v in stage1}
+    planners[card["shipped"]] = _planner(cfg, ck["planner"])
+    missing = [v for v in card["variants"] if v not in planners]
+    if missing:
+        raise SystemExit(f"{out / 'checkpoint.pt'}: no weights for {missing}")
+    other_rule = next(r for r in ACTION_DECODE_RULES if r != cfg.action_decode)
+    other_cfg = replace(cfg, action_decode=other_rule)
+    metrics, other = {"constant_velocity": evaluate_baseline(test)}, {}
+    for v in card["variants"]:
+        metrics[v] = evaluate_planner(cfg, vq, TorchBackend(planners[v]), test)
+        other[v] = evaluate_planner(other_cfg, vq, TorchBackend(planners[v]), test)
+        log(f"[{v}] L2@4s {metrics[v]['l2_4s']:.2f} m ({cfg.action_decode}), {other[v]['l2_4s']:.2f} m ({other_rule})")
+    card["open_loop"] = metrics
+    card["action_decode"] = cfg.action_decode
+    card["open_loop_other_rule"] = {"action_decode": other_rule, "metrics": other}
+    card["rescored"] = {"wall_s": round(time.time() - t0, 1)}
+    card_path.write_text(json.dumps(card, indent=1) + "\n")
+    for m in [out / "manifest.json", *sorted((out / "ablations").glob("*/manifest.json"))]:
+        m.write_text(json.dumps(_with_decoding(json.loads(m.read_text()), cfg.action_decode), indent=2) + "\n")
+    log(f"rescored {out} in {card['rescored']['wall_s']} s")
+    return card
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, required=True)
@@ -419,9 +471,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--stage1-from", type=Path, default=None,
                     help="an earlier run's output folder: reuse its VQ-VAE and Stage-I planners, train Stage II")
+    ap.add_argument("--rescore", action="store_true",
+                    help="score the finished run in --out again (both action rules, the same weights) and "
+                         "update its record and manifests, without training")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
+    if a.rescore:
+        rescore(a.data, a.out)
+        return
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
                                        "eval_scenes", "ss_warmup", "ss_full", "bc_tail_lr") if getattr(a, k) is not None}
     if a.bf16 is not None:

@@ -69,6 +69,26 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["planner"]["scenes"] == 3 and np.isfinite(res["planner"]["ade"])
     assert set(res) == {"constant_velocity", "planner"}
+    # --rescore: the same weights scored again give the same record, and the manifests get
+    # their rule back (here removed, as in a manifest written before the rule existed).
+    saved = json.loads((out / "training.json").read_text())
+    for p in [out / "manifest.json", out / "ablations" / "bc" / "manifest.json"]:
+        m = json.loads(p.read_text())
+        del m["decoding"]
+        p.write_text(json.dumps(m))
+    card = dict(saved, open_loop={}, open_loop_other_rule=None)
+    (out / "training.json").write_text(json.dumps(card))
+    main(["--data", str(data), "--out", str(out), "--rescore"])
+    again = json.loads((out / "training.json").read_text())
+    assert again["open_loop"] == saved["open_loop"]
+    assert again["open_loop_other_rule"] == saved["open_loop_other_rule"]
+    assert again["rescored"]["wall_s"] >= 0
+    for p in [out / "manifest.json", out / "ablations" / "bc" / "manifest.json"]:
+        m = json.loads(p.read_text())
+        assert m["decoding"] == {"action": "expected"} and list(m).index("decoding") == list(m).index("actions") + 1
+    model_card.main([str(out)])
+    assert "--rescore" in (out / "MODEL_CARD.md").read_text()
+    capsys.readouterr()
     # The steering diagnostics on the saved model, and on its BC ablation's graph.
     from dap_train.eval import steering
 
