@@ -64,6 +64,9 @@ enum Cmd {
         /// Write the summary as JSON to this file ("-" for standard output).
         #[arg(long)]
         json: Option<String>,
+        /// How the greedy plans pick their action tokens (default: the model's rule).
+        #[arg(long, value_enum, default_value_t = Decode::Model)]
+        action_decode: Decode,
     },
     /// Plans every scene of some scene shards, balanced over every --server, and scores the
     /// plans against the ground truth (docs/SCORING.md): report.json, report.md, scenes.csv and
@@ -222,7 +225,7 @@ async fn run(cli: Cli) -> Result<bool, String> {
             }
             println!("SERVING");
         }
-        Cmd::Bench { server, scenes, requests, concurrency, warmup, rate, arrival_seed, json } => {
+        Cmd::Bench { server, scenes, requests, concurrency, warmup, rate, arrival_seed, json, action_decode } => {
             let load = match rate {
                 Some(r) if r.is_finite() && r > 0.0 => {
                     dap::client::bench::Load::Poisson { rate: r, seed: arrival_seed }
@@ -230,7 +233,9 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 Some(r) => return Err(format!("--rate: expected a positive number, got {r}")),
                 None => dap::client::bench::Load::Closed { clients: concurrency.max(1) },
             };
-            let summary = dap::client::bench::run(&server, &scenes, requests, load, warmup).await?;
+            let sampling = matches!(action_decode, Decode::Argmax | Decode::Expected)
+                .then(|| SamplingOptions { action_decode: action_decode.proto() as i32, ..Default::default() });
+            let summary = dap::client::bench::run(&server, &scenes, requests, load, warmup, sampling).await?;
             println!("{}", summary.text());
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?;

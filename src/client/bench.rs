@@ -104,8 +104,19 @@ async fn one(c: &mut PlannerClient<tonic::transport::Channel>, req: PlanRequest,
     }
 }
 
-pub async fn run(server: &str, scenes: &str, requests: usize, load: Load, warmup: usize) -> Result<Summary, String> {
-    let reqs: Vec<PlanRequest> = crate::client::read_requests(scenes)?;
+/// `sampling`, when given, replaces every request's sampling options.
+pub async fn run(
+    server: &str,
+    scenes: &str,
+    requests: usize,
+    load: Load,
+    warmup: usize,
+    sampling: Option<crate::proto::SamplingOptions>,
+) -> Result<Summary, String> {
+    let mut reqs: Vec<PlanRequest> = crate::client::read_requests(scenes)?;
+    if let Some(s) = sampling {
+        reqs.iter_mut().for_each(|r| r.sampling = Some(s.clone()));
+    }
     if reqs.is_empty() {
         return Err(format!("{scenes}: no scenes"));
     }
