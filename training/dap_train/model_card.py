@@ -93,6 +93,11 @@ def _warmup_text(critic_warmup) -> str:
     return f" (its first {100 * critic_warmup:.0f}% train the critics and the BC term with the actor term off)"
 
 
+def _default_ship(card: dict) -> str:
+    variants = card.get("variants", ["bc", "sac_bc"])
+    return "sac_bc" if "sac_bc" in variants else variants[-1]
+
+
 def render(out: Path, latency: Path | None = None, closed_loop: Path | None = None, data_info: Path | None = None,
            notes: Path | None = None) -> str:
     card = json.loads((out / "training.json").read_text())
@@ -133,6 +138,7 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
               if card.get("bc_tail_steps") else "")
            + (" --bf16" if card.get("bf16") else " --no-bf16")
            + "".join(f" --sac {k}={v}" for k, v in _sac_overrides(card).items())
+           + (f" --ship {shipped}" if shipped != _default_ship(card) else "")
            + f" --threads {card.get('threads', 2)}")
     lines += ["```sh", "cd training", cmd, "```", ""]
     if card.get("stage1_from"):
@@ -165,6 +171,11 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
               "step, `avg@h` the ST-P3 mean up to h); the definitions are in `dap_train/eval/open_loop.py`. "
               "Planner rows are the greedy decode in PyTorch, before post-tuning, with "
               + RULE_TEXT[rule] + " (the manifest's `decoding.action`, which the server follows).", ""]
+    if card.get("reshipped"):
+        r = card["reshipped"]
+        lines += [f"The run shipped {LABELS.get(r['from'], r['from'])} at first; `--rescore --ship {r['to']}` made "
+                  f"{LABELS.get(r['to'], r['to'])} the model (the same weights, exported again), and "
+                  f"{LABELS.get(r['from'], r['from'])} is in `ablations/{r['from']}/`.", ""]
     if card.get("rescored"):
         lines += [f"These rows were scored again on the same weights with `python -m dap_train.pipeline --data "
                   f"{card['data']} --out ../models/{man['name']} --rescore` "

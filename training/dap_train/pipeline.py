@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -242,9 +243,29 @@ def sac_config(pairs: list[str]) -> SACBCConfig:
 _EARLIER_DEFAULTS = {"ss_full": 1.0, "bf16": False}
 
 
+def _run_checkpoint(cfg: ModelConfig, vq: VQVAE, planners: dict, shipped: str) -> dict:
+    """checkpoint.pt of a run: the shipped planner, and every variant's weights."""
+    return {"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planners[shipped].state_dict(),
+            "variant": shipped,
+            # Every Stage-I planner, so that Stage II can be trained again on them (--stage1-from).
+            "stage1": {v: p.state_dict() for v, p in planners.items() if v != "sac_bc"},
+            "variants": {v: p.state_dict() for v, p in planners.items()}}
+
+
+def _export_all(cfg: ModelConfig, vq: VQVAE, planners: dict, shipped: str, out: Path, info: dict) -> None:
+    """The shipped variant's graphs and manifest to `out`, every other variant's to
+    out/ablations/<variant>/ (named <name>-<variant>)."""
+    export_model(cfg, vq, planners[shipped], out, extra={"training": {**info, "variant": shipped}})
+    shutil.rmtree(out / "ablations" / shipped, ignore_errors=True)
+    for v, pl in planners.items():
+        if v != shipped:
+            vcfg = replace(cfg, name=f"{cfg.name}-{v.replace('_', '-')}")
+            export_model(vcfg, vq, pl, out / "ablations" / v, extra={"training": {**info, "variant": v}})
+
+
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
         steps: dict | None = None, log=print, stage1_from: Path | None = None,
-        sac: SACBCConfig | None = None) -> dict:
+        sac: SACBCConfig | None = None, ship: str | None = None) -> dict:
     """Trains `variants` on the same data and step budget, evaluates each (and constant velocity)
     on the test split, and exports the last Stage-I/II variant (sac_bc when trained) to `out`;
     the others go to out/ablations/<variant>/ (graphs and manifest).
@@ -260,6 +281,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         raise SystemExit(f"unknown variants {sorted(unknown)}; expected some of {list(VARIANTS)}")
     if "sac_bc" in variants and "bc" not in variants:
         raise SystemExit("sac_bc fine-tunes the bc planner: train bc too")
+    if ship is not None and ship not in variants:
+        raise SystemExit(f"--ship {ship}: not one of the variants trained ({','.join(variants)})")
     try:
         check_schedule(preset.ss_warmup, preset.ss_full)
     except ValueError as e:
@@ -353,13 +376,11 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         metrics["sac_bc"] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
         other_metrics["sac_bc"] = evaluate_planner(other_cfg, vq, TorchBackend(pl), test)
         t = lap("eval_sac_bc", t)
-    shipped = "sac_bc" if "sac_bc" in planners else list(planners)[-1]
+    shipped = ship or ("sac_bc" if "sac_bc" in planners else list(planners)[-1])
     planner = planners[shipped]
 
     out.mkdir(parents=True, exist_ok=True)
-    ck = {"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planner.state_dict(), "variant": shipped,
-          # Every Stage-I planner, so that Stage II can be trained again on them (--stage1-from).
-          "stage1": {v: p.state_dict() for v, p in planners.items() if v != "sac_bc"}}
+    ck = _run_checkpoint(cfg, vq, planners, shipped)
     if critics is not None:
         ck["critics"] = critics.state_dict()
     torch.save(ck, out / "checkpoint.pt")
@@ -378,12 +399,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup", "ss_full", "bf16"):
             card[k] = earlier.get(k, _EARLIER_DEFAULTS.get(k, card[k]))
         card["stage1_elapsed_s"] = earlier.get("elapsed_s")
-    info = {k: card[k] for k in ("preset", "train_scenes", "seed")}
-    export_model(cfg, vq, planner, out, extra={"training": {**info, "variant": shipped}})
-    for v, pl in planners.items():
-        if v != shipped:
-            vcfg = replace(cfg, name=f"{cfg.name}-{v.replace('_', '-')}")
-            export_model(vcfg, vq, pl, out / "ablations" / v, extra={"training": {**info, "variant": v}})
+    _export_all(cfg, vq, planners, shipped, out, {k: card[k] for k in ("preset", "train_scenes", "seed")})
     t = lap("export", t)
     card["parity"] = check_parity(cfg, vq, planner, out, test[: preset.parity_scenes])
     card["open_loop"] = metrics
@@ -409,12 +425,14 @@ def _with_decoding(manifest: dict, rule: str) -> dict:
     return out
 
 
-def rescore(data: Path, out: Path, log=print) -> dict:
+def rescore(data: Path, out: Path, log=print, ship: str | None = None) -> dict:
     """Scores a finished run's planners again (out/checkpoint.pt: the shipped planner and its
     Stage-I variants, the same weights) on the same split and number of scenes, under both
     action rules, and rewrites its training.json record and the `decoding.action` of its
     manifests (the graphs stay as they are). For a change of the evaluation or of the decoding
-    that needs no training."""
+    that needs no training. With `ship` another variant than the run's becomes the shipped one:
+    every variant is exported again (the shipped one to `out`, the others to out/ablations/),
+    the parity check runs on it, and the checkpoint records it."""
     t0 = time.time()
     card_path = out / "training.json"
     try:
@@ -425,12 +443,14 @@ def rescore(data: Path, out: Path, log=print) -> dict:
     test = _read_split(data, card["eval_split"], card["eval_scenes"])
     if len(test) != card["eval_scenes"]:
         raise SystemExit(f"{data}: {len(test)} {card['eval_split']} scenes, the run was scored on {card['eval_scenes']}")
-    stage1 = ck.get("stage1") or {}
-    planners = {v: _planner(cfg, stage1[v]) for v in card["variants"] if v != card["shipped"] and v in stage1}
-    planners[card["shipped"]] = _planner(cfg, ck["planner"])
-    missing = [v for v in card["variants"] if v not in planners]
+    # Checkpoints written before `variants` existed hold the shipped planner and the Stage-I ones.
+    weights = ck.get("variants") or {**(ck.get("stage1") or {}), card["shipped"]: ck["planner"]}
+    missing = [v for v in card["variants"] if v not in weights]
     if missing:
         raise SystemExit(f"{out / 'checkpoint.pt'}: no weights for {missing}")
+    if ship is not None and ship not in card["variants"]:
+        raise SystemExit(f"--ship {ship}: not one of the run's variants ({','.join(card['variants'])})")
+    planners = {v: _planner(cfg, weights[v]) for v in card["variants"]}
     other_rule = next(r for r in ACTION_DECODE_RULES if r != cfg.action_decode)
     other_cfg = replace(cfg, action_decode=other_rule)
     metrics, other = {"constant_velocity": evaluate_baseline(test)}, {}
@@ -441,6 +461,17 @@ def rescore(data: Path, out: Path, log=print) -> dict:
     card["open_loop"] = metrics
     card["action_decode"] = cfg.action_decode
     card["open_loop_other_rule"] = {"action_decode": other_rule, "metrics": other}
+    if ship is not None and ship != card["shipped"]:
+        log(f"shipping {ship} in place of {card['shipped']}: exporting every variant again")
+        critics = ck.get("critics")
+        ck = _run_checkpoint(cfg, vq, planners, ship)
+        if critics is not None:
+            ck["critics"] = critics
+        torch.save(ck, out / "checkpoint.pt")
+        _export_all(cfg, vq, planners, ship, out, {k: card[k] for k in ("preset", "train_scenes", "seed")})
+        card["reshipped"] = {"from": card["shipped"], "to": ship}
+        card["shipped"] = ship
+        card["parity"] = check_parity(cfg, vq, planners[ship], out, test[: PRESETS[card["preset"]].parity_scenes])
     card["rescored"] = {"wall_s": round(time.time() - t0, 1)}
     card_path.write_text(json.dumps(card, indent=1) + "\n")
     for m in [out / "manifest.json", *sorted((out / "ablations").glob("*/manifest.json"))]:
@@ -471,6 +502,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--stage1-from", type=Path, default=None,
                     help="an earlier run's output folder: reuse its VQ-VAE and Stage-I planners, train Stage II")
+    ap.add_argument("--ship", choices=VARIANTS, default=None,
+                    help="the variant exported as the model (default: sac_bc when trained); the others go to "
+                         "OUT/ablations/. With --rescore: make another variant of the finished run the model")
     ap.add_argument("--rescore", action="store_true",
                     help="score the finished run in --out again (both action rules, the same weights) and "
                          "update its record and manifests, without training")
@@ -478,14 +512,14 @@ def main(argv: list[str] | None = None) -> None:
     if a.threads:
         torch.set_num_threads(a.threads)
     if a.rescore:
-        rescore(a.data, a.out)
+        rescore(a.data, a.out, ship=a.ship)
         return
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
                                        "eval_scenes", "ss_warmup", "ss_full", "bc_tail_lr") if getattr(a, k) is not None}
     if a.bf16 is not None:
         over["bf16"] = a.bf16
     run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over, stage1_from=a.stage1_from,
-        sac=sac_config(a.sac))
+        sac=sac_config(a.sac), ship=a.ship)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 import json
 
 import numpy as np
+import torch
 
 from dap_train.config import ModelConfig
 from dap_train.data.episode import generate_episode
@@ -88,11 +89,26 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
         assert m["decoding"] == {"action": "expected"} and list(m).index("decoding") == list(m).index("actions") + 1
     model_card.main([str(out)])
     assert "--rescore" in (out / "MODEL_CARD.md").read_text()
+    # --rescore --ship bc: BC becomes the model, SAC-BC an ablation; the scores stay the same.
+    main(["--data", str(data), "--out", str(out), "--rescore", "--ship", "bc"])
+    shipped = json.loads((out / "training.json").read_text())
+    assert shipped["shipped"] == "bc" and shipped["reshipped"] == {"from": "sac_bc", "to": "bc"}
+    assert shipped["open_loop"] == saved["open_loop"]
+    assert shipped["parity"]["equal"] + shipped["parity"]["near_ties"] == 2
+    assert json.loads((out / "manifest.json").read_text())["training"]["variant"] == "bc"
+    assert json.loads((out / "ablations" / "sac_bc" / "manifest.json").read_text())["training"]["variant"] == "sac_bc"
+    assert not (out / "ablations" / "bc").exists()
+    cfg2, _, pl2 = load_model(out)
+    ref = {k: v for k, v in torch.load(out / "checkpoint.pt", weights_only=True)["variants"]["bc"].items()}
+    assert all(torch.equal(v, ref[k]) for k, v in pl2.state_dict().items())
+    model_card.main([str(out)])
+    text = (out / "MODEL_CARD.md").read_text()
+    assert "--ship bc" in text and "`ablations/sac_bc/`" in text
     capsys.readouterr()
-    # The steering diagnostics on the saved model, and on its BC ablation's graph.
+    # The steering diagnostics on the saved model, and on its SAC-BC ablation's graph.
     from dap_train.eval import steering
 
-    for extra in ([], ["--graph", str(out / "ablations" / "bc" / "planner.onnx")]):
+    for extra in ([], ["--graph", str(out / "ablations" / "sac_bc" / "planner.onnx")]):
         steering.main(["--data", str(data), "--model", str(out), "--limit", "3", *extra])
         st = json.loads(capsys.readouterr().out)
         assert st["all"]["scenes"] == 3 and st["all"]["steps"] == 3 * 8
