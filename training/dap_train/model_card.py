@@ -18,9 +18,9 @@ from pathlib import Path
 
 LABELS = {"constant_velocity": "constant velocity", "traj_only": "DAP traj-only (no BEV loss)",
           "bc": "DAP BC (Stage I)", "sac_bc": "DAP SAC-BC (Stage II)"}
-RULE_TEXT = {"expected": "each action token the token of the mean (κ, a) under its step's distribution "
-                         "(the `expected` rule)",
-             "argmax": "each action token the most likely one (the `argmax` rule)"}
+RULE_TEXT = {"expected": "the `expected` rule, each action token the token of the mean (κ, a) under its step's "
+                         "distribution",
+             "argmax": "the `argmax` rule, each action token the most likely one"}
 COLUMNS = [("l2_1s", "L2@1s"), ("l2_2s", "L2@2s"), ("l2_3s", "L2@3s"), ("l2_4s", "L2@4s"),
            ("l2_avg_1s", "avg@1s"), ("l2_avg_2s", "avg@2s"), ("l2_avg_3s", "avg@3s"), ("l2_avg_4s", "avg@4s"),
            ("ade", "ADE"), ("fde", "FDE")]
@@ -169,8 +169,8 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     lines += ["## Open-loop metrics", ""]
     lines += [f"`{card['eval_split']}` split, {card['eval_scenes']:,} scenes; metres for L2/ADE/FDE (`L2@h` at the "
               "step, `avg@h` the ST-P3 mean up to h); the definitions are in `dap_train/eval/open_loop.py`. "
-              "Planner rows are the greedy decode in PyTorch, before post-tuning, with "
-              + RULE_TEXT[rule] + " (the manifest's `decoding.action`, which the server follows).", ""]
+              "Planner rows are the greedy decode in PyTorch, before post-tuning, under "
+              + RULE_TEXT[rule] + "; it is the manifest's `decoding.action`, which the server follows.", ""]
     if card.get("reshipped"):
         r = card["reshipped"]
         lines += [f"The run shipped {LABELS.get(r['from'], r['from'])} at first; `--rescore --ship {r['to']}` made "
@@ -191,8 +191,8 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     other = card.get("open_loop_other_rule")
     if other and other.get("metrics"):
         om = {"constant_velocity": ol["constant_velocity"], **other["metrics"]}
-        lines += [f"The same planners with {RULE_TEXT[other['action_decode']]} (a request's "
-                  f"`sampling.action_decode`, `dap-cli score --action-decode {other['action_decode']}`):", "",
+        lines += [f"The same planners under {RULE_TEXT[other['action_decode']]}; a request asks for it with "
+                  f"`sampling.action_decode` (`dap-cli score --action-decode {other['action_decode']}`):", "",
                   metrics_table(om, order), ""]
         oft = family_table(om, order)
         if oft:

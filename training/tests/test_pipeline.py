@@ -59,7 +59,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     text = (out / "MODEL_CARD.md").read_text()
     assert "| constant velocity |" in text and "DAP traj-only" in text and "L2@4s" in text
     assert f"{card['train_scenes']:,} training scenes" in text
-    assert "(the `expected` rule)" in text and "(the `argmax` rule)" in text
+    assert "under the `expected` rule" in text and "under the `argmax` rule" in text
     cfg, vq, pl = load_model(out)
     assert cfg.name == "dap-tiny" and cfg.horizon_steps == 8
     # The evaluation command on the saved model.
