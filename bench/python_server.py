@@ -93,6 +93,8 @@ def main():
                 frames = np.stack([s.bev for s in scenes]).astype(np.float32).reshape(-1, r.num_channels, r.height, r.width) / 255.0
                 codes = enc.run(None, {"bev": frames})[0].reshape(len(scenes), H, -1)
                 t1 = time.perf_counter()
+                # The manifest's action rule for the whole batch: this reference server does not
+                # read a request's sampling (temperature, action_decode); it is greedy only.
                 out = decode(backend, lay, tok, scenes, codes)
                 t2 = time.perf_counter()
                 for (req, fut), s, d in zip(items, scenes, out):
