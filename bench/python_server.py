@@ -21,7 +21,7 @@ import onnxruntime as ort
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "training"))
 from dap_train.action_tokens import ActionTokenizer  # noqa: E402
-from dap_train.config import ActionSpec, ModelConfig, RasterSpec  # noqa: E402
+from dap_train.config import ActionSpec, ModelConfig, RasterSpec, manifest_action_rule  # noqa: E402
 from dap_train.decode import OrtBackend, Scene, decode  # noqa: E402
 from dap_train.layout import Layout  # noqa: E402
 from dap_eval.planners import load_stubs  # noqa: E402
@@ -37,7 +37,7 @@ def config_from_manifest(m: dict) -> ModelConfig:
                        actions=ActionSpec.from_manifest(m["actions"]), codebook_size=m["codebook_size"], n_layers=d["n_layers"],
                        n_heads=d["n_heads"], d_model=d["d_model"], n_experts=d["n_experts"],
                        expert_top_k=d["expert_top_k"], d_expert=d["d_expert"],
-                       action_decode=m.get("decoding", {}).get("action", "argmax"),
+                       action_decode=manifest_action_rule(m),
                        vq_channels=(0,) * stages(r["height"], r["width"], m["bev_tokens_per_step"]))
 
 

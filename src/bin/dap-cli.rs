@@ -233,8 +233,7 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 Some(r) => return Err(format!("--rate: expected a positive number, got {r}")),
                 None => dap::client::bench::Load::Closed { clients: concurrency.max(1) },
             };
-            let sampling = matches!(action_decode, Decode::Argmax | Decode::Expected)
-                .then(|| SamplingOptions { action_decode: action_decode.proto() as i32, ..Default::default() });
+            let sampling = dap::client::greedy_sampling(action_decode.proto());
             let summary = dap::client::bench::run(&server, &scenes, requests, load, warmup, sampling).await?;
             println!("{}", summary.text());
             if let Some(path) = json {

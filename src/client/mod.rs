@@ -5,7 +5,7 @@ pub mod score;
 use base64::Engine as _;
 use serde::Deserialize;
 
-use crate::proto::{BevRaster, EgoState, PlanRequest, Pose2D, SamplingOptions};
+use crate::proto::{ActionDecode, BevRaster, EgoState, PlanRequest, Pose2D, SamplingOptions};
 
 #[derive(Debug, Deserialize)]
 pub struct PoseJson {
@@ -92,6 +92,12 @@ fn split_spec(spec: &str) -> Result<(&str, Option<usize>), String> {
 
 /// The request of `FILE` or `FILE#index`: record `index` (default 0) of a scene shard
 /// (`.dapscene`, docs/SCENE_FORMAT.md), or a scene of a JSON scene list or scene file.
+/// The sampling options of greedy requests that ask for `rule`; None (the server's defaults) for
+/// the model's own rule.
+pub fn greedy_sampling(rule: ActionDecode) -> Option<SamplingOptions> {
+    (rule != ActionDecode::ModelDefault).then(|| SamplingOptions { action_decode: rule as i32, ..Default::default() })
+}
+
 pub fn read_request(spec: &str, sampling: Option<SamplingOptions>) -> Result<PlanRequest, String> {
     let (path, index) = split_spec(spec)?;
     if crate::scene::is_scene_shard(path) {

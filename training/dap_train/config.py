@@ -8,6 +8,16 @@ from dataclasses import asdict, dataclass, field
 ACTION_DECODE_RULES = ("expected", "argmax")
 
 
+def other_action_rule(rule: str) -> str:
+    """The action rule that is not `rule` (of ACTION_DECODE_RULES)."""
+    return next(r for r in ACTION_DECODE_RULES if r != rule)
+
+
+def manifest_action_rule(manifest: dict) -> str:
+    """A manifest's `decoding.action`; manifests written before it existed mean argmax."""
+    return manifest.get("decoding", {}).get("action", "argmax")
+
+
 @dataclass(frozen=True)
 class RasterSpec:
     """The semantic BEV raster, in the ego frame at t = 0.

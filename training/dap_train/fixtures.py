@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .action_tokens import ActionTokenizer, kappa_accel
-from .config import ACTION_DECODE_RULES, ActionSpec, ModelConfig
+from .config import ActionSpec, ModelConfig, manifest_action_rule, other_action_rule
 from .decode import TorchBackend, decode, encode_scene_codes
 from .export import export_model
 from .layout import Layout
@@ -130,8 +130,8 @@ def write_parity(cfg: ModelConfig, vq: VQVAE, planner: Planner, model_dir: Path,
     the manifest's action rule (`decoding.action`; absent: argmax), and the tokens under the other
     rule (`expected.other_rule`), which a request can ask for."""
     manifest = json.loads((model_dir / "manifest.json").read_text())
-    rule = manifest.get("decoding", {}).get("action", "argmax")
-    other = next(r for r in ACTION_DECODE_RULES if r != rule)
+    rule = manifest_action_rule(manifest)
+    other = other_action_rule(rule)
     lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
     fx = [s for _, s in scenes]
     codes = encode_scene_codes(vq, fx)

@@ -46,7 +46,7 @@ def metrics_table(ol: dict, order: list[str]) -> str:
     return "\n".join(rows)
 
 
-def family_table(ol: dict, order: list[str]) -> str:
+def family_table(ol: dict, order: list[str], counts: bool = True) -> str:
     fams = sorted({f for n in order for f in ol.get(n, {}).get("by_family", {})})
     if not fams:
         return ""
@@ -59,9 +59,9 @@ def family_table(ol: dict, order: list[str]) -> str:
         cells = [LABELS.get(name, name)] + [_f(bf.get(f, {}).get("l2_4s")) for f in fams]
         cells += [_f(bf.get(f, {}).get("collision_rate"), True) for f in fams]
         rows.append("| " + " | ".join(cells) + " |")
-    counts = ", ".join(f"{f} {ol[order[0]]['by_family'][f]['scenes']}" for f in fams
-                       if f in ol.get(order[0], {}).get("by_family", {}))
-    return "\n".join(rows) + (f"\n\nScenes per family: {counts}." if counts else "")
+    per = ", ".join(f"{f} {ol[order[0]]['by_family'][f]['scenes']}" for f in fams
+                    if f in ol.get(order[0], {}).get("by_family", {}))
+    return "\n".join(rows) + (f"\n\nScenes per family: {per}." if counts and per else "")
 
 
 def _ss_text(warmup: float, full: float = 1.0) -> str:
@@ -91,11 +91,6 @@ def _warmup_text(critic_warmup) -> str:
     if not critic_warmup:
         return ""
     return f" (its first {100 * critic_warmup:.0f}% train the critics and the BC term with the actor term off)"
-
-
-def _default_ship(card: dict) -> str:
-    variants = card.get("variants", ["bc", "sac_bc"])
-    return "sac_bc" if "sac_bc" in variants else variants[-1]
 
 
 def render(out: Path, latency: Path | None = None, closed_loop: Path | None = None, data_info: Path | None = None,
@@ -129,8 +124,11 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
             d += " Train scenes per family: " + ", ".join(f"{k} {v:,}" for k, v in fam.items()) + "."
     lines += [d + " The generator, the scenario families and the splits are described in `docs/DATA.md`.", ""]
     lines += ["## Training", ""]
+    from .pipeline import default_ship
+
+    variants = card.get("variants", ["bc", "sac_bc"])
     cmd = (f"$DAP_VENV/bin/python -m dap_train.pipeline --data {card['data']} --out ../models/{man['name']} "
-           f"--preset {card['preset']} --variants {','.join(card.get('variants', ['bc', 'sac_bc']))}"
+           f"--preset {card['preset']} --variants {','.join(variants)}"
            + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch"))
            # A record without the key predates the option: that run trained in float32.
            + f" --ss-warmup {card.get('ss_warmup', 0.0)} --ss-full {card.get('ss_full', 1.0)}"
@@ -138,7 +136,7 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
               if card.get("bc_tail_steps") else "")
            + (" --bf16" if card.get("bf16") else " --no-bf16")
            + "".join(f" --sac {k}={v}" for k, v in _sac_overrides(card).items())
-           + (f" --ship {shipped}" if shipped != _default_ship(card) else "")
+           + (f" --ship {shipped}" if shipped != default_ship(variants) else "")
            + f" --threads {card.get('threads', 2)}")
     lines += ["```sh", "cd training", cmd, "```", ""]
     if card.get("stage1_from"):
@@ -194,9 +192,9 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
         lines += [f"The same planners under {RULE_TEXT[other['action_decode']]}; a request asks for it with "
                   f"`sampling.action_decode` (`dap-cli score --action-decode {other['action_decode']}`):", "",
                   metrics_table(om, order), ""]
-        oft = family_table(om, order)
+        oft = family_table(om, order, counts=False)
         if oft:
-            lines += [oft.split("\n\nScenes per family")[0], ""]
+            lines += [oft, ""]
     if latency and latency.exists():
         b = json.loads(latency.read_text())
         lat = b.get("latency_ms", {})

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from .action_tokens import ActionTokenizer
-from .config import ACTION_DECODE_RULES, ActionSpec, ModelConfig, RasterSpec, paper_scale
+from .config import ActionSpec, ModelConfig, RasterSpec, other_action_rule, paper_scale
 from .decode import OrtBackend, TorchBackend, decode, encode_scene_codes
 from .eval.open_loop import evaluate_baseline, evaluate_planner
 from .export import export_model
@@ -243,6 +243,27 @@ def sac_config(pairs: list[str]) -> SACBCConfig:
 _EARLIER_DEFAULTS = {"ss_full": 1.0, "bf16": False}
 
 
+def default_ship(variants: list[str]) -> str:
+    """The variant a run exports as the model unless --ship says: SAC-BC when trained, else the
+    last one."""
+    return "sac_bc" if "sac_bc" in variants else variants[-1]
+
+
+def _scored(cfg: ModelConfig, vq: VQVAE, planner: Planner, test: list) -> tuple[dict, dict]:
+    """Open-loop metrics of `planner` on `test` under cfg's action rule, and under the other rule,
+    which a request can ask the server for."""
+    backend = TorchBackend(planner)
+    other = replace(cfg, action_decode=other_action_rule(cfg.action_decode))
+    return evaluate_planner(cfg, vq, backend, test), evaluate_planner(other, vq, backend, test)
+
+
+def _record_scores(card: dict, cfg: ModelConfig, metrics: dict, other: dict) -> None:
+    """The run record's open-loop entries: `metrics` under cfg's action rule, `other` under the other."""
+    card["open_loop"] = metrics
+    card["action_decode"] = cfg.action_decode
+    card["open_loop_other_rule"] = {"action_decode": other_action_rule(cfg.action_decode), "metrics": other}
+
+
 def _run_checkpoint(cfg: ModelConfig, vq: VQVAE, planners: dict, shipped: str) -> dict:
     """checkpoint.pt of a run: the shipped planner, and every variant's weights."""
     return {"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planners[shipped].state_dict(),
@@ -336,10 +357,6 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
 
     metrics = {"constant_velocity": evaluate_baseline(test)}
-    # Each planner is also scored under the other action rule (config.ModelConfig.action_decode),
-    # which a request can ask the server for.
-    other_rule = next(r for r in ACTION_DECODE_RULES if r != cfg.action_decode)
-    other_cfg = replace(cfg, action_decode=other_rule)
     other_metrics: dict[str, dict] = {}
     losses: dict[str, dict] = dict(earlier["final_losses"]) if earlier else {}
     losses.pop("sac_bc", None)
@@ -362,8 +379,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                       log=lambda m, v=v: log(f"[{v} tail] {m}"))
             t = lap(f"train_{v}_tail", t)
         pl = planners[v]
-        metrics[v] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
-        other_metrics[v] = evaluate_planner(other_cfg, vq, TorchBackend(pl), test)
+        metrics[v], other_metrics[v] = _scored(cfg, vq, pl, test)
         t = lap(f"eval_{v}", t)
     if "sac_bc" in variants:
         pl = Planner(cfg)
@@ -373,10 +389,9 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                                  log=lambda m: log(f"[sac_bc] {m}"))
         t = lap("train_sac_bc", t)
         planners["sac_bc"] = pl
-        metrics["sac_bc"] = evaluate_planner(cfg, vq, TorchBackend(pl), test)
-        other_metrics["sac_bc"] = evaluate_planner(other_cfg, vq, TorchBackend(pl), test)
+        metrics["sac_bc"], other_metrics["sac_bc"] = _scored(cfg, vq, pl, test)
         t = lap("eval_sac_bc", t)
-    shipped = ship or ("sac_bc" if "sac_bc" in planners else list(planners)[-1])
+    shipped = ship or default_ship(list(planners))
     planner = planners[shipped]
 
     out.mkdir(parents=True, exist_ok=True)
@@ -402,9 +417,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     _export_all(cfg, vq, planners, shipped, out, {k: card[k] for k in ("preset", "train_scenes", "seed")})
     t = lap("export", t)
     card["parity"] = check_parity(cfg, vq, planner, out, test[: preset.parity_scenes])
-    card["open_loop"] = metrics
-    card["action_decode"] = cfg.action_decode
-    card["open_loop_other_rule"] = {"action_decode": other_rule, "metrics": other_metrics}
+    _record_scores(card, cfg, metrics, other_metrics)
     lap("parity", t)
     card["wall_s"] = wall
     card["elapsed_s"] = round(time.time() - t0, 1)
@@ -451,16 +464,12 @@ def rescore(data: Path, out: Path, log=print, ship: str | None = None) -> dict:
     if ship is not None and ship not in card["variants"]:
         raise SystemExit(f"--ship {ship}: not one of the run's variants ({','.join(card['variants'])})")
     planners = {v: _planner(cfg, weights[v]) for v in card["variants"]}
-    other_rule = next(r for r in ACTION_DECODE_RULES if r != cfg.action_decode)
-    other_cfg = replace(cfg, action_decode=other_rule)
     metrics, other = {"constant_velocity": evaluate_baseline(test)}, {}
     for v in card["variants"]:
-        metrics[v] = evaluate_planner(cfg, vq, TorchBackend(planners[v]), test)
-        other[v] = evaluate_planner(other_cfg, vq, TorchBackend(planners[v]), test)
-        log(f"[{v}] L2@4s {metrics[v]['l2_4s']:.2f} m ({cfg.action_decode}), {other[v]['l2_4s']:.2f} m ({other_rule})")
-    card["open_loop"] = metrics
-    card["action_decode"] = cfg.action_decode
-    card["open_loop_other_rule"] = {"action_decode": other_rule, "metrics": other}
+        metrics[v], other[v] = _scored(cfg, vq, planners[v], test)
+        log(f"[{v}] L2@4s {metrics[v]['l2_4s']:.2f} m ({cfg.action_decode}), "
+            f"{other[v]['l2_4s']:.2f} m ({other_action_rule(cfg.action_decode)})")
+    _record_scores(card, cfg, metrics, other)
     if ship is not None and ship != card["shipped"]:
         log(f"shipping {ship} in place of {card['shipped']}: exporting every variant again")
         critics = ck.get("critics")

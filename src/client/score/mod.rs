@@ -183,9 +183,7 @@ pub async fn run(o: Options) -> Result<bool, String> {
     std::fs::create_dir_all(&o.out).map_err(|e| io_err(&o.out, e))?;
     let (csv_path, pred_path) = (o.out.join("scenes.csv"), o.out.join("predictions.jsonl"));
     let mut report = Report { action_decode: o.action_decode.as_str_name().to_string(), ..Report::default() };
-    // Default sampling (greedy) unless a rule is asked for.
-    let sampling = (o.action_decode != ActionDecode::ModelDefault)
-        .then(|| SamplingOptions { action_decode: o.action_decode as i32, ..Default::default() });
+    let sampling = crate::client::greedy_sampling(o.action_decode);
     let done = if o.resume { resume(&csv_path, &mut report)? } else { HashSet::new() };
     if !o.resume {
         for p in [&csv_path, &pred_path] {
