@@ -145,8 +145,10 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
                   f"{(card.get('stage1_elapsed_s') or 0) / 60:.1f} min in all); "
                   + ("the Stage-I tail (`--bc-tail-steps`), " if card.get("bc_tail_steps") else "")
                   + f"Stage II, the evaluation and the "
-                  f"export were run again on them with `--stage1-from` (`dap_train.pipeline`). The one command "
-                  f"above trains every stage from scratch.", ""]
+                  f"export were run again on them with `--stage1-from` (`dap_train.pipeline`)"
+                  + (f", Stage II on the first {card['stage2_train_scenes']:,} of the train scenes (`--max-train`)"
+                     if card.get("stage2_train_scenes", card["train_scenes"]) != card["train_scenes"] else "")
+                  + ". The one command above trains every stage from scratch.", ""]
     lines += [f"VQ-VAE {card['vq_steps']} steps; each Stage-I variant {card['bc_steps']} steps of batch "
               f"{card['batch']} (AdamW, peak lr {card.get('bc_lr', 1e-3)}, cosine decay, weight decay 1e-4, gradient "
               f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0), card.get('ss_full', 1.0))}, MoE balance loss"

@@ -328,9 +328,14 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     if stage1_from is not None:
         cfg, vq, planners, earlier = load_stage1(stage1_from, variants)
         cfg = replace(cfg, name=out.name)
-        if earlier.get("train_scenes") != n_train:
-            raise SystemExit(f"{stage1_from}: its Stage I saw {earlier.get('train_scenes')} train scenes, "
-                             f"{data} has {n_train}")
+        seen = earlier.get("train_scenes")
+        # Stage II may run on the first --max-train scenes of the split Stage I saw (the split is
+        # prefix-stable: docs/DATA.md), never on more or other scenes.
+        prefix = preset.max_train is not None and isinstance(seen, int) and n_train <= seen
+        if seen != n_train and not prefix:
+            raise SystemExit(f"{stage1_from}: its Stage I saw {seen} train scenes, {data} has {n_train}"
+                             + ("" if preset.max_train is not None else
+                                "; --max-train N runs Stage II on the first N of them"))
         if preset.bc_tail_steps and earlier.get("bc_tail_steps"):
             raise SystemExit(f"{stage1_from}: its Stage I already had {earlier['bc_tail_steps']} tail steps; "
                              f"a second tail would not be what the recorded command trains")
@@ -411,6 +416,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "threads": torch.get_num_threads()}
     if earlier is not None:
         card["stage1_from"] = str(stage1_from)
+        card["train_scenes"] = earlier.get("train_scenes", n_train)
+        card["stage2_train_scenes"] = n_train
         for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup", "ss_full", "bf16"):
             card[k] = earlier.get(k, _EARLIER_DEFAULTS.get(k, card[k]))
         card["stage1_elapsed_s"] = earlier.get("elapsed_s")

@@ -29,7 +29,18 @@ cross-entropy keeps the logged tokens as its targets, and the actions stay logge
 
 For the first `critic_warmup` fraction of the steps the actor term is off (the critics and the
 AWAC-weighted BC term train alone), so that the policy does not chase the argmax of untrained
-Q heads. Every expectation is a mean over the batch and the T steps. Optimiser: AdamW (lr 1e-4, weight
+Q heads. Before any joint step, `critic_pretrain_steps` > 0 fits the critics alone (policy
+evaluation of the Stage-I planner under the same TD + CQL loss) on the planner's hidden states and
+logits, computed once for `critic_pretrain_rows` sequences: a few hundred joint steps are far too
+few for Q heads that start from random weights, and a critic that has not learnt to tell the
+actions apart in a state ranks them by how often they occur in the data, which makes the actor
+collapse onto the most frequent action (going straight) everywhere.
+
+With `entropy_target` > 0, α is not fixed but tuned as in SAC's automatic temperature (Haarnoja
+et al. 2018b): log α follows the gradient of α·(H̄ − H(π)), so that the policy's mean entropy H(π)
+tracks H̄ = entropy_target × the mean entropy of the Stage-I policy on the training sequences. The
+actor then keeps the spread of the behaviour policy (1.0 keeps it all) and moves its mass where the
+critics rank the actions higher, instead of sharpening onto the argmax of Q. Every expectation is a mean over the batch and the T steps. Optimiser: AdamW (lr 1e-4, weight
 decay 1e-4) over the planner and both critics, gradients clipped at norm 1.0 (§4).
 """
 from __future__ import annotations
@@ -70,6 +81,16 @@ class SACBCConfig:
     # are the ones it decodes from; the action inputs stay logged, so every transition is the
     # logged one. 0 keeps the sequences teacher-forced.
     sampled_bev: float = 0.0
+    # Critic pre-training (see the module docstring): this many critic-only updates, on the
+    # features of this many sequences, in batches of this many, at this learning rate. 0 skips it.
+    critic_pretrain_steps: int = 0
+    critic_pretrain_rows: int = 4096
+    critic_pretrain_batch: int = 256
+    critic_pretrain_lr: float = 1e-3
+    # Automatic temperature: > 0 tunes α so that the policy's entropy tracks this fraction of the
+    # Stage-I policy's; α starts at `alpha` and log α moves at `alpha_lr`. 0 keeps α fixed.
+    entropy_target: float = 0.0
+    alpha_lr: float = 0.03
 
 
 class QHead(nn.Module):
@@ -156,6 +177,40 @@ def awac_weights(q_min: torch.Tensor, logits: torch.Tensor, actions: torch.Tenso
         return torch.exp(advantage(q_min, logits, actions) / temperature).clamp(max=max_weight)
 
 
+def entropy(logits: torch.Tensor) -> torch.Tensor:
+    """H(softmax(logits)) in nats, elementwise [...] for [..., A]."""
+    logp = F.log_softmax(logits, -1)
+    return -(logp.exp() * logp).sum(-1)
+
+
+def critic_loss(critics: "CriticHeads", h: torch.Tensor, logits: torch.Tensor, actions: torch.Tensor,
+                rewards: torch.Tensor, cfg: SACBCConfig, alpha: float) -> tuple[torch.Tensor, dict]:
+    """L_critic on hidden states h [B,T,d] (no gradient reaches them) with the policy `logits`
+    [B,T,A] in the soft value of the targets; returns the loss and its parts ([B,T] or [2,B,T])."""
+    q = critics(h.detach())  # [2,B,T,A]
+    with torch.no_grad():
+        q_targ = critics.target_q(h).min(0).values
+        v_next = soft_value(q_targ, logits.detach(), alpha)  # V̄(ctx_t) [B,T]
+        y = n_step_targets(rewards, v_next, cfg.gamma, cfg.n_step)
+    a2 = actions.unsqueeze(0).expand(2, -1, -1)
+    q_data = gather_actions(q, a2)  # [2,B,T]
+    td = 0.5 * ((q_data - y.unsqueeze(0)) ** 2).sum(0)
+    cql = cql_penalty(q, a2).sum(0)
+    return (td + cfg.alpha_cql * cql).mean(), {"q": q, "q_data": q_data, "y": y, "td": td, "cql": cql}
+
+
+@torch.no_grad()
+def critic_diagnostics(q: torch.Tensor, logits: torch.Tensor, actions: torch.Tensor) -> dict:
+    """How the critics q [2,B,T,A] rank the logged actions: the share of states whose argmax of
+    min_i Q is the logged action, the mean rank of the logged action (0 = best), and the same
+    share for the policy's argmax, for comparison."""
+    q_min = q.min(0).values
+    qa = gather_actions(q_min, actions)
+    return {"q_argmax_is_logged": float((q_min.argmax(-1) == actions).float().mean()),
+            "logged_rank": float((q_min > qa.unsqueeze(-1)).sum(-1).float().mean()),
+            "pi_argmax_is_logged": float((logits.argmax(-1) == actions).float().mean())}
+
+
 def n_step_targets(rewards: torch.Tensor, next_values: torch.Tensor, gamma: float, n: int) -> torch.Tensor:
     """y_t [B,T] = Σ_{k<n, t+k≤T} γ^k r_{t+k} + γ^n V(ctx_{t+n}) where t+n ≤ T, else no bootstrap.
 
@@ -184,6 +239,61 @@ class SACBCTrainer:
         params = list(planner.parameters()) + list(self.critics.trainable_parameters())
         self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self._params = params
+        self.log_alpha = torch.tensor(float(cfg.alpha)).log().requires_grad_(cfg.entropy_target > 0)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr) if cfg.entropy_target > 0 else None
+        self.target_entropy: float | None = None  # H̄, set by set_target_entropy
+
+    @property
+    def alpha(self) -> float:
+        return float(self.log_alpha.detach().exp())
+
+    def set_target_entropy(self, stage1_logits: torch.Tensor) -> float:
+        """H̄ = entropy_target × the mean entropy of the Stage-I policy's logits [..., A]."""
+        self.target_entropy = self.cfg.entropy_target * float(entropy(stage1_logits).mean())
+        return self.target_entropy
+
+    @torch.no_grad()
+    def features(self, sb: SequenceBatch, idx: torch.Tensor, g: torch.Generator | None = None,
+                 chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy logits [N,T,A] and hidden states [N,T,d] of rows `idx`, a chunk at a time."""
+        self.planner.eval()
+        out = [self.forward(sb, idx[i:i + chunk], g)[:2] for i in range(0, len(idx), chunk)]
+        return torch.cat([o[0] for o in out]), torch.cat([o[1] for o in out])
+
+    def pretrain_critics(self, sb: SequenceBatch, g: torch.Generator, log=print) -> dict:
+        """`critic_pretrain_steps` critic-only updates (own AdamW, Polyak targets) on cached
+        features of `critic_pretrain_rows` random rows; the planner is not changed. The last
+        eighth of the rows is held out for the diagnostics. Sets H̄ when α is tuned."""
+        c = self.cfg
+        rows = torch.randperm(len(sb), generator=g)[:min(c.critic_pretrain_rows, len(sb))]
+        logits, hidden = self.features(sb, rows, g)
+        if self.alpha_opt is not None:
+            self.set_target_entropy(logits)
+        actions, rewards = sb.actions[rows], sb.rewards[rows]
+        n_fit = max(1, len(rows) - len(rows) // 8)
+        opt = torch.optim.AdamW(self.critics.trainable_parameters(), lr=c.critic_pretrain_lr,
+                                weight_decay=c.weight_decay)
+        parts: dict = {}
+        for it in range(c.critic_pretrain_steps):
+            b = torch.randint(0, n_fit, (min(c.critic_pretrain_batch, n_fit),), generator=g)
+            loss, p = critic_loss(self.critics, hidden[b], logits[b], actions[b], rewards[b], c, self.alpha)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(list(self.critics.trainable_parameters()), c.grad_clip)
+            opt.step()
+            self.critics.polyak_update(c.tau)
+            if it % max(1, c.critic_pretrain_steps // 5) == 0 or it == c.critic_pretrain_steps - 1:
+                parts = {"critic": loss.item(), "td": p["td"].mean().item(), "cql": p["cql"].mean().item()}
+                log(f"critic pre-training {it}/{c.critic_pretrain_steps} "
+                    + " ".join(f"{k} {v:.4f}" for k, v in parts.items()))
+        held = slice(n_fit, len(rows)) if len(rows) > n_fit else slice(0, len(rows))
+        with torch.no_grad():
+            _, p = critic_loss(self.critics, hidden[held], logits[held], actions[held], rewards[held], c, self.alpha)
+        parts.update({"held_td": p["td"].mean().item(), "held_cql": p["cql"].mean().item(),
+                      **critic_diagnostics(p["q"], logits[held], actions[held]),
+                      "stage1_entropy": float(entropy(logits).mean())})
+        log("critic pre-training, held-out rows: " + " ".join(f"{k} {v:.4f}" for k, v in parts.items()))
+        return parts
 
     def forward(self, sb: SequenceBatch, idx: torch.Tensor, g: torch.Generator | None = None):
         """One pass over rows `idx`: (policy logits [B,T,A], hidden [B,T,d], BEV CE, balance loss) at
@@ -218,18 +328,13 @@ class SACBCTrainer:
         actions = sb.actions[idx]  # [B,T]
         rewards = sb.rewards[idx]
         logits, hidden, l_bev, aux = self.forward(sb, idx, g)
-        h = hidden.detach()
-        q = self.critics(h)  # [2,B,T,A]
-        with torch.no_grad():
-            q_targ = self.critics.target_q(h).min(0).values
-            v_next = soft_value(q_targ, logits.detach(), c.alpha)  # V̄(ctx_t) [B,T]
-            y = n_step_targets(rewards, v_next, c.gamma, c.n_step)
-        q_data = gather_actions(q, actions.unsqueeze(0).expand(2, -1, -1))  # [2,B,T]
-        td = 0.5 * ((q_data - y.unsqueeze(0)) ** 2).sum(0)
-        cql = cql_penalty(q, actions.unsqueeze(0).expand(2, -1, -1)).sum(0)
-        l_critic = (td + c.alpha_cql * cql).mean()
-        q_min = q.min(0).values.detach()
-        l_actor = actor_loss(logits, q_min, c.alpha).mean()
+        if self.alpha_opt is not None and self.target_entropy is None:
+            self.set_target_entropy(logits.detach())  # no pre-training: H̄ from the first batch
+        alpha = self.alpha
+        l_critic, p = critic_loss(self.critics, hidden, logits, actions, rewards, c, alpha)
+        td, cql, q_data, y = p["td"], p["cql"], p["q_data"], p["y"]
+        q_min = p["q"].min(0).values.detach()
+        l_actor = actor_loss(logits, q_min, alpha).mean()
         w = awac_weights(q_min, logits.detach(), actions, c.lambda_awac, c.awac_max_weight)
         nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.reshape(-1), reduction="none").view_as(w)
         l_bc = (w * nll).mean()
@@ -237,7 +342,8 @@ class SACBCTrainer:
         total = l_sac + c.lambda_bc * l_bc + c.lambda_bev * l_bev + c.lambda_balance * aux
         parts = {"total": total.item(), "sac": l_sac.item(), "critic": l_critic.item(), "td": td.mean().item(),
                  "cql": cql.mean().item(), "actor": l_actor.item(), "bc": l_bc.item(), "bev": l_bev.item(),
-                 "awac_w": w.mean().item(), "q_data": q_data.mean().item(), "target": y.mean().item()}
+                 "awac_w": w.mean().item(), "q_data": q_data.mean().item(), "target": y.mean().item(),
+                 "entropy": float(entropy(logits.detach()).mean()), "alpha": alpha}
         return total, parts
 
     def step(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True, g: torch.Generator | None = None) -> dict:
@@ -249,6 +355,12 @@ class SACBCTrainer:
         parts["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self._params, self.cfg.grad_clip))
         self.opt.step()
         self.critics.polyak_update(self.cfg.tau)
+        if actor and self.alpha_opt is not None:
+            # SAC's temperature loss α·(H − H̄): α falls while the policy is more spread out than H̄.
+            l_alpha = self.log_alpha.exp() * (parts["entropy"] - self.target_entropy)
+            self.alpha_opt.zero_grad()
+            l_alpha.backward()
+            self.alpha_opt.step()
         return parts
 
 
@@ -257,10 +369,11 @@ def train_sac_bc(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 1
     g = torch.Generator().manual_seed(seed)
     tr = SACBCTrainer(planner, critics, cfg)
     parts: dict = {}
+    pre = tr.pretrain_critics(sb, g, log) if cfg.critic_pretrain_steps > 0 else {}
     for it in range(steps):
         idx = torch.randint(0, len(sb), (min(batch, len(sb)),), generator=g)
         parts = tr.step(sb, idx, actor=it >= cfg.critic_warmup * steps, g=g)
         if it % max(1, steps // 5) == 0 or it == steps - 1:
             log(f"sac-bc {it}/{steps} " + " ".join(f"{k} {v:.4f}" for k, v in parts.items()))
     planner.eval()
-    return tr.critics, parts
+    return tr.critics, {**parts, **{f"pretrain_{k}": v for k, v in pre.items()}}

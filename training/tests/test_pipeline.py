@@ -184,6 +184,24 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     for bad in (["--bc-tail-steps", "-1"], ["--bc-tail-steps", "2", "--bc-tail-lr", "0"]):
         with pytest.raises(SystemExit, match="expected a step count >= 0 and a learning rate > 0"):
             main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", *bad])
+    # Stage II on a prefix of the train split Stage I saw (--max-train): recorded, and named by the card.
+    n = first_card["train_scenes"]
+    part = tmp_path / "part"
+    main(["--data", str(data), "--out", str(part), "--preset", "tiny", "--variants", "bc,sac_bc", "--sac-steps", "2",
+          "--stage1-from", str(first), "--max-train", str(n - 1)])
+    part_card = json.loads((part / "training.json").read_text())
+    assert part_card["train_scenes"] == n and part_card["stage2_train_scenes"] == n - 1
+    model_card.main([str(part)])
+    assert f"Stage II on the first {n - 1:,} of the train scenes" in (part / "MODEL_CARD.md").read_text()
+    assert "Stage II on the first" not in text
+    # More scenes than Stage I saw is refused, naming the counts.
+    more = tmp_path / "more"
+    more.mkdir()
+    _write_split(more, "train", 0, 3)
+    (more / "test-00000.dapscene").symlink_to(data / "test-00000.dapscene")
+    with pytest.raises(SystemExit, match=f"its Stage I saw {n} train scenes, .* has {n + 4}; --max-train N"):
+        main(["--data", str(more), "--out", str(tmp_path / "x"), "--preset", "tiny", "--variants", "bc,sac_bc",
+              "--stage1-from", str(first)])
     with pytest.raises(SystemExit, match="no Stage-I weights for \\['traj_only'\\]"):
         main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny",
               "--variants", "traj_only,bc,sac_bc", "--stage1-from", str(first)])

@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -7,7 +8,8 @@ import torch.nn as nn
 
 from dap_train.planner import Planner
 from dap_train.sac_bc import (CriticHeads, SACBCConfig, SACBCTrainer, actor_loss, advantage, awac_weights,
-                              cql_penalty, n_step_targets, polyak_update, soft_value)
+                              cql_penalty, critic_diagnostics, entropy, n_step_targets, polyak_update, soft_value,
+                              train_sac_bc)
 from dap_train.synthetic import make_scene
 from dap_train.train import SequenceBatch, sampled_inputs
 from dap_train.vqvae import VQVAE
@@ -124,3 +126,56 @@ def test_stage2_can_train_on_its_own_bev_predictions(tiny_cfg):
     for _ in range(15):
         last = tr.step(sb, idx, g=g)
     assert math.isfinite(last["total"]) and last["td"] < first["td"]
+
+
+def test_entropy_and_critic_diagnostics_on_toy_tables():
+    assert float(entropy(torch.zeros(4))) == pytest.approx(math.log(4))
+    assert float(entropy(torch.tensor([0.0, -50.0, -50.0]))) == pytest.approx(0.0, abs=1e-6)
+    # Two critics, two states, three actions; min_i Q ranks action 2 first in state 0 and action 0
+    # first in state 1; the logged actions are 2 and 1.
+    q = torch.tensor([[[0.0, 1.0, 3.0], [2.0, 1.0, 0.0]],
+                      [[0.5, 1.0, 2.0], [3.0, 0.5, 0.0]]])
+    d = critic_diagnostics(q, torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]), torch.tensor([2, 1]))
+    assert d["q_argmax_is_logged"] == 0.5 and d["logged_rank"] == 0.5 and d["pi_argmax_is_logged"] == 1.0
+
+
+def test_critic_pretraining_fits_the_critics_and_leaves_the_planner(tiny_cfg):
+    cfg = tiny_cfg
+    pl, sb = _planner_and_rewarded_batch(cfg)
+    before = {k: v.clone() for k, v in pl.state_dict().items()}
+    c = SACBCConfig(critic_pretrain_steps=60, critic_pretrain_rows=6, critic_pretrain_batch=6,
+                    critic_pretrain_lr=3e-3)
+    tr = SACBCTrainer(pl, CriticHeads.for_planner(pl), c)
+    g = torch.Generator().manual_seed(0)
+    logits, hidden = tr.features(sb, torch.arange(6), g)
+    assert logits.shape == (6, cfg.horizon_steps, sb.vocab.n_actions) and hidden.shape[:2] == (6, cfg.horizon_steps)
+    one = SACBCTrainer(pl, CriticHeads.for_planner(pl), replace(c, critic_pretrain_steps=1))
+    fresh = one.pretrain_critics(sb, torch.Generator().manual_seed(0), log=lambda m: None)
+    parts = tr.pretrain_critics(sb, g, log=lambda m: None)
+    assert parts["td"] < 0.2 * fresh["td"]  # 60 steps fit six rows that one step does not
+    assert 0.0 <= parts["q_argmax_is_logged"] <= 1.0 and parts["stage1_entropy"] > 0
+    assert all(torch.equal(before[k], v) for k, v in pl.state_dict().items()), "the planner is not trained"
+    # The rows' features were cached: the hidden-state hook is gone.
+    assert not pl.ln_f._forward_hooks
+    # train_sac_bc runs the pre-training first and reports it.
+    _, losses = train_sac_bc(pl, sb, 2, batch=3, cfg=c, log=lambda m: None)
+    assert math.isfinite(losses["pretrain_held_td"]) and "pretrain_logged_rank" in losses
+
+
+@pytest.mark.parametrize("target, falls", [(0.01, True), (50.0, False)])
+def test_automatic_temperature_moves_alpha_towards_the_entropy_target(tiny_cfg, target, falls):
+    """α falls while the policy is more spread out than H̄ and rises while it is less."""
+    cfg = tiny_cfg
+    pl, sb = _planner_and_rewarded_batch(cfg)
+    tr = SACBCTrainer(pl, CriticHeads.for_planner(pl), SACBCConfig(alpha=0.1, entropy_target=target, alpha_lr=0.05))
+    idx = torch.arange(6)
+    tr.step(sb, idx, actor=False)
+    assert tr.alpha == pytest.approx(0.1), "the critic warm-up leaves α"
+    h1 = tr.target_entropy
+    assert h1 == pytest.approx(target * tr.losses(sb, idx)[1]["entropy"], rel=0.2)
+    for _ in range(5):
+        parts = tr.step(sb, idx)
+    assert (tr.alpha < 0.1) == falls and math.isfinite(parts["alpha"])
+    fixed = SACBCTrainer(pl, CriticHeads.for_planner(pl), SACBCConfig(alpha=0.1))
+    fixed.step(sb, idx)
+    assert fixed.alpha == pytest.approx(0.1) and fixed.alpha_opt is None
