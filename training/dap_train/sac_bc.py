@@ -83,7 +83,7 @@ class SACBCConfig:
     sampled_bev: float = 0.0
     # Critic pre-training (see the module docstring): this many critic-only updates, on the
     # features of this many sequences, in batches of this many, at this learning rate. 0 skips it.
-    critic_pretrain_steps: int = 0
+    critic_pretrain_steps: int = 3000
     critic_pretrain_rows: int = 4096
     critic_pretrain_batch: int = 256
     critic_pretrain_lr: float = 1e-3
@@ -255,9 +255,14 @@ class SACBCTrainer:
     @torch.no_grad()
     def features(self, sb: SequenceBatch, idx: torch.Tensor, g: torch.Generator | None = None,
                  chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
-        """The policy logits [N,T,A] and hidden states [N,T,d] of rows `idx`, a chunk at a time."""
-        self.planner.eval()
-        out = [self.forward(sb, idx[i:i + chunk], g)[:2] for i in range(0, len(idx), chunk)]
+        """The policy logits [N,T,A] and hidden states [N,T,d] of rows `idx`, a chunk at a time.
+        The planner stays in training mode: the same function as eval mode (planner.py, moe.py),
+        with the fused attention and the routed experts, about twice as fast on a CPU."""
+        self.planner.train()
+        out = []
+        for i in range(0, len(idx), chunk):
+            logits, hidden = self.forward(sb, idx[i:i + chunk], g)[:2]
+            out.append((logits.clone(), hidden))  # a copy: the slice would keep the whole output alive
         return torch.cat([o[0] for o in out]), torch.cat([o[1] for o in out])
 
     def pretrain_critics(self, sb: SequenceBatch, g: torch.Generator, log=print) -> dict:
