@@ -87,6 +87,14 @@ def _sac_text(card: dict) -> str:
     return " (Stage-II settings changed from `SACBCConfig`'s defaults: " + ", ".join(f"{k} {v}" for k, v in over.items()) + ")"
 
 
+def _pretrain_text(card: dict) -> str:
+    c = card.get("sac_bc_config") or {}
+    if not c.get("critic_pretrain_steps"):
+        return ""
+    return (f", after {c['critic_pretrain_steps']:,} critic-only updates on the Stage-I planner's cached features of "
+            f"up to {c.get('critic_pretrain_rows', 0):,} sequences")
+
+
 def _warmup_text(critic_warmup) -> str:
     if not critic_warmup:
         return ""
@@ -155,7 +163,7 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
               + (f"; then {card['bc_tail_steps']} more steps at p = 1 with a constant lr {card['bc_tail_lr']}"
                  if card.get("bc_tail_steps") else "")
               + f"{', bfloat16 autocast' if card.get('bf16') else ''}); SAC-BC "
-              f"{card['sac_steps']} steps on the BC planner{_warmup_text(card.get('critic_warmup'))}"
+              f"{card['sac_steps']} steps on the BC planner{_pretrain_text(card)}{_warmup_text(card.get('critic_warmup'))}"
               f"{_sac_text(card)}. The future "
               f"action targets are fitted in closed loop to the logged poses (`docs/DATA.md`, \"Action tokens of a "
               f"sample\"). Seed {card['seed']}, {card.get('threads', '?')} torch threads (CPU).", ""]
