@@ -112,10 +112,11 @@ pub async fn plan(c: &mut PlannerClient<Channel>, req: PlanRequest, id: &str, ta
 }
 
 /// The i-th request of a client: the fixture scenes in turn; every 4th asks for 2 samples
-/// (so the BEV decoder runs, to score the candidates).
+/// (so the BEV decoder runs, to score the candidates), staggered across the clients so that
+/// some ask in the first round already, however few requests a slow machine completes.
 pub fn request(scenes: &[PlanRequest], client: usize, i: usize) -> PlanRequest {
     let mut r = scenes[(client + i) % scenes.len()].clone();
-    if i % 4 == 3 {
+    if (client + i) % 4 == 3 {
         r.sampling = Some(SamplingOptions {
             temperature: 1.0,
             top_k: 0,
