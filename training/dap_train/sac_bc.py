@@ -37,10 +37,12 @@ actions apart in a state ranks them by how often they occur in the data, which m
 collapse onto the most frequent action (going straight) everywhere.
 
 With `entropy_target` > 0, α is not fixed but tuned as in SAC's automatic temperature (Haarnoja
-et al. 2018b): log α follows the gradient of α·(H̄ − H(π)), so that the policy's mean entropy H(π)
+et al. 2018b): log α follows the gradient of α·(H(π) − H̄), so that the policy's mean entropy H(π)
 tracks H̄ = entropy_target × the mean entropy of the Stage-I policy on the training sequences. The
 actor then keeps the spread of the behaviour policy (1.0 keeps it all) and moves its mass where the
-critics rank the actions higher, instead of sharpening onto the argmax of Q. Every expectation is a mean over the batch and the T steps. Optimiser: AdamW (lr 1e-4, weight
+critics rank the actions higher, instead of sharpening onto the argmax of Q.
+
+Every expectation is a mean over the batch and the T steps. Optimiser: AdamW (lr 1e-4, weight
 decay 1e-4) over the planner and both critics, gradients clipped at norm 1.0 (§4).
 """
 from __future__ import annotations
@@ -247,9 +249,9 @@ class SACBCTrainer:
     def alpha(self) -> float:
         return float(self.log_alpha.detach().exp())
 
-    def set_target_entropy(self, stage1_logits: torch.Tensor) -> float:
-        """H̄ = entropy_target × the mean entropy of the Stage-I policy's logits [..., A]."""
-        self.target_entropy = self.cfg.entropy_target * float(entropy(stage1_logits).mean())
+    def set_target_entropy(self, stage1_entropy: float) -> float:
+        """H̄ = entropy_target × the Stage-I policy's mean entropy (nats)."""
+        self.target_entropy = self.cfg.entropy_target * stage1_entropy
         return self.target_entropy
 
     @torch.no_grad()
@@ -272,8 +274,9 @@ class SACBCTrainer:
         c = self.cfg
         rows = torch.randperm(len(sb), generator=g)[:min(c.critic_pretrain_rows, len(sb))]
         logits, hidden = self.features(sb, rows, g)
+        stage1_entropy = float(entropy(logits).mean())
         if self.alpha_opt is not None:
-            self.set_target_entropy(logits)
+            self.set_target_entropy(stage1_entropy)
         actions, rewards = sb.actions[rows], sb.rewards[rows]
         n_fit = max(1, len(rows) - len(rows) // 8)
         opt = torch.optim.AdamW(self.critics.trainable_parameters(), lr=c.critic_pretrain_lr,
@@ -296,7 +299,7 @@ class SACBCTrainer:
             _, p = critic_loss(self.critics, hidden[held], logits[held], actions[held], rewards[held], c, self.alpha)
         parts.update({"held_td": p["td"].mean().item(), "held_cql": p["cql"].mean().item(),
                       **critic_diagnostics(p["q"], logits[held], actions[held]),
-                      "stage1_entropy": float(entropy(logits).mean())})
+                      "stage1_entropy": stage1_entropy})
         log("critic pre-training, held-out rows: " + " ".join(f"{k} {v:.4f}" for k, v in parts.items()))
         return parts
 
@@ -333,8 +336,9 @@ class SACBCTrainer:
         actions = sb.actions[idx]  # [B,T]
         rewards = sb.rewards[idx]
         logits, hidden, l_bev, aux = self.forward(sb, idx, g)
+        h_pi = float(entropy(logits.detach()).mean())
         if self.alpha_opt is not None and self.target_entropy is None:
-            self.set_target_entropy(logits.detach())  # no pre-training: H̄ from the first batch
+            self.set_target_entropy(h_pi)  # no pre-training: H̄ from the first batch
         alpha = self.alpha
         l_critic, p = critic_loss(self.critics, hidden, logits, actions, rewards, c, alpha)
         td, cql, q_data, y = p["td"], p["cql"], p["q_data"], p["y"]
@@ -348,7 +352,7 @@ class SACBCTrainer:
         parts = {"total": total.item(), "sac": l_sac.item(), "critic": l_critic.item(), "td": td.mean().item(),
                  "cql": cql.mean().item(), "actor": l_actor.item(), "bc": l_bc.item(), "bev": l_bev.item(),
                  "awac_w": w.mean().item(), "q_data": q_data.mean().item(), "target": y.mean().item(),
-                 "entropy": float(entropy(logits.detach()).mean()), "alpha": alpha}
+                 "entropy": h_pi, "alpha": alpha}
         return total, parts
 
     def step(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True, g: torch.Generator | None = None) -> dict:
