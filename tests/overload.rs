@@ -17,6 +17,12 @@ const QUEUE: usize = 16;
 const INFLIGHT: usize = 16;
 const CLIENT_TIMEOUT: Duration = Duration::from_secs(10);
 const OVERLOAD: Duration = Duration::from_secs(30);
+/// How long a closed-loop client waits after a RESOURCE_EXHAUSTED before it sends again.
+/// `dap-cli score` backs off 50 ms first, doubling; clients that resend at once, in a tight
+/// loop, spend the 2 cores this test shares with the server on rejections (measured: 6,612
+/// rejections in 1.7 s from 16 such clients, which slowed the backlog's drain, and the
+/// recovery, several-fold on a slower machine).
+const REJECT_BACKOFF: Duration = Duration::from_millis(20);
 /// How far above its baseline the server's RSS may stay once the load is gone (measured: +15 MiB).
 const RSS_RETURN_MIB: u64 = 32;
 
@@ -65,7 +71,8 @@ async fn plan(ch: Channel, req: PlanRequest) -> (f64, Reply) {
 }
 
 /// `clients` closed loops for `dur`; the completion times (s from the start) and latencies of
-/// the successful requests, and the time and kind of every other reply.
+/// the successful requests, and the time and kind of every other reply. After a rejection a
+/// client waits [`REJECT_BACKOFF`] before it sends again.
 async fn closed_loop(
     chs: &[Channel],
     reqs: &[PlanRequest],
@@ -83,7 +90,12 @@ async fn closed_loop(
                     n += 1;
                     match reply {
                         Reply::Ok => ok.push((t0.elapsed().as_secs_f64(), lat)),
-                        r => other.push((t0.elapsed().as_secs_f64(), r)),
+                        r => {
+                            other.push((t0.elapsed().as_secs_f64(), r));
+                            if r == Reply::Rejected {
+                                tokio::time::sleep(REJECT_BACKOFF).await;
+                            }
+                        }
                     }
                 }
                 (ok, other)
@@ -162,13 +174,17 @@ async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recov
     // Recovery: closed loop again from the moment the load stops; the first 0.5 s window at
     // half the capacity or better must start within 1 s. Until the backlog the server had
     // accepted is served, these clients are rejected too.
-    let (after, after_other) = closed_loop(&chs, &reqs, 16, Duration::from_secs(3)).await;
+    // The loop runs long enough for every window the bound below allows to be complete.
+    let drain = (QUEUE + INFLIGHT) as f64 * service_s;
+    let after_dur = (1.0 + drain + 0.5).max(3.0);
+    let (after, after_other) = closed_loop(&chs, &reqs, 16, Duration::from_secs_f64(after_dur)).await;
     for t in tasks {
         t.await.expect("open-loop task");
     }
     let times: Vec<f64> = after.iter().map(|o| o.0).collect();
-    let recovered_at = (0..=50)
+    let recovered_at = (0..)
         .map(|i| i as f64 * 0.05)
+        .take_while(|w| w + 0.5 <= after_dur + 1e-9)
         .find(|w| times.iter().filter(|t| **t >= *w && **t < *w + 0.5).count() as f64 >= 0.5 * capacity * 0.5);
 
     tokio::time::sleep(Duration::from_secs(2)).await;
@@ -224,7 +240,6 @@ async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recov
     let rec = recovered_at.unwrap_or(f64::INFINITY);
     // Within 1 s once the backlog the server had accepted (queue + rows in flight) is served:
     // at a low capacity that backlog alone takes longer than 1 s.
-    let drain = (QUEUE + INFLIGHT) as f64 * service_s;
     assert!(rec <= 1.0 + drain, "throughput did not recover within 1 s after the {drain:.2} s backlog (at {rec} s)");
     let bad_after: Vec<_> = after_other.iter().filter(|o| o.1 != Reply::Rejected || o.0 > rec + 0.5).collect();
     assert!(bad_after.is_empty(), "after the load: replies other than OK, or rejections after recovery: {bad_after:?}");
