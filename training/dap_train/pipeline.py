@@ -29,6 +29,7 @@ import torch
 
 from .action_tokens import ActionTokenizer
 from .config import ActionSpec, ModelConfig, RasterSpec, other_action_rule, paper_scale
+from .counterfactual import CounterfactualSpec
 from .decode import OrtBackend, TorchBackend, decode, encode_scene_codes
 from .eval.open_loop import evaluate_baseline, evaluate_planner
 from .export import export_model
@@ -158,18 +159,27 @@ def vq_frames(data: Path, n_train: int, max_frames: int, seed: int, limit: int |
     return np.concatenate(out)
 
 
-def sequence_batch(cfg: ModelConfig, vq: VQVAE, data: Path, limit: int | None, chunk: int = 1000) -> SequenceBatch:
+def sequence_batch(cfg: ModelConfig, vq: VQVAE, data: Path, limit: int | None, chunk: int = 1000,
+                   counterfactual: CounterfactualSpec | None = None) -> SequenceBatch:
     """The train split as one SequenceBatch, built a chunk of scenes at a time so that only the
-    token ids, the BEV codes and the rewards stay in memory (not the rasters)."""
+    token ids, the BEV codes and the rewards (and the counterfactual targets, with `counterfactual`)
+    stay in memory (not the rasters)."""
     parts, buf = [], []
     for s in _iter_split(data, "train", limit):
         buf.append(s)
         if len(buf) == chunk:
-            parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig()))
+            parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig(), counterfactual))
             buf = []
     if buf:
-        parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig()))
+        parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig(), counterfactual))
     return SequenceBatch.concat(parts)
+
+
+def counterfactual_spec(sac: SACBCConfig, variants, seed: int) -> CounterfactualSpec | None:
+    """What the Stage-II configuration asks for: K candidates per state with its γ and n_step."""
+    if "sac_bc" not in variants or sac.counterfactual_actions <= 0:
+        return None
+    return CounterfactualSpec(sac.counterfactual_actions, sac.gamma, sac.n_step, seed)
 
 
 def config_for_data(preset: Preset, sample, name: str) -> ModelConfig:
@@ -357,7 +367,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                seed=seed, log=log)
         del frames
         t = lap("vqvae", t)
-    sb = sequence_batch(cfg, vq, data, preset.max_train)
+    sb = sequence_batch(cfg, vq, data, preset.max_train, counterfactual=counterfactual_spec(sac, variants, seed))
     t = lap("sequences", t)
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
 

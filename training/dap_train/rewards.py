@@ -97,45 +97,72 @@ def box_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
     d = np.full(a.shape[:-2], np.inf)
     for p, q in ((a, b), (b, a)):
-        for i in range(4):
-            for j in range(4):
-                d = np.minimum(d, _point_segment(p[..., i, :], q[..., j, :], q[..., (j + 1) % 4, :]))
+        # Every corner of p [..., 4, 1, 2] against every edge of q [..., 1, 4, 2] at once.
+        d = np.minimum(d, _point_segment(p[..., :, None, :], q[..., None, :, :],
+                                         np.roll(q, -1, axis=-2)[..., None, :, :]).min((-2, -1)))
     return np.where(boxes_overlap(a, b), 0.0, d)
 
 
 def kinematics(traj: np.ndarray, dt: float, v0: float = 0.0, a0: float = 0.0, w0: float = 0.0) -> dict:
-    """Finite-difference kinematics of T poses [T,≥3] after the origin: v, a, Δa, ω, α, each [T]."""
-    p = np.concatenate([np.zeros((1, 3)), np.asarray(traj, np.float64)[:, :3]])
-    v = np.hypot(*np.diff(p[:, :2], axis=0).T) / dt
-    acc = np.diff(np.concatenate([[v0], v])) / dt
-    da = np.diff(np.concatenate([[a0], acc]))
-    w = wrap(np.diff(p[:, 2])) / dt
-    alpha = np.diff(np.concatenate([[w0], w])) / dt
+    """Finite-difference kinematics of T poses [..., T, ≥3] after the origin: v, a, Δa, ω, α, each
+    [..., T] (any leading dimensions: one trajectory or many)."""
+    traj = np.asarray(traj, np.float64)[..., :3]
+    p = np.concatenate([np.zeros(traj.shape[:-2] + (1, 3)), traj], -2)
+    d = np.diff(p, axis=-2)
+    v = np.hypot(d[..., 0], d[..., 1]) / dt
+    lead = traj.shape[:-2] + (1,)
+    acc = np.diff(np.concatenate([np.full(lead, v0), v], -1), axis=-1) / dt
+    da = np.diff(np.concatenate([np.full(lead, a0), acc], -1), axis=-1)
+    w = wrap(d[..., 2]) / dt
+    alpha = np.diff(np.concatenate([np.full(lead, w0), w], -1), axis=-1) / dt
     return {"v": v, "a": acc, "da": da, "omega": w, "alpha": alpha}
 
 
 def lane_distance(traj: np.ndarray, sample) -> np.ndarray:
-    """d_ctr(t) [T]: distance of each pose to the nearest lane centre line."""
-    return distance_to_polylines(np.asarray(traj)[:, :2], [ln.centre for ln in sample.lanes])
+    """d_ctr(t) [..., T]: distance of each pose [..., T, ≥2] to the nearest lane centre line."""
+    traj = np.asarray(traj)
+    d = distance_to_polylines(traj[..., :2].reshape(-1, 2), [ln.centre for ln in sample.lanes])
+    return d.reshape(traj.shape[:-1])
 
 
-def clearance(traj: np.ndarray, sample) -> np.ndarray:
-    """d_clr(t) [T]: ego-box distance to the nearest valid agent box at the same step (+∞ if none)."""
+def clearance(traj: np.ndarray, sample, saturate_at: float | None = None) -> np.ndarray:
+    """d_clr(t) [..., T]: ego-box distance at each pose [..., T, ≥3] to the nearest valid agent box
+    at the same step (+∞ if none); `saturate_at` as in `clearance_at`."""
     traj = np.asarray(traj, np.float64)
-    H, T = len(sample.history), len(traj)
-    ego = box_corners(traj[:, 0], traj[:, 1], traj[:, 2], sample.ego_length, sample.ego_width)  # [T,4,2]
-    out = np.full(T, np.inf)
+    T = traj.shape[-2]
+    steps = np.broadcast_to(np.arange(T), traj.shape[:-1])
+    return clearance_at(traj.reshape(-1, traj.shape[-1]), steps.reshape(-1), sample,
+                        saturate_at).reshape(traj.shape[:-1])
+
+
+def clearance_at(poses: np.ndarray, steps: np.ndarray, sample, saturate_at: float | None = None) -> np.ndarray:
+    """[P] ego-box distance of poses [P, ≥3], pose p at future step steps[p] + 1, to the nearest
+    valid agent box at that step (+∞ if none). With `saturate_at`, a pair whose centres lie so far
+    apart that the boxes cannot come within that distance is not measured: its distance is only
+    known to be at least `saturate_at` and is reported as the larger of that and the centres'
+    lower bound (what a reward that saturates there needs, at a fraction of the cost)."""
+    poses = np.asarray(poses, np.float64)
+    steps = np.asarray(steps, np.int64)
+    H = len(sample.history)
     if sample.agents.shape[1] == 0:
-        return out
-    ag = sample.agents[H:H + T].astype(np.float64)  # [T,N,6]
-    valid = sample.agent_valid[H:H + T]
-    boxes = box_corners(ag[..., 0], ag[..., 1], ag[..., 2], ag[..., 3], ag[..., 4])  # [T,N,4,2]
-    d = box_distance(ego[:, None], np.nan_to_num(boxes))  # [T,N]
-    d = np.where(valid, d, np.inf)
-    return d.min(1)
+        return np.full(len(poses), np.inf)
+    ag = np.nan_to_num(sample.agents[H + steps].astype(np.float64))  # [P,N,6]
+    valid = sample.agent_valid[H + steps]  # [P,N]
+    centre = np.hypot(poses[:, None, 0] - ag[..., 0], poses[:, None, 1] - ag[..., 1])  # [P,N]
+    reach = 0.5 * (np.hypot(sample.ego_length, sample.ego_width) + np.hypot(ag[..., 3], ag[..., 4]))
+    bound = centre - reach  # box distance ≥ centre distance − both half-diagonals
+    floor = 0.0 if saturate_at is None else saturate_at
+    near = valid & (bound < saturate_at) if saturate_at is not None else valid
+    d = np.where(valid, np.maximum(bound, floor), np.inf)
+    p, n = np.nonzero(near)
+    if len(p):
+        ego = box_corners(poses[p, 0], poses[p, 1], poses[p, 2], sample.ego_length, sample.ego_width)
+        a = ag[p, n]
+        d[p, n] = box_distance(ego, box_corners(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4]))
+    return d.min(-1)
 
 
-def _history_rates(sample) -> tuple[float, float, float]:
+def history_rates(sample) -> tuple[float, float, float]:
     h = np.asarray(sample.history, np.float64)
     v0, a0 = float(h[-1, 3]), float(h[-1, 4]) if h.shape[1] > 4 else 0.0
     w0 = float(wrap(h[-1, 2] - h[-2, 2]) / sample.dt_s) if len(h) > 1 else 0.0
@@ -143,14 +170,19 @@ def _history_rates(sample) -> tuple[float, float, float]:
 
 
 def step_rewards(traj: np.ndarray, sample, cfg: RewardConfig = RewardConfig()) -> dict:
-    """The per-step reward r_t [T] of a trajectory [T,≥3] in `sample`'s scene, with its parts."""
-    d_ctr = lane_distance(traj, sample)
-    d_clr = clearance(traj, sample)
+    """The per-step reward r_t [..., T] of trajectories [..., T, ≥3] in `sample`'s scene (one
+    trajectory [T, ≥3] or many), with its parts."""
+    traj = np.asarray(traj, np.float64)
+    v0, a0, w0 = history_rates(sample)
+    return combine(lane_distance(traj, sample), clearance(traj, sample, cfg.sigma_clr if cfg.clr_saturate else None),
+                   kinematics(traj, sample.dt_s, v0, a0, w0), cfg)
+
+
+def combine(d_ctr: np.ndarray, d_clr: np.ndarray, k: dict, cfg: RewardConfig) -> dict:
+    """r_t and its parts from the distances and the kinematics ("v", "da", "alpha"), elementwise."""
     r_ctr = np.maximum(1.0 - d_ctr / cfg.sigma_ctr, 0.0)
     r_clr = np.maximum(d_clr / cfg.sigma_clr, 0.0)
     r_clr = np.minimum(r_clr, 1.0) if cfg.clr_saturate else np.where(np.isfinite(r_clr), r_clr, 1.0)
-    v0, a0, w0 = _history_rates(sample)
-    k = kinematics(traj, sample.dt_s, v0, a0, w0)
     moving = np.abs(k["v"]) > cfg.eps_speed  # 1{|v_t| > ε_spd}
     r_comf = -(cfg.lambda_da * np.abs(k["da"]) + cfg.lambda_alpha * np.abs(k["alpha"])) * moving
     r = cfg.w_ctr * r_ctr + cfg.w_clr * r_clr + cfg.w_comf * r_comf

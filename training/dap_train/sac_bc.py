@@ -93,6 +93,11 @@ class SACBCConfig:
     # Stage-I policy's; α starts at `alpha` and log α moves at `alpha_lr`. 0 keeps α fixed.
     entropy_target: float = 0.0
     alpha_lr: float = 0.03
+    # Counterfactual critic targets (dap_train.counterfactual): K candidate actions per state whose
+    # critic values are regressed towards y_t + Δ(ctx_t, a), weighted by lambda_cf. 0 leaves the
+    # critics with the logged transitions only, as in the paper.
+    counterfactual_actions: int = 0
+    lambda_cf: float = 1.0
 
 
 class QHead(nn.Module):
@@ -186,9 +191,12 @@ def entropy(logits: torch.Tensor) -> torch.Tensor:
 
 
 def critic_loss(critics: "CriticHeads", h: torch.Tensor, logits: torch.Tensor, actions: torch.Tensor,
-                rewards: torch.Tensor, cfg: SACBCConfig, alpha: float) -> tuple[torch.Tensor, dict]:
+                rewards: torch.Tensor, cfg: SACBCConfig, alpha: float,
+                counterfactual: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict]:
     """L_critic on hidden states h [B,T,d] (no gradient reaches them) with the policy `logits`
-    [B,T,A] in the soft value of the targets; returns the loss and its parts ([B,T] or [2,B,T])."""
+    [B,T,A] in the soft value of the targets; returns the loss and its parts ([B,T] or [2,B,T]).
+    With `counterfactual` = (candidate actions [B,T,K], Δ [B,T,K]), λ_cf · ½ Σ_i mean_k
+    (Q_i(ctx_t, a_k) − (y_t + Δ_k))² is added (dap_train.counterfactual)."""
     q = critics(h.detach())  # [2,B,T,A]
     with torch.no_grad():
         q_targ = critics.target_q(h).min(0).values
@@ -198,19 +206,49 @@ def critic_loss(critics: "CriticHeads", h: torch.Tensor, logits: torch.Tensor, a
     q_data = gather_actions(q, a2)  # [2,B,T]
     td = 0.5 * ((q_data - y.unsqueeze(0)) ** 2).sum(0)
     cql = cql_penalty(q, a2).sum(0)
-    return (td + cfg.alpha_cql * cql).mean(), {"q": q, "q_data": q_data, "y": y, "td": td, "cql": cql}
+    loss = td + cfg.alpha_cql * cql
+    parts = {"q": q, "q_data": q_data, "y": y, "td": td, "cql": cql}
+    if counterfactual is not None:
+        cand, delta = counterfactual
+        q_cf = q.gather(-1, cand.unsqueeze(0).expand(2, -1, -1, -1))  # [2,B,T,K]
+        parts["cf"] = 0.5 * ((q_cf - (y.unsqueeze(-1) + delta).unsqueeze(0)) ** 2).sum(0).mean(-1)
+        loss = loss + cfg.lambda_cf * parts["cf"]
+    return loss.mean(), parts
+
+
+def counterfactual_rows(sb: SequenceBatch, idx: torch.Tensor, cfg: SACBCConfig):
+    """(candidate actions, Δ) of rows `idx` when the config uses them, else None; an error when it
+    asks for them and the batch was built without."""
+    if cfg.counterfactual_actions <= 0:
+        return None
+    if sb.cf_actions is None or sb.cf_delta is None:
+        raise ValueError(f"counterfactual_actions={cfg.counterfactual_actions} needs a SequenceBatch built with "
+                         "counterfactual targets (SequenceBatch.from_samples(..., counterfactual=...))")
+    return sb.cf_actions[idx], sb.cf_delta[idx]
 
 
 @torch.no_grad()
-def critic_diagnostics(q: torch.Tensor, logits: torch.Tensor, actions: torch.Tensor) -> dict:
+def critic_diagnostics(q: torch.Tensor, logits: torch.Tensor, actions: torch.Tensor,
+                       counterfactual: tuple[torch.Tensor, torch.Tensor] | None = None, bad: float = -0.5) -> dict:
     """How the critics q [2,B,T,A] rank the logged actions: the share of states whose argmax of
     min_i Q is the logged action, the mean rank of the logged action (0 = best), and the same
-    share for the policy's argmax, for comparison."""
+    share for the policy's argmax, for comparison. With counterfactual (candidates [B,T,K],
+    Δ [B,T,K]): the share of the candidates whose detour costs more than −`bad` reward that the
+    critics value below the logged action, and the same share under the policy's logits."""
     q_min = q.min(0).values
     qa = gather_actions(q_min, actions)
-    return {"q_argmax_is_logged": float((q_min.argmax(-1) == actions).float().mean()),
-            "logged_rank": float((q_min > qa.unsqueeze(-1)).sum(-1).float().mean()),
-            "pi_argmax_is_logged": float((logits.argmax(-1) == actions).float().mean())}
+    out = {"q_argmax_is_logged": float((q_min.argmax(-1) == actions).float().mean()),
+           "logged_rank": float((q_min > qa.unsqueeze(-1)).sum(-1).float().mean()),
+           "pi_argmax_is_logged": float((logits.argmax(-1) == actions).float().mean())}
+    if counterfactual is not None:
+        cand, delta = counterfactual
+        worse = delta < bad
+        if worse.any():
+            below_q = q_min.gather(-1, cand) < qa.unsqueeze(-1)
+            below_pi = logits.gather(-1, cand) < gather_actions(logits, actions).unsqueeze(-1)
+            out["q_bad_detour_below_logged"] = float(below_q[worse].float().mean())
+            out["pi_bad_detour_below_logged"] = float(below_pi[worse].float().mean())
+    return out
 
 
 def n_step_targets(rewards: torch.Tensor, next_values: torch.Tensor, gamma: float, n: int) -> torch.Tensor:
@@ -278,27 +316,33 @@ class SACBCTrainer:
         if self.alpha_opt is not None:
             self.set_target_entropy(stage1_entropy)
         actions, rewards = sb.actions[rows], sb.rewards[rows]
+        cf = counterfactual_rows(sb, rows, c)
         n_fit = max(1, len(rows) - len(rows) // 8)
         opt = torch.optim.AdamW(self.critics.trainable_parameters(), lr=c.critic_pretrain_lr,
                                 weight_decay=c.weight_decay)
         parts: dict = {}
         for it in range(c.critic_pretrain_steps):
             b = torch.randint(0, n_fit, (min(c.critic_pretrain_batch, n_fit),), generator=g)
-            loss, p = critic_loss(self.critics, hidden[b], logits[b], actions[b], rewards[b], c, self.alpha)
+            loss, p = critic_loss(self.critics, hidden[b], logits[b], actions[b], rewards[b], c, self.alpha,
+                                  None if cf is None else (cf[0][b], cf[1][b]))
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(list(self.critics.trainable_parameters()), c.grad_clip)
             opt.step()
             self.critics.polyak_update(c.tau)
             if it % max(1, c.critic_pretrain_steps // 5) == 0 or it == c.critic_pretrain_steps - 1:
-                parts = {"critic": loss.item(), "td": p["td"].mean().item(), "cql": p["cql"].mean().item()}
+                parts = {"critic": loss.item(), "td": p["td"].mean().item(), "cql": p["cql"].mean().item(),
+                         **({"cf": p["cf"].mean().item()} if "cf" in p else {})}
                 log(f"critic pre-training {it}/{c.critic_pretrain_steps} "
                     + " ".join(f"{k} {v:.4f}" for k, v in parts.items()))
         held = slice(n_fit, len(rows)) if len(rows) > n_fit else slice(0, len(rows))
         with torch.no_grad():
-            _, p = critic_loss(self.critics, hidden[held], logits[held], actions[held], rewards[held], c, self.alpha)
+            _, p = critic_loss(self.critics, hidden[held], logits[held], actions[held], rewards[held], c, self.alpha,
+                               None if cf is None else (cf[0][held], cf[1][held]))
+        cf_held = None if sb.cf_actions is None else (sb.cf_actions[rows][held], sb.cf_delta[rows][held])
         parts.update({"held_td": p["td"].mean().item(), "held_cql": p["cql"].mean().item(),
-                      **critic_diagnostics(p["q"], logits[held], actions[held]),
+                      **({"held_cf": p["cf"].mean().item()} if "cf" in p else {}),
+                      **critic_diagnostics(p["q"], logits[held], actions[held], cf_held),
                       "stage1_entropy": stage1_entropy})
         log("critic pre-training, held-out rows: " + " ".join(f"{k} {v:.4f}" for k, v in parts.items()))
         return parts
@@ -340,7 +384,8 @@ class SACBCTrainer:
         if self.alpha_opt is not None and self.target_entropy is None:
             self.set_target_entropy(h_pi)  # no pre-training: H̄ from the first batch
         alpha = self.alpha
-        l_critic, p = critic_loss(self.critics, hidden, logits, actions, rewards, c, alpha)
+        l_critic, p = critic_loss(self.critics, hidden, logits, actions, rewards, c, alpha,
+                                  counterfactual_rows(sb, idx, c))
         td, cql, q_data, y = p["td"], p["cql"], p["q_data"], p["y"]
         q_min = p["q"].min(0).values.detach()
         l_actor = actor_loss(logits, q_min, alpha).mean()
@@ -352,7 +397,7 @@ class SACBCTrainer:
         parts = {"total": total.item(), "sac": l_sac.item(), "critic": l_critic.item(), "td": td.mean().item(),
                  "cql": cql.mean().item(), "actor": l_actor.item(), "bc": l_bc.item(), "bev": l_bev.item(),
                  "awac_w": w.mean().item(), "q_data": q_data.mean().item(), "target": y.mean().item(),
-                 "entropy": h_pi, "alpha": alpha}
+                 "entropy": h_pi, "alpha": alpha, **({"cf": p["cf"].mean().item()} if "cf" in p else {})}
         return total, parts
 
     def step(self, sb: SequenceBatch, idx: torch.Tensor, actor: bool = True, g: torch.Generator | None = None) -> dict:

@@ -121,7 +121,12 @@ class SequenceBatch:
 
     `future_bev` gives the future BEV codes [N,T,M] directly; `future_rasters` ([N,T,C,h,w]
     uint8, a shard's `bev_future`) are encoded with `vq` instead. `rewards` [N,T] are the
-    per-step rewards of the logged future (dap_train.rewards), kept for Stage II."""
+    per-step rewards of the logged future (dap_train.rewards), kept for Stage II; `cf_actions`
+    [N,T,K] and `cf_delta` [N,T,K], when built, are candidate actions per state and their
+    counterfactual reward differences (dap_train.counterfactual)."""
+
+    cf_actions: torch.Tensor | None = None
+    cf_delta: torch.Tensor | None = None
 
     def __init__(self, cfg: ModelConfig, vq: VQVAE, scenes: list[Scene], futures: list[np.ndarray],
                  future_bev: np.ndarray | None = None, future_rasters: np.ndarray | None = None,
@@ -159,17 +164,29 @@ class SequenceBatch:
         self.actions = self.ids[:, self.a_target_pos] - lay.vocab.action_start
 
     @classmethod
-    def from_samples(cls, cfg: ModelConfig, vq: VQVAE, samples: list, reward_cfg=None) -> "SequenceBatch":
+    def from_samples(cls, cfg: ModelConfig, vq: VQVAE, samples: list, reward_cfg=None,
+                     counterfactual=None) -> "SequenceBatch":
         """From data.SceneSamples: their future rasters as BEV targets and the rewards of their
-        logged futures."""
+        logged futures; with a `counterfactual.CounterfactualSpec`, the candidate actions and
+        their counterfactual reward differences too."""
         from .rewards import RewardConfig, step_rewards
 
         rc = reward_cfg or RewardConfig()
         rewards = np.stack([step_rewards(s.future[:, :3], s, rc)["reward"] for s in samples])
         fut = np.stack([s.bev_future for s in samples]) if all(s.bev_future is not None and len(s.bev_future)
                                                                 for s in samples) else None
-        return cls(cfg, vq, [s.to_scene() for s in samples], [s.future_xyyv() for s in samples],
-                   future_rasters=fut, rewards=rewards)
+        sb = cls(cfg, vq, [s.to_scene() for s in samples], [s.future_xyyv() for s in samples],
+                 future_rasters=fut, rewards=rewards)
+        if counterfactual is not None and counterfactual.actions > 0:
+            from . import counterfactual as cf
+
+            tok, T = ActionTokenizer(cfg.actions, cfg.dt_s), cfg.horizon_steps
+            cand = np.stack([cf.candidate_actions(s.scene_id, T, tok.num_tokens, counterfactual.actions,
+                                                  counterfactual.seed) for s in samples])
+            delta = np.stack([cf.deltas(s, sb.actions[i].numpy(), cand[i], tok, counterfactual.gamma,
+                                        counterfactual.n_step, rc) for i, s in enumerate(samples)])
+            sb.cf_actions, sb.cf_delta = torch.from_numpy(cand), torch.from_numpy(delta)
+        return sb
 
     def __len__(self) -> int:
         return self.ids.shape[0]
@@ -186,7 +203,7 @@ class SequenceBatch:
         out.slots = parts[0].slots[:1].expand_as(out.ids)
         out.types = parts[0].types[:1].expand_as(out.ids)
         out.actions = torch.cat([p.actions for p in parts])
-        for name in ("future_codes", "rewards"):
+        for name in ("future_codes", "rewards", "cf_actions", "cf_delta"):
             vals = [getattr(p, name) for p in parts]
             setattr(out, name, None if any(v is None for v in vals) else torch.cat(vals))
         return out

@@ -8,7 +8,7 @@ import torch.nn as nn
 
 from dap_train.planner import Planner
 from dap_train.sac_bc import (CriticHeads, SACBCConfig, SACBCTrainer, actor_loss, advantage, awac_weights,
-                              cql_penalty, critic_diagnostics, entropy, n_step_targets, polyak_update, soft_value,
+                              cql_penalty, critic_diagnostics, critic_loss, entropy, n_step_targets, polyak_update, soft_value,
                               train_sac_bc)
 from dap_train.synthetic import make_scene
 from dap_train.train import SequenceBatch, sampled_inputs
@@ -179,3 +179,53 @@ def test_automatic_temperature_moves_alpha_towards_the_entropy_target(tiny_cfg, 
     fixed = SACBCTrainer(pl, CriticHeads.for_planner(pl), SACBCConfig(alpha=0.1))
     fixed.step(sb, idx)
     assert fixed.alpha == pytest.approx(0.1) and fixed.alpha_opt is None
+
+
+def test_counterfactual_term_on_a_toy_table():
+    """λ_cf · ½ Σ_i mean_k (Q_i(s, a_k) − (y + Δ_k))² is added to the critic loss, exactly."""
+    critics = CriticHeads(4, 5)
+    h, logits = torch.randn(2, 3, 4), torch.randn(2, 3, 5)
+    actions, rewards = torch.tensor([[0, 1, 2], [3, 4, 0]]), torch.rand(2, 3)
+    cand = torch.tensor([[[1, 2], [0, 3], [4, 1]], [[0, 1], [2, 3], [1, 4]]])
+    delta = torch.randn(2, 3, 2)
+    c = SACBCConfig(lambda_cf=0.5)
+    base, p0 = critic_loss(critics, h, logits, actions, rewards, c, 0.05)
+    total, p = critic_loss(critics, h, logits, actions, rewards, c, 0.05, (cand, delta))
+    q = p["q"].detach()
+    manual = torch.zeros(2, 3)
+    for i in range(2):
+        for b in range(2):
+            for t in range(3):
+                manual[b, t] += 0.5 * ((q[i, b, t, cand[b, t]] - (p["y"][b, t] + delta[b, t])) ** 2).mean()
+    torch.testing.assert_close(p["cf"].detach(), manual)
+    torch.testing.assert_close(total.detach(), base.detach() + 0.5 * manual.mean())
+    assert "cf" not in p0
+
+
+def test_counterfactual_targets_teach_the_critics_which_detours_cost(tiny_cfg):
+    """Pre-trained with the counterfactual term, the critics value the candidates whose Δ is +2
+    above the logged action and those whose Δ is −2 below it; the term needs the batch's targets."""
+    cfg = tiny_cfg
+    pl, sb = _planner_and_rewarded_batch(cfg)
+    A, T = sb.vocab.n_actions, cfg.horizon_steps
+    g = torch.Generator().manual_seed(1)
+    cand = torch.stack([torch.stack([torch.randperm(A, generator=g)[:8] for _ in range(T)]) for _ in range(6)])
+    cand = torch.where(cand == sb.actions.unsqueeze(-1), (cand + 1) % A, cand)  # never the logged one
+    delta = torch.where(torch.arange(8) % 2 == 0, 2.0, -2.0).expand(6, T, 8).clone()
+    c = SACBCConfig(critic_pretrain_steps=300, critic_pretrain_rows=6, critic_pretrain_batch=6,
+                    critic_pretrain_lr=3e-3, counterfactual_actions=8)
+    tr = SACBCTrainer(pl, CriticHeads.for_planner(pl), c)
+    try:
+        tr.pretrain_critics(sb, torch.Generator().manual_seed(0), log=lambda m: None)
+        raise AssertionError("pre-training without counterfactual targets in the batch must fail")
+    except ValueError as e:
+        assert "counterfactual" in str(e)
+    sb.cf_actions, sb.cf_delta = cand, delta
+    parts = tr.pretrain_critics(sb, torch.Generator().manual_seed(0), log=lambda m: None)
+    assert "cf" in parts and "q_bad_detour_below_logged" in parts
+    with torch.no_grad():
+        _, hidden = tr.features(sb, torch.arange(6))
+        q = tr.critics(hidden).min(0).values
+    above = q.gather(-1, cand) > q.gather(-1, sb.actions.unsqueeze(-1))
+    good = delta > 0
+    assert above[good].float().mean() > 0.9 and (~above[~good]).float().mean() > 0.9
