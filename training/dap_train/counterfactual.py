@@ -14,8 +14,8 @@ For a state ctx_t (before step t of the logged future, t = 1 … T) and a candid
   - over the n-step window of the TD target (steps t … t+n−1, within the horizon) its rewards
     are r′_{t+k}, and those of the logged tokens themselves are r_{t+k};
   - Δ(ctx_t, a) = Σ_{k<n, t+k≤T} γ^k (r′_{t+k} − r_{t+k}),
-so that Δ = 0 for the logged action. Stage II regresses the critics at K sampled candidate actions
-per state towards y_t + Δ(ctx_t, a), where y_t is the logged n-step target (dap_train.sac_bc):
+so that Δ = 0 for the logged action. Stage II regresses the critics at K candidate actions per state
+(half near the logged action, half from the whole vocabulary, `candidate_actions`) towards y_t + Δ(ctx_t, a), where y_t is the logged n-step target (dap_train.sac_bc):
 the same bootstrap as the logged action, the reward difference of the detour on top. The agents
 do not react to the detour (they are logged), which is the open-loop metrics' view as well.
 
@@ -34,7 +34,7 @@ from .rewards import RewardConfig, clearance_at, combine, distance_to_polylines,
 
 @dataclass(frozen=True)
 class CounterfactualSpec:
-    actions: int  # K candidate actions per state, drawn uniformly without replacement
+    actions: int  # K candidate actions per state (`candidate_actions`)
     gamma: float
     n_step: int
     seed: int = 0
@@ -67,12 +67,26 @@ def _centres(tok: ActionTokenizer) -> tuple[np.ndarray, np.ndarray]:
             np.tile(np.asarray(tok.accel_centers, np.float64), tok.n_kappa))
 
 
-def candidate_actions(scene_id: str, horizon: int, n_actions: int, k: int, seed: int) -> np.ndarray:
-    """[horizon, k] int64: k distinct actions per step, uniform, from `seed` and the scene's id
-    (so that a scene gets the same candidates whichever chunk or order it is built in)."""
+def candidate_actions(scene_id: str, tokens: np.ndarray, n_kappa: int, n_accel: int, k: int, seed: int,
+                      near: int = 3) -> np.ndarray:
+    """[T, k] int64 candidate actions for the states before each logged token [T]: half of them
+    (rounded down) drawn from the tokens within `near` curvature bins and `near` acceleration
+    bins of the logged one (where the policy's mass lies), the rest uniformly from all the other
+    tokens; distinct, never the logged token itself. Drawn from `seed` and the scene's id, so
+    that a scene gets the same candidates whichever chunk or order it is built in."""
     rng = np.random.default_rng((seed, zlib.crc32(scene_id.encode())))
-    k = min(k, n_actions)
-    return np.argsort(rng.random((horizon, n_actions)), -1)[:, :k].astype(np.int64)
+    n = n_kappa * n_accel
+    k = min(k, n - 1)
+    ik, ia = np.divmod(np.arange(n), n_accel)
+    out = np.empty((len(tokens), k), np.int64)
+    for t, a in enumerate(np.asarray(tokens)):
+        others = np.arange(n) != a
+        local = others & (np.abs(ik - a // n_accel) <= near) & (np.abs(ia - a % n_accel) <= near)
+        pick = rng.permutation(np.flatnonzero(local))[: k // 2]
+        rest = others.copy()
+        rest[pick] = False
+        out[t] = np.concatenate([pick, rng.permutation(np.flatnonzero(rest))[: k - len(pick)]])
+    return out
 
 
 def deltas(sample, tokens: np.ndarray, candidates: np.ndarray, tok: ActionTokenizer, gamma: float, n_step: int,

@@ -180,9 +180,10 @@ class SequenceBatch:
         if counterfactual is not None and counterfactual.actions > 0:
             from . import counterfactual as cf
 
-            tok, T = ActionTokenizer(cfg.actions, cfg.dt_s), cfg.horizon_steps
-            cand = np.stack([cf.candidate_actions(s.scene_id, T, tok.num_tokens, counterfactual.actions,
-                                                  counterfactual.seed) for s in samples])
+            tok = ActionTokenizer(cfg.actions, cfg.dt_s)
+            cand = np.stack([cf.candidate_actions(s.scene_id, sb.actions[i].numpy(), tok.n_kappa, tok.n_accel,
+                                                  counterfactual.actions, counterfactual.seed)
+                             for i, s in enumerate(samples)])
             delta = np.stack([cf.deltas(s, sb.actions[i].numpy(), cand[i], tok, counterfactual.gamma,
                                         counterfactual.n_step, rc) for i, s in enumerate(samples)])
             sb.cf_actions, sb.cf_delta = torch.from_numpy(cand), torch.from_numpy(delta)

@@ -28,12 +28,20 @@ def test_rollout_integrates_like_detokenize():
         np.testing.assert_allclose(st[1:, 3], [r["speed"] for r in ref], atol=1e-9)
 
 
-def test_candidates_are_distinct_and_reproducible():
-    a = cf.candidate_actions("scene-1", 8, TOK.num_tokens, 64, 0)
+def test_candidates_are_distinct_reproducible_and_half_near_the_logged_action():
+    logged = np.array([TOK.pack(0.0, 0.0), TOK.pack(0.2, 4.0), TOK.pack(-0.2, -6.0), TOK.pack(0.01, 1.0)] * 2)
+    a = cf.candidate_actions("scene-1", logged, TOK.n_kappa, TOK.n_accel, 64, 0)
     assert a.shape == (8, 64) and all(len(set(r)) == 64 for r in a.tolist())
-    assert np.array_equal(a, cf.candidate_actions("scene-1", 8, TOK.num_tokens, 64, 0))
-    assert not np.array_equal(a, cf.candidate_actions("scene-2", 8, TOK.num_tokens, 64, 0))
+    assert not (a == logged[:, None]).any()
     assert a.min() >= 0 and a.max() < TOK.num_tokens
+    dk = np.abs(a // TOK.n_accel - (logged // TOK.n_accel)[:, None])
+    da = np.abs(a % TOK.n_accel - (logged % TOK.n_accel)[:, None])
+    near = (dk <= 3) & (da <= 3)
+    interior = np.array([True, False, False, True] * 2)
+    assert near[interior, :32].all()  # 7 × 7 − 1 = 48 neighbours: the first half of the 64 is near
+    assert near[~interior, :15].all()  # a corner of the grid has 4 × 4 − 1 of them, all taken
+    assert np.array_equal(a, cf.candidate_actions("scene-1", logged, TOK.n_kappa, TOK.n_accel, 64, 0))
+    assert not np.array_equal(a, cf.candidate_actions("scene-2", logged, TOK.n_kappa, TOK.n_accel, 64, 0))
 
 
 def test_the_logged_action_has_no_difference_and_a_swerve_costs():
