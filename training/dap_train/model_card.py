@@ -89,10 +89,13 @@ def _sac_text(card: dict) -> str:
 
 def _pretrain_text(card: dict) -> str:
     c = card.get("sac_bc_config") or {}
+    cf = (f", with the critics also regressed towards the counterfactual returns of {c['counterfactual_actions']} "
+          f"candidate actions per state (`dap_train/counterfactual.py`, weight {c.get('lambda_cf', 1.0):g})"
+          if c.get("counterfactual_actions") else "")
     if not c.get("critic_pretrain_steps"):
-        return ""
+        return cf
     return (f", after {c['critic_pretrain_steps']:,} critic-only updates on the Stage-I planner's cached features of "
-            f"up to {c.get('critic_pretrain_rows', 0):,} sequences")
+            f"up to {c.get('critic_pretrain_rows', 0):,} sequences{cf}")
 
 
 def _warmup_text(critic_warmup) -> str:
