@@ -91,6 +91,11 @@ class ActionTokenizer:
             raise ValueError(f"action token {token} out of range 0..{self.num_tokens - 1}")
         return self.kappa_centers[token // self.n_accel], self.accel_centers[token % self.n_accel]
 
+    def token_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """(κ, a) bin centres of every token [A] each, float64, in token order (S = iκ·A + ia)."""
+        return (np.repeat(np.asarray(self.kappa_centers, np.float64), self.n_accel),
+                np.tile(np.asarray(self.accel_centers, np.float64), self.n_kappa))
+
     def expected_tokens(self, logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The "expected" decoding rule, per row of `logits` [B, A] (float32 action logits): the
         token of the mean action, pack(Σ p_S·κ_S, Σ p_S·a_S) under p = softmax(logits) in float64,
@@ -100,8 +105,7 @@ class ActionTokenizer:
         l = np.asarray(logits, np.float64)
         p = np.exp(l - l.max(-1, keepdims=True))
         p /= p.sum(-1, keepdims=True)
-        kc = np.repeat(np.asarray(self.kappa_centers, np.float64), self.n_accel)
-        ac = np.tile(np.asarray(self.accel_centers, np.float64), self.n_kappa)
+        kc, ac = self.token_centres()
         ek, ea = p @ kc, p @ ac
         k_edges = np.asarray(self.kappa_edges[1:-1], np.float64)
         a_edges = self.spec.accel_min + self.spec.accel_step * np.arange(1, self.n_accel, dtype=np.float64)
@@ -132,8 +136,7 @@ class ActionTokenizer:
         """A_1 … A_T for the logged future poses (x, y, yaw[, speed]) from the origin at speed v0:
         at each step the token minimising ‖p̂ − p‖² + w_yaw·Δyaw² + w_v·Δv² of the pose that
         `detokenize` reaches from the state the earlier tokens left (same integration rule)."""
-        k = np.repeat(np.asarray(self.kappa_centers, np.float64), self.n_accel)
-        a = np.tile(np.asarray(self.accel_centers, np.float64), self.n_kappa)
+        k, a = self.token_centres()
         x = y = yaw = 0.0
         v = max(float(v0), 0.0)
         out = []

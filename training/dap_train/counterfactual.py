@@ -52,19 +52,13 @@ def integrate(state: tuple, kappa: np.ndarray, accel: np.ndarray, dt: float, eps
 
 def rollout(tok: ActionTokenizer, tokens: np.ndarray, v0: float) -> np.ndarray:
     """[T+1, 4] states (x, y, yaw, v) from the origin at speed v0 through `tokens` [T]."""
-    kc, ac = _centres(tok)
+    kc, ac = tok.token_centres()
     st = (0.0, 0.0, 0.0, max(float(v0), 0.0))
     out = [st]
     for a in np.asarray(tokens):
         st = integrate(st, kc[a], ac[a], tok.dt, tok.spec.eps_speed)
         out.append(st)
     return np.array(out, np.float64)
-
-
-def _centres(tok: ActionTokenizer) -> tuple[np.ndarray, np.ndarray]:
-    """(κ, a) bin centres of every token, in token order (S = iκ·A + ia)."""
-    return (np.repeat(np.asarray(tok.kappa_centers, np.float64), tok.n_accel),
-            np.tile(np.asarray(tok.accel_centers, np.float64), tok.n_kappa))
 
 
 def candidate_actions(scene_id: str, tokens: np.ndarray, n_kappa: int, n_accel: int, k: int, seed: int,
@@ -96,7 +90,7 @@ def deltas(sample, tokens: np.ndarray, candidates: np.ndarray, tok: ActionTokeni
     tokens, against the logged tokens."""
     tokens, candidates = np.asarray(tokens), np.asarray(candidates)
     T, K = candidates.shape
-    kc, ac = _centres(tok)
+    kc, ac = tok.token_centres()
     states = rollout(tok, tokens, float(sample.history[-1, 3]))  # [T+1,4]
     fitted = states[1:, :3]  # [T,3] poses of the logged tokens
     # trajs[t, k] = the logged poses, with steps t … t+n−1 taken by the detour from step t.
