@@ -1,7 +1,8 @@
 //! Overload on loopback, bounded in time: the real server's capacity is measured closed-loop,
 //! then 10× that rate is offered open-loop for 30 s. The server must stay up, reject only with
 //! RESOURCE_EXHAUSTED, keep the accepted requests' p99 within what its bounded queue implies,
-//! give its memory back and serve at capacity again within 1 s of the load stopping.
+//! give its memory back and serve at half its capacity again within 1 s of the accepted backlog
+//! and one batch being served once the load stops.
 mod common;
 
 use std::sync::{Arc, Mutex};
@@ -23,8 +24,11 @@ const OVERLOAD: Duration = Duration::from_secs(30);
 /// rejections in 1.7 s from 16 such clients, which slowed the backlog's drain, and the
 /// recovery, several-fold on a slower machine).
 const REJECT_BACKOFF: Duration = Duration::from_millis(20);
-/// How far above its baseline the server's RSS may stay once the load is gone (measured: +15 MiB).
-const RSS_RETURN_MIB: u64 = 32;
+/// How far above its baseline the server's RSS may stay once the load is gone. Measured with
+/// every thread on one malloc arena (src/memory.rs): +0.9 to +1.3 MiB in 4 runs. With glibc's
+/// default arenas it was −5 to +20 MiB, and +32.4 MiB once on a slower machine: a thread
+/// arena's free top chunk is not trimmed; a bound of 16 MiB fails on that.
+const RSS_RETURN_MIB: u64 = 16;
 
 /// VmRSS of a process, in bytes.
 fn rss(pid: u32) -> u64 {
@@ -174,9 +178,13 @@ async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recov
     // Recovery: closed loop again from the moment the load stops; the first 0.5 s window at
     // half the capacity or better must start within 1 s. Until the backlog the server had
     // accepted is served, these clients are rejected too.
-    // The loop runs long enough for every window the bound below allows to be complete.
+    // A recovering client's first reply comes one batch after it is admitted, so the bound
+    // below is 1 s past the accepted backlog's drain plus one batch (the closed-loop p50).
+    // The loop runs long enough for every window the bound allows to be complete.
     let drain = (QUEUE + INFLIGHT) as f64 * service_s;
-    let after_dur = (1.0 + drain + 0.5).max(3.0);
+    let batch_s = quantile(&closed, 0.5);
+    let rec_bound = 1.0 + drain + batch_s;
+    let after_dur = (rec_bound + 0.5).max(3.0);
     let (after, after_other) = closed_loop(&chs, &reqs, 16, Duration::from_secs_f64(after_dur)).await;
     for t in tasks {
         t.await.expect("open-loop task");
@@ -218,7 +226,7 @@ async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recov
     );
     eprintln!("overload: accepted p50 {:.1} ms, p99 {:.1} ms (bound {:.1} ms)", p50 * 1e3, p99 * 1e3, bound * 1e3);
     eprintln!(
-        "overload: RSS before {:.1} MiB, peak {:.1} MiB, after {:.1} MiB; recovered at {recovered_at:?} s after the load stopped ({} ok, {} rejected while the backlog drained, the last at {:.2} s)",
+        "overload: RSS before {:.1} MiB, peak {:.1} MiB, after {:.1} MiB; recovered at {recovered_at:?} s after the load stopped (bound {rec_bound:.2} s; {} ok, {} rejected while the backlog drained, the last at {:.2} s)",
         mib(rss_before),
         mib(rss_peak),
         mib(rss_after),
@@ -238,9 +246,13 @@ async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recov
     assert!(!accepted.is_empty(), "nothing was served under overload");
     assert!(p99 <= bound, "accepted p99 {p99:.3} s exceeds the queue bound {bound:.3} s");
     let rec = recovered_at.unwrap_or(f64::INFINITY);
-    // Within 1 s once the backlog the server had accepted (queue + rows in flight) is served:
-    // at a low capacity that backlog alone takes longer than 1 s.
-    assert!(rec <= 1.0 + drain, "throughput did not recover within 1 s after the {drain:.2} s backlog (at {rec} s)");
+    // Within 1 s once the backlog the server had accepted (queue + rows in flight) is served
+    // and one batch has run: at a low capacity the backlog alone takes longer than 1 s, and a
+    // batch of 16 close to 1 s.
+    assert!(
+        rec <= rec_bound,
+        "throughput did not recover within 1 s after the {drain:.2} s backlog and a {batch_s:.2} s batch (at {rec} s)"
+    );
     let bad_after: Vec<_> = after_other.iter().filter(|o| o.1 != Reply::Rejected || o.0 > rec + 0.5).collect();
     assert!(bad_after.is_empty(), "after the load: replies other than OK, or rejections after recovery: {bad_after:?}");
     // Bounded memory: the queue caps what is held, and it is given back afterwards.

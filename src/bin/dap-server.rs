@@ -59,6 +59,9 @@ fn effective_config(a: &Args) -> Result<Config, String> {
 }
 
 fn main() -> ExitCode {
+    // Before any thread exists, so that every thread allocates from the main arena, which the
+    // idle trim gives back in full (src/memory.rs).
+    let one_arena = dap::memory::use_one_arena();
     let args = Args::parse();
     let cfg = match effective_config(&args) {
         Ok(c) => c,
@@ -80,6 +83,7 @@ fn main() -> ExitCode {
         }
     }
     dap::telemetry::init(&cfg.log.format);
+    tracing::debug!(one_arena, "malloc arenas");
     let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => {
