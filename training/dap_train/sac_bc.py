@@ -40,7 +40,8 @@ With `entropy_target` > 0, α is not fixed but tuned as in SAC's automatic tempe
 et al. 2018b): log α follows the gradient of α·(H(π) − H̄), so that the policy's mean entropy H(π)
 tracks H̄ = entropy_target × the mean entropy of the Stage-I policy on the training sequences. The
 actor then keeps the spread of the behaviour policy (1.0 keeps it all) and moves its mass where the
-critics rank the actions higher, instead of sharpening onto the argmax of Q.
+critics rank the actions higher, instead of sharpening onto the argmax of Q. α never exceeds
+`alpha_max`: a target that the BC term keeps out of reach would otherwise raise it without bound.
 
 Every expectation is a mean over the batch and the T steps. Optimiser: AdamW (lr 1e-4, weight
 decay 1e-4) over the planner and both critics, gradients clipped at norm 1.0 (§4).
@@ -48,6 +49,7 @@ decay 1e-4) over the planner and both critics, gradients clipped at norm 1.0 (§
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import torch
@@ -93,6 +95,10 @@ class SACBCConfig:
     # Stage-I policy's; α starts at `alpha` and log α moves at `alpha_lr`. 0 keeps α fixed.
     entropy_target: float = 0.0
     alpha_lr: float = 0.03
+    # The automatic α's ceiling. Without one, a target the BC term keeps out of reach drives α up
+    # without bound and the soft Bellman target r + γ(V + αH) with it (measured on dap-small,
+    # λ = 10, H̄ = the Stage-I entropy: α 0.05 → 89 in 300 steps, TD error 2 → 33,000).
+    alpha_max: float = 1.0
     # Counterfactual critic targets (dap_train.counterfactual): K candidate actions per state whose
     # critic values are regressed towards y_t + Δ(ctx_t, a), weighted by lambda_cf. 0 leaves the
     # critics with the logged transitions only, as in the paper.
@@ -415,6 +421,8 @@ class SACBCTrainer:
             self.alpha_opt.zero_grad()
             l_alpha.backward()
             self.alpha_opt.step()
+            with torch.no_grad():
+                self.log_alpha.clamp_(max=math.log(self.cfg.alpha_max))
         return parts
 
 

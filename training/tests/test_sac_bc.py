@@ -181,6 +181,18 @@ def test_automatic_temperature_moves_alpha_towards_the_entropy_target(tiny_cfg, 
     assert fixed.alpha == pytest.approx(0.1) and fixed.alpha_opt is None
 
 
+def test_automatic_temperature_stops_at_its_ceiling(tiny_cfg):
+    """An unreachable entropy target raises α only up to alpha_max."""
+    pl, sb = _planner_and_rewarded_batch(tiny_cfg)
+    c = SACBCConfig(alpha=0.1, entropy_target=50.0, alpha_lr=0.5, alpha_max=0.3)
+    tr = SACBCTrainer(pl, CriticHeads.for_planner(pl), c)
+    idx = torch.arange(6)
+    tr.step(sb, idx, actor=False)
+    seen = [tr.step(sb, idx) and tr.alpha for _ in range(8)]
+    assert max(seen) == pytest.approx(0.3, rel=1e-5), seen  # reached the ceiling, never past it
+    assert all(a <= 0.3 * (1 + 1e-5) for a in seen)
+
+
 def test_counterfactual_term_on_a_toy_table():
     """λ_cf · ½ Σ_i mean_k (Q_i(s, a_k) − (y + Δ_k))² is added to the critic loss, exactly."""
     critics = CriticHeads(4, 5)
