@@ -9,7 +9,7 @@
 //! `malloc_trim` gives back the free pages inside every arena, but it shrinks only the main
 //! arena from its top: a thread arena's free top chunk stays resident until a `free` finds it
 //! above the trim threshold, which glibc raises to twice the largest freed mmap'd block (ONNX
-//! Runtime's tensors: tens of MiB). So the server keeps all threads on the main arena
+//! Runtime's batch tensors). So the server keeps all threads on the main arena
 //! ([`use_one_arena`]), and the idle trim returns everything free. Measured with
 //! `tests/overload.rs` (docs/RELIABILITY.md, "Overload"): the anonymous RSS after the load,
 //! against before it, was +0.4 to +0.7 MiB in 4 runs, against −4.9 to +19.7 MiB in 8 runs with

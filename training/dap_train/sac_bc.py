@@ -287,6 +287,9 @@ class SACBCTrainer:
         self._params = params
         self.log_alpha = torch.tensor(float(cfg.alpha)).log().requires_grad_(cfg.entropy_target > 0)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr) if cfg.entropy_target > 0 else None
+        if self.alpha_opt is not None and not cfg.alpha_max > 0:
+            raise ValueError(f"alpha_max={cfg.alpha_max}: the automatic temperature needs a ceiling > 0")
+        self.log_alpha_max = math.log(cfg.alpha_max) if self.alpha_opt is not None else math.inf
         self.target_entropy: float | None = None  # H̄, set by set_target_entropy
 
     @property
@@ -422,7 +425,7 @@ class SACBCTrainer:
             l_alpha.backward()
             self.alpha_opt.step()
             with torch.no_grad():
-                self.log_alpha.clamp_(max=math.log(self.cfg.alpha_max))
+                self.log_alpha.clamp_(max=self.log_alpha_max)
         return parts
 
 

@@ -188,9 +188,14 @@ def test_automatic_temperature_stops_at_its_ceiling(tiny_cfg):
     tr = SACBCTrainer(pl, CriticHeads.for_planner(pl), c)
     idx = torch.arange(6)
     tr.step(sb, idx, actor=False)
-    seen = [tr.step(sb, idx) and tr.alpha for _ in range(8)]
+    seen = []
+    for _ in range(8):
+        tr.step(sb, idx)
+        seen.append(tr.alpha)
     assert max(seen) == pytest.approx(0.3, rel=1e-5), seen  # reached the ceiling, never past it
     assert all(a <= 0.3 * (1 + 1e-5) for a in seen)
+    with pytest.raises(ValueError, match="alpha_max"):
+        SACBCTrainer(pl, CriticHeads.for_planner(pl), SACBCConfig(entropy_target=1.0, alpha_max=0.0))
 
 
 def test_counterfactual_term_on_a_toy_table():
