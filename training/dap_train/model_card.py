@@ -46,6 +46,33 @@ def metrics_table(ol: dict, order: list[str]) -> str:
     return "\n".join(rows)
 
 
+SHORT = {"constant_velocity": "constant velocity", "traj_only": "traj-only", "bc": "BC", "sac_bc": "SAC-BC"}
+
+
+def _interval(d: dict, scale: float, unit: str) -> str:
+    if d.get("diff") is None:
+        return "–"
+    lo, hi = d["ci95"]
+    return f"{scale * d['diff']:+.2f}{unit} [{scale * lo:+.2f}, {scale * hi:+.2f}]"
+
+
+def paired_table(paired: dict) -> str:
+    """One row per pair: b − a in L2 at 4 s, collision and off-road rate, with the 95% interval
+    over episodes and the discordant scenes."""
+    if not paired:
+        return ""
+    head = ["b − a", "L2@4s (m)", "collision (points)", "scenes colliding: a only / b only",
+            "off-road (points)", "episodes"]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p in paired.values():
+        c = p["collision"]
+        rows.append("| " + " | ".join([
+            f"{SHORT.get(p['b'], p['b'])} − {SHORT.get(p['a'], p['a'])}", _interval(p["l2_4s"], 1.0, ""),
+            _interval(c, 100.0, ""), f"{c.get('only_a', '–')} / {c.get('only_b', '–')}",
+            _interval(p["offroad"], 100.0, ""), str(p["l2_4s"]["groups"])]) + " |")
+    return "\n".join(rows)
+
+
 def family_table(ol: dict, order: list[str], counts: bool = True) -> str:
     fams = sorted({f for n in order for f in ol.get(n, {}).get("by_family", {})})
     if not fams:
@@ -189,13 +216,19 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
                   f"{LABELS.get(r['from'], r['from'])} is in `ablations/{r['from']}/`.", ""]
     if card.get("rescored"):
         lines += [f"These rows were scored again on the same weights with `python -m dap_train.pipeline --data "
-                  f"{card['data']} --out ../models/{man['name']} --rescore` "
-                  f"({card['rescored']['wall_s'] / 60:.1f} min), after the action rule was added.", ""]
+                  f"{card['data']} --out ../models/{man['name']} --rescore --eval-scenes {card['eval_scenes']}` "
+                  f"({card['rescored']['wall_s'] / 60:.1f} min).", ""]
     lines += [metrics_table(ol, order), ""]
     gain = 1 - dap4 / cv4 if cv4 else float("nan")
     lines += [f"L2 at 4 s: {dap4:.2f} m against {cv4:.2f} m for constant velocity, "
               f"a {abs(100 * gain):.0f}% {'reduction' if gain >= 0 else 'increase'} "
               f"(the target is a 30% reduction).", ""]
+    pt = paired_table(card.get("paired", {}))
+    if pt:
+        lines += ["Paired differences on the same scenes (b − a; negative is better for all three), with 95% "
+                  "intervals from 2,000 bootstrap resamples of whole episodes: the scenes of one episode are "
+                  "consecutive frames of one drive, far from independent, so the episodes, not the scenes, are "
+                  "the sample (`dap_train.eval.open_loop.paired_difference`).", "", pt, ""]
     ft = family_table(ol, order)
     if ft:
         lines += ["Per scenario family:", "", ft, ""]

@@ -31,7 +31,7 @@ from .action_tokens import ActionTokenizer
 from .config import ActionSpec, ModelConfig, RasterSpec, other_action_rule, paper_scale
 from .counterfactual import CounterfactualSpec
 from .decode import OrtBackend, TorchBackend, decode, encode_scene_codes
-from .eval.open_loop import evaluate_baseline, evaluate_planner
+from .eval.open_loop import evaluate_baseline, evaluate_planner, paired_difference
 from .export import export_model
 from .layout import Layout
 from .planner import Planner
@@ -74,12 +74,14 @@ PRESETS = {
     # Scheduled sampling stays teacher-forced for the first quarter of Stage I. Twice the Stage-I
     # steps under bfloat16 (--bc-steps 1600 --bf16, 101 min) scored the same, and so did p reaching 1
     # half-way (--ss-full 0.5) and a tail at p = 1 (--bc-tail-steps 300): the model card.
-    "small": Preset(model={}, vq_steps=1200, bc_steps=800, sac_steps=300, batch=32, eval_scenes=1000,
+    # It is scored on 5,000 test scenes (about 215 episodes; 1,000 are only 43, too few to tell
+    # collision rates a point apart: dap_train.eval.open_loop.paired_difference).
+    "small": Preset(model={}, vq_steps=1200, bc_steps=800, sac_steps=300, batch=32, eval_scenes=5000,
                     parity_scenes=8, ss_warmup=0.25),
     # The paper's scale (config.paper_scale, ~120 M parameters), for a GPU: the same command and
     # code; the paper's learning rate. Not trained here.
     "paper": Preset(model={k: getattr(paper_scale(), k) for k in PAPER_KEYS}, vq_steps=20_000, bc_steps=100_000,
-                    sac_steps=20_000, batch=64, bc_lr=1e-4, eval_scenes=4000, parity_scenes=8, vq_frames=600_000),
+                    sac_steps=20_000, batch=64, bc_lr=1e-4, eval_scenes=5000, parity_scenes=8, vq_frames=600_000),
 }
 
 # Stage-I/II variants that `run` can train on the same data and budget (the ablation table):
@@ -259,19 +261,40 @@ def default_ship(variants: list[str]) -> str:
     return "sac_bc" if "sac_bc" in variants else variants[-1]
 
 
-def _scored(cfg: ModelConfig, vq: VQVAE, planner: Planner, test: list) -> tuple[dict, dict]:
+def _scored(cfg: ModelConfig, vq: VQVAE, planner: Planner, test: list) -> tuple[dict, dict, dict]:
     """Open-loop metrics of `planner` on `test` under cfg's action rule, and under the other rule,
-    which a request can ask the server for."""
+    which a request can ask the server for; and the per-scene outcomes under cfg's rule."""
     backend = TorchBackend(planner)
     other = replace(cfg, action_decode=other_action_rule(cfg.action_decode))
-    return evaluate_planner(cfg, vq, backend, test), evaluate_planner(other, vq, backend, test)
+    metrics, outcomes = evaluate_planner(cfg, vq, backend, test, outcomes=True)
+    return metrics, evaluate_planner(other, vq, backend, test), outcomes
 
 
-def _record_scores(card: dict, cfg: ModelConfig, metrics: dict, other: dict) -> None:
-    """The run record's open-loop entries: `metrics` under cfg's action rule, `other` under the other."""
+# The paired comparisons of a run record, (a, b) for b − a: the L2 target's, SAC-BC's collision
+# target's, and the BEV loss's ablation.
+PAIRS = (("constant_velocity", "bc"), ("bc", "sac_bc"), ("bc", "traj_only"))
+PAIRED_METRICS = ("l2_4s", "collision", "offroad")
+
+
+def paired_record(outcomes: dict) -> dict:
+    """b − a on the same scenes for each pair of PAIRS present in `outcomes` (variant → the
+    scene_outcomes of its rows), with the episode-bootstrap intervals (open_loop.paired_difference)."""
+    res = {}
+    for a, b in PAIRS:
+        if a in outcomes and b in outcomes:
+            res[f"{b}-{a}"] = {"a": a, "b": b, **{m: paired_difference(outcomes[a][m], outcomes[b][m],
+                                                                         outcomes[a]["episode"])
+                                                   for m in PAIRED_METRICS}}
+    return res
+
+
+def _record_scores(card: dict, cfg: ModelConfig, metrics: dict, other: dict, outcomes: dict) -> None:
+    """The run record's open-loop entries: `metrics` under cfg's action rule, `other` under the other,
+    and the paired comparisons of the per-scene `outcomes`."""
     card["open_loop"] = metrics
     card["action_decode"] = cfg.action_decode
     card["open_loop_other_rule"] = {"action_decode": other_action_rule(cfg.action_decode), "metrics": other}
+    card["paired"] = paired_record(outcomes)
 
 
 def _run_checkpoint(cfg: ModelConfig, vq: VQVAE, planners: dict, shipped: str) -> dict:
@@ -371,7 +394,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     t = lap("sequences", t)
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
 
-    metrics = {"constant_velocity": evaluate_baseline(test)}
+    metrics, outcomes = {}, {}
+    metrics["constant_velocity"], outcomes["constant_velocity"] = evaluate_baseline(test, outcomes=True)
     other_metrics: dict[str, dict] = {}
     losses: dict[str, dict] = dict(earlier["final_losses"]) if earlier else {}
     losses.pop("sac_bc", None)
@@ -394,7 +418,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                       log=lambda m, v=v: log(f"[{v} tail] {m}"))
             t = lap(f"train_{v}_tail", t)
         pl = planners[v]
-        metrics[v], other_metrics[v] = _scored(cfg, vq, pl, test)
+        metrics[v], other_metrics[v], outcomes[v] = _scored(cfg, vq, pl, test)
         t = lap(f"eval_{v}", t)
     if "sac_bc" in variants:
         pl = Planner(cfg)
@@ -404,7 +428,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                                  log=lambda m: log(f"[sac_bc] {m}"))
         t = lap("train_sac_bc", t)
         planners["sac_bc"] = pl
-        metrics["sac_bc"], other_metrics["sac_bc"] = _scored(cfg, vq, pl, test)
+        metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = _scored(cfg, vq, pl, test)
         t = lap("eval_sac_bc", t)
     shipped = ship or default_ship(list(planners))
     planner = planners[shipped]
@@ -434,7 +458,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     _export_all(cfg, vq, planners, shipped, out, {k: card[k] for k in ("preset", "train_scenes", "seed")})
     t = lap("export", t)
     card["parity"] = check_parity(cfg, vq, planner, out, test[: preset.parity_scenes])
-    _record_scores(card, cfg, metrics, other_metrics)
+    _record_scores(card, cfg, metrics, other_metrics, outcomes)
     lap("parity", t)
     card["wall_s"] = wall
     card["elapsed_s"] = round(time.time() - t0, 1)
@@ -455,12 +479,12 @@ def _with_decoding(manifest: dict, rule: str) -> dict:
     return out
 
 
-def rescore(data: Path, out: Path, log=print, ship: str | None = None) -> dict:
+def rescore(data: Path, out: Path, log=print, ship: str | None = None, eval_scenes: int | None = None) -> dict:
     """Scores a finished run's planners again (out/checkpoint.pt: the shipped planner and its
-    Stage-I variants, the same weights) on the same split and number of scenes, under both
-    action rules, and rewrites its training.json record and the `decoding.action` of its
-    manifests (the graphs stay as they are). For a change of the evaluation or of the decoding
-    that needs no training. With `ship` another variant than the run's becomes the shipped one:
+    Stage-I variants, the same weights) on the same split and number of scenes (or on the first
+    `eval_scenes` of that split), under both action rules, and rewrites its training.json record
+    and the `decoding.action` of its manifests (the graphs stay as they are). For a change of the
+    evaluation or of the decoding that needs no training. With `ship` another variant than the run's becomes the shipped one:
     every variant is exported again (the shipped one to `out`, the others to out/ablations/),
     the parity check runs on it, and the checkpoint records it."""
     t0 = time.time()
@@ -470,9 +494,16 @@ def rescore(data: Path, out: Path, log=print, ship: str | None = None) -> dict:
         ck, cfg, vq = _checkpoint(out)
     except (OSError, ValueError, RuntimeError, KeyError) as e:
         raise SystemExit(f"{out}: cannot read the run to rescore (training.json, checkpoint.pt): {e}") from e
-    test = _read_split(data, card["eval_split"], card["eval_scenes"])
-    if len(test) != card["eval_scenes"]:
-        raise SystemExit(f"{data}: {len(test)} {card['eval_split']} scenes, the run was scored on {card['eval_scenes']}")
+    if eval_scenes is not None and eval_scenes < 1:
+        raise SystemExit(f"--eval-scenes {eval_scenes}: expected a positive number of scenes")
+    want = eval_scenes or card["eval_scenes"]
+    test = _read_split(data, card["eval_split"], want)
+    if len(test) != want:
+        raise SystemExit(f"{data}: {len(test)} {card['eval_split']} scenes, "
+                         + (f"--eval-scenes asks for {want}" if eval_scenes else f"the run was scored on {want}"))
+    if want != card["eval_scenes"]:
+        log(f"scoring on {want} {card['eval_split']} scenes (the run was scored on {card['eval_scenes']})")
+        card["eval_scenes"] = want
     # Checkpoints written before `variants` existed hold the shipped planner and the Stage-I ones.
     weights = ck.get("variants") or {**(ck.get("stage1") or {}), card["shipped"]: ck["planner"]}
     missing = [v for v in card["variants"] if v not in weights]
@@ -481,12 +512,13 @@ def rescore(data: Path, out: Path, log=print, ship: str | None = None) -> dict:
     if ship is not None and ship not in card["variants"]:
         raise SystemExit(f"--ship {ship}: not one of the run's variants ({','.join(card['variants'])})")
     planners = {v: _planner(cfg, weights[v]) for v in card["variants"]}
-    metrics, other = {"constant_velocity": evaluate_baseline(test)}, {}
+    metrics, other, outcomes = {}, {}, {}
+    metrics["constant_velocity"], outcomes["constant_velocity"] = evaluate_baseline(test, outcomes=True)
     for v in card["variants"]:
-        metrics[v], other[v] = _scored(cfg, vq, planners[v], test)
+        metrics[v], other[v], outcomes[v] = _scored(cfg, vq, planners[v], test)
         log(f"[{v}] L2@4s {metrics[v]['l2_4s']:.2f} m ({cfg.action_decode}), "
             f"{other[v]['l2_4s']:.2f} m ({other_action_rule(cfg.action_decode)})")
-    _record_scores(card, cfg, metrics, other)
+    _record_scores(card, cfg, metrics, other, outcomes)
     if ship is not None and ship != card["shipped"]:
         log(f"shipping {ship} in place of {card['shipped']}: exporting every variant again")
         critics = ck.get("critics")
@@ -533,12 +565,13 @@ def main(argv: list[str] | None = None) -> None:
                          "OUT/ablations/. With --rescore: make another variant of the finished run the model")
     ap.add_argument("--rescore", action="store_true",
                     help="score the finished run in --out again (both action rules, the same weights) and "
-                         "update its record and manifests, without training")
+                         "update its record and manifests, without training; on the first --eval-scenes N "
+                         "scenes of its split when given, else on as many as before")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
     if a.rescore:
-        rescore(a.data, a.out, ship=a.ship)
+        rescore(a.data, a.out, ship=a.ship, eval_scenes=a.eval_scenes)
         return
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
                                        "eval_scenes", "ss_warmup", "ss_full", "bc_tail_lr") if getattr(a, k) is not None}

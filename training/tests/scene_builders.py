@@ -15,7 +15,8 @@ def straight_future(speed: float, T: int = 4, dt: float = 0.5, y: float = 0.0) -
     return np.stack([speed * t, np.full(T, y), np.zeros(T), np.full(T, speed), np.zeros(T)], 1).astype(np.float32)
 
 
-def make_sample(future: np.ndarray, lanes=None, agents=None, H: int = 2, dt: float = 0.5, speed: float | None = None):
+def make_sample(future: np.ndarray, lanes=None, agents=None, H: int = 2, dt: float = 0.5, speed: float | None = None,
+                seed: int = 0):
     """agents: [T,N,6] future boxes (x, y, yaw, length, width, speed) or None."""
     T = len(future)
     v = float(future[0, 3]) if speed is None else speed
@@ -24,7 +25,7 @@ def make_sample(future: np.ndarray, lanes=None, agents=None, H: int = 2, dt: flo
     boxes = np.full((H + T, n, 6), np.nan, np.float32)
     if n:
         boxes[H:] = agents
-    return SceneSample(scene_id="hand", family="highway", split="test", seed=0, command=2, t0_s=0.0, dt_s=dt,
+    return SceneSample(scene_id="hand", family="highway", split="test", seed=seed, command=2, t0_s=0.0, dt_s=dt,
                        history=hist, future=future.astype(np.float32),
                        bev=np.zeros((H, 5, 8, 4), np.uint8), bev_future=np.zeros((T, 5, 8, 4), np.uint8),
                        agent_ids=np.arange(n, dtype=np.int32), agent_kinds=["vehicle"] * n, agents=boxes,

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from dap_train.eval.open_loop import (bev_token_accuracy, collision_steps, constant_velocity, displacement_metrics,
-                                      evaluate, evaluate_baseline, offroad_steps)
+                                      evaluate, evaluate_baseline, offroad_steps, paired_difference, scene_outcomes)
 from scene_builders import make_sample, straight_future
 
 
@@ -59,3 +59,50 @@ def test_constant_velocity_baseline_and_bev_accuracy():
     r = evaluate_baseline([s])
     assert r["ade"] == pytest.approx(0.0, abs=1e-6) and r["collision_rate"] == 0.0
     assert bev_token_accuracy(np.array([[1, 2], [3, 4]]), np.array([[1, 2], [0, 4]])) == 0.75
+
+
+def test_scene_outcomes_agree_with_the_aggregates():
+    fut = straight_future(10.0, T=4)
+    stop = fut.copy()
+    stop[:, 0] = [4.0, 7.0, 9.0, 10.0]
+    car = np.zeros((4, 1, 6), np.float32)
+    car[:, 0] = [18.0, 0.0, 0.0, 5.0, 2.0, 0.0]
+    s = make_sample(stop, agents=car, seed=7)
+    trajs = np.stack([fut[:, :3], stop[:, :3]])
+    o = scene_outcomes(trajs, [s, s])
+    assert o["collision"].tolist() == [1.0, 0.0] and o["episode"].tolist() == [7, 7]
+    np.testing.assert_allclose(o["l2_4s"], [10.0, 0.0])
+    assert np.nanmean(o["collision"]) == evaluate(trajs, [s, s])["collision_rate"]
+    # A scene whose logged future collides is excluded (NaN), as from the rate.
+    hit = make_sample(fut, agents=car)
+    assert np.isnan(scene_outcomes(fut[None, :, :3], [hit])["collision"][0])
+    _, out = evaluate_baseline([s], outcomes=True)
+    assert out["collision"].tolist() == [1.0]
+
+
+def test_paired_difference_counts_discordant_scenes_and_resamples_episodes():
+    same = np.array([0.0, 1.0, 0.0, 1.0])
+    r = paired_difference(same, same, [0, 0, 1, 1])
+    assert r["diff"] == 0.0 and r["ci95"] == [0.0, 0.0] and r["only_a"] == r["only_b"] == 0
+    # 10 episodes of 5 scenes; b collides where a does not in all of episode 0 and in one scene of
+    # episode 1, a where b does not in one scene of episode 2: b − a = (5 + 1 − 1) / 50.
+    a, b = np.zeros(50), np.zeros(50)
+    b[:5] = 1
+    b[5] = 1
+    a[10] = 1
+    groups = np.repeat(np.arange(10), 5)
+    r = paired_difference(a, b, groups)
+    assert r["diff"] == pytest.approx(0.1) and r["only_a"] == 1 and r["only_b"] == 6
+    assert r["groups"] == 10 and r["scenes"] == 50
+    lo, hi = r["ci95"]
+    assert lo < 0.1 < hi
+    # Resampling scenes as if independent gives a narrower interval than resampling episodes.
+    lo_s, hi_s = paired_difference(a, b, np.arange(50))["ci95"]
+    assert hi - lo > 1.3 * (hi_s - lo_s)
+    # Excluded scenes (NaN in both) do not count; excluded in one only is an error.
+    a2, b2 = np.append(a, np.nan), np.append(b, np.nan)
+    assert paired_difference(a2, b2, np.append(groups, 11))["scenes"] == 50
+    with pytest.raises(ValueError, match="exclude different scenes"):
+        paired_difference(np.append(a, np.nan), np.append(b, 0.0), np.append(groups, 11))
+    with pytest.raises(ValueError, match="shapes"):
+        paired_difference(a, b[:-1], groups)

@@ -2,6 +2,7 @@
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from dap_train.config import ModelConfig
@@ -52,6 +53,14 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     assert all(np.isfinite(m["l2_4s"]) for m in other["metrics"].values())
     for k in ("critic", "actor", "bc", "cql"):
         assert np.isfinite(card["sac_bc_final_losses"][k])
+    # The paired comparisons: on the same scenes, b − a agrees with the two rows' rates.
+    assert set(card["paired"]) == {"bc-constant_velocity", "sac_bc-bc", "traj_only-bc"}
+    pc = card["paired"]["sac_bc-bc"]
+    assert pc["l2_4s"]["diff"] == pytest.approx(ol["sac_bc"]["l2_4s"] - ol["bc"]["l2_4s"])
+    if ol["bc"]["collision_rate"] is not None:
+        assert pc["collision"]["diff"] == pytest.approx(ol["sac_bc"]["collision_rate"] - ol["bc"]["collision_rate"])
+        assert pc["collision"]["only_b"] - pc["collision"]["only_a"] == round(pc["collision"]["diff"] * pc["collision"]["scenes"])
+    assert pc["l2_4s"]["groups"] == pc["l2_4s"]["scenes"] == card["eval_scenes"]  # one test scene per episode
     # The model card is rendered from the run's record.
     from dap_train import model_card
 
@@ -60,6 +69,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     assert "| constant velocity |" in text and "DAP traj-only" in text and "L2@4s" in text
     assert f"{card['train_scenes']:,} training scenes" in text
     assert "under the `expected` rule" in text and "under the `argmax` rule" in text
+    assert "| SAC-BC − BC |" in text and "resamples of whole episodes" in text
     cfg, vq, pl = load_model(out)
     assert cfg.name == "dap-tiny" and cfg.horizon_steps == 8
     # The evaluation command on the saved model.
@@ -113,6 +123,19 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
         st = json.loads(capsys.readouterr().out)
         assert st["all"]["scenes"] == 3 and st["all"]["steps"] == 3 * 8
         assert 0.0 <= st["all"]["greedy_turn"] <= 1.0 and st["all"]["target_turn"] is not None
+    # --rescore --eval-scenes N scores the first N scenes of the split instead, and says so; more
+    # scenes than the split holds is refused, naming the count.
+    n = shipped["eval_scenes"]
+    main(["--data", str(data), "--out", str(out), "--rescore", "--eval-scenes", str(n - 1)])
+    fewer = json.loads((out / "training.json").read_text())
+    assert fewer["eval_scenes"] == n - 1 and fewer["open_loop"]["bc"]["scenes"] == n - 1
+    assert fewer["paired"]["sac_bc-bc"]["l2_4s"]["scenes"] == n - 1
+    model_card.main([str(out)])
+    assert f"--rescore --eval-scenes {n - 1}" in (out / "MODEL_CARD.md").read_text()
+    with pytest.raises(SystemExit, match=f"--eval-scenes asks for {n + 5}"):
+        main(["--data", str(data), "--out", str(out), "--rescore", "--eval-scenes", str(n + 5)])
+    with pytest.raises(SystemExit, match="expected a positive number"):
+        main(["--data", str(data), "--out", str(out), "--rescore", "--eval-scenes", "0"])
 
 
 def test_stage2_again_on_an_earlier_stage1(tmp_path):

@@ -84,6 +84,60 @@ def offroad_steps(traj: np.ndarray, sample) -> np.ndarray:
     return np.array([not point_on_lanes(np.asarray(p[:2], np.float64), centres, widths) for p in traj])
 
 
+def step_outcomes(trajs, samples) -> dict:
+    """Per scene and step: `collision` and `offroad` [B,T] bool of the trajectories [B,T,≥3], and
+    `collision_gt`, `offroad_gt` [B] bool, whether the logged future itself collides or leaves the
+    road anywhere (such scenes are excluded from that rate)."""
+    trajs = np.asarray(trajs, np.float64)
+    gt = [s.future[:, :3].astype(np.float64) for s in samples]
+    return {"collision": np.stack([collision_steps(t, s) for t, s in zip(trajs, samples)]),
+            "collision_gt": np.array([collision_steps(g, s).any() for g, s in zip(gt, samples)]),
+            "offroad": np.stack([offroad_steps(t, s) for t, s in zip(trajs, samples)]),
+            "offroad_gt": np.array([offroad_steps(g, s).any() for g, s in zip(gt, samples)])}
+
+
+def scene_outcomes(trajs, samples) -> dict:
+    """Per-scene values [B] behind the aggregates, for paired comparisons of two planners on the same
+    scenes: `l2_4s` (the error at the last step, m), `collision`, `offroad` (float 0/1, NaN where the
+    scene is excluded from that rate), and `episode` (the scene's episode seed)."""
+    trajs = np.asarray(trajs, np.float64)
+    gt = np.stack([s.future[:, :3] for s in samples]).astype(np.float64)
+    o = step_outcomes(trajs, samples)
+    return {"l2_4s": np.linalg.norm(trajs[:, -1, :2] - gt[:, -1, :2], axis=-1),
+            "collision": np.where(o["collision_gt"], np.nan, o["collision"].any(1).astype(np.float64)),
+            "offroad": np.where(o["offroad_gt"], np.nan, o["offroad"].any(1).astype(np.float64)),
+            "episode": np.array([int(getattr(s, "seed", i)) for i, s in enumerate(samples)])}
+
+
+def paired_difference(a, b, groups, n_boot: int = 2000, seed: int = 0) -> dict:
+    """b − a of the per-scene values a, b [B] (NaN where a scene does not count; the same scenes in
+    both), with a 95% interval from a bootstrap that resamples whole groups (the episodes): scenes of
+    one episode are consecutive frames of one drive and far from independent, so resampling scenes
+    would understate the spread. For 0/1 values, `only_a`/`only_b` count the scenes where just one
+    of the two is 1 (the discordant pairs)."""
+    a, b, groups = np.asarray(a, np.float64), np.asarray(b, np.float64), np.asarray(groups)
+    if a.shape != b.shape or a.shape != groups.shape:
+        raise ValueError(f"paired_difference: shapes {a.shape}, {b.shape}, {groups.shape} differ")
+    keep = ~(np.isnan(a) | np.isnan(b))
+    if (np.isnan(a) != np.isnan(b)).any():
+        raise ValueError("paired_difference: a and b exclude different scenes")
+    a, b, groups = a[keep], b[keep], groups[keep]
+    out = {"scenes": int(len(a)), "groups": int(len(np.unique(groups)))}
+    if not len(a):
+        return {**out, "a": None, "b": None, "diff": None, "ci95": None}
+    _, gi = np.unique(groups, return_inverse=True)
+    n_g = np.bincount(gi).astype(np.float64)
+    d_g = np.bincount(gi, weights=b - a)
+    draws = np.random.default_rng(seed).multinomial(len(n_g), np.full(len(n_g), 1 / len(n_g)), size=n_boot)
+    boot = (draws @ d_g) / np.maximum(draws @ n_g, 1)
+    out.update({"a": float(a.mean()), "b": float(b.mean()), "diff": float((b - a).mean()),
+                "ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))]})
+    if np.isin(a, (0.0, 1.0)).all() and np.isin(b, (0.0, 1.0)).all():
+        out["only_a"] = int(((a == 1) & (b == 0)).sum())
+        out["only_b"] = int(((a == 0) & (b == 1)).sum())
+    return out
+
+
 def constant_velocity(sample) -> np.ndarray:
     """[T,3] the baseline: speed v_0 held along the heading at t = 0 (x forward)."""
     T = len(sample.future)
@@ -107,10 +161,8 @@ def evaluate(trajs, samples, bev_pred=None, bev_gt=None) -> dict:
     dt = samples[0].dt_s
     out = {"scenes": len(samples), **displacement_metrics(trajs, gt, dt)}
     T = trajs.shape[1]
-    col = np.stack([collision_steps(t, s) for t, s in zip(trajs, samples)])
-    col_gt = np.stack([collision_steps(g, s) for g, s in zip(gt, samples)]).any(1)
-    off = np.stack([offroad_steps(t, s) for t, s in zip(trajs, samples)])
-    off_gt = np.stack([offroad_steps(g, s) for g, s in zip(gt, samples)]).any(1)
+    o = step_outcomes(trajs, samples)
+    col, col_gt, off, off_gt = o["collision"], o["collision_gt"], o["offroad"], o["offroad_gt"]
     out["collision_rate"] = _rate(col.any(1), ~col_gt)
     for h in HORIZONS_S:
         k = int(round(h / dt))
@@ -163,13 +215,18 @@ def _with_families(trajs, samples, bev_pred=None, bev_gt=None) -> dict:
     return out
 
 
-def evaluate_planner(cfg, vq, backend, samples) -> dict:
+def evaluate_planner(cfg, vq, backend, samples, outcomes: bool = False):
+    """The metrics of the greedy decode; with `outcomes`, (metrics, scene_outcomes)."""
     poses, bev = planner_predictions(cfg, vq, backend, samples)
-    return _with_families(poses, samples, bev, future_codes(vq, samples))
+    m = _with_families(poses, samples, bev, future_codes(vq, samples))
+    return (m, scene_outcomes(poses, samples)) if outcomes else m
 
 
-def evaluate_baseline(samples) -> dict:
-    return _with_families(np.stack([constant_velocity(s) for s in samples]), samples)
+def evaluate_baseline(samples, outcomes: bool = False):
+    """The metrics of constant velocity; with `outcomes`, (metrics, scene_outcomes)."""
+    poses = np.stack([constant_velocity(s) for s in samples])
+    m = _with_families(poses, samples)
+    return (m, scene_outcomes(poses, samples)) if outcomes else m
 
 
 def main(argv: list[str] | None = None) -> None:
