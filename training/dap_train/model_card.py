@@ -221,8 +221,8 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     lines += [metrics_table(ol, order), ""]
     gain = 1 - dap4 / cv4 if cv4 else float("nan")
     lines += [f"L2 at 4 s: {dap4:.2f} m against {cv4:.2f} m for constant velocity, "
-              f"a {abs(100 * gain):.0f}% {'reduction' if gain >= 0 else 'increase'} "
-              f"(the target is a 30% reduction).", ""]
+              f"a {abs(100 * gain):.1f}% {'reduction' if gain >= 0 else 'increase'} "
+              f"(the target is a 30% reduction: {'met' if gain >= 0.30 else 'not met'}).", ""]
     pt = paired_table(card.get("paired", {}))
     if pt:
         lines += ["Paired differences on the same scenes (b − a; negative is better for all three), with 95% "
