@@ -49,11 +49,11 @@ def metrics_table(ol: dict, order: list[str]) -> str:
 SHORT = {"constant_velocity": "constant velocity", "traj_only": "traj-only", "bc": "BC", "sac_bc": "SAC-BC"}
 
 
-def _interval(d: dict, scale: float, unit: str) -> str:
+def _interval(d: dict, scale: float) -> str:
     if d.get("diff") is None:
         return "–"
     lo, hi = d["ci95"]
-    return f"{scale * d['diff']:+.2f}{unit} [{scale * lo:+.2f}, {scale * hi:+.2f}]"
+    return f"{scale * d['diff']:+.2f} [{scale * lo:+.2f}, {scale * hi:+.2f}]"
 
 
 def paired_table(paired: dict) -> str:
@@ -67,9 +67,9 @@ def paired_table(paired: dict) -> str:
     for p in paired.values():
         c = p["collision"]
         rows.append("| " + " | ".join([
-            f"{SHORT.get(p['b'], p['b'])} − {SHORT.get(p['a'], p['a'])}", _interval(p["l2_4s"], 1.0, ""),
-            _interval(c, 100.0, ""), f"{c.get('only_a', '–')} / {c.get('only_b', '–')}",
-            _interval(p["offroad"], 100.0, ""), str(p["l2_4s"]["groups"])]) + " |")
+            f"{SHORT.get(p['b'], p['b'])} − {SHORT.get(p['a'], p['a'])}", _interval(p["l2_4s"], 1.0),
+            _interval(c, 100.0), f"{c.get('only_a', '–')} / {c.get('only_b', '–')}",
+            _interval(p["offroad"], 100.0), str(p["l2_4s"]["groups"])]) + " |")
     return "\n".join(rows)
 
 

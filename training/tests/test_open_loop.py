@@ -20,14 +20,19 @@ def test_l2_ade_fde_on_known_offsets():
     assert m["l2_per_step"] == pytest.approx(list(np.arange(1, 9) * 0.5))
 
 
-def test_collision_and_offroad_cases():
+def _stopped_car():
+    """A stopped 5 m car ahead at x = 18 in the ego lane: the braking GT `stop` (x ≤ 10) stops
+    short; the plan at speed `fut` (x = 5, 10, 15, 20) reaches it from step 3."""
     fut = straight_future(10.0, T=4)
-    # A stopped 5 m car ahead at x = 18 in the ego lane: the braking GT (x ≤ 10) stops short; the
-    # plan at speed (x = 5, 10, 15, 20) reaches it from step 3.
     stop = fut.copy()
     stop[:, 0] = [4.0, 7.0, 9.0, 10.0]
     car = np.zeros((4, 1, 6), np.float32)
     car[:, 0] = [18.0, 0.0, 0.0, 5.0, 2.0, 0.0]
+    return fut, stop, car
+
+
+def test_collision_and_offroad_cases():
+    fut, stop, car = _stopped_car()
     s = make_sample(stop, agents=car)
     assert not collision_steps(stop[:, :3], s).any()
     hit = collision_steps(fut[:, :3], s)
@@ -62,11 +67,7 @@ def test_constant_velocity_baseline_and_bev_accuracy():
 
 
 def test_scene_outcomes_agree_with_the_aggregates():
-    fut = straight_future(10.0, T=4)
-    stop = fut.copy()
-    stop[:, 0] = [4.0, 7.0, 9.0, 10.0]
-    car = np.zeros((4, 1, 6), np.float32)
-    car[:, 0] = [18.0, 0.0, 0.0, 5.0, 2.0, 0.0]
+    fut, stop, car = _stopped_car()
     s = make_sample(stop, agents=car, seed=7)
     trajs = np.stack([fut[:, :3], stop[:, :3]])
     o = scene_outcomes(trajs, [s, s])

@@ -96,13 +96,14 @@ def step_outcomes(trajs, samples) -> dict:
             "offroad_gt": np.array([offroad_steps(g, s).any() for g, s in zip(gt, samples)])}
 
 
-def scene_outcomes(trajs, samples) -> dict:
+def scene_outcomes(trajs, samples, steps: dict | None = None) -> dict:
     """Per-scene values [B] behind the aggregates, for paired comparisons of two planners on the same
     scenes: `l2_4s` (the error at the last step, m), `collision`, `offroad` (float 0/1, NaN where the
-    scene is excluded from that rate), and `episode` (the scene's episode seed)."""
+    scene is excluded from that rate), and `episode` (the scene's episode seed). `steps`: the
+    step_outcomes of the same trajectories, when already computed."""
     trajs = np.asarray(trajs, np.float64)
     gt = np.stack([s.future[:, :3] for s in samples]).astype(np.float64)
-    o = step_outcomes(trajs, samples)
+    o = step_outcomes(trajs, samples) if steps is None else steps
     return {"l2_4s": np.linalg.norm(trajs[:, -1, :2] - gt[:, -1, :2], axis=-1),
             "collision": np.where(o["collision_gt"], np.nan, o["collision"].any(1).astype(np.float64)),
             "offroad": np.where(o["offroad_gt"], np.nan, o["offroad"].any(1).astype(np.float64)),
@@ -154,14 +155,15 @@ def _rate(flags: np.ndarray, keep: np.ndarray) -> float | None:
     return float(flags[keep].mean()) if keep.any() else None
 
 
-def evaluate(trajs, samples, bev_pred=None, bev_gt=None) -> dict:
-    """trajs [B,T,≥3] predicted poses for `samples` (data.SceneSample); bev_pred/bev_gt [B,T,M]."""
+def evaluate(trajs, samples, bev_pred=None, bev_gt=None, steps: dict | None = None) -> dict:
+    """trajs [B,T,≥3] predicted poses for `samples` (data.SceneSample); bev_pred/bev_gt [B,T,M];
+    `steps`: their step_outcomes, when already computed."""
     trajs = np.asarray(trajs, np.float64)
     gt = np.stack([s.future[:, :3] for s in samples]).astype(np.float64)
     dt = samples[0].dt_s
     out = {"scenes": len(samples), **displacement_metrics(trajs, gt, dt)}
     T = trajs.shape[1]
-    o = step_outcomes(trajs, samples)
+    o = step_outcomes(trajs, samples) if steps is None else steps
     col, col_gt, off, off_gt = o["collision"], o["collision_gt"], o["offroad"], o["offroad_gt"]
     out["collision_rate"] = _rate(col.any(1), ~col_gt)
     for h in HORIZONS_S:
@@ -200,9 +202,11 @@ def future_codes(vq, samples) -> np.ndarray:
     return _encode_frames(vq, np.stack([s.bev_future for s in samples]))
 
 
-def _with_families(trajs, samples, bev_pred=None, bev_gt=None) -> dict:
-    """evaluate() over all scenes, plus `by_family`: the same per scenario family."""
-    out = evaluate(trajs, samples, bev_pred, bev_gt)
+def _with_families(trajs, samples, bev_pred=None, bev_gt=None, steps: dict | None = None) -> dict:
+    """evaluate() over all scenes, plus `by_family`: the same per scenario family (the per-step
+    outcomes computed once, `steps` when given, and sliced per family)."""
+    steps = step_outcomes(trajs, samples) if steps is None else steps
+    out = evaluate(trajs, samples, bev_pred, bev_gt, steps)
     fams = sorted({getattr(s, "family", "") for s in samples})
     if len(fams) > 1:
         out["by_family"] = {}
@@ -211,22 +215,25 @@ def _with_families(trajs, samples, bev_pred=None, bev_gt=None) -> dict:
             sub = [samples[i] for i in idx]
             out["by_family"][f] = evaluate(np.asarray(trajs)[idx], sub,
                                            None if bev_pred is None else np.asarray(bev_pred)[idx],
-                                           None if bev_gt is None else np.asarray(bev_gt)[idx])
+                                           None if bev_gt is None else np.asarray(bev_gt)[idx],
+                                           {k: v[idx] for k, v in steps.items()})
     return out
 
 
 def evaluate_planner(cfg, vq, backend, samples, outcomes: bool = False):
     """The metrics of the greedy decode; with `outcomes`, (metrics, scene_outcomes)."""
     poses, bev = planner_predictions(cfg, vq, backend, samples)
-    m = _with_families(poses, samples, bev, future_codes(vq, samples))
-    return (m, scene_outcomes(poses, samples)) if outcomes else m
+    steps = step_outcomes(poses, samples)
+    m = _with_families(poses, samples, bev, future_codes(vq, samples), steps)
+    return (m, scene_outcomes(poses, samples, steps)) if outcomes else m
 
 
 def evaluate_baseline(samples, outcomes: bool = False):
     """The metrics of constant velocity; with `outcomes`, (metrics, scene_outcomes)."""
     poses = np.stack([constant_velocity(s) for s in samples])
-    m = _with_families(poses, samples)
-    return (m, scene_outcomes(poses, samples)) if outcomes else m
+    steps = step_outcomes(poses, samples)
+    m = _with_families(poses, samples, steps=steps)
+    return (m, scene_outcomes(poses, samples, steps)) if outcomes else m
 
 
 def main(argv: list[str] | None = None) -> None:
