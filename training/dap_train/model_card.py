@@ -1,12 +1,13 @@
 """Writes MODEL_CARD.md of a pipeline-trained model from what the run recorded.
 
     python -m dap_train.model_card models/dap-small [--latency bench.json] [--closed-loop table.md]
-        [--data-info DATA/train.json] [--notes notes.md]
+        [--data-info DATA/train.json] [--notes notes.md] [--served report.json]
 
 Every figure in the card comes from a file: OUT/training.json (the pipeline's record: data,
 steps, wall times, VQ-VAE statistics, open-loop metrics of every variant and of constant
 velocity), OUT/manifest.json (architecture, parameters, FLOPs), the `dap-cli bench --json`
-summary of the Rust server on this model (--latency), a closed-loop table (--closed-loop) and
+summary of the Rust server on this model (--latency), the `dap-cli score` report of the served,
+post-tuned plans on the same scenes (--served), a closed-loop table (--closed-loop) and
 hand-written notes (--notes: known limits and deviations), included verbatim.
 """
 from __future__ import annotations
@@ -17,7 +18,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 LABELS = {"constant_velocity": "constant velocity", "traj_only": "DAP traj-only (no BEV loss)",
-          "bc": "DAP BC (Stage I)", "sac_bc": "DAP SAC-BC (Stage II)"}
+          "bc": "DAP BC (Stage I)", "sac_bc": "DAP SAC-BC (Stage II)",
+          "served": "the model as served (`dap-server`, post-tuned)"}
 RULE_TEXT = {"expected": "the `expected` rule, each action token the token of the mean (κ, a) under its step's "
                          "distribution",
              "argmax": "the `argmax` rule, each action token the most likely one"}
@@ -71,6 +73,35 @@ def paired_table(paired: dict) -> str:
             _interval(c, 100.0), f"{c.get('only_a', '–')} / {c.get('only_b', '–')}",
             _interval(p["offroad"], 100.0), str(p["l2_4s"]["groups"])]) + " |")
     return "\n".join(rows)
+
+
+def served_metrics(report: Path, card: dict) -> dict:
+    """The overall row of a `dap-cli score` report (its report.json) in the pipeline's metric names,
+    checked against the card: the same number of scenes, scored under the card's action rule."""
+    try:
+        r = json.loads(report.read_text())
+        overall, scored, failed, decode = r["overall"], int(r["scored"]), int(r["failed"]), str(r["action_decode"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"{report}: not a readable dap-cli score report ({type(e).__name__}: {e})") from e
+    if scored + failed != card["eval_scenes"]:
+        raise SystemExit(f"{report}: {scored + failed} scenes scored, but the card's metrics are on "
+                         f"{card['eval_scenes']} `{card['eval_split']}` scenes; score the same scenes")
+    rule = card.get("action_decode", "argmax")
+    if decode != "ACTION_DECODE_MODEL_DEFAULT" and rule.upper() not in decode:
+        raise SystemExit(f"{report}: scored with {decode}, but the card's rows use the `{rule}` rule")
+    m = {k: overall.get(k) for k, _ in COLUMNS}
+    m.update({"collision_rate": overall.get("collision_rate"), "offroad_rate": overall.get("off_road_rate"),
+              "scored": scored, "failed": failed})
+    if m["l2_4s"] is None:
+        raise SystemExit(f"{report}: its overall row has no l2_4s")
+    return m
+
+
+def _gain_text(name: str, l2: float, cv4: float) -> str:
+    gain = 1 - l2 / cv4 if cv4 else float("nan")
+    return (f"{name} {l2:.2f} m against {cv4:.2f} m for constant velocity, a {abs(100 * gain):.1f}% "
+            f"{'reduction' if gain >= 0 else 'increase'} (the target is a 30% reduction: "
+            f"{'met' if gain >= 0.30 else 'not met'})")
 
 
 def family_table(ol: dict, order: list[str], counts: bool = True) -> str:
@@ -132,7 +163,7 @@ def _warmup_text(critic_warmup) -> str:
 
 
 def render(out: Path, latency: Path | None = None, closed_loop: Path | None = None, data_info: Path | None = None,
-           notes: Path | None = None) -> str:
+           notes: Path | None = None, served: Path | None = None) -> str:
     card = json.loads((out / "training.json").read_text())
     man = json.loads((out / "manifest.json").read_text())
     m = man["model"]
@@ -218,11 +249,16 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
         lines += [f"These rows were scored again on the same weights with `python -m dap_train.pipeline --data "
                   f"{card['data']} --out ../models/{man['name']} --rescore --eval-scenes {card['eval_scenes']}` "
                   f"({card['rescored']['wall_s'] / 60:.1f} min).", ""]
-    lines += [metrics_table(ol, order), ""]
-    gain = 1 - dap4 / cv4 if cv4 else float("nan")
-    lines += [f"L2 at 4 s: {dap4:.2f} m against {cv4:.2f} m for constant velocity, "
-              f"a {abs(100 * gain):.1f}% {'reduction' if gain >= 0 else 'increase'} "
-              f"(the target is a 30% reduction: {'met' if gain >= 0.30 else 'not met'}).", ""]
+    sm = served_metrics(served, card) if served else None
+    lines += [metrics_table({**ol, "served": sm} if sm else ol, order + (["served"] if sm else [])), ""]
+    if sm:
+        lines += [f"The last row is what a client gets: the exported graphs in the Rust server, each plan post-tuned "
+                  f"(Frenet least squares), scored by `dap-cli score --scenes <the {card['eval_split']} shards> "
+                  f"--out DIR` on the same scenes ({sm['scored']:,} scored, {sm['failed']} failed; definitions in "
+                  "`docs/SCORING.md`: the same box-overlap collision test; off-road there is outside every lane polygon, "
+                  "here beyond half a lane width from every centreline; no BEV tokens are returned).", ""]
+    lines += [f"L2 at 4 s: {_gain_text(LABELS.get(shipped, shipped) + ' in PyTorch', dap4, cv4)}"
+              + (f"; {_gain_text('served', sm['l2_4s'], cv4)}" if sm else "") + ".", ""]
     pt = paired_table(card.get("paired", {}))
     if pt:
         lines += ["Paired differences on the same scenes (b − a; negative is better for all three), with 95% "
@@ -261,6 +297,11 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
               "`tests/e2e_server.rs` (fixtures in `tests/fixtures/dap-small/`).", ""]
     if notes and notes.exists():
         lines += [notes.read_text().strip(), ""]
+    given = [("--latency", latency), ("--closed-loop", closed_loop), ("--data-info", data_info),
+             ("--notes", notes), ("--served", served)]
+    lines += ["## This card", "", "Rendered from the files above by `cd training && $DAP_VENV/bin/python -m "
+              f"dap_train.model_card ../models/{man['name']}"
+              + "".join(f" {k} {v}" for k, v in given if v is not None) + "`.", ""]
     return "\n".join(lines)
 
 
@@ -271,8 +312,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--closed-loop", type=Path)
     ap.add_argument("--data-info", type=Path)
     ap.add_argument("--notes", type=Path)
+    ap.add_argument("--served", type=Path, help="report.json of `dap-cli score --out DIR` on the card's scenes")
     a = ap.parse_args(argv)
-    text = render(a.model, a.latency, a.closed_loop, a.data_info, a.notes)
+    for flag, path in (("--latency", a.latency), ("--closed-loop", a.closed_loop), ("--data-info", a.data_info),
+                       ("--notes", a.notes), ("--served", a.served)):
+        if path is not None and not path.is_file():
+            raise SystemExit(f"{flag} {path}: no such file")
+    text = render(a.model, a.latency, a.closed_loop, a.data_info, a.notes, a.served)
     (a.model / "MODEL_CARD.md").write_text(text)
     print(f"wrote {a.model / 'MODEL_CARD.md'}")
 

@@ -51,6 +51,40 @@ def test_python_metrics_match_the_rust_report(server, tmp_path):
             assert (row[col] == "1") == m[col], (row["key"], col)
 
 
+def test_the_model_card_reads_a_served_report(server, tmp_path):
+    # The card's "served" row comes from a real report; a report on other scenes, or no report, is
+    # refused naming the file.
+    from dap_train import model_card
+
+    r = subprocess.run([BIN / "dap-cli", "score", "--server", server, "--scenes", SHARD, "--quiet", "--out", tmp_path],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    path = tmp_path / "report.json"
+    overall = json.loads(path.read_text())["overall"]
+    card = {"eval_scenes": 8, "eval_split": "test", "action_decode": "expected"}
+    m = model_card.served_metrics(path, card)
+    assert m["scored"] == 8 and m["failed"] == 0
+    assert m["l2_4s"] == overall["l2_4s"] and m["offroad_rate"] == overall["off_road_rate"]
+    assert "| the model as served" in model_card.metrics_table({"served": m}, ["served"])
+    text = model_card._gain_text("served", m["l2_4s"], 2 * m["l2_4s"])
+    assert "a 50.0% reduction" in text and text.endswith("met)")
+    assert model_card._gain_text("served", m["l2_4s"], 1.2 * m["l2_4s"]).endswith("not met)")
+    with pytest.raises(SystemExit, match=r"report.json: 8 scenes scored, but the card's metrics are on 9"):
+        model_card.served_metrics(path, dict(card, eval_scenes=9))
+    with pytest.raises(SystemExit, match="the card's rows use the `expected` rule"):
+        model_card.served_metrics(_with(path, tmp_path, action_decode="ACTION_DECODE_ARGMAX"), card)
+    with pytest.raises(SystemExit, match="missing.json: not a readable dap-cli score report"):
+        model_card.served_metrics(tmp_path / "missing.json", card)
+    with pytest.raises(SystemExit, match=r"--served .*missing.json: no such file"):
+        model_card.main([str(tmp_path), "--served", str(tmp_path / "missing.json")])
+
+
+def _with(path, tmp_path, **changes):
+    out = tmp_path / "changed.json"
+    out.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+    return out
+
+
 def test_the_python_metrics_can_fail():
     # A box test and a polygon test that must give these answers, and a report that differs.
     assert open_loop.boxes_overlap((0, 0, 0, 4, 2), (3.9, 0, 0, 4, 2))
