@@ -83,8 +83,10 @@ class SACBCConfig:
     # Scheduled sampling as Stage I ends it: each logged BEV input token is replaced by the
     # planner's own greedy prediction with this probability, so that the states Stage II trains on
     # are the ones it decodes from; the action inputs stay logged, so every transition is the
-    # logged one. 0 keeps the sequences teacher-forced.
-    sampled_bev: float = 0.0
+    # logged one. 0 keeps the sequences teacher-forced. Measured on dap-small (λ = 10, fitted
+    # critics, 5,000 test scenes): 1.0 halves Stage II's L2 loss against BC (+0.61 m against
+    # +1.05 m at 4 s) and its collision gap (+0.18 points against +0.38).
+    sampled_bev: float = 1.0
     # Critic pre-training (see the module docstring): this many critic-only updates, on the
     # features of this many sequences, in batches of this many, at this learning rate. 0 skips it.
     critic_pretrain_steps: int = 3000

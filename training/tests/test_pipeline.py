@@ -169,7 +169,7 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     first_card = json.loads((first / "training.json").read_text())
     assert card["stage1_from"] == str(first) and card["sac_steps"] == 3
     assert card["sac_bc_config"]["sampled_bev"] == 0.5 and card["sac_bc_config"]["alpha"] == 0.1
-    assert first_card["sac_bc_config"]["sampled_bev"] == 0.0
+    assert first_card["sac_bc_config"]["sampled_bev"] == 1.0
     assert first_card["ss_warmup"] == card["ss_warmup"] == 0.25 and first_card["ss_full"] == card["ss_full"] == 0.5
     from dap_train import model_card
 
