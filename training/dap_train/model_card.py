@@ -28,6 +28,14 @@ COLUMNS = [("l2_1s", "L2@1s"), ("l2_2s", "L2@2s"), ("l2_3s", "L2@3s"), ("l2_4s",
            ("ade", "ADE"), ("fde", "FDE")]
 
 
+# render()'s optional input files, in the order of its parameters; each is the command line's --flag.
+INPUTS = ("latency", "closed_loop", "data_info", "notes", "served")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
 def _f(v, pct: bool = False) -> str:
     if v is None:
         return "–"
@@ -186,7 +194,7 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
     lines += ["## Data", ""]
     d = f"{card['train_scenes']:,} training scenes from `{card['data']}`; metrics on {card['eval_scenes']:,} " \
         f"scenes of the `{card['eval_split']}` split (held out by seed)."
-    if data_info and data_info.exists():
+    if data_info:
         info = json.loads(data_info.read_text())
         fam = info.get("families") or info.get("by_family")
         if fam:
@@ -277,7 +285,7 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
         oft = family_table(om, order, counts=False)
         if oft:
             lines += [oft, ""]
-    if latency and latency.exists():
+    if latency:
         b = json.loads(latency.read_text())
         lat = b.get("latency_ms", {})
         lines += ["## Serving latency", ""]
@@ -288,37 +296,34 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
                   f"p50 {b.get('server_total_ms_p50', float('nan')):.1f} ms of which ONNX Runtime "
                   f"{b.get('runtime_ms_p50', float('nan')):.1f} ms; {b.get('plans_per_s', float('nan')):.1f} plans/s, "
                   f"{b.get('errors')} errors. The target is 40 ms or less at batch 1.", ""]
-    if closed_loop and closed_loop.exists():
+    if closed_loop:
         lines += ["## Closed-loop", "", closed_loop.read_text().strip(), ""]
     par = card["parity"]
     lines += ["## Parity", "", f"Greedy tokens of the exported planner in ONNX Runtime against PyTorch on "
               f"{par['scenes']} scenes: {par['equal']} equal, {par['near_ties']} near ties; max |Δ action logit| "
               f"{par['max_action_logit_diff']:.1e}. The Rust server's parity test on this model is "
               "`tests/e2e_server.rs` (fixtures in `tests/fixtures/dap-small/`).", ""]
-    if notes and notes.exists():
+    if notes:
         lines += [notes.read_text().strip(), ""]
-    given = [("--latency", latency), ("--closed-loop", closed_loop), ("--data-info", data_info),
-             ("--notes", notes), ("--served", served)]
+    given = zip(INPUTS, (latency, closed_loop, data_info, notes, served))
     lines += ["## This card", "", "Rendered from the files above by `cd training && $DAP_VENV/bin/python -m "
               f"dap_train.model_card ../models/{man['name']}"
-              + "".join(f" {k} {v}" for k, v in given if v is not None) + "`.", ""]
+              + "".join(f" {_flag(k)} {v}" for k, v in given if v is not None) + "`.", ""]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model", type=Path)
-    ap.add_argument("--latency", type=Path)
-    ap.add_argument("--closed-loop", type=Path)
-    ap.add_argument("--data-info", type=Path)
-    ap.add_argument("--notes", type=Path)
-    ap.add_argument("--served", type=Path, help="report.json of `dap-cli score --out DIR` on the card's scenes")
+    helps = {"served": "report.json of `dap-cli score --out DIR` on the card's scenes"}
+    for name in INPUTS:
+        ap.add_argument(_flag(name), type=Path, help=helps.get(name))
     a = ap.parse_args(argv)
-    for flag, path in (("--latency", a.latency), ("--closed-loop", a.closed_loop), ("--data-info", a.data_info),
-                       ("--notes", a.notes), ("--served", a.served)):
+    given = {name: getattr(a, name) for name in INPUTS}
+    for name, path in given.items():
         if path is not None and not path.is_file():
-            raise SystemExit(f"{flag} {path}: no such file")
-    text = render(a.model, a.latency, a.closed_loop, a.data_info, a.notes, a.served)
+            raise SystemExit(f"{_flag(name)} {path}: no such file")
+    text = render(a.model, **given)
     (a.model / "MODEL_CARD.md").write_text(text)
     print(f"wrote {a.model / 'MODEL_CARD.md'}")
 
