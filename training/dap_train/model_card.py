@@ -257,6 +257,13 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
         lines += [f"These rows were scored again on the same weights with `python -m dap_train.pipeline --data "
                   f"{card['data']} --out ../models/{man['name']} --rescore --eval-scenes {card['eval_scenes']}` "
                   f"({card['rescored']['wall_s'] / 60:.1f} min).", ""]
+    if card.get("scores_reused"):
+        r = card["scores_reused"]
+        lines += ["The " + ", ".join(LABELS.get(v, v) for v in r["variants"]) + " rows are those of the earlier "
+                  f"record (`{r['from']}/training.json`), the same weights scored on the same scenes"
+                  + "".join(f"; {LABELS.get(v, v)} was decoded again under the model's rule, for its paired "
+                            "comparisons" for v in r.get("decoded_again", []))
+                  + ".", ""]
     sm = served_metrics(served, card) if served else None
     lines += [metrics_table({**ol, "served": sm} if sm else ol, order + (["served"] if sm else [])), ""]
     if sm:

@@ -288,6 +288,17 @@ def paired_record(outcomes: dict) -> dict:
     return res
 
 
+def earlier_scores(earlier: dict | None, data: Path, eval_split: str, n_eval: int, rule: str) -> dict:
+    """The open-loop entries of an earlier run's record (`--stage1-from`) that still hold for its
+    Stage-I planners when they are reused unchanged: scored on the same data, split, number of
+    scenes and action rule. Empty when any of these differ (then everything is scored again)."""
+    if not earlier or "open_loop" not in earlier:
+        return {}
+    same = (earlier.get("data") == str(data), earlier.get("eval_split") == eval_split,
+            earlier.get("eval_scenes") == n_eval, earlier.get("action_decode") == rule)
+    return earlier if all(same) else {}
+
+
 def _record_scores(card: dict, cfg: ModelConfig, metrics: dict, other: dict, outcomes: dict) -> None:
     """The run record's open-loop entries: `metrics` under cfg's action rule, `other` under the other,
     and the paired comparisons of the per-scene `outcomes`."""
@@ -397,6 +408,10 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     metrics, outcomes = {}, {}
     metrics["constant_velocity"], outcomes["constant_velocity"] = evaluate_baseline(test, outcomes=True)
     other_metrics: dict[str, dict] = {}
+    # Stage-I planners reused unchanged keep the earlier record's scores where they still hold; only
+    # BC is decoded again under the model's rule, for its per-scene outcomes against SAC-BC.
+    reuse = {} if preset.bc_tail_steps else earlier_scores(earlier, data, eval_split, len(test), cfg.action_decode)
+    reused: list[str] = []
     losses: dict[str, dict] = dict(earlier["final_losses"]) if earlier else {}
     losses.pop("sac_bc", None)
     critics = None
@@ -418,7 +433,17 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                       log=lambda m, v=v: log(f"[{v} tail] {m}"))
             t = lap(f"train_{v}_tail", t)
         pl = planners[v]
-        metrics[v], other_metrics[v], outcomes[v] = _scored(cfg, vq, pl, test)
+        if v in reuse.get("open_loop", {}) and v in reuse.get("open_loop_other_rule", {}).get("metrics", {}):
+            other_metrics[v] = reuse["open_loop_other_rule"]["metrics"][v]
+            if v == "bc" and "sac_bc" in variants:
+                metrics[v], outcomes[v] = evaluate_planner(cfg, vq, TorchBackend(pl), test, outcomes=True)
+            else:
+                metrics[v] = reuse["open_loop"][v]
+            reused.append(v)
+            log(f"[{v}] the scores of {stage1_from} on the same weights and scenes"
+                + (", decoded again under its rule for the paired comparison" if v in outcomes else ""))
+        else:
+            metrics[v], other_metrics[v], outcomes[v] = _scored(cfg, vq, pl, test)
         t = lap(f"eval_{v}", t)
     if "sac_bc" in variants:
         pl = Planner(cfg)
@@ -459,6 +484,13 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     t = lap("export", t)
     card["parity"] = check_parity(cfg, vq, planner, out, test[: preset.parity_scenes])
     _record_scores(card, cfg, metrics, other_metrics, outcomes)
+    if reused:
+        # The paired comparisons of reused planners that were not decoded again.
+        for key, pair in reuse.get("paired", {}).items():
+            if key not in card["paired"] and {pair["a"], pair["b"]} <= set(reused) | {"constant_velocity"}:
+                card["paired"][key] = pair
+        card["scores_reused"] = {"from": str(stage1_from), "variants": reused,
+                                 "decoded_again": [v for v in reused if v in outcomes]}
     lap("parity", t)
     card["wall_s"] = wall
     card["elapsed_s"] = round(time.time() - t0, 1)

@@ -182,6 +182,13 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     assert card["wall_s"]["train_bc"] == first_card["wall_s"]["train_bc"] and "train_sac_bc" in card["wall_s"]
     assert card["vqvae"] == first_card["vqvae"] and card["final_losses"]["bc"] == first_card["final_losses"]["bc"]
     assert json.loads((again / "manifest.json").read_text())["name"] == "again"
+    # BC's weights and scenes are the earlier run's: its scores are kept, and it is decoded again
+    # under the model's rule only, for the paired comparison with the new SAC-BC.
+    assert card["scores_reused"] == {"from": str(first), "variants": ["bc"], "decoded_again": ["bc"]}
+    assert card["open_loop_other_rule"]["metrics"]["bc"] == first_card["open_loop_other_rule"]["metrics"]["bc"]
+    assert card["open_loop"]["bc"] == first_card["open_loop"]["bc"]
+    assert set(card["paired"]) == {"bc-constant_velocity", "sac_bc-bc"}
+    assert "DAP BC (Stage I) rows are those of the earlier record" in text
     for bad, why in (("sampled=1", "KEY one of"), ("n_step=0.5", "n_step takes a value of type int"), ("alpha", "KEY=VALUE")):
         with pytest.raises(SystemExit, match=why):
             main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--sac", bad])
@@ -192,6 +199,7 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     c = torch.load(tail / "checkpoint.pt", weights_only=True)
     assert any(not torch.equal(v, c["stage1"]["bc"][k]) for k, v in a["stage1"]["bc"].items())
     tail_card = json.loads((tail / "training.json").read_text())
+    assert "scores_reused" not in tail_card  # the tail changed the weights: scored again
     assert tail_card["bc_tail_steps"] == 2 and tail_card["bc_tail_lr"] == 0.002 and "train_bc_tail" in tail_card["wall_s"]
     model_card.main([str(tail)])
     text = (tail / "MODEL_CARD.md").read_text()
