@@ -69,7 +69,11 @@ class SACBCConfig:
     lambda_critic: float = 1.0
     lambda_actor: float = 1.0
     lambda_bc: float = 1.0  # λ of the total objective
-    lambda_awac: float = 1.0  # λ_awac, the AWAC temperature
+    # λ_awac, the AWAC temperature. At 1 the weights exp(A/λ_awac) of the fitted critics average
+    # 6.7 against a clip of 20, so the BC term follows the critics' overfitted advantages rather
+    # than the logged actions. Measured on dap-small (λ = 10, 2,000 val scenes, `expected` rule,
+    # against BC's 5.38 m / 6.60%): 1 gave 5.92 m / 6.05% collisions, 10 gave 5.58 m / 5.25%.
+    lambda_awac: float = 10.0
     awac_max_weight: float = 20.0  # the clip on w_t
     lambda_bev: float = 0.25
     lambda_balance: float = 0.01  # the MoE load-balancing loss, as in Stage I
