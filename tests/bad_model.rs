@@ -33,15 +33,15 @@ fn run_expecting_exit(dir: &Path) -> (bool, String) {
     }
 }
 
-fn scratch(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("dap-bad-model-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+/// A scratch model directory, removed when the test ends.
+fn scratch(name: &str) -> TempDir {
+    TempDir::new(&format!("bad-model-{name}"))
 }
 
 #[test]
 fn missing_graph_file_is_named() {
-    let d = scratch("missing");
+    let tmp = scratch("missing");
+    let d = tmp.path();
     copy_model(&d);
     std::fs::remove_file(d.join("planner.onnx")).expect("rm");
     let (ok, err) = run_expecting_exit(&d);
@@ -51,7 +51,8 @@ fn missing_graph_file_is_named() {
 
 #[test]
 fn corrupt_graph_file_is_named() {
-    let d = scratch("corrupt");
+    let tmp = scratch("corrupt");
+    let d = tmp.path();
     copy_model(&d);
     let p = d.join("bev_encoder.onnx");
     let mut bytes = std::fs::read(&p).expect("read");
@@ -65,7 +66,8 @@ fn corrupt_graph_file_is_named() {
 
 #[test]
 fn corrupt_manifest_is_named() {
-    let d = scratch("manifest");
+    let tmp = scratch("manifest");
+    let d = tmp.path();
     copy_model(&d);
     std::fs::write(d.join("manifest.json"), "{ not json").expect("write");
     let (ok, err) = run_expecting_exit(&d);
@@ -75,7 +77,8 @@ fn corrupt_manifest_is_named() {
 
 #[test]
 fn mismatched_manifest_is_refused() {
-    let d = scratch("mismatch");
+    let tmp = scratch("mismatch");
+    let d = tmp.path();
     copy_model(&d);
     let p = d.join("manifest.json");
     let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");
@@ -89,7 +92,8 @@ fn mismatched_manifest_is_refused() {
 
 #[test]
 fn missing_model_dir_is_named() {
-    let d = scratch("nothing");
+    let tmp = scratch("nothing");
+    let d = tmp.path().join("no-such-model");
     let (ok, err) = run_expecting_exit(&d);
     assert!(!ok);
     assert!(err.contains("manifest.json"), "{err}");
@@ -97,7 +101,8 @@ fn missing_model_dir_is_named() {
 
 #[test]
 fn unknown_action_rule_is_named() {
-    let d = scratch("rule");
+    let tmp = scratch("rule");
+    let d = tmp.path();
     copy_model(&d);
     let p = d.join("manifest.json");
     let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");

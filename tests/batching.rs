@@ -91,9 +91,9 @@ async fn concurrent_requests_batch_and_match_their_solo_runs() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn full_queue_answers_resource_exhausted_and_keeps_serving() {
-    let dir = std::env::temp_dir().join(format!("dap-batching-q-{}", std::process::id()));
+    let dir = TempDir::new("batching-q");
     let cfg = config(
-        &dir,
+        dir.path(),
         "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 2\n[limits]\nmax_num_samples = 1\n",
     );
     let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
@@ -119,9 +119,9 @@ async fn full_queue_answers_resource_exhausted_and_keeps_serving() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn short_deadlines_expire_and_free_capacity() {
-    let dir = std::env::temp_dir().join(format!("dap-batching-d-{}", std::process::id()));
+    let dir = TempDir::new("batching-d");
     let cfg = config(
-        &dir,
+        dir.path(),
         "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 64\n[limits]\nmax_num_samples = 1\n",
     );
     let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;

@@ -86,14 +86,18 @@ def load_stubs():
     if _STUBS is None:
         from grpc_tools import protoc
 
-        out = Path(tempfile.mkdtemp(prefix="dap-pb-"))
-        rc = protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"--python_out={out}", f"--grpc_python_out={out}",
-                          str(ROOT / "proto/dap/v1/planner.proto")])
-        if rc != 0:
-            raise RuntimeError("grpc_tools.protoc failed on proto/dap/v1/planner.proto")
-        sys.path.insert(0, str(out))
-        from dap.v1 import planner_pb2, planner_pb2_grpc  # type: ignore
-
+        # Once imported, the modules live in sys.modules and the generated files are not needed again
+        # (a worker process, which ends without running atexit hooks, would otherwise leave them behind).
+        with tempfile.TemporaryDirectory(prefix="dap-pb-") as out:
+            rc = protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"--python_out={out}", f"--grpc_python_out={out}",
+                              str(ROOT / "proto/dap/v1/planner.proto")])
+            if rc != 0:
+                raise RuntimeError("grpc_tools.protoc failed on proto/dap/v1/planner.proto")
+            sys.path.insert(0, out)
+            try:
+                from dap.v1 import planner_pb2, planner_pb2_grpc  # type: ignore
+            finally:
+                sys.path.remove(out)
         _STUBS = (planner_pb2, planner_pb2_grpc)
     return _STUBS
 

@@ -103,7 +103,6 @@ def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], c
     margin = np.full(B, np.inf)
 
     def call(rows: list[Tokens], n_logits: int):
-        nonlocal pk, pv
         types = hist_types + rows[0].types
         steps = hist_steps + rows[0].steps
         past = len(hist_types)

@@ -195,7 +195,7 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     a = ap.parse_args()
     if a.scenes is not None:
-        from .pipeline import load_model
+        from .run_files import load_model
 
         cfg, vq, planner = load_model(a.model_out)
         write_parity(cfg, vq, planner, a.model_out, a.fixtures_out, simulator_scenes(a.scenes, a.split, N_FIXTURE_SCENES))

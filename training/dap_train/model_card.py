@@ -221,8 +221,8 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
                   f"same code, data and seed (`{card['stage1_from']}`, "
                   f"{(card.get('stage1_elapsed_s') or 0) / 60:.1f} min in all); "
                   + ("the Stage-I tail (`--bc-tail-steps`), " if card.get("bc_tail_steps") else "")
-                  + f"Stage II, the evaluation and the "
-                  f"export were run again on them with `--stage1-from` (`dap_train.pipeline`)"
+                  + "Stage II, the evaluation and the "
+                  "export were run again on them with `--stage1-from` (`dap_train.pipeline`)"
                   + (f", Stage II on the first {card['stage2_train_scenes']:,} of the train scenes (`--max-train`)"
                      if card.get("stage2_train_scenes", card["train_scenes"]) != card["train_scenes"] else "")
                   + ". The one command above trains every stage from scratch.", ""]

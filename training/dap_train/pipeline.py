@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -27,16 +26,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .action_tokens import ActionTokenizer
-from .config import ActionSpec, ModelConfig, RasterSpec, other_action_rule, paper_scale
+from .config import ModelConfig, paper_scale
 from .counterfactual import CounterfactualSpec
-from .decode import OrtBackend, TorchBackend, decode, encode_scene_codes
-from .eval.open_loop import evaluate_baseline, evaluate_planner, paired_difference
-from .export import export_model
-from .layout import Layout
+from .decode import TorchBackend
+from .eval.open_loop import evaluate_baseline, evaluate_planner
 from .planner import Planner
 from .rewards import RewardConfig
+from .run_files import check_parity, count_split, export_all, iter_split, load_stage1, read_split, run_checkpoint
 from .sac_bc import CriticHeads, SACBCConfig, train_sac_bc
+from .scoring import earlier_scores, record_scores, rescore, score_planner
 from .train import BCWeights, SequenceBatch, check_schedule, train_planner, train_vqvae
 from .vqvae import VQVAE
 
@@ -89,72 +87,12 @@ PRESETS = {
 VARIANTS = ("traj_only", "bc", "sac_bc")
 
 
-def config_from_dict(d: dict) -> ModelConfig:
-    """Inverse of ModelConfig.to_dict (tuples and the nested specs restored)."""
-    d = dict(d)
-    r = dict(d.pop("raster"))
-    r["channels"] = tuple(r["channels"])
-    # A configuration saved before the grid had `centred` used the legacy grid.
-    a = dict(d.pop("actions"))
-    a.setdefault("centred", False)
-    a = ActionSpec(**a)
-    return ModelConfig(**{**d, "raster": RasterSpec(**r), "actions": a, "vq_channels": tuple(d["vq_channels"])})
-
-
-def _checkpoint(model_dir: Path) -> tuple[dict, ModelConfig, VQVAE]:
-    """A pipeline output's checkpoint.pt, its configuration and its VQ-VAE."""
-    ck = torch.load(Path(model_dir) / "checkpoint.pt", weights_only=True)
-    cfg = config_from_dict(ck["config"])
-    vq = VQVAE(cfg)
-    vq.load_state_dict(ck["vqvae"])
-    return ck, cfg, vq.eval()
-
-
-def _planner(cfg: ModelConfig, state: dict) -> Planner:
-    pl = Planner(cfg)
-    pl.load_state_dict(state)
-    return pl.eval()
-
-
-def load_model(model_dir: Path) -> tuple[ModelConfig, VQVAE, Planner]:
-    ck, cfg, vq = _checkpoint(model_dir)
-    return cfg, vq, _planner(cfg, ck["planner"])
-
-
-def _iter_split(data: Path, split: str, limit: int | None = None):
-    from .data.scene_format import read_scenes, shard_paths
-
-    n = 0
-    for p in shard_paths(data, split):
-        for s in read_scenes(p):
-            if limit is not None and n >= limit:
-                return
-            n += 1
-            yield s
-
-
-def _read_split(data: Path, split: str, limit: int | None = None) -> list:
-    return list(_iter_split(data, split, limit))
-
-
-def _count_split(data: Path, split: str, limit: int | None = None) -> int:
-    from .data.scene_format import iter_records, shard_paths
-
-    n = 0
-    for p in shard_paths(data, split):
-        for _ in iter_records(p):
-            n += 1
-            if limit is not None and n >= limit:
-                return n
-    return n
-
-
 def vq_frames(data: Path, n_train: int, max_frames: int, seed: int, limit: int | None = None) -> np.ndarray:
     """uint8 [N,C,h,w]: raster frames for the VQ-VAE, an even share of history and future frames
     from every train scene (all of them when the split is small), read one scene at a time."""
     rng = np.random.default_rng(seed)
     out = []
-    for s in _iter_split(data, "train", limit):
+    for s in iter_split(data, "train", limit):
         frames = np.concatenate([s.bev, s.bev_future]) if s.bev_future is not None and len(s.bev_future) else s.bev
         k = int(np.clip(max_frames // max(n_train, 1), 1, len(frames)))
         out.append(frames[np.sort(rng.choice(len(frames), k, replace=False))])
@@ -167,7 +105,7 @@ def sequence_batch(cfg: ModelConfig, vq: VQVAE, data: Path, limit: int | None, c
     token ids, the BEV codes and the rewards (and the counterfactual targets, with `counterfactual`)
     stay in memory (not the rasters)."""
     parts, buf = [], []
-    for s in _iter_split(data, "train", limit):
+    for s in iter_split(data, "train", limit):
         buf.append(s)
         if len(buf) == chunk:
             parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig(), counterfactual))
@@ -190,48 +128,6 @@ def config_for_data(preset: Preset, sample, name: str) -> ModelConfig:
                   dt_s=float(sample.dt_s), raster=sample.raster, **preset.model)
     cfg.validate()
     return cfg
-
-
-def check_parity(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, samples: list) -> dict:
-    """Greedy tokens of PyTorch and of the exported planner in ONNX Runtime on `samples`; rows whose
-    smallest top-2 logit gap is under 1e-3 may legitimately differ and are reported, not failed."""
-    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
-    scenes = [s.to_scene() for s in samples]
-    codes = encode_scene_codes(vq, scenes)
-    ref = decode(TorchBackend(planner), lay, tok, scenes, codes)
-    onx = decode(OrtBackend(str(out / "planner.onnx")), lay, tok, scenes, codes)
-    equal, near_ties, max_diff = 0, 0, 0.0
-    for r, o in zip(ref, onx):
-        same = (r.action_tokens == o.action_tokens).all() and (r.bev_tokens == o.bev_tokens).all()
-        max_diff = max(max_diff, float(np.abs(r.action_logits - o.action_logits).max()))
-        if same:
-            equal += 1
-        elif r.min_margin < 1e-3:
-            near_ties += 1
-        else:
-            raise AssertionError(f"ONNX Runtime tokens differ from PyTorch's (margin {r.min_margin:.2e})")
-    return {"scenes": len(scenes), "equal": equal, "near_ties": near_ties, "max_action_logit_diff": max_diff}
-
-
-def load_stage1(run_dir: Path, variants: tuple[str, ...]) -> tuple[ModelConfig, VQVAE, dict, dict]:
-    """The configuration, VQ-VAE and Stage-I planners (`variants` other than sac_bc) of an earlier
-    run in `run_dir` (its checkpoint.pt `stage1` entry), and that run's training.json."""
-    path = Path(run_dir) / "checkpoint.pt"
-    try:
-        ck, cfg, vq = _checkpoint(run_dir)
-    except (OSError, RuntimeError) as e:
-        raise SystemExit(f"{path}: cannot read the Stage-I checkpoint: {e}") from e
-    stage1 = ck.get("stage1") or {}
-    want = [v for v in variants if v != "sac_bc"]
-    missing = [v for v in want if v not in stage1]
-    if missing:
-        raise SystemExit(f"{path}: no Stage-I weights for {missing} (it holds {sorted(stage1)})")
-    card_path = Path(run_dir) / "training.json"
-    try:
-        card = json.loads(card_path.read_text())
-    except (OSError, ValueError) as e:
-        raise SystemExit(f"{card_path}: cannot read the earlier run's record: {e}") from e
-    return cfg, vq, {v: _planner(cfg, stage1[v]) for v in want}, card
 
 
 def sac_config(pairs: list[str]) -> SACBCConfig:
@@ -259,73 +155,6 @@ def default_ship(variants: list[str]) -> str:
     """The variant a run exports as the model unless --ship says: SAC-BC when trained, else the
     last one."""
     return "sac_bc" if "sac_bc" in variants else variants[-1]
-
-
-def _scored(cfg: ModelConfig, vq: VQVAE, planner: Planner, test: list) -> tuple[dict, dict, dict]:
-    """Open-loop metrics of `planner` on `test` under cfg's action rule, and under the other rule,
-    which a request can ask the server for; and the per-scene outcomes under cfg's rule."""
-    backend = TorchBackend(planner)
-    other = replace(cfg, action_decode=other_action_rule(cfg.action_decode))
-    metrics, outcomes = evaluate_planner(cfg, vq, backend, test, outcomes=True)
-    return metrics, evaluate_planner(other, vq, backend, test), outcomes
-
-
-# The paired comparisons of a run record, (a, b) for b − a: the L2 target's, SAC-BC's collision
-# target's, and the BEV loss's ablation.
-PAIRS = (("constant_velocity", "bc"), ("bc", "sac_bc"), ("bc", "traj_only"))
-PAIRED_METRICS = ("l2_4s", "collision", "offroad")
-
-
-def paired_record(outcomes: dict) -> dict:
-    """b − a on the same scenes for each pair of PAIRS present in `outcomes` (variant → the
-    scene_outcomes of its rows), with the episode-bootstrap intervals (open_loop.paired_difference)."""
-    res = {}
-    for a, b in PAIRS:
-        if a in outcomes and b in outcomes:
-            res[f"{b}-{a}"] = {"a": a, "b": b, **{m: paired_difference(outcomes[a][m], outcomes[b][m],
-                                                                         outcomes[a]["episode"])
-                                                   for m in PAIRED_METRICS}}
-    return res
-
-
-def earlier_scores(earlier: dict | None, data: Path, eval_split: str, n_eval: int, rule: str) -> dict:
-    """The open-loop entries of an earlier run's record (`--stage1-from`) that still hold for its
-    Stage-I planners when they are reused unchanged: scored on the same data, split, number of
-    scenes and action rule. Empty when any of these differ (then everything is scored again)."""
-    if not earlier or "open_loop" not in earlier:
-        return {}
-    same = (earlier.get("data") == str(data), earlier.get("eval_split") == eval_split,
-            earlier.get("eval_scenes") == n_eval, earlier.get("action_decode") == rule)
-    return earlier if all(same) else {}
-
-
-def _record_scores(card: dict, cfg: ModelConfig, metrics: dict, other: dict, outcomes: dict) -> None:
-    """The run record's open-loop entries: `metrics` under cfg's action rule, `other` under the other,
-    and the paired comparisons of the per-scene `outcomes`."""
-    card["open_loop"] = metrics
-    card["action_decode"] = cfg.action_decode
-    card["open_loop_other_rule"] = {"action_decode": other_action_rule(cfg.action_decode), "metrics": other}
-    card["paired"] = paired_record(outcomes)
-
-
-def _run_checkpoint(cfg: ModelConfig, vq: VQVAE, planners: dict, shipped: str) -> dict:
-    """checkpoint.pt of a run: the shipped planner, and every variant's weights."""
-    return {"config": cfg.to_dict(), "vqvae": vq.state_dict(), "planner": planners[shipped].state_dict(),
-            "variant": shipped,
-            # Every Stage-I planner, so that Stage II can be trained again on them (--stage1-from).
-            "stage1": {v: p.state_dict() for v, p in planners.items() if v != "sac_bc"},
-            "variants": {v: p.state_dict() for v, p in planners.items()}}
-
-
-def _export_all(cfg: ModelConfig, vq: VQVAE, planners: dict, shipped: str, out: Path, info: dict) -> None:
-    """The shipped variant's graphs and manifest to `out`, every other variant's to
-    out/ablations/<variant>/ (named <name>-<variant>)."""
-    export_model(cfg, vq, planners[shipped], out, extra={"training": {**info, "variant": shipped}})
-    shutil.rmtree(out / "ablations" / shipped, ignore_errors=True)
-    for v, pl in planners.items():
-        if v != shipped:
-            vcfg = replace(cfg, name=f"{cfg.name}-{v.replace('_', '-')}")
-            export_model(vcfg, vq, pl, out / "ablations" / v, extra={"training": {**info, "variant": v}})
 
 
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
@@ -363,11 +192,11 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         return time.time()
 
     torch.manual_seed(seed)
-    n_train = _count_split(data, "train", preset.max_train)
+    n_train = count_split(data, "train", preset.max_train)
     if not n_train:
         raise SystemExit(f"no train scenes under {data}")
-    eval_split = "test" if _count_split(data, "test", 1) else ("val" if _count_split(data, "val", 1) else "train")
-    test = _read_split(data, eval_split, preset.eval_scenes)
+    eval_split = "test" if count_split(data, "test", 1) else ("val" if count_split(data, "val", 1) else "train")
+    test = read_split(data, eval_split, preset.eval_scenes)
     earlier: dict | None = None
     if stage1_from is not None:
         cfg, vq, planners, earlier = load_stage1(stage1_from, variants)
@@ -388,7 +217,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                      if k == "vqvae" or (k.startswith("train_") and k != "train_sac_bc")})
         log(f"Stage I from {stage1_from}: VQ-VAE and {sorted(planners)}")
     else:
-        cfg = config_for_data(preset, next(_iter_split(data, "train", 1)), out.name)
+        cfg = config_for_data(preset, next(iter_split(data, "train", 1)), out.name)
         planners = {}
     log(f"{n_train} train scenes, {len(test)} {eval_split} scenes; {cfg.name}: M={cfg.bev_tokens}, "
         f"T={cfg.horizon_steps}, H={cfg.history_steps}; variants {list(variants)}")
@@ -443,7 +272,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             log(f"[{v}] the scores of {stage1_from} on the same weights and scenes"
                 + (", decoded again under its rule for the paired comparison" if v in outcomes else ""))
         else:
-            metrics[v], other_metrics[v], outcomes[v] = _scored(cfg, vq, pl, test)
+            metrics[v], other_metrics[v], outcomes[v] = score_planner(cfg, vq, pl, test)
         t = lap(f"eval_{v}", t)
     if "sac_bc" in variants:
         pl = Planner(cfg)
@@ -453,13 +282,13 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                                  log=lambda m: log(f"[sac_bc] {m}"))
         t = lap("train_sac_bc", t)
         planners["sac_bc"] = pl
-        metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = _scored(cfg, vq, pl, test)
+        metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = score_planner(cfg, vq, pl, test)
         t = lap("eval_sac_bc", t)
     shipped = ship or default_ship(list(planners))
     planner = planners[shipped]
 
     out.mkdir(parents=True, exist_ok=True)
-    ck = _run_checkpoint(cfg, vq, planners, shipped)
+    ck = run_checkpoint(cfg, vq, planners, shipped)
     if critics is not None:
         ck["critics"] = critics.state_dict()
     torch.save(ck, out / "checkpoint.pt")
@@ -480,10 +309,10 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup", "ss_full", "bf16"):
             card[k] = earlier.get(k, _EARLIER_DEFAULTS.get(k, card[k]))
         card["stage1_elapsed_s"] = earlier.get("elapsed_s")
-    _export_all(cfg, vq, planners, shipped, out, {k: card[k] for k in ("preset", "train_scenes", "seed")})
+    export_all(cfg, vq, planners, shipped, out, {k: card[k] for k in ("preset", "train_scenes", "seed")})
     t = lap("export", t)
     card["parity"] = check_parity(cfg, vq, planner, out, test[: preset.parity_scenes])
-    _record_scores(card, cfg, metrics, other_metrics, outcomes)
+    record_scores(card, cfg, metrics, other_metrics, outcomes)
     if reused:
         # The paired comparisons of reused planners that were not decoded again.
         for key, pair in reuse.get("paired", {}).items():
@@ -496,77 +325,6 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     card["elapsed_s"] = round(time.time() - t0, 1)
     (out / "training.json").write_text(json.dumps(card, indent=1) + "\n")
     log(f"done in {card['elapsed_s']} s → {out}; parity {card['parity']}")
-    return card
-
-
-def _with_decoding(manifest: dict, rule: str) -> dict:
-    """`manifest` with `decoding.action` = `rule`, in the place export_model writes it."""
-    out = {}
-    for k, v in manifest.items():
-        if k == "decoding":
-            continue
-        out[k] = v
-        if k == "actions":
-            out["decoding"] = {"action": rule}
-    return out
-
-
-def rescore(data: Path, out: Path, log=print, ship: str | None = None, eval_scenes: int | None = None) -> dict:
-    """Scores a finished run's planners again (out/checkpoint.pt: the shipped planner and its
-    Stage-I variants, the same weights) on the same split and number of scenes (or on the first
-    `eval_scenes` of that split), under both action rules, and rewrites its training.json record
-    and the `decoding.action` of its manifests (the graphs stay as they are). For a change of the
-    evaluation or of the decoding that needs no training. With `ship` another variant than the run's becomes the shipped one:
-    every variant is exported again (the shipped one to `out`, the others to out/ablations/),
-    the parity check runs on it, and the checkpoint records it."""
-    t0 = time.time()
-    card_path = out / "training.json"
-    try:
-        card = json.loads(card_path.read_text())
-        ck, cfg, vq = _checkpoint(out)
-    except (OSError, ValueError, RuntimeError, KeyError) as e:
-        raise SystemExit(f"{out}: cannot read the run to rescore (training.json, checkpoint.pt): {e}") from e
-    if eval_scenes is not None and eval_scenes < 1:
-        raise SystemExit(f"--eval-scenes {eval_scenes}: expected a positive number of scenes")
-    want = eval_scenes or card["eval_scenes"]
-    test = _read_split(data, card["eval_split"], want)
-    if len(test) != want:
-        raise SystemExit(f"{data}: {len(test)} {card['eval_split']} scenes, "
-                         + (f"--eval-scenes asks for {want}" if eval_scenes else f"the run was scored on {want}"))
-    if want != card["eval_scenes"]:
-        log(f"scoring on {want} {card['eval_split']} scenes (the run was scored on {card['eval_scenes']})")
-        card["eval_scenes"] = want
-    # Checkpoints written before `variants` existed hold the shipped planner and the Stage-I ones.
-    weights = ck.get("variants") or {**(ck.get("stage1") or {}), card["shipped"]: ck["planner"]}
-    missing = [v for v in card["variants"] if v not in weights]
-    if missing:
-        raise SystemExit(f"{out / 'checkpoint.pt'}: no weights for {missing}")
-    if ship is not None and ship not in card["variants"]:
-        raise SystemExit(f"--ship {ship}: not one of the run's variants ({','.join(card['variants'])})")
-    planners = {v: _planner(cfg, weights[v]) for v in card["variants"]}
-    metrics, other, outcomes = {}, {}, {}
-    metrics["constant_velocity"], outcomes["constant_velocity"] = evaluate_baseline(test, outcomes=True)
-    for v in card["variants"]:
-        metrics[v], other[v], outcomes[v] = _scored(cfg, vq, planners[v], test)
-        log(f"[{v}] L2@4s {metrics[v]['l2_4s']:.2f} m ({cfg.action_decode}), "
-            f"{other[v]['l2_4s']:.2f} m ({other_action_rule(cfg.action_decode)})")
-    _record_scores(card, cfg, metrics, other, outcomes)
-    if ship is not None and ship != card["shipped"]:
-        log(f"shipping {ship} in place of {card['shipped']}: exporting every variant again")
-        critics = ck.get("critics")
-        ck = _run_checkpoint(cfg, vq, planners, ship)
-        if critics is not None:
-            ck["critics"] = critics
-        torch.save(ck, out / "checkpoint.pt")
-        _export_all(cfg, vq, planners, ship, out, {k: card[k] for k in ("preset", "train_scenes", "seed")})
-        card["reshipped"] = {"from": card["shipped"], "to": ship}
-        card["shipped"] = ship
-        card["parity"] = check_parity(cfg, vq, planners[ship], out, test[: PRESETS[card["preset"]].parity_scenes])
-    card["rescored"] = {"wall_s": round(time.time() - t0, 1)}
-    card_path.write_text(json.dumps(card, indent=1) + "\n")
-    for m in [out / "manifest.json", *sorted((out / "ablations").glob("*/manifest.json"))]:
-        m.write_text(json.dumps(_with_decoding(json.loads(m.read_text()), cfg.action_decode), indent=2) + "\n")
-    log(f"rescored {out} in {card['rescored']['wall_s']} s")
     return card
 
 

@@ -14,7 +14,7 @@ from .config import ModelConfig
 from .decode import Scene, full_sequence
 from .layout import Layout
 from .planner import Planner, block_mask
-from .vocab import TYPE_ACTION, TYPE_BEV, TYPE_QUERY
+from .vocab import TYPE_ACTION, TYPE_QUERY
 from .vqvae import VQVAE
 
 

@@ -1,6 +1,5 @@
 """Counterfactual returns of unlogged actions (dap_train.counterfactual) on hand-built scenes."""
 import numpy as np
-import torch
 
 from dap_train import counterfactual as cf
 from dap_train.action_tokens import ActionTokenizer

@@ -23,7 +23,8 @@ def _write_split(path, split, seed0, per_family):
 
 
 def test_tiny_pipeline_end_to_end(tmp_path, capsys):
-    from dap_train.pipeline import load_model, main
+    from dap_train.pipeline import main
+    from dap_train.run_files import load_model
 
     data = tmp_path / "data"
     data.mkdir()

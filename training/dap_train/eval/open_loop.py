@@ -251,7 +251,7 @@ def main(argv: list[str] | None = None) -> None:
     res = {"constant_velocity": evaluate_baseline(samples)}
     if a.model:
         from ..decode import TorchBackend
-        from ..pipeline import load_model
+        from ..run_files import load_model
 
         cfg, vq, pl = load_model(a.model)
         res["planner"] = evaluate_planner(cfg, vq, TorchBackend(pl), samples)

@@ -120,7 +120,7 @@ class _Planner:
 def main(argv: list[str] | None = None) -> None:
     from ..data.scene_format import read_scenes, shard_paths
     from ..decode import OrtBackend, TorchBackend
-    from ..pipeline import load_model
+    from ..run_files import load_model
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, required=True)
