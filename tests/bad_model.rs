@@ -42,9 +42,9 @@ fn scratch(name: &str) -> TempDir {
 fn missing_graph_file_is_named() {
     let tmp = scratch("missing");
     let d = tmp.path();
-    copy_model(&d);
+    copy_model(d);
     std::fs::remove_file(d.join("planner.onnx")).expect("rm");
-    let (ok, err) = run_expecting_exit(&d);
+    let (ok, err) = run_expecting_exit(d);
     assert!(!ok);
     assert!(err.contains("planner.onnx"), "{err}");
 }
@@ -53,13 +53,13 @@ fn missing_graph_file_is_named() {
 fn corrupt_graph_file_is_named() {
     let tmp = scratch("corrupt");
     let d = tmp.path();
-    copy_model(&d);
+    copy_model(d);
     let p = d.join("bev_encoder.onnx");
     let mut bytes = std::fs::read(&p).expect("read");
     let n = bytes.len();
     bytes[n / 2] ^= 0xff;
     std::fs::write(&p, bytes).expect("write");
-    let (ok, err) = run_expecting_exit(&d);
+    let (ok, err) = run_expecting_exit(d);
     assert!(!ok);
     assert!(err.contains("bev_encoder.onnx") && err.contains("sha256"), "{err}");
 }
@@ -68,9 +68,9 @@ fn corrupt_graph_file_is_named() {
 fn corrupt_manifest_is_named() {
     let tmp = scratch("manifest");
     let d = tmp.path();
-    copy_model(&d);
+    copy_model(d);
     std::fs::write(d.join("manifest.json"), "{ not json").expect("write");
-    let (ok, err) = run_expecting_exit(&d);
+    let (ok, err) = run_expecting_exit(d);
     assert!(!ok);
     assert!(err.contains("manifest.json"), "{err}");
 }
@@ -79,13 +79,13 @@ fn corrupt_manifest_is_named() {
 fn mismatched_manifest_is_refused() {
     let tmp = scratch("mismatch");
     let d = tmp.path();
-    copy_model(&d);
+    copy_model(d);
     let p = d.join("manifest.json");
     let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");
     // A raster the encoder graph was not exported for.
     m["raster"]["height"] = serde_json::json!(128);
     std::fs::write(&p, serde_json::to_string(&m).expect("ser")).expect("write");
-    let (ok, err) = run_expecting_exit(&d);
+    let (ok, err) = run_expecting_exit(d);
     assert!(!ok);
     assert!(err.contains("bev_encoder.onnx") && err.contains("shape"), "{err}");
 }
@@ -103,12 +103,12 @@ fn missing_model_dir_is_named() {
 fn unknown_action_rule_is_named() {
     let tmp = scratch("rule");
     let d = tmp.path();
-    copy_model(&d);
+    copy_model(d);
     let p = d.join("manifest.json");
     let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");
     m["decoding"] = serde_json::json!({"action": "beam"});
     std::fs::write(&p, serde_json::to_string(&m).expect("ser")).expect("write");
-    let (ok, err) = run_expecting_exit(&d);
+    let (ok, err) = run_expecting_exit(d);
     assert!(!ok);
     assert!(err.contains("manifest.json") && err.contains("beam") && err.contains("expected"), "{err}");
 }
