@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::engine::graphs::SessionOptions;
 use crate::engine::CandidateConfig;
 use crate::post_tune::PostTuneConfig;
 
@@ -138,6 +139,13 @@ impl Default for Config {
             auth: AuthConfig::default(),
             drain: DrainConfig::default(),
         }
+    }
+}
+
+/// The ONNX Runtime settings of each lane's sessions.
+impl From<&SchedulerConfig> for SessionOptions {
+    fn from(c: &SchedulerConfig) -> Self {
+        Self { intra_threads: c.intra_threads, spinning: c.spinning, cpu_mem_arena: c.cpu_mem_arena }
     }
 }
 

@@ -1,12 +1,19 @@
 //! DAP planner service: gRPC front end, scheduler, ONNX Runtime engine, κ–a tokens and the
 //! Frenet post-tuner (paper §3.3).
+//!
+//! A request goes service → scheduler → engine (encode, decode, sample) → post_tune → reply.
+//! Each module imports only modules below it (tests/layers.rs checks it), bottom first:
+//! - `spec` (the manifest's raster and vocabulary spec), `error`, `memory`, `proto`;
+//! - `tokens` (κ–a), `post_tune` (paper §3.3), `scene` (the scene file format);
+//! - `engine` (ONNX Runtime graphs, encode, decode, sample);
+//! - `config`, `metrics`, `telemetry`;
+//! - `scheduler` (queue, batches, executor lanes);
+//! - `service` (gRPC handlers) and `client` (what dap-cli needs);
+//! - `reload` (a service whose model can be swapped); the binaries above them all.
 pub mod client;
 pub mod config;
 pub mod engine;
 pub mod error;
-#[cfg(feature = "fault-injection")]
-pub mod fault;
-pub mod fuzzing;
 pub mod memory;
 pub mod metrics;
 pub mod post_tune;
@@ -14,6 +21,7 @@ pub mod reload;
 pub mod scene;
 pub mod scheduler;
 pub mod service;
+pub mod spec;
 pub mod telemetry;
 pub mod tokens;
 

@@ -1,13 +1,16 @@
 //! Replays the committed fuzz corpus (`fuzz/corpus-regression/<target>/`) through the same entry
-//! functions as the fuzz targets (`dap::fuzzing`): no panic, no non-finite output.
+//! functions as the fuzz targets (`fuzz/harness.rs`): no panic, no non-finite output.
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
+
+#[path = "../fuzz/harness.rs"]
+mod harness;
 
 #[test]
 fn fuzz_regression_corpus_passes_every_target() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus-regression");
     let mut failures = Vec::new();
-    for (name, entry) in dap::fuzzing::TARGETS {
+    for (name, entry) in harness::TARGETS {
         let dir = root.join(name);
         let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
             .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))

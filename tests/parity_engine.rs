@@ -57,7 +57,6 @@ fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
                 actions: serde_json::from_value(exp["action_tokens"].clone()).expect("actions"),
             }),
             record_logits: true,
-            #[cfg(feature = "fault-injection")]
             fault: None,
             decode_bev: false,
         });

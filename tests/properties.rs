@@ -13,8 +13,10 @@ use dap::post_tune::{post_tune, LaneMap, Pose, PostTuneConfig};
 use dap::proto::{BevRaster, EgoState, PlanRequest, Pose2D, SamplingOptions};
 use proptest::prelude::*;
 
+/// The fixture model's manifest, loaded once.
 fn model() -> &'static Model {
-    dap::fuzzing::model()
+    static MODEL: std::sync::OnceLock<Model> = std::sync::OnceLock::new();
+    MODEL.get_or_init(|| Model::load(&model_dir()).unwrap_or_else(|e| panic!("the fixture model: {e}")))
 }
 
 /// The (κ, a) bins as the manifest defines them: edges, centres, acceleration grid.
@@ -231,11 +233,11 @@ proptest! {
             .map_err(|e| TestCaseError::fail(format!("valid request refused: {e}")))?;
         let mut guard = EXECUTOR.lock().unwrap_or_else(|p| p.into_inner());
         if guard.is_none() {
-            let env = runtime::environment(None).map_err(TestCaseError::fail)?;
+            let env = runtime::environment(None).map_err(|e| TestCaseError::fail(e.to_string()))?;
             *guard = Some(Executor::open(m, env, &SessionOptions { intra_threads: 1, ..SessionOptions::from(&SchedulerConfig::default()) }).map_err(|e| TestCaseError::fail(e.to_string()))?);
         }
         let ex = guard.as_mut().ok_or_else(|| TestCaseError::fail("executor"))?;
-        let outs = ex.plan(m, &[input], &PostTuneConfig::default()).map_err(TestCaseError::fail)?;
+        let outs = ex.plan(m, &[input], &PostTuneConfig::default()).map_err(|e| TestCaseError::fail(e.to_string()))?;
         let max_k = m.tokenizer.max_abs_curvature();
         let out = outs.first().ok_or_else(|| TestCaseError::fail("no output"))?;
         prop_assert_eq!(out.candidates.len(), s.num_samples.max(1) as usize);

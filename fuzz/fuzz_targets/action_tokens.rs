@@ -1,5 +1,5 @@
-//! Fuzz target: `dap::fuzzing::action_tokens` (its invariants are documented there).
+//! Fuzz target: `harness::action_tokens` (`fuzz/harness.rs`, where its invariants are documented).
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| dap::fuzzing::action_tokens(data));
+fuzz_target!(|data: &[u8]| harness::action_tokens(data));

@@ -1,5 +1,5 @@
-//! Fuzz target: `dap::fuzzing::plan_request` (its invariants are documented there).
+//! Fuzz target: `harness::plan_request` (`fuzz/harness.rs`, where its invariants are documented).
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| dap::fuzzing::plan_request(data));
+fuzz_target!(|data: &[u8]| harness::plan_request(data));

@@ -1,5 +1,5 @@
-//! Fuzz target: `dap::fuzzing::post_tune` (its invariants are documented there).
+//! Fuzz target: `harness::post_tune` (`fuzz/harness.rs`, where its invariants are documented).
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| dap::fuzzing::post_tune(data));
+fuzz_target!(|data: &[u8]| harness::post_tune(data));

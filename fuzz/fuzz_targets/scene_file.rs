@@ -1,5 +1,5 @@
-//! Fuzz target: `dap::fuzzing::scene_file` (its invariants are documented there).
+//! Fuzz target: `harness::scene_file` (`fuzz/harness.rs`, where its invariants are documented).
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| dap::fuzzing::scene_file(data));
+fuzz_target!(|data: &[u8]| harness::scene_file(data));

@@ -122,7 +122,7 @@ async fn shutdown_signal() {
 async fn run(cfg: Config) -> Result<(), String> {
     let model = Arc::new(Model::load(&cfg.model_dir).map_err(|e| e.to_string())?);
     let m = &model.manifest;
-    let env = runtime::environment(Some(&cfg.ort_dylib_path))?;
+    let env = runtime::environment(Some(&cfg.ort_dylib_path)).map_err(|e| e.to_string())?;
     let metrics = Arc::new(Metrics::new().map_err(|e| format!("metrics: {e}"))?);
     metrics.set_model(&m.name, &m.version);
     metrics.queue_capacity.set(i64::try_from(cfg.scheduler.max_queue_size).unwrap_or(i64::MAX));
@@ -161,7 +161,7 @@ async fn run(cfg: Config) -> Result<(), String> {
                 let (c, f, m) = (cfg.clone(), finishing.clone(), metrics.clone());
                 let loaded = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
                     let model = Arc::new(Model::load(&c.model_dir).map_err(|e| e.to_string())?);
-                    let env = runtime::environment(Some(&c.ort_dylib_path))?;
+                    let env = runtime::environment(Some(&c.ort_dylib_path)).map_err(|e| e.to_string())?;
                     let scheduler = Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone())
                         .map_err(|e| e.to_string())?;
                     Ok(PlannerService { model, scheduler, metrics: m, limits: c.limits.clone() })

@@ -5,7 +5,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::decode::Row;
-use super::graphs::Graphs;
+use super::error::EngineError;
+use super::graphs::{Graph, Graphs};
 use super::{Model, PlanInput};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -70,11 +71,11 @@ pub fn predicted_collisions(
     inputs: &[PlanInput],
     rows: &[Row],
     cc: &CandidateConfig,
-) -> Result<Vec<u32>, String> {
+) -> Result<Vec<u32>, EngineError> {
     let mut hits = vec![0u32; rows.len()];
     let checked: Vec<usize> = (0..rows.len()).filter(|&i| inputs[rows[i].scene].num_samples > 1).collect();
     let r = &model.manifest.raster;
-    let Some(veh) = r.channels.iter().position(|c| c == "vehicles") else {
+    let Some(veh) = r.channel("vehicles") else {
         return Ok(hits);
     };
     if checked.is_empty() {
@@ -89,10 +90,10 @@ pub fn predicted_collisions(
     }
     let n = tokens.len() / m;
     let (probs, _) = graphs.decode_bev(tokens, n, m)?;
-    let plane = r.height as usize * r.width as usize;
-    let c = r.num_channels();
+    let (plane, c) = (r.plane(), r.num_channels());
     if probs.len() != n * c * plane {
-        return Err(format!("bev_decoder returned {} values, expected {}", probs.len(), n * c * plane));
+        let msg = format!("returned {} values, expected {}", probs.len(), n * c * plane);
+        return Err(EngineError::output(Graph::BevDecoder, msg));
     }
     let fp = footprint(model, cc);
     for (j, &i) in checked.iter().enumerate() {

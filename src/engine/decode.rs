@@ -1,5 +1,5 @@
 //! Autoregressive decoding in cohorts: exactly 2T planner calls per plan, whatever M is,
-//! reusing the KV cache (DESIGN.md, "Decoding").
+//! reusing the KV cache (docs/DECODING.md).
 //!
 //! A cohort is a set of rows that entered together, so every row in it sits at the same step
 //! with the same past length: one planner call serves them all with no padding. This is what
@@ -9,7 +9,8 @@
 //! ~2e-6). The scheduler interleaves cohorts call by call, so new requests join between the
 //! decode steps of running ones (continuous batching at step granularity) and finished ones
 //! leave. The K candidates of one scene share its prefill call; their cache is fanned out once.
-use super::graphs::{Graphs, PlannerInputs};
+use super::error::EngineError;
+use super::graphs::{Graph, Graphs, PlannerInputs};
 use super::layout::{block_mask, Layout, Tokens};
 use super::sample::{log_prob, ActionRule, Sampler};
 use crate::tokens::ActionTokenizer;
@@ -149,7 +150,7 @@ impl Cohort {
         v_size: usize,
         new: &[&Tokens],
         n_logits: usize,
-    ) -> Result<Vec<f32>, String> {
+    ) -> Result<Vec<f32>, EngineError> {
         let b = new.len();
         let s = new.first().map_or(0, |t| t.len());
         let mask1 = block_mask(self.past, new[0]);
@@ -166,7 +167,7 @@ impl Cohort {
         };
         for t in new {
             if t.len() != s {
-                return Err(format!("rows disagree on the layout: {} vs {s} positions", t.len()));
+                return Err(EngineError::Input(format!("rows disagree on the layout: {} vs {s} positions", t.len())));
             }
             inp.input_ids.extend_from_slice(&t.ids);
             inp.step_ids.extend_from_slice(&t.steps);
@@ -182,11 +183,14 @@ impl Cohort {
             || out.present_key.len() != cache
             || out.present_value.len() != cache
         {
-            return Err(format!(
-                "planner returned {} logits and {} cache values, expected {} and {cache}",
-                out.logits.len(),
-                out.present_key.len(),
-                b * n_logits * v_size
+            return Err(EngineError::output(
+                Graph::Planner,
+                format!(
+                    "returned {} logits and {} cache values, expected {} and {cache}",
+                    out.logits.len(),
+                    out.present_key.len(),
+                    b * n_logits * v_size
+                ),
             ));
         }
         self.stats.forward_calls += 1;
@@ -211,7 +215,7 @@ impl Cohort {
         kv: KvDims,
         tok: &ActionTokenizer,
         rule: ActionRule,
-    ) -> Result<(), String> {
+    ) -> Result<(), EngineError> {
         if self.done(lay) {
             return Ok(());
         }
@@ -277,11 +281,10 @@ impl Cohort {
                     Some(f) => f.actions.get(s - 1).copied().unwrap_or(0),
                     None if row.sampler.is_greedy() && row.sampler.action_rule(rule) == ActionRule::Expected => {
                         tok.expected_token(l).ok_or_else(|| {
-                            format!(
-                                "planner: the action logits of step {s} are not {} finite values (got {})",
-                                tok.num_tokens(),
-                                l.len()
-                            )
+                            let n = tok.num_tokens();
+                            let msg =
+                                format!("the action logits of step {s} are not {n} finite values (got {})", l.len());
+                            EngineError::output(Graph::Planner, msg)
                         })?
                     }
                     None => row.sampler.pick(l) as u32,

@@ -8,9 +8,10 @@ use ort::value::{Tensor, ValueType};
 
 use std::sync::Arc;
 
+use super::error::EngineError;
+use super::fault::{Corrupt, Fault};
 use super::manifest::{read_graph, GraphSpec, Manifest};
 use crate::error::ModelError;
-use crate::metrics::Metrics;
 
 /// Settings of the sessions of one executor lane.
 #[derive(Debug, Clone)]
@@ -22,10 +23,35 @@ pub struct SessionOptions {
     pub cpu_mem_arena: bool,
 }
 
-impl From<&crate::config::SchedulerConfig> for SessionOptions {
-    fn from(c: &crate::config::SchedulerConfig) -> Self {
-        Self { intra_threads: c.intra_threads, spinning: c.spinning, cpu_mem_arena: c.cpu_mem_arena }
+/// The three graphs of the ONNX contract.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Graph {
+    BevEncoder,
+    BevDecoder,
+    Planner,
+}
+
+impl Graph {
+    /// The graph's name, as the manifest, the errors and `dap_forward_duration_seconds{graph}`
+    /// spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::BevEncoder => "bev_encoder",
+            Self::BevDecoder => "bev_decoder",
+            Self::Planner => "planner",
+        }
     }
+}
+
+impl std::fmt::Display for Graph {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Told the duration of every graph call (the server's Prometheus metrics implement it).
+pub trait CallObserver: Send + Sync {
+    fn graph_call(&self, graph: Graph, seconds: f64);
 }
 
 /// The sessions of one executor lane; `Session::run` takes `&mut self`, so each lane owns its own.
@@ -33,11 +59,10 @@ pub struct Graphs {
     pub bev_encoder: Session,
     pub bev_decoder: Session,
     pub planner: Session,
-    /// Records each call's duration in `dap_forward_duration_seconds{graph}`.
-    pub metrics: Option<Arc<Metrics>>,
-    /// The fault to inject into the next calls of its graph (tests only).
-    #[cfg(feature = "fault-injection")]
-    pub inject: Option<crate::fault::Fault>,
+    /// Told each call's duration.
+    pub observer: Option<Arc<dyn CallObserver>>,
+    /// The fault to inject into the next calls of its graph (`fault`: fault-injection builds only).
+    armed: Option<Fault>,
 }
 
 fn open(
@@ -113,14 +138,7 @@ impl Graphs {
         check_dims(&p, "input past_key", dims(&planner, true, "past_key"), &kv)?;
         check_dims(&p, "output present_key", dims(&planner, false, "present_key"), &kv)?;
         check_dims(&p, "output logits", dims(&planner, false, "logits"), &[-1, -1, m.vocab.size as i64])?;
-        Ok(Self {
-            bev_encoder,
-            bev_decoder,
-            planner,
-            metrics: None,
-            #[cfg(feature = "fault-injection")]
-            inject: None,
-        })
+        Ok(Self { bev_encoder, bev_decoder, planner, observer: None, armed: None })
     }
 }
 
@@ -146,80 +164,86 @@ pub struct PlannerOutputs {
     pub seconds: f64,
 }
 
-impl Graphs {
-    /// The armed fault if it targets `graph`, after its before-call effect (an error, a panic
-    /// or a sleep); the caller corrupts the output with it (tests only).
-    #[cfg(feature = "fault-injection")]
-    fn fault_before(&self, graph: crate::fault::Graph) -> Result<Option<crate::fault::Fault>, String> {
-        let fault = self.inject.filter(|f| f.graph == graph);
-        if let Some(f) = fault {
-            f.before_call()?;
-        }
-        Ok(fault)
-    }
-
-    fn observe(&self, graph: &str, seconds: f64) {
-        if let Some(m) = &self.metrics {
-            m.forward_duration.with_label_values(&[graph]).observe(seconds);
-        }
-    }
-}
-
 /// Err naming the graph and output when any value is NaN or infinite.
-pub fn non_finite(graph: &str, output: &str, v: &[f32]) -> Result<(), String> {
+pub fn non_finite(graph: Graph, output: &str, v: &[f32]) -> Result<(), EngineError> {
     let bad = v.iter().filter(|x| !x.is_finite()).count();
     if bad == 0 {
         Ok(())
     } else {
-        Err(format!("{graph}: output {output} has {bad} non-finite values (NaN or Inf) of {}", v.len()))
+        Err(EngineError::output(
+            graph,
+            format!("output {output} has {bad} non-finite values (NaN or Inf) of {}", v.len()),
+        ))
     }
 }
 
-fn ort_err(what: &str) -> impl Fn(ort::Error) -> String + '_ {
-    move |e| format!("{what}: {e}")
+/// The f32 or i64 output `name` of a finished call.
+fn output<T: ort::value::PrimitiveTensorElementType + Clone>(
+    out: &ort::session::SessionOutputs<'_>,
+    graph: Graph,
+    name: &str,
+) -> Result<Vec<T>, EngineError> {
+    let v = out.get(name).ok_or_else(|| EngineError::output(graph, format!("no output {name}")))?;
+    let (_, data) =
+        v.try_extract_tensor::<T>().map_err(|e| EngineError::output(graph, format!("output {name}: {e}")))?;
+    Ok(data.to_vec())
 }
 
 impl Graphs {
-    /// bev f32[B,C,H,W] → tokens i64[B,M].
-    pub fn encode(&mut self, bev: Vec<f32>, shape: [usize; 4]) -> Result<(Vec<i64>, f64), String> {
+    /// Arms the fault a batch asks for (None clears it): it applies to the next calls of its
+    /// graph, until armed again.
+    pub fn arm(&mut self, fault: Option<Fault>) {
+        self.armed = fault;
+    }
+
+    /// Every graph call goes through here: the armed fault, if it targets `graph`, strikes
+    /// before the call (an error, a panic, a sleep) and corrupts its output; the call's
+    /// duration goes to the observer. Returns the output and the call's seconds.
+    fn run_graph<T: Corrupt>(
+        &mut self,
+        graph: Graph,
+        call: impl FnOnce(&mut Session) -> Result<T, EngineError>,
+    ) -> Result<(T, f64), EngineError> {
         let t0 = Instant::now();
-        #[cfg(feature = "fault-injection")]
-        let fault = self.fault_before(crate::fault::Graph::BevEncoder)?;
-        let x = Tensor::from_array((shape.map(|d| d as i64).to_vec(), bev)).map_err(ort_err("bev_encoder input"))?;
-        let out = self.bev_encoder.run(ort::inputs!["bev" => x]).map_err(ort_err("bev_encoder"))?;
-        let v = out.get("tokens").ok_or("bev_encoder: no output tokens")?;
-        let (_, data) = v.try_extract_tensor::<i64>().map_err(ort_err("bev_encoder output"))?;
-        #[allow(unused_mut)]
-        let mut data = data.to_vec();
-        drop(out);
-        #[cfg(feature = "fault-injection")]
+        let fault = self.armed.filter(|f| f.graph() == graph);
         if let Some(f) = fault {
-            f.corrupt_codes(&mut data);
+            f.before_call()?;
         }
-        let secs = t0.elapsed().as_secs_f64();
-        self.observe("bev_encoder", secs);
-        Ok((data, secs))
+        let session = match graph {
+            Graph::BevEncoder => &mut self.bev_encoder,
+            Graph::BevDecoder => &mut self.bev_decoder,
+            Graph::Planner => &mut self.planner,
+        };
+        let mut out = call(session)?;
+        if let Some(f) = fault {
+            out.corrupt(f);
+        }
+        let seconds = t0.elapsed().as_secs_f64();
+        if let Some(o) = &self.observer {
+            o.graph_call(graph, seconds);
+        }
+        Ok((out, seconds))
+    }
+
+    /// bev f32[B,C,H,W] → tokens i64[B,M].
+    pub fn encode(&mut self, bev: Vec<f32>, shape: [usize; 4]) -> Result<(Vec<i64>, f64), EngineError> {
+        let g = Graph::BevEncoder;
+        self.run_graph(g, |s| {
+            let x = Tensor::from_array((shape.map(|d| d as i64).to_vec(), bev)).map_err(ort_err(g, "input bev"))?;
+            let out = s.run(ort::inputs!["bev" => x]).map_err(ort_err(g, "run"))?;
+            output::<i64>(&out, g, "tokens")
+        })
     }
 
     /// tokens i64[B,M] → per-channel probabilities f32[B,C,H,W].
-    pub fn decode_bev(&mut self, tokens: Vec<i64>, batch: usize, m: usize) -> Result<(Vec<f32>, f64), String> {
-        let t0 = Instant::now();
-        #[cfg(feature = "fault-injection")]
-        let fault = self.fault_before(crate::fault::Graph::BevDecoder)?;
-        let x = Tensor::from_array((vec![batch as i64, m as i64], tokens)).map_err(ort_err("bev_decoder input"))?;
-        let out = self.bev_decoder.run(ort::inputs!["tokens" => x]).map_err(ort_err("bev_decoder"))?;
-        let v = out.get("bev").ok_or("bev_decoder: no output bev")?;
-        let (_, data) = v.try_extract_tensor::<f32>().map_err(ort_err("bev_decoder output"))?;
-        #[allow(unused_mut)]
-        let mut data = data.to_vec();
-        drop(out);
-        #[cfg(feature = "fault-injection")]
-        if let Some(f) = fault {
-            f.corrupt_f32(&mut data);
-        }
-        non_finite("bev_decoder", "bev", &data)?;
-        let secs = t0.elapsed().as_secs_f64();
-        self.observe("bev_decoder", secs);
+    pub fn decode_bev(&mut self, tokens: Vec<i64>, batch: usize, m: usize) -> Result<(Vec<f32>, f64), EngineError> {
+        let g = Graph::BevDecoder;
+        let (data, secs) = self.run_graph(g, |s| {
+            let x = Tensor::from_array((vec![batch as i64, m as i64], tokens)).map_err(ort_err(g, "input tokens"))?;
+            let out = s.run(ort::inputs!["tokens" => x]).map_err(ort_err(g, "run"))?;
+            output::<f32>(&out, g, "bev")
+        })?;
+        non_finite(g, "bev", &data)?;
         Ok((data, secs))
     }
 
@@ -229,15 +253,13 @@ impl Graphs {
         past_key: Vec<f32>,
         past_value: Vec<f32>,
         kv_shape: [usize; 5],
-    ) -> Result<PlannerOutputs, String> {
-        let t0 = Instant::now();
-        #[cfg(feature = "fault-injection")]
-        let fault = self.fault_before(crate::fault::Graph::Planner)?;
+    ) -> Result<PlannerOutputs, EngineError> {
+        let g = Graph::Planner;
         let (b, s) = (inp.batch as i64, inp.seq as i64);
         let p = kv_shape[3] as i64;
         let bs = vec![b, s];
         let kvs: Vec<i64> = kv_shape.iter().map(|d| *d as i64).collect();
-        let e = ort_err("planner input");
+        let e = ort_err(g, "input");
         let inputs = ort::inputs![
             "input_ids" => Tensor::from_array((bs.clone(), inp.input_ids)).map_err(&e)?,
             "step_ids" => Tensor::from_array((bs.clone(), inp.step_ids)).map_err(&e)?,
@@ -248,24 +270,26 @@ impl Graphs {
             "past_value" => Tensor::from_array((kvs, past_value)).map_err(&e)?,
             "logit_index" => Tensor::from_array((vec![b, inp.n_logits as i64], inp.logit_index)).map_err(&e)?,
         ];
-        let out = self.planner.run(inputs).map_err(ort_err("planner"))?;
-        let get = |name: &str| -> Result<Vec<f32>, String> {
-            let v = out.get(name).ok_or_else(|| format!("planner: no output {name}"))?;
-            let (_, d) = v.try_extract_tensor::<f32>().map_err(ort_err("planner output"))?;
-            Ok(d.to_vec())
-        };
-        #[allow(unused_mut)]
-        let (mut logits, present_key, present_value) = (get("logits")?, get("present_key")?, get("present_value")?);
-        drop(out);
-        #[cfg(feature = "fault-injection")]
-        if let Some(f) = fault {
-            f.corrupt_f32(&mut logits);
-        }
+        let (mut out, seconds) = self.run_graph(g, |sess| {
+            let o = sess.run(inputs).map_err(ort_err(g, "run"))?;
+            let (logits, present_key) = (output(&o, g, "logits")?, output(&o, g, "present_key")?);
+            Ok(PlannerOutputs { logits, present_key, present_value: output(&o, g, "present_value")?, seconds: 0.0 })
+        })?;
+        out.seconds = seconds;
         // A real guard, not a test hook: NaN or Inf logits would be sampled into a garbage
         // trajectory (argmax and the sampler order NaN arbitrarily), so the batch fails instead.
-        non_finite("planner", "logits", &logits)?;
-        let seconds = t0.elapsed().as_secs_f64();
-        self.observe("planner", seconds);
-        Ok(PlannerOutputs { logits, present_key, present_value, seconds })
+        non_finite(g, "logits", &out.logits)?;
+        Ok(out)
     }
+}
+
+/// A fault corrupts the planner's logits.
+impl Corrupt for PlannerOutputs {
+    fn corrupt(&mut self, fault: Fault) {
+        self.logits.corrupt(fault);
+    }
+}
+
+fn ort_err(graph: Graph, what: &'static str) -> impl Fn(ort::Error) -> EngineError {
+    move |e| EngineError::runtime(graph, format!("{what}: {e}"))
 }

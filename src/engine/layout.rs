@@ -1,10 +1,10 @@
-//! Sequence layout and block attention mask (DESIGN.md, "Decoding"), the twin of
+//! Sequence layout and block attention mask (docs/DECODING.md), the twin of
 //! `training/dap_train/layout.py` and `planner.block_mask`.
 //!
 //! Prefix `[C, V_{-H+1}, A_{-H+1}, …, V_0, A_0]`; per future step s: call (a) `[A_{s-1}, Q_1…Q_M]`
 //! (step 1: `[prefix, Q block]`), call (b) `[V_s]`. Step ids: history 0 … H-1, future H-1+s.
-use crate::tokens::vocab::{TYPE_ACTION, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY};
-use crate::tokens::Vocab;
+use crate::spec::Vocab;
+use crate::spec::{TYPE_ACTION, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY};
 
 /// Parallel id/step/slot/type sequences of some positions.
 #[derive(Debug, Clone, Default, PartialEq)]

@@ -1,5 +1,5 @@
-//! `manifest.json`: the contract between the exported graphs and the server (DESIGN.md, "ONNX
-//! graph contract"). Everything the server needs about the model is read from here.
+//! `manifest.json`: the contract between the exported graphs and the server
+//! (docs/ONNX_CONTRACT.md). Everything the server needs about the model is read from here.
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
@@ -7,54 +7,13 @@ use sha2::{Digest, Sha256};
 
 use super::sample::ActionRule;
 use crate::error::ModelError;
-use crate::tokens::{ActionTokenizer, Vocab};
+use crate::spec::{ActionSpec, RasterSpec, Vocab, VocabSpec};
+use crate::tokens::ActionTokenizer;
 
 pub const SCHEMA_VERSION: u32 = 1;
 pub const PLANNER_INPUTS: [&str; 8] =
     ["input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "past_key", "past_value", "logit_index"];
 pub const PLANNER_OUTPUTS: [&str; 3] = ["logits", "present_key", "present_value"];
-
-#[derive(Debug, Clone, Deserialize)]
-pub struct RasterSpec {
-    pub channels: Vec<String>,
-    pub height: u32,
-    pub width: u32,
-    pub meters_per_pixel: f64,
-    pub ego_row: u32,
-    pub ego_col: u32,
-    pub orientation: String,
-    pub lane_centre_channel: String,
-}
-
-impl RasterSpec {
-    pub fn num_channels(&self) -> usize {
-        self.channels.len()
-    }
-    /// Bytes of one uint8 C×H×W raster.
-    pub fn bytes(&self) -> usize {
-        self.channels.len() * self.height as usize * self.width as usize
-    }
-}
-
-#[derive(Debug, Clone, Deserialize)]
-pub struct VocabSpec {
-    pub size: usize,
-    pub command: [usize; 2],
-    pub bev: [usize; 2],
-    pub action: [usize; 2],
-    pub query: usize,
-    pub pad: usize,
-}
-
-#[derive(Debug, Clone, Deserialize)]
-pub struct ActionSpec {
-    pub kappa_edges: Vec<f64>,
-    pub kappa_centers: Vec<f64>,
-    pub accel_centers: Vec<f64>,
-    pub accel_min: f64,
-    pub accel_step: f64,
-    pub eps_speed: f64,
-}
 
 /// `decoding`: how greedy plans pick their tokens.
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -136,35 +95,15 @@ impl Manifest {
         if !(self.dt_s.is_finite() && self.dt_s > 0.0) {
             return Err(format!("dt_s: expected a positive number, got {}", self.dt_s));
         }
-        let r = &self.raster;
-        if r.channels.is_empty() || r.height == 0 || r.width == 0 {
-            return Err("raster: channels, height and width must be non-empty".into());
-        }
-        if r.ego_row >= r.height || r.ego_col >= r.width {
-            return Err(format!("raster: ego pixel ({}, {}) outside {}x{}", r.ego_row, r.ego_col, r.height, r.width));
-        }
-        if !(r.meters_per_pixel.is_finite() && r.meters_per_pixel > 0.0) {
-            return Err("raster.meters_per_pixel: expected a positive number".into());
-        }
-        if !r.channels.iter().any(|c| *c == r.lane_centre_channel) {
-            return Err(format!("raster.lane_centre_channel: {:?} is not one of the channels", r.lane_centre_channel));
-        }
+        self.raster.check()?;
         let a = &self.actions;
-        if a.kappa_centers.is_empty() || a.kappa_edges.len() != a.kappa_centers.len() + 1 {
-            return Err("actions: kappa_edges must have one more entry than kappa_centers".into());
-        }
-        if a.kappa_edges.windows(2).any(|w| !(w[0] < w[1])) {
-            return Err("actions.kappa_edges: must be strictly increasing".into());
-        }
-        if a.accel_centers.is_empty() || !(a.accel_step > 0.0) || !(a.eps_speed > 0.0) {
-            return Err("actions: accel_centers, accel_step and eps_speed must be set".into());
-        }
+        a.check()?;
         let v = self.vocab();
         v.check()?;
         if v.n_codes != self.codebook_size {
             return Err(format!("vocab.bev: {} codes, codebook_size {}", v.n_codes, self.codebook_size));
         }
-        let na = a.kappa_centers.len() * a.accel_centers.len();
+        let na = a.num_tokens();
         if v.n_actions != na {
             return Err(format!("vocab.action: {} tokens, the κ–a grid has {na}", v.n_actions));
         }
@@ -192,36 +131,11 @@ impl Manifest {
     }
 
     pub fn vocab(&self) -> Vocab {
-        let v = &self.vocab;
-        Vocab {
-            size: v.size,
-            command_start: v.command[0],
-            n_commands: v.command[1],
-            bev_start: v.bev[0],
-            n_codes: v.bev[1],
-            action_start: v.action[0],
-            n_actions: v.action[1],
-            query: v.query,
-            pad: v.pad,
-        }
+        Vocab::from(&self.vocab)
     }
 
     pub fn action_tokenizer(&self) -> ActionTokenizer {
-        let a = &self.actions;
-        ActionTokenizer::new(
-            a.kappa_edges.clone(),
-            a.kappa_centers.clone(),
-            a.accel_centers.clone(),
-            a.accel_min,
-            a.accel_step,
-            a.eps_speed,
-            self.dt_s,
-        )
-    }
-
-    pub fn lane_channel_index(&self) -> usize {
-        let r = &self.raster;
-        r.channels.iter().position(|c| *c == r.lane_centre_channel).unwrap_or(0)
+        ActionTokenizer::from_spec(&self.actions, self.dt_s)
     }
 }
 

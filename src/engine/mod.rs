@@ -2,6 +2,8 @@
 //! its ONNX Runtime sessions and plans whole batches of rows at once.
 pub mod candidates;
 pub mod decode;
+pub mod error;
+pub mod fault;
 pub mod graphs;
 pub mod layout;
 pub mod manifest;
@@ -12,11 +14,14 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::error::ModelError;
-use crate::post_tune::{post_tune, LaneMap, Pose, PostTuneConfig};
-use crate::tokens::{ActionTokenizer, KinematicPoint, Vocab};
+use crate::post_tune::{lane_likelihood, post_tune, LaneMap, Pose, PostTuneConfig};
+use crate::spec::Vocab;
+use crate::tokens::{ActionTokenizer, KinematicPoint};
 pub use candidates::CandidateConfig;
-use decode::{Cohort, Forced, KvDims, Row};
-use graphs::{Graphs, SessionOptions};
+use decode::{Cohort, Forced, KvDims, Row, RowOut};
+pub use error::EngineError;
+use fault::Fault;
+use graphs::{Graph, Graphs, SessionOptions};
 use layout::Layout;
 use manifest::Manifest;
 use sample::{ActionRule, Sampler, SamplingParams};
@@ -73,9 +78,8 @@ pub struct PlanInput {
     pub record_logits: bool,
     /// Decode the best candidate's BEV tokens to probabilities (Candidate::bev_probs).
     pub decode_bev: bool,
-    /// The engine fault this request asks for (tests only).
-    #[cfg(feature = "fault-injection")]
-    pub fault: Option<crate::fault::Fault>,
+    /// The engine fault this request asks for (fault-injection builds only; see `fault`).
+    pub fault: Option<Fault>,
 }
 
 #[derive(Debug, Clone)]
@@ -122,19 +126,27 @@ pub struct PlanOutput {
 }
 
 /// Err when any value of a trajectory is NaN or infinite, or a speed is negative.
-fn check_finite(what: &str, pts: &[KinematicPoint]) -> Result<(), String> {
+fn check_finite(what: &str, pts: &[KinematicPoint]) -> Result<(), EngineError> {
     let ok = |p: &KinematicPoint| {
         [p.x, p.y, p.yaw, p.speed, p.curvature, p.acceleration].iter().all(|v| v.is_finite()) && p.speed >= 0.0
     };
     match pts.iter().position(|p| !ok(p)) {
         None => Ok(()),
-        Some(i) => Err(format!("{what}: point {i} is not finite or has a negative speed: {:?}", pts[i])),
+        Some(i) => Err(EngineError::Trajectory(format!(
+            "{what}: point {i} is not finite or has a negative speed: {:?}",
+            pts[i]
+        ))),
     }
 }
 
 /// Seed of candidate k of a request: distinct streams from one request seed.
 fn candidate_seed(seed: u64, k: usize) -> u64 {
     seed.wrapping_add((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// The first fault any request of a batch asks for; it applies to the whole batch.
+fn batch_fault(inputs: &[PlanInput]) -> Option<Fault> {
+    inputs.iter().find_map(|i| i.fault)
 }
 
 /// A batch in flight: its scenes, their encoded history and the decoding cohort.
@@ -156,6 +168,14 @@ impl InFlight {
     }
 }
 
+/// The history codes of a batch: [scenes × H × M].
+struct History {
+    codes: Vec<i64>,
+    /// Per scene: frames that went through the encoder.
+    frames_encoded: Vec<u32>,
+    runtime_s: f64,
+}
+
 pub struct Executor {
     pub graphs: Graphs,
 }
@@ -167,18 +187,48 @@ impl Executor {
 
     /// Encodes every history raster of every scene in one encoder call and sets up the rows:
     /// num_samples per scene, each with its own seeded sampler.
-    pub fn prepare(&mut self, model: &Model, inputs: Vec<PlanInput>) -> Result<InFlight, String> {
-        let m = &model.manifest;
+    pub fn prepare(&mut self, model: &Model, inputs: Vec<PlanInput>) -> Result<InFlight, EngineError> {
+        let t0 = Instant::now();
+        self.graphs.arm(batch_fault(&inputs));
+        let history = self.encode_history(model, &inputs)?;
         let lay = &model.layout;
-        let (h, mt) = (lay.h, lay.m);
+        let per_scene = lay.h * lay.m;
+        let mut prefixes = Vec::with_capacity(inputs.len());
+        let mut rows = Vec::new();
+        for (i, inp) in inputs.iter().enumerate() {
+            let hist_actions = model.tokenizer.tokenize(&inp.poses);
+            prefixes.push(lay.prefix(inp.command, &history.codes[i * per_scene..(i + 1) * per_scene], &hist_actions));
+            for k in 0..inp.num_samples.max(1) {
+                let params = SamplingParams { seed: candidate_seed(inp.sampling.seed, k), ..inp.sampling };
+                rows.push(Row::new(i, Sampler::new(params), inp.forced.clone(), inp.record_logits));
+            }
+        }
+        Ok(InFlight {
+            inputs,
+            history_codes: history.codes,
+            cohort: Cohort::new(prefixes, rows),
+            encode_s: t0.elapsed().as_secs_f64(),
+            encode_runtime_s: history.runtime_s,
+            frames_encoded: history.frames_encoded,
+            decode_s: 0.0,
+        })
+    }
+
+    /// The BEV codes of every history frame: known codes where a request has them (a stream's
+    /// older frames), the rest from one encoder call.
+    fn encode_history(&mut self, model: &Model, inputs: &[PlanInput]) -> Result<History, EngineError> {
+        let m = &model.manifest;
+        let (h, mt) = (model.layout.h, model.layout.m);
         let r = &m.raster;
         let frame = r.bytes();
-        let t0 = Instant::now();
-        // Encode only the frames whose codes are not known yet (a stream's older frames are).
         let mut todo = Vec::new();
         for (i, inp) in inputs.iter().enumerate() {
             if inp.bev.len() != h * frame {
-                return Err(format!("scene has {} raster bytes, expected {}", inp.bev.len(), h * frame));
+                return Err(EngineError::Input(format!(
+                    "scene has {} raster bytes, expected {}",
+                    inp.bev.len(),
+                    h * frame
+                )));
             }
             for f in 0..h {
                 if inp.known_codes.get(f).is_none_or(|c| c.len() != mt) {
@@ -194,9 +244,7 @@ impl Executor {
                 }
             }
         }
-        let mut encode_runtime_s = 0.0;
-        #[cfg(feature = "fault-injection")]
-        self.arm_faults(&inputs);
+        let mut runtime_s = 0.0;
         if !todo.is_empty() {
             let mut bev = Vec::with_capacity(todo.len() * frame);
             for &(i, f) in &todo {
@@ -205,175 +253,91 @@ impl Executor {
             let shape = [todo.len(), r.num_channels(), r.height as usize, r.width as usize];
             let (got, rt) = self.graphs.encode(bev, shape)?;
             if got.len() != todo.len() * mt || got.iter().any(|c| *c < 0 || *c as usize >= m.codebook_size) {
-                return Err(format!(
-                    "bev_encoder returned {} tokens (expected {}) or codes outside 0..{}",
+                let msg = format!(
+                    "returned {} tokens (expected {}) or codes outside 0..{}",
                     got.len(),
                     todo.len() * mt,
                     m.codebook_size
-                ));
+                );
+                return Err(EngineError::output(Graph::BevEncoder, msg));
             }
             for (k, &(i, f)) in todo.iter().enumerate() {
                 codes[(i * h + f) * mt..(i * h + f + 1) * mt].copy_from_slice(&got[k * mt..(k + 1) * mt]);
             }
-            encode_runtime_s = rt;
+            runtime_s = rt;
         }
         let mut frames_encoded = vec![0u32; inputs.len()];
         for &(i, _) in &todo {
             frames_encoded[i] += 1;
         }
-        let mut prefixes = Vec::with_capacity(inputs.len());
-        let mut rows = Vec::new();
-        for (i, inp) in inputs.iter().enumerate() {
-            let hist_actions = model.tokenizer.tokenize(&inp.poses);
-            prefixes.push(lay.prefix(inp.command, &codes[i * h * mt..(i + 1) * h * mt], &hist_actions));
-            for k in 0..inp.num_samples.max(1) {
-                let params = SamplingParams { seed: candidate_seed(inp.sampling.seed, k), ..inp.sampling };
-                rows.push(Row::new(i, Sampler::new(params), inp.forced.clone(), inp.record_logits));
-            }
-        }
-        Ok(InFlight {
-            inputs,
-            history_codes: codes,
-            cohort: Cohort::new(prefixes, rows),
-            encode_s: t0.elapsed().as_secs_f64(),
-            encode_runtime_s,
-            frames_encoded,
-            decode_s: 0.0,
-        })
-    }
-
-    /// Arms the fault a request of this batch asks for (tests only). Every entry point that
-    /// calls a graph (prepare, advance, finish) arms it from its own batch, so none inherits the
-    /// fault of another.
-    #[cfg(feature = "fault-injection")]
-    fn arm_faults(&mut self, inputs: &[PlanInput]) {
-        self.graphs.inject = inputs.iter().find_map(|i| i.fault);
+        Ok(History { codes, frames_encoded, runtime_s })
     }
 
     /// One planner call for every row of the batch.
-    pub fn advance(&mut self, model: &Model, b: &mut InFlight) -> Result<(), String> {
+    pub fn advance(&mut self, model: &Model, b: &mut InFlight) -> Result<(), EngineError> {
         let t0 = Instant::now();
-        #[cfg(feature = "fault-injection")]
-        self.arm_faults(&b.inputs);
-        let r =
-            b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims(), &model.tokenizer, model.action_rule());
-        #[cfg(feature = "fault-injection")]
-        {
-            self.graphs.inject = None;
-        }
-        r?;
+        // Each entry point arms the fault of its own batch, so none inherits another's.
+        self.graphs.arm(batch_fault(&b.inputs));
+        b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims(), &model.tokenizer, model.action_rule())?;
         b.decode_s += t0.elapsed().as_secs_f64();
         Ok(())
     }
 
-    /// Detokenizes, scores the candidates and post-tunes; one output per scene, in order.
+    /// The finished batch's plans, one per scene, in order: each row's candidate scored,
+    /// detokenized and post-tuned; each scene's candidates ranked; the best one's BEV forecast
+    /// decoded where asked.
     pub fn finish(
         &mut self,
         model: &Model,
         b: InFlight,
         pt: &PostTuneConfig,
         cc: &CandidateConfig,
-    ) -> Result<Vec<PlanOutput>, String> {
-        let m = &model.manifest;
-        let lay = &model.layout;
-        let (h, mt) = (lay.h, lay.m);
-        let r = &m.raster;
-        let frame = r.bytes();
+    ) -> Result<Vec<PlanOutput>, EngineError> {
+        let per_scene = model.layout.h * model.layout.m;
+        self.graphs.arm(batch_fault(&b.inputs));
         let rows = b.cohort.rows;
-        #[cfg(feature = "fault-injection")]
-        self.arm_faults(&b.inputs);
         let collisions = candidates::predicted_collisions(&mut self.graphs, model, &b.inputs, &rows, cc)?;
         // Candidate scoring (a bev_decoder call when K > 1) is not post-tuning.
-        let t2 = Instant::now();
-        let lane_ch = m.lane_channel_index();
-        let plane = r.height as usize * r.width as usize;
+        let t_post = Instant::now();
         let mut results: Vec<PlanOutput> = (0..b.inputs.len())
             .map(|i| PlanOutput {
                 candidates: Vec::new(),
-                history_codes: b.history_codes[i * h * mt..(i + 1) * h * mt].to_vec(),
+                history_codes: b.history_codes[i * per_scene..(i + 1) * per_scene].to_vec(),
                 timing: EngineTiming::default(),
             })
             .collect();
         for (row, hits) in rows.into_iter().zip(collisions) {
             let inp = &b.inputs[row.scene];
-            let out = row.out;
-            let raw = model
-                .tokenizer
-                .detokenize(&out.actions, inp.speed)
-                .ok_or_else(|| "planner sampled an action token outside the action range".to_string())?;
-            let points = if inp.skip_post_tuning {
-                raw.clone()
-            } else {
-                // Lane-centre likelihood map from the current (last) raster.
-                let cur = &inp.bev[(h - 1) * frame..h * frame];
-                let lane: Vec<f32> =
-                    cur[lane_ch * plane..(lane_ch + 1) * plane].iter().map(|b| *b as f32 / 255.0).collect();
-                let map = LaneMap {
-                    data: &lane,
-                    height: r.height as usize,
-                    width: r.width as usize,
-                    meters_per_pixel: r.meters_per_pixel,
-                    ego_row: r.ego_row as usize,
-                    ego_col: r.ego_col as usize,
-                };
-                let raw_poses: Vec<Pose> = raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect();
-                let tuned = post_tune(&raw_poses, Some(&map), pt, m.dt_s);
-                let xyz: Vec<[f64; 3]> = tuned.iter().map(|p| [p.x, p.y, p.yaw]).collect();
-                let kin = model.tokenizer.kinematics(&xyz);
-                tuned
-                    .iter()
-                    .zip(kin)
-                    .map(|(p, (speed, curvature, acceleration))| KinematicPoint {
-                        x: p.x,
-                        y: p.y,
-                        yaw: p.yaw,
-                        speed,
-                        curvature,
-                        acceleration,
-                    })
-                    .collect()
-            };
-            // The last line of defence: never reply with a non-finite trajectory.
-            check_finite("raw trajectory", &raw)?;
-            check_finite("trajectory", &points)?;
-            let score = out.log_prob - cc.collision_penalty * hits as f64;
-            results[row.scene].candidates.push(Candidate {
-                points,
-                raw,
-                action_tokens: out.actions,
-                bev_tokens: out.bev,
-                log_prob: out.log_prob,
-                score,
-                predicted_collisions: hits,
-                bev_logits: out.bev_logits,
-                action_logits: out.action_logits,
-                bev_probs: Vec::new(),
-            });
+            let score = row.out.log_prob - cc.collision_penalty * hits as f64;
+            results[row.scene].candidates.push(candidate(model, inp, row.out, pt, score, hits)?);
         }
-        let post_tune_s = t2.elapsed().as_secs_f64();
-        let n = b.inputs.len().max(1) as f64;
+        let post_tune_s = t_post.elapsed().as_secs_f64() / b.inputs.len().max(1) as f64;
         let stats = b.cohort.stats;
         for (i, res) in results.iter_mut().enumerate() {
-            let frames_encoded = b.frames_encoded[i];
             // Best first; a stable sort keeps candidate order among equal scores.
             res.candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
             if let (true, Some(best)) = (b.inputs[i].decode_bev, res.candidates.first_mut()) {
-                let tokens: Vec<i64> = best.bev_tokens.iter().flatten().map(|c| *c as i64).collect();
-                best.bev_probs = self.graphs.decode_bev(tokens, best.bev_tokens.len(), mt)?.0;
+                best.bev_probs = self.bev_forecast(model, &best.bev_tokens)?;
             }
             res.timing = EngineTiming {
                 encode_s: b.encode_s,
                 prefill_s: stats.prefill_s,
                 decode_s: b.decode_s,
-                post_tune_s: post_tune_s / n,
+                post_tune_s,
                 runtime_s: b.encode_runtime_s + stats.runtime_s,
                 forward_calls: stats.forward_calls,
                 batch_size: stats.max_rows,
-                frames_encoded,
+                frames_encoded: b.frames_encoded[i],
                 batch_id: 0,
             };
         }
         Ok(results)
+    }
+
+    /// T × C×H×W probabilities of a candidate's predicted BEV.
+    fn bev_forecast(&mut self, model: &Model, bev_tokens: &[Vec<u32>]) -> Result<Vec<f32>, EngineError> {
+        let tokens: Vec<i64> = bev_tokens.iter().flatten().map(|c| *c as i64).collect();
+        Ok(self.graphs.decode_bev(tokens, bev_tokens.len(), model.layout.m)?.0)
     }
 
     /// Plans a batch start to finish; an ONNX Runtime failure fails the whole batch.
@@ -382,11 +346,69 @@ impl Executor {
         model: &Model,
         inputs: &[PlanInput],
         pt: &PostTuneConfig,
-    ) -> Result<Vec<PlanOutput>, String> {
+    ) -> Result<Vec<PlanOutput>, EngineError> {
         let mut b = self.prepare(model, inputs.to_vec())?;
         while !b.done(model) {
             self.advance(model, &mut b)?;
         }
         self.finish(model, b, pt, &CandidateConfig::default())
     }
+}
+
+/// One decoded row as a candidate: its action tokens detokenized from the current speed, then
+/// post-tuned unless the request skips it; both trajectories checked finite.
+fn candidate(
+    model: &Model,
+    inp: &PlanInput,
+    out: RowOut,
+    pt: &PostTuneConfig,
+    score: f64,
+    predicted_collisions: u32,
+) -> Result<Candidate, EngineError> {
+    let raw = model
+        .tokenizer
+        .detokenize(&out.actions, inp.speed)
+        .ok_or_else(|| EngineError::output(Graph::Planner, "sampled an action token outside the action range"))?;
+    let points = if inp.skip_post_tuning { raw.clone() } else { post_tuned(model, inp, &raw, pt) };
+    // The last line of defence: never reply with a non-finite trajectory.
+    check_finite("raw trajectory", &raw)?;
+    check_finite("trajectory", &points)?;
+    Ok(Candidate {
+        points,
+        raw,
+        action_tokens: out.actions,
+        bev_tokens: out.bev,
+        log_prob: out.log_prob,
+        score,
+        predicted_collisions,
+        bev_logits: out.bev_logits,
+        action_logits: out.action_logits,
+        bev_probs: Vec::new(),
+    })
+}
+
+/// Paper §3.3 on one raw trajectory, against the lane-centre map of the current (last) history
+/// raster; speed, curvature and acceleration recomputed from the tuned poses.
+fn post_tuned(model: &Model, inp: &PlanInput, raw: &[KinematicPoint], pt: &PostTuneConfig) -> Vec<KinematicPoint> {
+    let r = &model.manifest.raster;
+    let h = model.layout.h;
+    let current = inp.bev.get((h - 1) * r.bytes()..h * r.bytes()).unwrap_or_default();
+    let lane = lane_likelihood(current, r);
+    let map = LaneMap::on_raster(&lane, r);
+    let raw_poses: Vec<Pose> = raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect();
+    let tuned = post_tune(&raw_poses, Some(&map), pt, model.manifest.dt_s);
+    let xyz: Vec<[f64; 3]> = tuned.iter().map(|p| [p.x, p.y, p.yaw]).collect();
+    let kin = model.tokenizer.kinematics(&xyz);
+    tuned
+        .iter()
+        .zip(kin)
+        .map(|(p, (speed, curvature, acceleration))| KinematicPoint {
+            x: p.x,
+            y: p.y,
+            yaw: p.yaw,
+            speed,
+            curvature,
+            acceleration,
+        })
+        .collect()
 }

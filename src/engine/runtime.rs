@@ -4,6 +4,8 @@ use std::sync::OnceLock;
 
 use ort::environment::Environment;
 
+use super::error::EngineError;
+
 pub const ORT_VERSION: &str = env!("DAP_ORT_VERSION");
 /// Where scripts/bootstrap.sh put the library on the machine that built this binary.
 pub const BUILD_PATH: &str = env!("DAP_ORT_BUILD_PATH");
@@ -31,7 +33,7 @@ pub fn candidates(explicit: Option<&str>) -> Vec<PathBuf> {
 }
 
 /// Finds the library, loads it once and builds the shared environment.
-pub fn environment(explicit: Option<&str>) -> Result<&'static Environment, String> {
+pub fn environment(explicit: Option<&str>) -> Result<&'static Environment, EngineError> {
     let r = ENV.get_or_init(|| {
         let path = candidates(explicit).into_iter().find(|p| p.is_file()).ok_or_else(|| {
             format!(
@@ -46,5 +48,5 @@ pub fn environment(explicit: Option<&str>) -> Result<&'static Environment, Strin
             .build()
             .map_err(|e| format!("{}: cannot create the ONNX Runtime environment: {e}", path.display()))
     });
-    r.as_ref().map_err(Clone::clone)
+    r.as_ref().map_err(|e| EngineError::Library(e.clone()))
 }

@@ -56,6 +56,8 @@
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 
+use crate::spec::RasterSpec;
+
 mod qp;
 mod reference;
 use qp::{box_rows, diff_rows, project};
@@ -68,6 +70,16 @@ pub struct Pose {
     pub yaw: f64,
 }
 
+/// P of one uint8 C×H×W raster of `spec`: its lane-centre channel scaled to [0, 1]. Empty when
+/// `frame` is not one such raster, which leaves the tuner without a map.
+pub fn lane_likelihood(frame: &[u8], spec: &RasterSpec) -> Vec<f32> {
+    let (plane, ch) = (spec.plane(), spec.lane_channel_index());
+    match (frame.len() == spec.bytes()).then(|| frame.get(ch * plane..(ch + 1) * plane)).flatten() {
+        Some(p) => p.iter().map(|b| *b as f32 / 255.0).collect(),
+        None => Vec::new(),
+    }
+}
+
 /// Lane-centre likelihood map P (paper §3.3), borrowed from a BEV channel scaled to [0, 1].
 pub struct LaneMap<'a> {
     pub data: &'a [f32],
@@ -78,7 +90,20 @@ pub struct LaneMap<'a> {
     pub ego_col: usize,
 }
 
-impl LaneMap<'_> {
+impl<'a> LaneMap<'a> {
+    /// P on the grid of `spec`'s rasters; `data` is one H×W plane in [0, 1]
+    /// ([`lane_likelihood`]).
+    pub fn on_raster(data: &'a [f32], spec: &RasterSpec) -> Self {
+        Self {
+            data,
+            height: spec.height as usize,
+            width: spec.width as usize,
+            meters_per_pixel: spec.meters_per_pixel,
+            ego_row: spec.ego_row as usize,
+            ego_col: spec.ego_col as usize,
+        }
+    }
+
     fn usable(&self) -> bool {
         self.height > 0
             && self.height.checked_mul(self.width) == Some(self.data.len())

@@ -6,15 +6,16 @@
 //! record.
 pub mod arrays;
 pub mod format;
+pub mod json;
 
 use std::path::Path;
 
 use serde::Deserialize;
 
-use crate::client::{ego_states, EgoJson};
-use crate::engine::manifest::RasterSpec;
 use crate::proto::{BevRaster, EgoState, PlanRequest, SamplingOptions};
+use crate::spec::RasterSpec;
 pub use format::{is_scene_shard, SceneError, FORMAT_VERSION};
+use json::{ego_states, EgoJson};
 
 #[derive(Debug, Deserialize)]
 struct AgentsJson {
@@ -125,7 +126,7 @@ pub struct Scene {
 }
 
 impl Scene {
-    /// The Plan request of this scene (the same fields `client::SceneJson::to_request` fills).
+    /// The Plan request of this scene (the same fields `json::SceneJson::to_request` fills).
     pub fn to_request(&self, sampling: Option<SamplingOptions>) -> PlanRequest {
         PlanRequest {
             scene_id: self.scene_id.clone(),

@@ -16,7 +16,7 @@ use std::time::Instant;
 
 use crate::config::{BatchingMode, SchedulerConfig};
 use crate::engine::graphs::SessionOptions;
-use crate::engine::{CandidateConfig, Executor, InFlight, Model, PlanInput, PlanOutput};
+use crate::engine::{CandidateConfig, EngineError, Executor, InFlight, Model, PlanInput, PlanOutput};
 use crate::error::{ModelError, PlanError};
 use crate::metrics::Metrics;
 use crate::post_tune::PostTuneConfig;
@@ -50,7 +50,7 @@ impl Scheduler {
         let mut executors = Vec::with_capacity(cfg.lanes);
         for _ in 0..cfg.lanes {
             let mut ex = Executor::open(&model, env, &opt)?;
-            ex.graphs.metrics = Some(metrics.clone());
+            ex.graphs.observer = Some(metrics.clone());
             executors.push(ex);
         }
         let shared = Arc::new(Shared::new(cfg, metrics));
@@ -112,10 +112,20 @@ fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
     p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_default()
 }
 
+/// What the callers of a failed batch are told: every engine error is the server's fault
+/// (validation has already refused what the client got wrong). The one place where an
+/// `EngineError` becomes a `PlanError`.
+fn engine_failure(e: EngineError) -> PlanError {
+    PlanError::Internal(e.to_string())
+}
+
 /// Runs engine code with a panic turned into an error: only the batch it hit fails, and the
 /// lane, its sessions and the queue behind it keep serving.
-fn contain<T>(what: &str, f: impl FnOnce() -> Result<T, String>) -> Result<T, String> {
-    catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|p| Err(format!("{what} panicked: {}", panic_message(&*p))))
+fn contain<T>(what: &str, f: impl FnOnce() -> Result<T, EngineError>) -> Result<T, PlanError> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r.map_err(engine_failure),
+        Err(p) => Err(PlanError::Internal(format!("{what} panicked: {}", panic_message(&*p)))),
+    }
 }
 
 impl Lane {
@@ -126,10 +136,10 @@ impl Lane {
             match catch_unwind(AssertUnwindSafe(|| self.serve())) {
                 Ok(()) => return,
                 Err(p) => {
-                    let msg = format!("executor lane panicked: {}", panic_message(&*p));
-                    tracing::error!(error = %msg, "executor lane restarted");
+                    let e = PlanError::Internal(format!("executor lane panicked: {}", panic_message(&*p)));
+                    tracing::error!(error = %e, "executor lane restarted");
                     for r in self.active.drain(..) {
-                        fail(r.jobs, &msg);
+                        fail(r.jobs, &e);
                     }
                 }
             }
@@ -249,8 +259,8 @@ impl Lane {
     }
 }
 
-fn fail(jobs: Vec<Option<Job>>, e: &str) {
+fn fail(jobs: Vec<Option<Job>>, e: &PlanError) {
     for j in jobs.into_iter().flatten() {
-        let _ = j.reply.send(Err(PlanError::Internal(e.to_string())));
+        let _ = j.reply.send(Err(e.clone()));
     }
 }

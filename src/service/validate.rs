@@ -1,6 +1,7 @@
 //! Request validation: shapes, lengths, finiteness and enums, checked before anything is
 //! allocated from client-given sizes. Each error names the field's path and what was expected.
 use crate::config::Limits;
+use crate::engine::fault::Fault;
 use crate::engine::sample::{ActionRule, SamplingParams};
 use crate::engine::{Model, PlanInput};
 use crate::error::PlanError;
@@ -149,7 +150,6 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
         forced: None,
         record_logits: false,
         decode_bev: req.decode_bev_forecast,
-        #[cfg(feature = "fault-injection")]
-        fault: crate::fault::Fault::from_scene_id(&req.scene_id),
+        fault: Fault::from_scene_id(&req.scene_id),
     })
 }

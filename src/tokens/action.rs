@@ -85,6 +85,19 @@ impl ActionTokenizer {
         Self { kappa_edges, kappa_centers, accel_centers, accel_min, accel_step, eps, dt }
     }
 
+    /// The tokenizer of a manifest's κ–a bins, at its step `dt` (s).
+    pub fn from_spec(a: &crate::spec::ActionSpec, dt: f64) -> Self {
+        Self::new(
+            a.kappa_edges.clone(),
+            a.kappa_centers.clone(),
+            a.accel_centers.clone(),
+            a.accel_min,
+            a.accel_step,
+            a.eps_speed,
+            dt,
+        )
+    }
+
     pub fn num_tokens(&self) -> usize {
         self.kappa_centers.len() * self.accel_centers.len()
     }

@@ -1,6 +1,5 @@
-//! Token spaces of the model: κ–a action tokens (paper Eq. 2–4) and the unified vocabulary.
+//! κ–a action tokens (paper Eq. 2–4): the tokenizer of the ego's motion and its detokenizer.
+//! The vocabulary they live in is `crate::spec::Vocab`.
 pub mod action;
-pub mod vocab;
 
 pub use action::{ActionTokenizer, KinematicPoint};
-pub use vocab::Vocab;

@@ -1,5 +1,5 @@
-//! Prometheus metrics, in base units, with the names of DESIGN.md ("Metric names"), served on
-//! their own port. docs/OBSERVABILITY.md lists them with their labels and buckets.
+//! Prometheus metrics, in base units, served on their own port. docs/OBSERVABILITY.md is their
+//! reference: names, labels and buckets.
 //!
 //! Per-request metrics (request duration, queue wait, the four stages) are observed once per
 //! answered plan, with the very values that plan's `Timing` reports, so the histograms are the
@@ -10,6 +10,7 @@ use prometheus::{
     TextEncoder,
 };
 
+use crate::engine::graphs::{CallObserver, Graph};
 use crate::engine::EngineTiming;
 
 /// Durations, 10 µs to 10 s: a post-tune solve takes tens of microseconds, one planner call a
@@ -144,6 +145,13 @@ impl Metrics {
     }
 }
 
+/// `dap_forward_duration_seconds{graph}`: one observation per ONNX Runtime call.
+impl CallObserver for Metrics {
+    fn graph_call(&self, graph: Graph, seconds: f64) {
+        self.forward_duration.with_label_values(&[graph.name()]).observe(seconds);
+    }
+}
+
 /// Serves `GET /metrics` on its own listener.
 pub async fn serve(listener: tokio::net::TcpListener, metrics: std::sync::Arc<Metrics>) -> std::io::Result<()> {
     use axum::{routing::get, Router};
@@ -158,5 +166,4 @@ pub async fn serve(listener: tokio::net::TcpListener, metrics: std::sync::Arc<Me
 }
 
 #[cfg(test)]
-#[path = "metrics_format_tests.rs"]
-mod format_tests;
+mod tests;

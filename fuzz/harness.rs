@@ -1,5 +1,7 @@
 //! The entry functions of the fuzz targets (`fuzz/fuzz_targets/`), shared with the regression
 //! test (`tests/fuzz_regression.rs`) that replays the committed corpus in the normal test run.
+//! Test support: the `dap` library does not contain it; the fuzz crate builds it as its library
+//! and the regression test includes this file as a module.
 //!
 //! Each takes arbitrary bytes and panics only when an invariant breaks: bad input must come
 //! back as an error naming what is wrong, and what is accepted must give finite output.
@@ -7,25 +9,30 @@ use std::sync::OnceLock;
 
 use prost::Message;
 
-use crate::config::Limits;
-use crate::engine::Model;
-use crate::error::PlanError;
-use crate::post_tune::{post_tune as tune, LaneMap, Pose, PostTuneConfig};
-use crate::proto::PlanRequest;
-use crate::scene::SceneReader;
+use dap::config::Limits;
+use dap::engine::Model;
+use dap::error::PlanError;
+use dap::post_tune::{post_tune as tune, LaneMap, Pose, PostTuneConfig};
+use dap::proto::PlanRequest;
+use dap::scene::SceneReader;
 
-/// The fixture model's manifest (no graph is opened), loaded once.
+/// The fixture model's manifest (no graph is opened), loaded once. The package that builds
+/// this file is the repository root (the regression test) or `fuzz/` (the fuzz targets).
 pub fn model() -> &'static Model {
     static MODEL: OnceLock<Model> = OnceLock::new();
     MODEL.get_or_init(|| {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/dap-fixture");
+        let here = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let dir = [here.join("models/dap-fixture"), here.join("../models/dap-fixture")]
+            .into_iter()
+            .find(|d| d.join("manifest.json").is_file())
+            .unwrap_or_else(|| here.join("models/dap-fixture"));
         Model::load(&dir).unwrap_or_else(|e| panic!("fuzzing needs the fixture manifest: {e}"))
     })
 }
 
 /// A valid request for the fixture model: a straight drive at 10 m/s over blank rasters.
 pub fn good_request() -> PlanRequest {
-    use crate::proto::{BevRaster, EgoState, Pose2D};
+    use dap::proto::{BevRaster, EgoState, Pose2D};
     let m = &model().manifest;
     let h = m.history_steps;
     let r = &m.raster;
@@ -88,10 +95,6 @@ impl Input<'_> {
             _ => self.f64_in(lo, hi),
         }
     }
-
-    pub fn is_empty(&self) -> bool {
-        self.0.is_empty()
-    }
 }
 
 /// Checks one validation outcome: an error names a field; an accepted request is finite and
@@ -99,7 +102,7 @@ impl Input<'_> {
 fn check_validated(req: &PlanRequest) {
     let model = model();
     let limits = Limits::default();
-    match crate::service::validate::validate(req, model, &limits) {
+    match dap::service::validate::validate(req, model, &limits) {
         Ok(input) => {
             let m = &model.manifest;
             assert_eq!(input.poses.len(), m.history_steps, "accepted a history of the wrong length");
@@ -154,7 +157,7 @@ pub fn action_tokens(data: &[u8]) {
         Some(pts) => {
             assert_eq!(pts.len(), ids.len());
             // Within the speeds validation accepts; beyond them (1e308 m/s) positions overflow.
-            if v0.is_finite() && v0 <= crate::service::validate::MAX_SPEED {
+            if v0.is_finite() && v0 <= dap::service::validate::MAX_SPEED {
                 for p in &pts {
                     let all = [p.x, p.y, p.yaw, p.speed, p.curvature, p.acceleration];
                     assert!(all.iter().all(|v| v.is_finite()), "non-finite point {p:?} from {ids:?} at v0 {v0}");
@@ -217,7 +220,7 @@ pub fn post_tune(data: &[u8]) {
 /// Rewrites each complete record's CRC-32 so that mutations get past the checksum to the
 /// header and array decoding.
 fn fix_crcs(bytes: &mut [u8]) {
-    use crate::scene::format::{Crc32, FILE_HEADER_BYTES, RECORD_HEADER_BYTES};
+    use dap::scene::format::{Crc32, FILE_HEADER_BYTES, RECORD_HEADER_BYTES};
     let crc = Crc32::default();
     let le =
         |b: &[u8], at: usize| b.get(at..at + 4).map_or(0, |w| u32::from_le_bytes([w[0], w[1], w[2], w[3]]) as usize);

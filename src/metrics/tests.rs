@@ -94,7 +94,7 @@ fn metrics_text_parses_and_follows_the_conventions() {
         }
     }
 
-    // 4. The names DESIGN.md lists, with their types and labels.
+    // 4. The names docs/OBSERVABILITY.md lists, with their types and labels.
     let want = [
         ("dap_request_duration_seconds", "histogram", &["method", "code"][..]),
         ("dap_queue_wait_seconds", "histogram", &[]),
