@@ -12,7 +12,7 @@ export ORT_DYLIB_PATH
 n=${1:-8}
 out=../out/closed-loop
 cd training
-run() { "$DAP_VENV/bin/python" -m dap_eval.closed_loop --episodes "$n" --workers 2 --out "$out" --quiet "$@"; }
+run() { "$DAP_VENV/bin/python" -m dap_train.eval.closed_loop.harness --episodes "$n" --workers 2 --out "$out" --quiet "$@"; }
 run --planner expert
 run --planner cv
 m=../models/dap-small
@@ -20,5 +20,5 @@ run --planner dap --model-dir $m/ablations/traj_only --label dap-small-traj-only
 run --planner dap --model-dir $m --label dap-small-bc
 run --planner dap --model-dir $m/ablations/sac_bc --label dap-small-sac-bc
 run --planner dap --model-dir $m --label dap-small-bc-no-post-tuning --skip-post-tuning
-"$DAP_VENV/bin/python" -m dap_eval.table $out/{expert,constant-velocity,dap-small-traj-only,dap-small-bc,dap-small-sac-bc,dap-small-bc-no-post-tuning} > $out/table.md
+"$DAP_VENV/bin/python" -m dap_train.eval.closed_loop.table $out/{expert,constant-velocity,dap-small-traj-only,dap-small-bc,dap-small-sac-bc,dap-small-bc-no-post-tuning} > $out/table.md
 cat $out/table.md

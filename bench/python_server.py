@@ -1,5 +1,5 @@
 """Peer (b): a reference Python server, the way one would write it first: grpcio with
-onnxruntime's Python API, the same graphs, the same 2T-call decode loop (dap_train.decode) and
+onnxruntime's Python API, the same graphs, the same 2T-call decode loop (dap_train.model.decode) and
 simple batching (a thread takes up to --max-batch queued requests, waiting --delay-ms for more).
 It serves dap.v1.Planner.Plan from the same proto, greedy only, without post-tuning.
 
@@ -20,11 +20,11 @@ import onnxruntime as ort
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "training"))
-from dap_train.action_tokens import ActionTokenizer  # noqa: E402
+from dap_train.model.action_tokens import ActionTokenizer  # noqa: E402
 from dap_train.config import ActionSpec, ModelConfig, RasterSpec, manifest_action_rule  # noqa: E402
-from dap_train.decode import OrtBackend, Scene, decode  # noqa: E402
-from dap_train.layout import Layout  # noqa: E402
-from dap_eval.planners import load_stubs  # noqa: E402
+from dap_train.model.decode import OrtBackend, Scene, decode  # noqa: E402
+from dap_train.model.layout import Layout  # noqa: E402
+from dap_train.eval.closed_loop.planners import load_stubs  # noqa: E402
 
 
 def config_from_manifest(m: dict) -> ModelConfig:

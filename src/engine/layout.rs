@@ -1,5 +1,5 @@
 //! Sequence layout and block attention mask (DESIGN.md, "Decoding"), the twin of
-//! `training/dap_train/layout.py` and `planner.block_mask`.
+//! `training/dap_train/model/layout.py` and `planner.block_mask`.
 //!
 //! Prefix `[C, V_{-H+1}, A_{-H+1}, …, V_0, A_0]`; per future step s: call (a) `[A_{s-1}, Q_1…Q_M]`
 //! (step 1: `[prefix, Q block]`), call (b) `[V_s]`. Step ids: history 0 … H-1, future H-1+s.

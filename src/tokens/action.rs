@@ -1,4 +1,4 @@
-//! κ–a action tokenizer (paper §3.1a, Eq. 2–4), the twin of `training/dap_train/action_tokens.py`;
+//! κ–a action tokenizer (paper §3.1a, Eq. 2–4), the twin of `training/dap_train/model/action_tokens.py`;
 //! both are checked against the shared vectors in `tests/fixtures/action_tokens.json`.
 //!
 //! `kappa_accel` over N poses gives pair j for the segment j → j+1, the last pair copying the

@@ -1,7 +1,7 @@
 //! The unified vocabulary (paper §3.1b): disjoint id ranges for command, BEV code and action
 //! tokens, then the query and pad tokens. Read from the manifest, never hard-coded.
 
-/// Token types, the type-embedding index of each position (as in `dap_train.vocab`).
+/// Token types, the type-embedding index of each position (as in `dap_train.model.vocab`).
 pub const TYPE_COMMAND: i64 = 0;
 pub const TYPE_BEV: i64 = 1;
 pub const TYPE_ACTION: i64 = 2;

@@ -1,11 +1,11 @@
-"""PDMS pieces of the closed-loop harness (dap_eval.metrics) on hand-built trajectories."""
+"""PDMS pieces of the closed-loop harness (dap_train.eval.closed_loop.metrics) on hand-built trajectories."""
 import math
 
 import numpy as np
 import pytest
 
-from dap_eval import metrics as M
-from dap_train.raster import MapLayers
+from dap_train.eval.closed_loop import metrics as M
+from dap_train.data.raster import MapLayers
 
 DT = 0.1
 

@@ -7,9 +7,9 @@ import math
 import pytest
 
 from conftest import ROOT
-from dap_eval import closed_loop, table
-from dap_eval.planners import ConstantVelocity, DapServer, Rammer, start_server
-from dap_eval.sim import run_episode
+from dap_train.eval.closed_loop import harness, table
+from dap_train.eval.closed_loop.planners import ConstantVelocity, DapServer, Rammer, start_server
+from dap_train.eval.closed_loop.sim import run_episode
 from dap_train.config import RasterSpec
 
 SERVER = ROOT / "target" / "release" / "dap-server"
@@ -30,11 +30,11 @@ def server():
 
 def test_closed_loop_runner_on_the_fixture_model(server, tmp_path):
     """Two simulator processes share one server (the runner starts its own with --model-dir)."""
-    args = closed_loop.parser().parse_args(
+    args = harness.parser().parse_args(
         ["--planner", "dap", "--model-dir", str(ROOT / "models" / "dap-fixture"), "--server-bin", str(SERVER),
          "--label", "dap-fixture", "--episodes", "1", "--max-seconds", "3", "--workers", "2", "--out", str(tmp_path),
          "--quiet"])
-    summary = closed_loop.run(args)
+    summary = harness.run(args)
     assert summary["errors"] == 0, (tmp_path / "dap-fixture" / "episodes.jsonl").read_text()
     recs = [json.loads(x) for x in (tmp_path / "dap-fixture" / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["family"] for r in recs) == ["highway", "intersection", "merge", "roundabout"]
@@ -108,7 +108,7 @@ def test_episodes_are_a_function_of_their_seed():
 
 def test_render_writes_a_strip(server, tmp_path):
     pytest.importorskip("PIL")
-    from dap_eval.render import render_episode
+    from dap_train.eval.closed_loop.render import render_episode
 
     d = render_episode(server, "highway", 30_000_000, tmp_path, ticks=2)
     assert (d / "strip.png").stat().st_size > 0 and (d / "tick-01.png").exists()

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from dap_train.eval.open_loop import (bev_token_accuracy, collision_steps, constant_velocity, displacement_metrics,
+from dap_train.eval.open_loop.metrics import (bev_token_accuracy, collision_steps, constant_velocity, displacement_metrics,
                                       evaluate, evaluate_baseline, offroad_steps, paired_difference, scene_outcomes)
 from scene_builders import make_sample, straight_future
 

@@ -23,8 +23,8 @@ def _write_split(path, split, seed0, per_family):
 
 
 def test_tiny_pipeline_end_to_end(tmp_path, capsys):
-    from dap_train.pipeline import main
-    from dap_train.run_files import load_model
+    from dap_train.train.pipeline import main
+    from dap_train.train.run_files import load_model
 
     data = tmp_path / "data"
     data.mkdir()
@@ -63,7 +63,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
         assert pc["collision"]["only_b"] - pc["collision"]["only_a"] == round(pc["collision"]["diff"] * pc["collision"]["scenes"])
     assert pc["l2_4s"]["groups"] == pc["l2_4s"]["scenes"] == card["eval_scenes"]  # one test scene per episode
     # The model card is rendered from the run's record.
-    from dap_train import model_card
+    from dap_train.export import model_card
 
     model_card.main([str(out)])
     text = (out / "MODEL_CARD.md").read_text()
@@ -74,10 +74,10 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     cfg, vq, pl = load_model(out)
     assert cfg.name == "dap-tiny" and cfg.horizon_steps == 8
     # The evaluation command on the saved model.
-    from dap_train.eval import open_loop
+    from dap_train.eval.open_loop import metrics as open_loop_metrics
 
     capsys.readouterr()
-    open_loop.main(["--data", str(data), "--model", str(out), "--limit", "3"])
+    open_loop_metrics.main(["--data", str(data), "--model", str(out), "--limit", "3"])
     res = json.loads(capsys.readouterr().out)
     assert res["planner"]["scenes"] == 3 and np.isfinite(res["planner"]["ade"])
     assert set(res) == {"constant_velocity", "planner"}
@@ -117,7 +117,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     assert "--ship bc" in text and "`ablations/sac_bc/`" in text
     capsys.readouterr()
     # The steering diagnostics on the saved model, and on its SAC-BC ablation's graph.
-    from dap_train.eval import steering
+    from dap_train.eval.open_loop import steering
 
     for extra in ([], ["--graph", str(out / "ablations" / "sac_bc" / "planner.onnx")]):
         steering.main(["--data", str(data), "--model", str(out), "--limit", "3", *extra])
@@ -145,7 +145,7 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     import pytest
     import torch
 
-    from dap_train.pipeline import main
+    from dap_train.train.pipeline import main
 
     data = tmp_path / "data"
     data.mkdir()
@@ -172,7 +172,7 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     assert card["sac_bc_config"]["sampled_bev"] == 0.5 and card["sac_bc_config"]["alpha"] == 0.1
     assert first_card["sac_bc_config"]["sampled_bev"] == 1.0
     assert first_card["ss_warmup"] == card["ss_warmup"] == 0.25 and first_card["ss_full"] == card["ss_full"] == 0.5
-    from dap_train import model_card
+    from dap_train.export import model_card
 
     model_card.main([str(again)])
     text = (again / "MODEL_CARD.md").read_text()

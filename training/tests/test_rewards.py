@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from dap_train.rewards import (RewardConfig, batch_rewards, box_corners, box_distance, boxes_overlap,
+from dap_train.train.rewards import (RewardConfig, batch_rewards, box_corners, box_distance, boxes_overlap,
                                kinematics, step_rewards)
 from scene_builders import make_sample, straight_future
 

@@ -2,8 +2,8 @@ import pytest
 import torch
 
 from dap_train.config import ModelConfig, paper_scale, planner_parameter_count
-from dap_train.planner import Planner, count_parameters
-from dap_train.train import scheduled_sampling_p
+from dap_train.model.planner import Planner, count_parameters
+from dap_train.train.bc import scheduled_sampling_p
 
 
 def test_scheduled_sampling_rises_from_0_to_1():
@@ -45,9 +45,9 @@ def test_paper_scale_has_about_120m_parameters_without_allocating(tiny_cfg):
 def test_sequence_batch_takes_future_rasters_as_bev_targets(tiny_cfg):
     import numpy as np
 
-    from dap_train.synthetic import make_scene
-    from dap_train.train import SequenceBatch, _encode_frames
-    from dap_train.vqvae import VQVAE
+    from dap_train.data.synthetic import make_scene
+    from dap_train.train.bc import SequenceBatch, _encode_frames
+    from dap_train.model.vqvae import VQVAE
 
     torch.manual_seed(0)
     cfg = tiny_cfg
@@ -70,7 +70,7 @@ def test_sequence_batch_takes_future_rasters_as_bev_targets(tiny_cfg):
 def test_paper_preset_trains_the_paper_scale_model():
     from dataclasses import replace
 
-    from dap_train.pipeline import PRESETS
+    from dap_train.train.pipeline import PRESETS
 
     cfg = replace(ModelConfig(), **PRESETS["paper"].model)
     cfg.validate()

@@ -7,8 +7,8 @@ import subprocess
 import pytest
 
 from conftest import ROOT
-from dap_eval.planners import start_server
-from dap_train.eval import score_check as open_loop
+from dap_train.eval.closed_loop.planners import start_server
+from dap_train.eval.open_loop import score_check
 
 BIN = ROOT / "target" / "release"
 SHARD = str(ROOT / "tests" / "fixtures" / "scenes" / "sample.dapscene")
@@ -32,9 +32,9 @@ def test_python_metrics_match_the_rust_report(server, tmp_path):
                         "--quiet", "--out", tmp_path], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     report = json.loads((tmp_path / "report.json").read_text())
-    ours, per = open_loop.recompute(str(tmp_path), scenes)
+    ours, per = score_check.recompute(str(tmp_path), scenes)
     assert ours["overall"]["scenes"] == 16 and len(per) == 16
-    diffs = [d for k in ours for d in open_loop.compare(ours[k], report[k], k)]
+    diffs = [d for k in ours for d in score_check.compare(ours[k], report[k], k)]
     assert not diffs, "\n".join(diffs)
     # Per scene: every column of scenes.csv.
     with open(tmp_path / "scenes.csv") as f:
@@ -54,7 +54,7 @@ def test_python_metrics_match_the_rust_report(server, tmp_path):
 def test_the_model_card_reads_a_served_report(server, tmp_path):
     # The card's "served" row comes from a real report; a report on other scenes, or no report, is
     # refused naming the file.
-    from dap_train import model_card
+    from dap_train.export import model_card
 
     r = subprocess.run([BIN / "dap-cli", "score", "--server", server, "--scenes", SHARD, "--quiet", "--out", tmp_path],
                        capture_output=True, text=True)
@@ -87,7 +87,7 @@ def _with(path, tmp_path, **changes):
 
 def test_the_python_metrics_can_fail():
     # A box test and a polygon test that must give these answers, and a report that differs.
-    assert open_loop.boxes_overlap((0, 0, 0, 4, 2), (3.9, 0, 0, 4, 2))
-    assert not open_loop.boxes_overlap((0, 0, 0.7853981633974483, 4, 2), (2.6, -2.6, 2.356194490192345, 4, 2))
-    assert open_loop.inside((1, 1), [(0, 0), (2, 0), (2, 2), (0, 2)])
-    assert open_loop.compare({"a": 1.0}, {"a": 1.0 + 2e-6}, "x") == ["x.a: 1.0 vs 1.000002"]
+    assert score_check.boxes_overlap((0, 0, 0, 4, 2), (3.9, 0, 0, 4, 2))
+    assert not score_check.boxes_overlap((0, 0, 0.7853981633974483, 4, 2), (2.6, -2.6, 2.356194490192345, 4, 2))
+    assert score_check.inside((1, 1), [(0, 0), (2, 0), (2, 2), (0, 2)])
+    assert score_check.compare({"a": 1.0}, {"a": 1.0 + 2e-6}, "x") == ["x.a: 1.0 vs 1.000002"]

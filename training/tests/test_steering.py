@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from dap_train.eval.steering import steering_stats, straight_mass
+from dap_train.eval.open_loop.steering import steering_stats, straight_mass
 
 
 def test_turns_signs_and_false_turns_are_counted_per_step():

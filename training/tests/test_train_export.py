@@ -6,15 +6,15 @@ import pytest
 import torch
 
 from conftest import ROOT
-from dap_train.action_tokens import ActionTokenizer
-from dap_train.decode import OrtBackend, TorchBackend, decode, encode_scene_codes
-from dap_train.export import export_model
-from dap_train.layout import Layout
-from dap_train.planner import Planner
-from dap_train.synthetic import make_scene
-from dap_train.train import (SequenceBatch, bc_loss, BCWeights, bf16_supported, codebook_stats, train_planner,
+from dap_train.model.action_tokens import ActionTokenizer
+from dap_train.model.decode import OrtBackend, TorchBackend, decode, encode_scene_codes
+from dap_train.export.onnx import export_model
+from dap_train.model.layout import Layout
+from dap_train.model.planner import Planner
+from dap_train.data.synthetic import make_scene
+from dap_train.train.bc import (SequenceBatch, bc_loss, BCWeights, bf16_supported, codebook_stats, train_planner,
                              train_vqvae)
-from dap_train.vqvae import VQVAE
+from dap_train.model.vqvae import VQVAE
 
 
 def test_vqvae_tokens_and_training_reduce_reconstruction(tiny_cfg):
@@ -35,7 +35,7 @@ def test_vqvae_tokens_and_training_reduce_reconstruction(tiny_cfg):
 
 
 def test_dead_codes_are_restarted_on_encoder_outputs():
-    from dap_train.vqvae import Codebook
+    from dap_train.model.vqvae import Codebook
 
     torch.manual_seed(0)
     cb = Codebook(8, 4, decay=0.5)
@@ -134,8 +134,8 @@ def test_export_onnx_matches_pytorch_and_manifest_checksums(tiny_cfg, tmp_path):
 def test_committed_fixture_tokens_reproduce_in_pytorch_and_onnxruntime():
     """Three-way parity, Python side: the committed checkpoint (PyTorch) and the committed graphs
     (ONNX Runtime) both give the committed greedy tokens; the Rust server test checks the third."""
-    from dap_train.client_scene import scenes_from_fixture
-    from dap_train.fixtures import load_checkpoint
+    from dap_train.data.client_scene import scenes_from_fixture
+    from dap_train.export.fixtures import load_checkpoint
 
     model_dir = ROOT / "models/dap-fixture"
     cfg, vq, pl = load_checkpoint(model_dir)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .world import wrap
+from dap_train.data.world import wrap
 
 UNSPECIFIED, LEFT, STRAIGHT, RIGHT = 0, 1, 2, 3
 MIN_LOOKAHEAD_M = 30.0

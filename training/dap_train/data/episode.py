@@ -6,13 +6,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ModelConfig
-from ..raster import MapLayers, render_layers
-from .command import route_command
-from .geometry import clip_to_disc, point_on_lanes, poses_to_frame, to_frame
-from .sample import Lane, SceneSample
-from .scenarios import FAMILY_STRIDE, LOG_HZ, SIM_HZ, make_episode
-from .world import KIND_NAMES, extract_lanes, painted_lines, pose_of, snapshot
+from dap_train.config import ModelConfig
+from dap_train.data.raster import MapLayers, render_layers
+from dap_train.data.command import route_command
+from dap_train.data.geometry import clip_to_disc, point_on_lanes, poses_to_frame, to_frame
+from dap_train.data.sample import Lane, SceneSample
+from dap_train.data.scenarios import FAMILY_STRIDE, LOG_HZ, SIM_HZ, make_episode
+from dap_train.data.world import KIND_NAMES, extract_lanes, painted_lines, pose_of, snapshot
 
 WARMUP_S = 1.0  # simulated before the first logged frame, so that IDM states settle
 LANE_RADIUS_M = 150.0  # lanes are cropped to this disc around the ego at t = 0 (4 s at 30 m/s + margin)

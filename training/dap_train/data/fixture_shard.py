@@ -8,11 +8,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..config import ModelConfig
-from .episode import generate_episode
-from .generate import episode_plan
-from .scenarios import FAMILIES
-from .scene_format import SceneWriter
+from dap_train.config import ModelConfig
+from dap_train.data.episode import generate_episode
+from dap_train.data.generate import episode_plan
+from dap_train.data.scenarios import FAMILIES
+from dap_train.data.scene_format import SceneWriter
 
 
 def pick(split: str = "test", per_family: int = 2) -> list:

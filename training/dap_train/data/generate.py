@@ -21,10 +21,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..config import ModelConfig
-from .episode import generate_episode
-from .scenarios import FAMILIES, FAMILY_STRIDE, LOG_HZ, SIM_HZ
-from .scene_format import EXTENSION, FORMAT_VERSION, SceneWriter, encode
+from dap_train.config import ModelConfig
+from dap_train.data.episode import generate_episode
+from dap_train.data.scenarios import FAMILIES, FAMILY_STRIDE, LOG_HZ, SIM_HZ
+from dap_train.data.scene_format import EXTENSION, FORMAT_VERSION, SceneWriter, encode
 
 SEEDS_PER_SPLIT = 10_000_000
 SPLIT_SEEDS = {"train": 0, "val": SEEDS_PER_SPLIT, "test": 2 * SEEDS_PER_SPLIT}

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .world import wrap
+from dap_train.data.world import wrap
 
 
 def to_frame(points: np.ndarray, pose) -> np.ndarray:

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import RasterSpec
+from dap_train.config import RasterSpec
 
 # Columns of SceneSample.history / .future.
 EGO_COLUMNS = ("x", "y", "yaw", "speed", "acceleration")
@@ -71,11 +71,11 @@ class SceneSample:
 
     def to_scene(self):
         """The request part, as the reference decoder and training take it (decode.Scene)."""
-        from ..decode import Scene  # torch is imported only where it is used
+        from dap_train.model.decode import Scene  # torch is imported only where it is used
 
         return Scene(command=int(self.command), poses=self.history[:, :3].astype(np.float64),
                      speeds=self.history[:, 3].astype(np.float64), bev=self.bev)
 
     def future_xyyv(self) -> np.ndarray:
-        """[T,4] x, y, yaw, speed: the `futures` rows of train.SequenceBatch."""
+        """[T,4] x, y, yaw, speed: the `futures` rows of train.bc.SequenceBatch."""
         return self.future[:, :4].astype(np.float64)

@@ -19,8 +19,8 @@ from typing import BinaryIO, Iterator
 
 import numpy as np
 
-from ..config import RasterSpec
-from .sample import Lane, SceneSample
+from dap_train.config import RasterSpec
+from dap_train.data.sample import Lane, SceneSample
 
 MAGIC = b"DAPSCENE"
 FORMAT_VERSION = 1

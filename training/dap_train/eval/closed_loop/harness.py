@@ -1,0 +1,207 @@
+"""Closed-loop evaluation: highway-env drives a planner (the expert, constant velocity, or DAP
+through the gRPC server) on held-out seeds of the four scenario families and scores every
+episode with the PDMS-style metrics of docs/CLOSED_LOOP.md.
+
+    python -m dap_train.eval.closed_loop.harness --planner expert --episodes 8 --out ../out/closed-loop
+    python -m dap_train.eval.closed_loop.harness --planner cv --episodes 8 --out ../out/closed-loop
+    python -m dap_train.eval.closed_loop.harness --planner dap --server 127.0.0.1:50051 --label dap-fixture \
+        --episodes 8 --out ../out/closed-loop [--skip-post-tuning]
+    python -m dap_train.eval.closed_loop.table ../out/closed-loop/*/episodes.jsonl
+
+Results go to OUT/LABEL/episodes.jsonl (one JSON record per episode) and OUT/LABEL/summary.json
+(means per family and overall). EP needs the expert's progress on the same seed: it is read
+from --reference (an expert run's episodes.jsonl, default OUT/expert/episodes.jsonl when it
+exists) or else the expert is run on the seed in the same worker.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+from dap_train.config import RasterSpec
+from dap_train.data.scenarios import FAMILIES
+
+from dap_train.eval.closed_loop import metrics as M
+
+SEED_BASE = 30_000_000  # training data uses 0.., val 10 000 000.., test 20 000 000..
+DEFAULT_MAX_SECONDS = 30.0
+
+_W: dict = {}
+
+
+def episode_jobs(families, episodes: int, seed_base: int = SEED_BASE) -> list[tuple[str, int]]:
+    """Episode i of every family has seed seed_base + i (a family's own draws are keyed by
+    (seed, family), so the families do not share scenes)."""
+    return [(f, seed_base + i) for i in range(episodes) for f in families]
+
+
+def _init(args: dict) -> None:
+    from dap_train.eval.closed_loop.planners import make_planner
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _W["args"] = args
+    _W["planner"] = make_planner(args["planner"], server=args.get("server"), label=args.get("label"),
+                                 model=args.get("model", ""), skip_post_tuning=args.get("skip_post_tuning", False),
+                                 **args.get("sampling", {}))
+    _W["expert"] = make_planner("expert")
+    _W["raster"] = RasterSpec.from_json(args["raster"])
+
+
+def _run(job: tuple[str, int]) -> dict:
+    from dap_train.eval.closed_loop.sim import run_episode
+
+    fam, seed = job
+    a = _W["args"]
+    key = f"{fam}/{seed}"
+    ref = a["reference"].get(key)
+    try:
+        if ref is None and not _W["planner"].native:
+            r = run_episode(_W["expert"], fam, seed, _W["raster"], a["history_steps"], a["max_seconds"])
+            ref = r["progress_m"]
+        rec = run_episode(_W["planner"], fam, seed, _W["raster"], a["history_steps"], a["max_seconds"],
+                          reference_progress_m=ref)
+    except Exception as e:  # noqa: BLE001 — an episode that fails is reported, not fatal
+        rec = {"planner": _W["planner"].label, "family": fam, "seed": seed, "end": "error",
+               "error": f"{type(e).__name__}: {e}"}
+    rec["label"] = a["label"]
+    rec["max_seconds"] = a["max_seconds"]
+    return rec
+
+
+def load_reference(path: Path | None, max_seconds: float) -> dict:
+    if path is None or not path.exists():
+        return {}
+    out = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if r.get("end") == "error":
+            continue
+        # The same time limit: the same cap, or the scenario's own limit under both caps.
+        tl, cap = float(r["time_limit_s"]), float(r.get("max_seconds", math.inf))
+        if abs(tl - max_seconds) < 1e-9 or (tl < cap and tl <= max_seconds):
+            out[f"{r['family']}/{r['seed']}"] = float(r["progress_m"])
+    return out
+
+
+def summarise(records: list[dict]) -> dict:
+    ok = [r for r in records if r.get("end") != "error"]
+    out = {"overall": M.aggregate(ok), "errors": len(records) - len(ok), "families": {}}
+    for f in FAMILIES:
+        fr = [r for r in ok if r["family"] == f]
+        if fr:
+            out["families"][f] = M.aggregate(fr)
+    ends: dict = {}
+    for r in records:
+        ends[r.get("end")] = ends.get(r.get("end"), 0) + 1
+    out["ends"] = ends
+    lat = [r["plan_latency_ms"] for r in ok if r.get("plan_latency_ms") is not None]
+    out["plan_latency_ms"] = sum(lat) / len(lat) if lat else None
+    return out
+
+
+def run(args) -> dict:
+    """Runs the episodes; with --model-dir, around a dap-server of its own."""
+    if args.planner == "dap" and args.model_dir and not args.server:
+        from dap_train.eval.closed_loop.planners import start_server
+
+        proc, args.server = start_server(args.model_dir, args.server_bin)
+        try:
+            return _run_all(args)
+        finally:
+            proc.kill()
+            proc.wait()
+    return _run_all(args)
+
+
+def _run_all(args) -> dict:
+    out_root = Path(args.out)
+    label = args.label or {"cv": "constant-velocity"}.get(args.planner, args.planner)
+    out_dir = out_root / label
+    out_dir.mkdir(parents=True, exist_ok=True)
+    info = None
+    raster = RasterSpec().to_json()
+    history = 4
+    if args.planner == "dap":
+        from dap_train.eval.closed_loop.planners import model_info
+
+        info = model_info(args.server)
+        raster, history = info["raster"], int(info["history_steps"])
+    ref_path = Path(args.reference) if args.reference else out_root / "expert" / "episodes.jsonl"
+    reference = {} if args.planner == "expert" else load_reference(ref_path, args.max_seconds)
+    fams = args.families.split(",") if args.families else list(FAMILIES)
+    sampling = {}
+    if args.num_samples > 1 or args.temperature > 0:
+        sampling = {"num_samples": args.num_samples, "temperature": args.temperature, "top_k": args.top_k,
+                    "top_p": args.top_p}
+    jobs = episode_jobs(fams, args.episodes, args.seed_base)
+    wargs = {"planner": args.planner, "server": args.server, "label": label, "model": args.model or "",
+             "skip_post_tuning": args.skip_post_tuning, "raster": raster, "history_steps": history,
+             "max_seconds": args.max_seconds, "reference": reference, "sampling": sampling}
+    t0 = time.time()
+    records = []
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(args.workers, initializer=_init, initargs=(wargs,)) as pool:
+        for i, rec in enumerate(pool.imap_unordered(_run, jobs)):
+            records.append(rec)
+            if not args.quiet:
+                msg = rec.get("error") or (f"pdms {rec['pdms']:.3f} nc {rec['nc']:.1f} dac {rec['dac']:.0f} "
+                                           f"ttc {rec['ttc']:.0f} ep {rec['ep']:.2f} c {rec['c']:.0f} {rec['end']}")
+                print(f"[{i + 1}/{len(jobs)}] {label} {rec['family']} s{rec['seed']}: {msg}", file=sys.stderr, flush=True)
+    records.sort(key=lambda r: (fams.index(r["family"]), r["seed"]))
+    with open(out_dir / "episodes.jsonl", "w") as f:
+        for r in records:
+            f.write(json.dumps(r, allow_nan=True) + "\n")
+    summary = summarise(records)
+    summary.update({"label": label, "planner": args.planner, "server": args.server, "model_info": info,
+                    "skip_post_tuning": args.skip_post_tuning, "sampling": sampling or None,
+                    "model_dir": args.model_dir, "episodes_per_family": args.episodes,
+                    "seed_base": args.seed_base, "max_seconds": args.max_seconds, "workers": args.workers,
+                    "wall_s": round(time.time() - t0, 1), "reference": str(ref_path) if reference else None})
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
+    return summary
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m dap_train.eval.closed_loop.harness", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--planner", default="dap", choices=["dap", "expert", "cv", "rammer"])
+    p.add_argument("--server", help="HOST:PORT of a running dap-server (planner dap)")
+    p.add_argument("--model-dir", help="instead of --server: start dap-server with this model directory for the run")
+    p.add_argument("--server-bin", help="the dap-server binary for --model-dir (default <repo>/target/release/dap-server)")
+    p.add_argument("--label", help="row name and output folder (default: the planner's name)")
+    p.add_argument("--model", help="model name sent with each request (empty: the server's default)")
+    p.add_argument("--skip-post-tuning", action="store_true", help="send skip_post_tuning=true (ablation row)")
+    p.add_argument("--num-samples", type=int, default=0, help="sampled candidates per plan (0/1: greedy, one plan)")
+    p.add_argument("--temperature", type=float, default=0.0, help="sampling temperature (0: greedy)")
+    p.add_argument("--top-k", type=int, default=0)
+    p.add_argument("--top-p", type=float, default=0.0)
+    p.add_argument("--episodes", type=int, default=8, help="episodes per family")
+    p.add_argument("--families", help="comma-separated subset of " + ",".join(FAMILIES))
+    p.add_argument("--seed-base", type=int, default=SEED_BASE)
+    p.add_argument("--max-seconds", type=float, default=DEFAULT_MAX_SECONDS,
+                   help="cap on the closed-loop time of an episode (s); the scenario's own limit applies too")
+    p.add_argument("--workers", type=int, default=2, help="simulator processes (they share the one server)")
+    p.add_argument("--reference", help="an expert run's episodes.jsonl for EP (default OUT/expert/episodes.jsonl)")
+    p.add_argument("--out", default="../out/closed-loop")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv=None) -> None:
+    args = parser().parse_args(argv)
+    s = run(args)
+    o = s["overall"]
+    fmt = lambda v: "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
+    print(f"{s['label']}: {o['episodes']} episodes, PDMS {fmt(o['pdms'])} NC {fmt(o['nc'])} DAC {fmt(o['dac'])} "
+          f"TTC {fmt(o['ttc'])} EP {fmt(o['ep'])} C {fmt(o['c'])} collisions {fmt(o['collision'])} "
+          f"completed {fmt(o['completed'])} speed {fmt(o['mean_speed'])} m/s, errors {s['errors']}, {s['wall_s']} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,272 @@
+"""The planners the closed-loop harness compares: the IDM/MOBIL expert that generated the data,
+constant velocity, DAP through the gRPC server (one PlanStream session per episode), and a
+scripted planner that drives into the nearest vehicle ahead (for the tests)."""
+from __future__ import annotations
+
+import hashlib
+import math
+import queue
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from dap_train.data.world import pose_of
+
+from dap_train.eval.closed_loop.sim import Observation, Plan, Planner
+
+ROOT = Path(__file__).resolve().parents[4]  # the repository: training/dap_train/eval/closed_loop/planners.py
+HORIZON_STEPS, STEP_S = 8, 0.5
+STREAM_TIMEOUT_S = 1800.0
+
+
+class Expert(Planner):
+    """highway-env's IDM/MOBIL vehicle of the scenario drives on (the data's expert)."""
+
+    label = "expert"
+    native = True
+
+
+class ConstantVelocity(Planner):
+    """Straight ahead along the current heading at the current speed."""
+
+    label = "constant-velocity"
+
+    def __init__(self, horizon_steps: int = HORIZON_STEPS, step_s: float = STEP_S):
+        self.t = step_s * np.arange(1, horizon_steps + 1)
+
+    def plan(self, obs: Observation) -> Plan:
+        v = float(obs.ego_history[-1, 3])
+        xyyaw = np.stack([v * self.t, np.zeros_like(self.t), np.zeros_like(self.t)], 1)
+        return Plan(self.t, xyyaw, np.full_like(self.t, v))
+
+
+class Rammer(Planner):
+    """Scripted: steers at the nearest vehicle ahead and accelerates at 3 m/s² (a planner that
+    causes an at-fault front collision)."""
+
+    label = "rammer"
+
+    def __init__(self, horizon_steps: int = HORIZON_STEPS, step_s: float = STEP_S, accel: float = 3.0):
+        self.t = step_s * np.arange(1, horizon_steps + 1)
+        self.accel = accel
+
+    def plan(self, obs: Observation) -> Plan:
+        x, y, yaw, v = obs.ego_history[-1, :4]
+        w = obs.world
+        best, bd = None, float("inf")
+        for o in w.road.vehicles:
+            if o is w.ego:
+                continue
+            ox, oy, _ = pose_of(o)
+            dx, dy = ox - x, oy - y
+            fwd = dx * math.cos(yaw) + dy * math.sin(yaw)
+            if fwd > 0 and math.hypot(dx, dy) < bd:
+                best, bd = (dx, dy), math.hypot(dx, dy)
+        ang = 0.0
+        if best is not None:
+            ang = math.atan2(best[1], best[0]) - yaw
+            ang = math.atan2(math.sin(ang), math.cos(ang))
+        d = v * self.t + 0.5 * self.accel * self.t ** 2
+        xyyaw = np.stack([d * math.cos(ang), d * math.sin(ang), np.full_like(d, ang)], 1)
+        return Plan(self.t, xyyaw, v + self.accel * self.t)
+
+
+# ---------------------------------------------------------------------------------------------
+# DAP over gRPC
+
+
+_STUBS = None
+
+
+def load_stubs():
+    """planner_pb2, planner_pb2_grpc generated from proto/dap/v1/planner.proto (grpc_tools)."""
+    global _STUBS
+    if _STUBS is None:
+        from grpc_tools import protoc
+
+        # Once imported, the modules live in sys.modules and the generated files are not needed again
+        # (a worker process, which ends without running atexit hooks, would otherwise leave them behind).
+        with tempfile.TemporaryDirectory(prefix="dap-pb-") as out:
+            rc = protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"--python_out={out}", f"--grpc_python_out={out}",
+                              str(ROOT / "proto/dap/v1/planner.proto")])
+            if rc != 0:
+                raise RuntimeError("grpc_tools.protoc failed on proto/dap/v1/planner.proto")
+            sys.path.insert(0, out)
+            try:
+                from dap.v1 import planner_pb2, planner_pb2_grpc  # type: ignore
+            finally:
+                sys.path.remove(out)
+        _STUBS = (planner_pb2, planner_pb2_grpc)
+    return _STUBS
+
+
+def model_info(server: str, timeout: float = 30.0) -> dict:
+    import grpc
+
+    pb, pbg = load_stubs()
+    with grpc.insecure_channel(server) as ch:
+        grpc.channel_ready_future(ch).result(timeout=timeout)
+        mi = pbg.PlannerStub(ch).GetModelInfo(pb.GetModelInfoRequest(), timeout=timeout)
+    r = mi.raster
+    return {"name": mi.name, "version": mi.version, "history_steps": mi.history_steps,
+            "horizon_steps": mi.horizon_steps, "step_seconds": mi.step_seconds, "parameters": mi.parameters,
+            "raster": {"channels": list(r.channels), "height": r.height, "width": r.width,
+                       "meters_per_pixel": r.meters_per_pixel, "ego_row": r.ego_row, "ego_col": r.ego_col,
+                       "orientation": "row0_front_col0_left"}}
+
+
+def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.0):
+    """Starts dap-server (default <repo>/target/release/dap-server) on free loopback ports with
+    `model_dir`; returns (process, "127.0.0.1:PORT") once it answers GetModelInfo."""
+    import socket
+    import subprocess
+    import time
+
+    def free_port() -> int:
+        with socket.socket() as so:
+            so.bind(("127.0.0.1", 0))
+            return so.getsockname()[1]
+
+    exe = Path(binary) if binary else ROOT / "target" / "release" / "dap-server"
+    if not exe.exists():
+        raise FileNotFoundError(f"{exe} is missing: build it with `cargo build --release`")
+    addr = f"127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([str(exe), "--addr", addr, "--metrics-addr", f"127.0.0.1:{free_port()}",
+                             "--model-dir", str(model_dir)], stdout=subprocess.DEVNULL)
+    t0 = time.time()
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"dap-server exited with status {proc.returncode} (model dir {model_dir})")
+        try:
+            model_info(addr, timeout=1.0)
+            return proc, addr
+        except Exception:
+            if time.time() - t0 > timeout:
+                proc.kill()
+                raise RuntimeError(f"dap-server did not answer in {timeout:.0f} s")
+            time.sleep(0.2)
+
+
+class DapServer(Planner):
+    """DAP through the server: one PlanStream session per episode. The first message carries
+    the H-frame history, every later one the newest ego state and raster; poses are in the
+    data's world frame and `t` is the simulation clock (the session frame and clock)."""
+
+    needs_raster = True
+
+    def __init__(self, server: str, label: str = "dap", model: str = "", skip_post_tuning: bool = False,
+                 return_bev_forecast: bool = False, decode_bev_forecast: bool = False, timeout_s: float = 30.0,
+                 num_samples: int = 0, temperature: float = 0.0, top_k: int = 0, top_p: float = 0.0):
+        import grpc
+
+        self.pb, pbg = load_stubs()
+        self.label = label
+        self.model = model
+        self.skip_post_tuning = skip_post_tuning
+        self.return_bev_forecast = return_bev_forecast or decode_bev_forecast
+        self.decode_bev_forecast = decode_bev_forecast
+        self.timeout_s = timeout_s
+        self.sampling = dict(num_samples=num_samples, temperature=temperature, top_k=top_k, top_p=top_p)
+        self.channel = grpc.insecure_channel(server)
+        grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
+        self.stub = pbg.PlannerStub(self.channel)
+        self._q = None
+        self._responses = None
+
+    def begin(self, episode_id: str) -> None:
+        self.episode_id = episode_id
+        self._tick = 0
+        self._seed = int.from_bytes(hashlib.sha256(episode_id.encode()).digest()[:6], "little")
+        self._q = queue.Queue()
+        self._first = True
+        q = self._q
+
+        def requests():
+            while True:
+                m = q.get()
+                if m is None:
+                    return
+                yield m
+
+        # A deadline on the whole session, so that a stuck server fails the episode, not the run.
+        self._responses = self.stub.PlanStream(requests(), timeout=STREAM_TIMEOUT_S)
+
+    def _ego(self, row, t: float):
+        pb = self.pb
+        return pb.EgoState(pose=pb.Pose2D(x=float(row[0]), y=float(row[1]), yaw=float(row[2])), t=float(t),
+                           speed=max(float(row[3]), 0.0), acceleration=float(row[4]))
+
+    def _raster(self, r: np.ndarray):
+        c, h, w = r.shape
+        return self.pb.BevRaster(channels=c, height=h, width=w, data=np.ascontiguousarray(r, np.uint8).tobytes())
+
+    def plan(self, obs: Observation) -> Plan:
+        pb = self.pb
+        n = len(obs.ego_history)
+        if self._first:
+            times = [obs.t - STEP_S * (n - 1 - i) for i in range(n)]
+            egos = [self._ego(r, t) for r, t in zip(obs.ego_history, times)]
+            bevs = [self._raster(r) for r in obs.bev_history]
+            self._first = False
+        else:
+            egos = [self._ego(obs.ego_history[-1], obs.t)]
+            bevs = [self._raster(obs.bev_history[-1])]
+        self._tick += 1
+        sampling = None
+        if self.sampling["num_samples"] > 1 or self.sampling["temperature"] > 0:
+            # A seed per episode and tick: reproducible, and not the same draw at every tick.
+            sampling = pb.SamplingOptions(seed=self._seed * 1000 + self._tick, **self.sampling)
+        req = pb.PlanRequest(scene_id=self.episode_id, command=int(obs.command), ego_history=egos, bev_history=bevs,
+                             skip_post_tuning=self.skip_post_tuning, model=self.model, sampling=sampling,
+                             return_bev_forecast=self.return_bev_forecast,
+                             decode_bev_forecast=self.decode_bev_forecast)
+        self._q.put(req)
+        resp = next(self._responses)
+        pts = resp.trajectory.points
+        t = np.array([p.t for p in pts])
+        xyyaw = np.array([[p.pose.x, p.pose.y, p.pose.yaw] for p in pts]).reshape(-1, 3)
+        speed = np.array([p.speed for p in pts])
+        extra = {"server_ms": round(1e3 * resp.timing.total_s, 3)}
+        if self.return_bev_forecast:
+            extra["bev_forecast"] = [list(f.tokens) for f in resp.bev_forecast]
+        if self.decode_bev_forecast:
+            extra["bev_forecast_raster"] = [
+                np.frombuffer(f.raster.data, np.uint8).reshape(f.raster.channels, f.raster.height, f.raster.width)
+                for f in resp.bev_forecast]
+        return Plan(t, xyyaw, speed, extra)
+
+    def end(self) -> None:
+        if self._q is not None:
+            self._q.put(None)
+            if self._responses is not None:
+                try:
+                    for _ in self._responses:
+                        pass
+                except Exception:  # the stream may already have failed; the episode reports it
+                    pass
+        self._q = self._responses = None
+
+    def close(self) -> None:
+        self.channel.close()
+
+
+def make_planner(kind: str, server: str | None = None, label: str | None = None, model: str = "",
+                 skip_post_tuning: bool = False, **sampling) -> Planner:
+    if kind == "expert":
+        p = Expert()
+    elif kind in ("cv", "constant-velocity"):
+        p = ConstantVelocity()
+    elif kind == "rammer":
+        p = Rammer()
+    elif kind == "dap":
+        if not server:
+            raise ValueError("the dap planner needs --server HOST:PORT")
+        p = DapServer(server, label=label or "dap", model=model, skip_post_tuning=skip_post_tuning, **sampling)
+    else:
+        raise ValueError(f"unknown planner {kind!r}: expert, cv, dap or rammer")
+    if label:
+        p.label = label
+    return p
+

@@ -1,0 +1,371 @@
+"""One closed-loop episode: a scenario of dap_train.data.scenarios, the ego driven by a planner.
+
+The simulation runs at 10 Hz as in the data generator. The ego is the expert (highway-env's
+IDM/MOBIL vehicle of the scenario) until the planner has H history frames, i.e. for the 1 s
+warm-up plus (H − 1) log steps; from then on, at 2 Hz, the planner gets the ego history, the
+BEV rasters (rendered exactly as the data generator renders them) and the route command, and
+returns T poses; between replans a pure-pursuit steering controller and a speed controller
+track the latest plan. The `expert` planner keeps highway-env's IDM/MOBIL driving throughout
+and gives the reference progress of EP.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from highway_env.road.lane import StraightLane
+from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Obstacle
+
+from dap_train.config import RasterSpec
+from dap_train.data.command import route_command
+from dap_train.data.episode import WARMUP_S
+from dap_train.data.scenarios import LOG_HZ, SIM_HZ, make_episode
+from dap_train.data.world import CURVE_STEP_M, extract_lanes, mirror_xy, painted_lines, pose_of, snapshot
+from dap_train.data.raster import MapLayers, render_layers
+
+from dap_train.eval.closed_loop import metrics as M
+
+# Tracker (pure pursuit + speed controller).
+LOOKAHEAD_MIN_M = 4.0
+LOOKAHEAD_S = 0.8  # look-ahead distance = max(LOOKAHEAD_MIN_M, LOOKAHEAD_S × speed)
+SPEED_GAIN = 2.0  # 1/s, on the speed error
+SPEED_PREVIEW_S = 0.2
+ACCEL_LIMITS = (-8.0, 6.0)  # m/s², what the tracker may command
+
+
+@dataclass
+class Observation:
+    """What a planner sees at a 2 Hz tick. Poses are in the data's world frame (x, y, yaw)."""
+
+    t: float  # simulation time (the session clock of PlanStream)
+    ego_history: np.ndarray  # [H, 5] x, y, yaw, speed, acceleration, oldest first
+    bev_history: list  # H uint8 [C, h, w] rasters (empty when the planner needs none)
+    command: int
+    family: str
+    seed: int
+    world: object = None  # the running episode (scripted planners look at the road)
+
+
+@dataclass
+class Plan:
+    """T future poses in the ego frame at the tick: times, x, y, yaw, speed."""
+
+    t: np.ndarray
+    xyyaw: np.ndarray  # [T, 3]
+    speed: np.ndarray  # [T]
+    extra: dict = field(default_factory=dict)
+
+
+class Planner:
+    """Interface. `native` planners drive the highway-env vehicle themselves (no tracking)."""
+
+    label = "planner"
+    native = False
+    needs_raster = False
+
+    def begin(self, episode_id: str) -> None:
+        pass
+
+    def plan(self, obs: Observation) -> Plan:
+        raise NotImplementedError
+
+    def end(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+# ---------------------------------------------------------------------------------------------
+# Route
+
+
+def route_polyline(network, route: list, lane_id: int) -> np.ndarray:
+    """The route's centre line in the data's world frame: the first road on `lane_id`, each
+    later road on the lane the route names, or else on the lane that starts nearest to where
+    the previous one ended (so that the line does not jump across lanes where roads meet)."""
+    pts = []
+    for k, (_from, _to, i) in enumerate(route):
+        n = len(network.graph[_from][_to])
+        if k == 0:
+            lane_id = min(i if i is not None else lane_id, n - 1)
+        elif i is not None:
+            lane_id = min(i, n - 1)
+        else:
+            end = pts[-1][-1]
+            starts = [mirror_xy(network.get_lane((_from, _to, j)).position(0.0, 0.0)) for j in range(n)]
+            lane_id = int(np.argmin([np.hypot(*(s - end)) for s in starts]))
+        lane = network.get_lane((_from, _to, lane_id))
+        length = float(lane.length)
+        if type(lane) is StraightLane:
+            s = np.array([0.0, length])
+        else:
+            s = np.linspace(0.0, length, max(2, int(math.ceil(length / CURVE_STEP_M)) + 1))
+        q = mirror_xy(np.array([lane.position(si, 0.0) for si in s]))
+        if pts and np.hypot(*(q[0] - pts[-1][-1])) < 1e-6:
+            q = q[1:]
+        pts.append(q)
+    return np.concatenate(pts)
+
+
+def trim_route(ego) -> None:
+    """Drops the roads of the route that the ego has left behind (highway-env's IDM does it in
+    its own next_lane; a tracked ego has to do it itself)."""
+    road_now = ego.lane_index[:2]
+    for k, r in enumerate(ego.route):
+        if r[:2] == road_now:
+            if k:
+                del ego.route[:k]
+            return
+
+
+# ---------------------------------------------------------------------------------------------
+# Tracker
+
+
+class Tracker:
+    """Pure pursuit on the plan's path plus a speed controller on its speed profile, in
+    highway-env's kinematic bicycle model (yaw rate = v·sin β / (L/2), β = atan(tan δ / 2))."""
+
+    def __init__(self, length: float):
+        self.length = length
+        self.path = None
+
+    def set_plan(self, t0: float, pose0, speed0: float, plan: Plan) -> None:
+        x0, y0, yaw0 = pose0
+        c, s = math.cos(yaw0), math.sin(yaw0)
+        px = x0 + c * plan.xyyaw[:, 0] - s * plan.xyyaw[:, 1]
+        py = y0 + s * plan.xyyaw[:, 0] + c * plan.xyyaw[:, 1]
+        self.path = np.concatenate([[[x0, y0]], np.stack([px, py], 1)])
+        self.arc = M.polyline_arclength(self.path)
+        self.times = np.concatenate([[0.0], plan.t])
+        self.speeds = np.concatenate([[speed0], np.maximum(plan.speed, 0.0)])
+        self.t0 = t0
+
+    def _point_at(self, s: float) -> np.ndarray:
+        arc, p = self.arc, self.path
+        if arc[-1] < 1e-6:
+            return None
+        if s <= arc[-1]:
+            k = int(np.clip(np.searchsorted(arc, s) - 1, 0, len(arc) - 2))
+            while arc[k + 1] - arc[k] < 1e-9 and k + 2 < len(arc):
+                k += 1
+            u = (s - arc[k]) / max(arc[k + 1] - arc[k], 1e-9)
+            return p[k] + u * (p[k + 1] - p[k])
+        # Beyond the end: on along the last non-degenerate segment.
+        k = len(arc) - 2
+        while k > 0 and arc[k + 1] - arc[k] < 1e-6:
+            k -= 1
+        d = (p[k + 1] - p[k]) / max(arc[k + 1] - arc[k], 1e-9)
+        return p[-1] + (s - arc[-1]) * d
+
+    def control(self, t: float, x: float, y: float, yaw: float, v: float, dt: float) -> tuple[float, float]:
+        """(steering, acceleration) in highway-env's conventions (its frame is mirrored: the
+        caller flips the steering sign)."""
+        tau = t - self.t0
+        v_ref = float(np.interp(tau + SPEED_PREVIEW_S, self.times, self.speeds))
+        v_next = float(np.interp(tau + SPEED_PREVIEW_S + dt, self.times, self.speeds))
+        a = (v_next - v_ref) / dt + SPEED_GAIN * (v_ref - v)
+        a = float(np.clip(a, *ACCEL_LIMITS))
+        a = max(a, -v / dt)  # no reversing
+        steer = 0.0
+        if self.arc[-1] > 0.5:
+            s_e = M.project_on_polyline(self.path, (x, y))
+            ld = max(LOOKAHEAD_MIN_M, LOOKAHEAD_S * v)
+            tgt = self._point_at(s_e + ld)
+            if tgt is not None:
+                dx, dy = tgt[0] - x, tgt[1] - y
+                alpha = math.atan2(dy, dx) - yaw
+                dist = max(math.hypot(dx, dy), 1e-3)
+                kappa = 2.0 * math.sin(alpha) / dist
+                sb = float(np.clip(kappa * self.length / 2.0, -0.99, 0.99))
+                beta = math.asin(sb)
+                steer = math.atan(2.0 * math.tan(beta))
+                steer = float(np.clip(steer, -ControlledVehicle.MAX_STEERING_ANGLE, ControlledVehicle.MAX_STEERING_ANGLE))
+        return steer, a
+
+
+# ---------------------------------------------------------------------------------------------
+# Episode
+
+
+@dataclass
+class World:
+    episode: object
+    road: object
+    ego: object
+    layers: MapLayers
+
+
+def ego_in_one_lane(ego) -> bool:
+    lane = ego.lane
+    s, lat = lane.local_coordinates(ego.position)
+    return abs(lat) <= max(float(lane.width_at(s)) - float(ego.WIDTH), 0.0) / 2.0 + 0.1
+
+
+def _other_of_collision(road, ego, dt: float):
+    """The road user the ego collided with: the nearest one highway-env marked crashed or hit,
+    or else (a collision highway-env resolved by pushing the ego back, as against an
+    obstacle) the nearest whose box touches the ego's grown by its travel in one step."""
+    ex, ey, eyaw = pose_of(ego)
+    grow = 1.0 + abs(float(ego.speed)) * dt
+    grown = np.array([ex, ey, eyaw, float(ego.LENGTH) + 2 * grow, float(ego.WIDTH) + 2 * grow])
+    best, bd, touching = None, float("inf"), []
+    users = [v for v in list(road.vehicles) + list(road.objects) if v is not ego]
+    for v in users:
+        x, y, yaw = pose_of(v)
+        d = math.hypot(x - ex, y - ey)
+        if getattr(v, "crashed", False) or getattr(v, "hit", False):
+            if d < bd:
+                best, bd = v, d
+        elif M.boxes_overlap(grown, np.array([[x, y, yaw, float(v.LENGTH), float(v.WIDTH)]]))[0]:
+            touching.append((d, v))
+    if best is None and touching:
+        best = min(touching, key=lambda dv: dv[0])[1]
+    return best
+
+
+def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, history_steps: int = 4,
+                max_seconds: float | None = None, record_frames: bool = False,
+                reference_progress_m: float | None = None) -> dict:
+    """Runs one episode; returns its per-episode record (metrics and what they came from)."""
+    wall0 = time.perf_counter()
+    ep = make_episode(family, seed)
+    road, ego = ep.env.road, ep.ego
+    lanes = extract_lanes(road.network)
+    layers = MapLayers([ln.centre for ln in lanes], [ln.width for ln in lanes], painted_lines(lanes))
+    world = World(ep, road, ego, layers)
+    ego_box = (float(ego.LENGTH), float(ego.WIDTH))
+    per_log = SIM_HZ // LOG_HZ
+    dt = 1.0 / SIM_HZ
+    warm = int(round(WARMUP_S * SIM_HZ))
+    takeover = warm + (history_steps - 1) * per_log
+    duration = ep.duration_s if max_seconds is None else min(ep.duration_s, max_seconds)
+    total = takeover + int(round(duration * SIM_HZ))
+    counter = [0]
+    tracker = Tracker(float(ego.LENGTH))
+    control = {"steering": 0.0, "acceleration": 0.0}
+
+    if not planner.native:
+        def act(action=None, _ego=ego):
+            if _ego.crashed:
+                return
+            trim_route(_ego)
+            Vehicle.act(_ego, dict(control))
+
+    history: list[np.ndarray] = []
+    rasters: list[np.ndarray] = []
+    route = None
+    states = []  # [t, x, y, yaw, speed, accel] from the takeover on
+    corners_ok, ttc_bad = [], []
+    progress_s = []
+    latencies = []
+    frames = []
+    end = "time_limit"
+    collision = None
+    episode_id = f"{family}-cl-s{seed}"
+    planner.begin(episode_id)
+    try:
+        for k in range(total + 1):
+            t = k * dt
+            x, y, yaw = pose_of(ego)
+            if k >= warm and (k - warm) % per_log == 0:
+                acc = float(ego.action.get("acceleration", 0.0)) if isinstance(ego.action, dict) else 0.0
+                history.append(np.array([x, y, yaw, max(float(ego.speed), 0.0), acc]))
+                history = history[-history_steps:]
+                if planner.needs_raster:
+                    boxes = snapshot(road, ego, counter)[:, 2:7]
+                    rasters.append(render_layers(raster, (x, y, yaw), layers, boxes, ego_box))
+                    rasters = rasters[-history_steps:]
+            if k >= takeover:
+                if k == takeover:
+                    route = route_polyline(road.network, list(ego.route or [ego.lane_index]), ego.lane_index[2])
+                    if not planner.native:
+                        ego.act = act
+                # Metrics on the state at step k.
+                spd = max(float(ego.speed), 0.0)
+                acc = float(ego.action.get("acceleration", 0.0)) if isinstance(ego.action, dict) else 0.0
+                states.append((t, x, y, yaw, spd, acc))
+                corners = M.box_corners(x, y, yaw, ego_box[0], ego_box[1])
+                lay = (layers.tube_a, layers.tube_b, layers.tube_hw, layers.joint, layers.joint_hw)
+                corners_ok.append(bool(M.points_on_drivable(corners, *lay, margin=M.DAC_MARGIN_M).all()))
+                centre_on = bool(M.points_on_drivable(np.array([[x, y]]), *lay)[0])
+                others = snapshot(road, ego, counter)
+                ttc_bad.append(M.ttc_violation(np.array([x, y, yaw, ego_box[0], ego_box[1]]), spd, others[:, 2:8]))
+                progress_s.append(M.project_on_polyline(route, (x, y), progress_s[-1] if progress_s else None))
+                if ego.crashed:
+                    other = _other_of_collision(road, ego, dt)
+                    if other is not None:
+                        ox, oy, oyaw = pose_of(other)
+                        kind = M.collision_type(np.array([x, y, yaw, ego_box[0], ego_box[1]]), spd,
+                                                np.array([ox, oy, oyaw, other.LENGTH, other.WIDTH]),
+                                                max(float(getattr(other, "speed", 0.0)), 0.0))
+                        okind = "obstacle" if isinstance(other, Obstacle) else "vehicle"
+                    else:
+                        kind, okind = "active_front", "unknown"
+                    fault = M.at_fault(kind, ego_in_one_lane(ego))
+                    collision = {"t": round(t, 2), "kind": kind, "other": okind, "at_fault": fault}
+                    end = "collision"
+                    break
+                if not centre_on:
+                    end = "off_road"
+                    break
+                if ep.finished():
+                    end = "finished"
+                    break
+                if k == total:
+                    break
+                if not planner.native and (k - takeover) % per_log == 0:
+                    cmd, _, _ = route_command(ego)
+                    obs = Observation(t=round(t, 6), ego_history=np.stack(history), bev_history=list(rasters),
+                                      command=int(cmd), family=family, seed=seed, world=world)
+                    t_req = time.perf_counter()
+                    p = planner.plan(obs)
+                    latencies.append(time.perf_counter() - t_req)
+                    tracker.set_plan(t, (x, y, yaw), spd, p)
+                    if record_frames:
+                        frames.append({"t": round(t, 2), "ego": [x, y, yaw, spd], "plan": tracker.path.tolist(),
+                                       "raster": rasters[-1] if rasters else None, "extra": p.extra})
+                if not planner.native:
+                    st, a = tracker.control(t, x, y, yaw, spd, dt)
+                    # highway-env's frame is the mirror image of ours: its steering turns the other way.
+                    control["steering"], control["acceleration"] = -st, a
+            if k % per_log == 0:
+                ep.hook(t)
+            road.act()
+            road.step(dt)
+    finally:
+        planner.end()
+        ep.env.close()
+
+    st = np.array(states, np.float64).reshape(-1, 6)
+    progress = float(progress_s[-1] - progress_s[0]) if progress_s else 0.0
+    nc = 1.0
+    if collision and collision["at_fault"]:
+        nc = 0.5 if collision["other"] == "obstacle" else 0.0
+    dac = M.drivable_compliance(corners_ok) if end != "off_road" else 0.0
+    ttc = 0.0 if any(ttc_bad) else 1.0
+    c, ext = M.comfort(dt, st[:, 1], st[:, 2], st[:, 3], st[:, 4])
+    ref = progress if planner.native and reference_progress_m is None else reference_progress_m
+    ep_score = M.ego_progress(progress, ref)
+    completed = end == "finished" or (end == "time_limit" and family == "highway")
+    rec = {
+        "planner": planner.label, "family": family, "seed": seed, "end": end,
+        "sim_s": round(float(st[-1, 0] - st[0, 0]) if len(st) else 0.0, 2), "time_limit_s": duration,
+        "collision": float(collision is not None), "at_fault_collision": float(bool(collision and collision["at_fault"])),
+        "collision_detail": collision,
+        "nc": nc, "dac": dac, "ttc": ttc, "c": c, "comfort": ext,
+        "progress_m": round(progress, 3), "reference_progress_m": None if ref is None else round(float(ref), 3),
+        "ep": ep_score, "pdms": M.pdms(nc, dac, ttc, ep_score, c) if math.isfinite(ep_score) else float("nan"),
+        "completed": float(completed), "mean_speed": float(st[:, 4].mean()) if len(st) else 0.0,
+        "plans": len(latencies), "plan_latency_ms": round(1e3 * float(np.mean(latencies)), 2) if latencies else None,
+        "wall_s": round(time.perf_counter() - wall0, 2),
+    }
+    if record_frames:
+        rec["_frames"] = frames
+        rec["_lanes"] = lanes
+    return rec
