@@ -20,11 +20,11 @@ import onnxruntime as ort
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "training"))
-from dap_train.model.action_tokens import ActionTokenizer  # noqa: E402
 from dap_train.config import ActionSpec, ModelConfig, RasterSpec, manifest_action_rule  # noqa: E402
+from dap_train.eval.closed_loop.planners import load_stubs  # noqa: E402
+from dap_train.model.action_tokens import ActionTokenizer  # noqa: E402
 from dap_train.model.decode import OrtBackend, Scene, decode  # noqa: E402
 from dap_train.model.layout import Layout  # noqa: E402
-from dap_train.eval.closed_loop.planners import load_stubs  # noqa: E402
 
 
 def config_from_manifest(m: dict) -> ModelConfig:

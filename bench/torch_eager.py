@@ -11,10 +11,10 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "training"))
-from dap_train.model.action_tokens import ActionTokenizer  # noqa: E402
 from dap_train.data.client_scene import scenes_from_fixture  # noqa: E402
-from dap_train.model.decode import TorchBackend, decode, encode_scene_codes  # noqa: E402
 from dap_train.export.fixtures import load_checkpoint  # noqa: E402
+from dap_train.model.action_tokens import ActionTokenizer  # noqa: E402
+from dap_train.model.decode import TorchBackend, decode, encode_scene_codes  # noqa: E402
 from dap_train.model.layout import Layout  # noqa: E402
 
 ap = argparse.ArgumentParser()

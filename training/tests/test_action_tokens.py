@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from dap_train.model.action_tokens import ActionTokenizer, kappa_accel, node_speeds, wrap
 from dap_train.config import ActionSpec
 from dap_train.export.fixtures import action_vectors, fixture_config
+from dap_train.model.action_tokens import ActionTokenizer, kappa_accel, node_speeds, wrap
 
 DT = 0.5
 

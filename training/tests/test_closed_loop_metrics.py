@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from dap_train.eval.closed_loop import metrics as M
 from dap_train.data.raster import MapLayers
+from dap_train.eval.closed_loop import metrics as M
 
 DT = 0.1
 

@@ -7,10 +7,10 @@ import math
 import pytest
 
 from conftest import ROOT
+from dap_train.config import RasterSpec
 from dap_train.eval.closed_loop import harness, table
 from dap_train.eval.closed_loop.planners import ConstantVelocity, DapServer, Rammer, start_server
 from dap_train.eval.closed_loop.sim import run_episode
-from dap_train.config import RasterSpec
 
 SERVER = ROOT / "target" / "release" / "dap-server"
 FINITE = ("pdms", "nc", "dac", "ttc", "ep", "c", "progress_m", "mean_speed", "collision", "completed")

@@ -1,9 +1,9 @@
 """Counterfactual returns of unlogged actions (dap_train.train.counterfactual) on hand-built scenes."""
 import numpy as np
 
-from dap_train.train import counterfactual as cf
-from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.config import ActionSpec
+from dap_train.model.action_tokens import ActionTokenizer
+from dap_train.train import counterfactual as cf
 from dap_train.train.rewards import RewardConfig, clearance, step_rewards
 from scene_builders import make_sample, straight_future
 

@@ -268,8 +268,8 @@ def test_generate_command_writes_a_split(tmp_path):
 
 
 def test_samples_feed_the_training_batch(samples):
-    from dap_train.train.bc import SequenceBatch
     from dap_train.model.vqvae import VQVAE
+    from dap_train.train.bc import SequenceBatch
 
     ss = [ss[0] for ss in samples.values()]
     sb = SequenceBatch(CFG, VQVAE(CFG), [s.to_scene() for s in ss], [s.future_xyyv() for s in ss])

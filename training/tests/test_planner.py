@@ -1,12 +1,12 @@
 import numpy as np
 import torch
 
+from dap_train.data.synthetic import make_scene
 from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.decode import TorchBackend, decode, encode_scene_codes, full_sequence
 from dap_train.model.layout import Layout
 from dap_train.model.moe import SparseMoE
 from dap_train.model.planner import Planner, block_mask
-from dap_train.data.synthetic import make_scene
 from dap_train.model.vocab import TYPE_ACTION, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY
 from dap_train.model.vqvae import VQVAE
 

@@ -6,13 +6,13 @@ import pytest
 import torch
 import torch.nn as nn
 
+from dap_train.data.synthetic import make_scene
 from dap_train.model.planner import Planner
+from dap_train.model.vqvae import VQVAE
+from dap_train.train.bc import SequenceBatch, sampled_inputs
 from dap_train.train.sac_bc import (CriticHeads, SACBCConfig, SACBCTrainer, actor_loss, advantage, awac_weights,
                               cql_penalty, critic_diagnostics, critic_loss, entropy, n_step_targets, polyak_update, soft_value,
                               train_sac_bc)
-from dap_train.data.synthetic import make_scene
-from dap_train.train.bc import SequenceBatch, sampled_inputs
-from dap_train.model.vqvae import VQVAE
 
 
 def test_cql_term_on_a_toy_table():

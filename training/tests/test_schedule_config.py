@@ -46,8 +46,8 @@ def test_sequence_batch_takes_future_rasters_as_bev_targets(tiny_cfg):
     import numpy as np
 
     from dap_train.data.synthetic import make_scene
-    from dap_train.train.bc import SequenceBatch, _encode_frames
     from dap_train.model.vqvae import VQVAE
+    from dap_train.train.bc import SequenceBatch, _encode_frames
 
     torch.manual_seed(0)
     cfg = tiny_cfg

@@ -6,15 +6,15 @@ import pytest
 import torch
 
 from conftest import ROOT
+from dap_train.data.synthetic import make_scene
+from dap_train.export.onnx import export_model
 from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.decode import OrtBackend, TorchBackend, decode, encode_scene_codes
-from dap_train.export.onnx import export_model
 from dap_train.model.layout import Layout
 from dap_train.model.planner import Planner
-from dap_train.data.synthetic import make_scene
+from dap_train.model.vqvae import VQVAE
 from dap_train.train.bc import (SequenceBatch, bc_loss, BCWeights, bf16_supported, codebook_stats, train_planner,
                              train_vqvae)
-from dap_train.model.vqvae import VQVAE
 
 
 def test_vqvae_tokens_and_training_reduce_reconstruction(tiny_cfg):

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from dap_train.config import ModelConfig
-from dap_train.data.raster import MapLayers, render_layers
 from dap_train.data.command import route_command
 from dap_train.data.geometry import clip_to_disc, point_on_lanes, poses_to_frame, to_frame
+from dap_train.data.raster import MapLayers, render_layers
 from dap_train.data.sample import Lane, SceneSample
 from dap_train.data.scenarios import FAMILY_STRIDE, LOG_HZ, SIM_HZ, make_episode
 from dap_train.data.world import KIND_NAMES, extract_lanes, painted_lines, pose_of, snapshot

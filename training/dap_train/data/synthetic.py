@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from dap_train.config import ModelConfig
-from dap_train.model.decode import Scene
 from dap_train.data.raster import render
+from dap_train.model.decode import Scene
 
 LANE_W = 4.0
 EGO_BOX = (4.5, 1.9)

@@ -19,15 +19,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dap_train.model.action_tokens import ActionTokenizer, kappa_accel
 from dap_train.config import ActionSpec, ModelConfig, manifest_action_rule, other_action_rule
-from dap_train.model.decode import TorchBackend, decode, encode_scene_codes
+from dap_train.data.synthetic import make_scene
 from dap_train.export.onnx import export_model
+from dap_train.model.action_tokens import ActionTokenizer, kappa_accel
+from dap_train.model.decode import TorchBackend, decode, encode_scene_codes
 from dap_train.model.layout import Layout
 from dap_train.model.planner import Planner
-from dap_train.data.synthetic import make_scene
-from dap_train.train.bc import SequenceBatch, train_planner, train_vqvae
 from dap_train.model.vqvae import VQVAE
+from dap_train.train.bc import SequenceBatch, train_planner, train_vqvae
 
 N_FIXTURE_SCENES = 8
 FIXTURE_SEED_BASE = 1_000_000  # fixture scenes are held out from the training seeds

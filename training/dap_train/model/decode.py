@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.config import ACTION_DECODE_RULES
+from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.layout import Layout, Tokens
 from dap_train.model.planner import Planner, block_mask
 from dap_train.model.vocab import TYPE_ACTION, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY

@@ -9,8 +9,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.config import ModelConfig
+from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.decode import Scene, full_sequence
 from dap_train.model.layout import Layout
 from dap_train.model.planner import Planner, block_mask

@@ -27,16 +27,16 @@ import numpy as np
 import torch
 
 from dap_train.config import ModelConfig, paper_scale
-from dap_train.train.counterfactual import CounterfactualSpec
-from dap_train.model.decode import TorchBackend
 from dap_train.eval.open_loop.metrics import evaluate_baseline, evaluate_planner
+from dap_train.eval.open_loop.scoring import earlier_scores, record_scores, rescore, score_planner
+from dap_train.model.decode import TorchBackend
 from dap_train.model.planner import Planner
+from dap_train.model.vqvae import VQVAE
+from dap_train.train.bc import BCWeights, SequenceBatch, check_schedule, train_planner, train_vqvae
+from dap_train.train.counterfactual import CounterfactualSpec
 from dap_train.train.rewards import RewardConfig
 from dap_train.train.run_files import check_parity, count_split, export_all, iter_split, load_stage1, read_split, run_checkpoint
 from dap_train.train.sac_bc import CriticHeads, SACBCConfig, train_sac_bc
-from dap_train.eval.open_loop.scoring import earlier_scores, record_scores, rescore, score_planner
-from dap_train.train.bc import BCWeights, SequenceBatch, check_schedule, train_planner, train_vqvae
-from dap_train.model.vqvae import VQVAE
 
 
 @dataclass(frozen=True)

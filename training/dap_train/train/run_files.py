@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.config import ActionSpec, ModelConfig, RasterSpec
-from dap_train.model.decode import OrtBackend, TorchBackend, decode, encode_scene_codes
 from dap_train.export.onnx import export_model
+from dap_train.model.action_tokens import ActionTokenizer
+from dap_train.model.decode import OrtBackend, TorchBackend, decode, encode_scene_codes
 from dap_train.model.layout import Layout
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE

@@ -26,7 +26,6 @@ from pathlib import Path
 
 from dap_train.config import RasterSpec
 from dap_train.data.scenarios import FAMILIES
-
 from dap_train.eval.closed_loop import metrics as M
 
 SEED_BASE = 30_000_000  # training data uses 0.., val 10 000 000.., test 20 000 000..

@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 
 from dap_train.data.world import pose_of
-
 from dap_train.eval.closed_loop.sim import Observation, Plan, Planner
 
 ROOT = Path(__file__).resolve().parents[4]  # the repository: training/dap_train/eval/closed_loop/planners.py

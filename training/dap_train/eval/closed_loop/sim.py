@@ -23,10 +23,9 @@ from highway_env.vehicle.objects import Obstacle
 from dap_train.config import RasterSpec
 from dap_train.data.command import route_command
 from dap_train.data.episode import WARMUP_S
+from dap_train.data.raster import MapLayers, render_layers
 from dap_train.data.scenarios import LOG_HZ, SIM_HZ, make_episode
 from dap_train.data.world import CURVE_STEP_M, extract_lanes, mirror_xy, painted_lines, pose_of, snapshot
-from dap_train.data.raster import MapLayers, render_layers
-
 from dap_train.eval.closed_loop import metrics as M
 
 # Tracker (pure pursuit + speed controller).

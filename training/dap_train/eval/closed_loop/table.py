@@ -13,7 +13,6 @@ import math
 from pathlib import Path
 
 from dap_train.data.scenarios import FAMILIES
-
 from dap_train.eval.closed_loop import metrics as M
 
 COLUMNS = [("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("EP", "ep"), ("C", "c"),

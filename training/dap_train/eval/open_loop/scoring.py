@@ -11,11 +11,11 @@ from pathlib import Path
 import torch
 
 from dap_train.config import ModelConfig, other_action_rule
-from dap_train.model.decode import TorchBackend
 from dap_train.eval.open_loop.metrics import evaluate_baseline, evaluate_planner, paired_difference
+from dap_train.model.decode import TorchBackend
 from dap_train.model.planner import Planner
-from dap_train.train.run_files import check_parity, export_all, planner_from, read_checkpoint, read_split, run_checkpoint
 from dap_train.model.vqvae import VQVAE
+from dap_train.train.run_files import check_parity, export_all, planner_from, read_checkpoint, read_split, run_checkpoint
 
 
 def score_planner(cfg: ModelConfig, vq: VQVAE, planner: Planner, test: list) -> tuple[dict, dict, dict]:
