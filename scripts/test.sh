@@ -26,6 +26,8 @@ fi
 
 echo "== Rust: the fault-injection server (tests/fault_injection.rs), in its own target dir so that target/release/dap-server stays feature-free"
 CARGO_TARGET_DIR=target/faults cargo build --release --locked --features fault-injection --bin dap-server
+echo "== Rust: the library's unit tests with fault injection compiled in (src/engine/fault.rs)"
+CARGO_TARGET_DIR=target/faults cargo test --release --locked --features fault-injection --lib
 export DAP_FAULT_SERVER="$PWD/target/faults/release/dap-server" DAP_REQUIRE_FAULT_TESTS=1
 
 echo "== Rust: cargo test --release"
