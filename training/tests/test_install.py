@@ -1,13 +1,12 @@
 """An installed copy of the package is complete: pip installs a copy of training/ into a scratch
 folder, and every module of the source tree imports from there, outside the checkout."""
+import importlib.util
 import json
 import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 TRAINING = Path(__file__).resolve().parents[1]
 PACKAGE = "dap_train"
@@ -39,7 +38,9 @@ def modules_under(root: Path) -> set[str]:
 
 
 def test_installed_copy_imports_every_module(tmp_path):
-    pytest.importorskip("setuptools")  # the build backend, used without build isolation (no network)
+    # The build backend, used without build isolation (no network); Python 3.11's venv has it.
+    # Missing, the test fails rather than skips: a skip would hide an incomplete package.
+    assert importlib.util.find_spec("setuptools"), "setuptools is not installed in this environment"
     src = tmp_path / "src"  # a copy, so that the build leaves nothing in the checkout
     shutil.copytree(TRAINING, src, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "build"))
     site = tmp_path / "site"
