@@ -46,6 +46,9 @@ pub struct SchedulerConfig {
     pub max_queue_delay_ms: u64,
     /// Queued requests beyond which new ones get RESOURCE_EXHAUSTED at once.
     pub max_queue_size: usize,
+    /// Queued rows (scenes × samples) beyond which new requests get RESOURCE_EXHAUSTED at once:
+    /// a request of 16 samples weighs 16. At least `limits.max_num_samples`.
+    pub max_queue_rows: usize,
     /// Concurrent executor lanes, each with its own ONNX Runtime sessions and thread.
     pub lanes: usize,
     /// ONNX Runtime intra-op threads per lane.
@@ -158,6 +161,7 @@ impl Default for SchedulerConfig {
             batching: BatchingMode::Continuous,
             max_queue_delay_ms: 2,
             max_queue_size: 256,
+            max_queue_rows: 1024,
             lanes: 1,
             intra_threads: 2,
             spinning: false,
@@ -236,6 +240,12 @@ impl Config {
         let pos = |k: &str, v: usize| if v == 0 { Err(format!("{k}: must be at least 1")) } else { Ok(()) };
         pos("scheduler.max_batch_size", s.max_batch_size)?;
         pos("scheduler.max_queue_size", s.max_queue_size)?;
+        if s.max_queue_rows < self.limits.max_num_samples as usize {
+            return Err(format!(
+                "scheduler.max_queue_rows: {} is below limits.max_num_samples {} (a request of that many samples could never be queued)",
+                s.max_queue_rows, self.limits.max_num_samples
+            ));
+        }
         pos("scheduler.max_cohorts", s.max_cohorts)?;
         if s.max_inflight_rows < s.max_batch_size {
             return Err(format!(
@@ -403,6 +413,12 @@ mod tests {
         let mut c = Config::default();
         c.addr = "nowhere".into();
         assert!(c.validate().unwrap_err().starts_with("addr"));
+        let mut c = Config::default();
+        c.scheduler.max_queue_rows = 15;
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .starts_with("scheduler.max_queue_rows: 15 is below limits.max_num_samples 16"));
     }
 
     #[test]

@@ -117,6 +117,55 @@ async fn full_queue_answers_resource_exhausted_and_keeps_serving() {
     assert_eq!(r.into_inner().trajectory.map(|t| t.points.len()), Some(8));
 }
 
+/// Sends `n` copies of `req` at once; counts the plans and the RESOURCE_EXHAUSTED answers (whose
+/// messages it keeps); any other answer fails the test.
+async fn burst(ch: &tonic::transport::Channel, req: &PlanRequest, n: usize) -> (usize, Vec<String>) {
+    let tasks: Vec<_> = (0..n)
+        .map(|_| {
+            let (ch, r) = (ch.clone(), req.clone());
+            tokio::spawn(async move { PlannerClient::new(ch).plan(r).await.map(|_| ()) })
+        })
+        .collect();
+    let (mut ok, mut exhausted) = (0, Vec::new());
+    for t in tasks {
+        match t.await.expect("join") {
+            Ok(()) => ok += 1,
+            Err(e) if e.code() == Code::ResourceExhausted => exhausted.push(e.message().to_string()),
+            Err(e) => panic!("unexpected {e:?}"),
+        }
+    }
+    (ok, exhausted)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn admission_weighs_requests_by_their_rows() {
+    // Room for 64 requests but only 16 queued rows; one batch of 16 rows at a time.
+    let dir = TempDir::new("batching-rows");
+    let cfg = config(
+        dir.path(),
+        "[scheduler]\nbatching = \"wave\"\nmax_batch_size = 16\nmax_inflight_rows = 16\nmax_queue_size = 64\n\
+         max_queue_rows = 16\n[limits]\nmax_num_samples = 16\n",
+    );
+    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    let ch = server.channel().await;
+    let one = scene_request(&fixtures().scenes[0]);
+    // Eight requests of one row each never fill 16 queued rows: all are planned.
+    let (ok, exhausted) = burst(&ch, &one, 8).await;
+    assert_eq!((ok, exhausted.len()), (8, 0), "single-row burst: {exhausted:?}");
+    // Eight requests of 16 rows each: while one is planned, one more fits the queue, the others
+    // are refused at once, naming the rows, though the request count is far below its cap.
+    let mut sixteen = one.clone();
+    sixteen.sampling = Some(SamplingOptions { temperature: 1.0, num_samples: 16, seed: 7, ..Default::default() });
+    let (ok, exhausted) = burst(&ch, &sixteen, 8).await;
+    assert!(ok >= 1 && !exhausted.is_empty(), "16-row burst: {ok} planned, {} refused", exhausted.len());
+    for m in &exhausted {
+        assert!(m.contains("this request has 16 rows") && m.contains("16 rows)"), "{m}");
+    }
+    // Nothing stays stuck: the queue serves again.
+    let (ok, _) = burst(&ch, &sixteen, 1).await;
+    assert_eq!(ok, 1, "a 16-row request after the burst");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn short_deadlines_expire_and_free_capacity() {
     let dir = TempDir::new("batching-d");

@@ -238,6 +238,10 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
             "bev_history[1]",
         ),
         ("empty message", |r| *r = PlanRequest::default(), "ego_history"),
+        ("scene_id of 257 bytes", |r| r.scene_id = "s".repeat(257), "scene_id"),
+        ("scene_id of 1 MiB", |r| r.scene_id = "s".repeat(1 << 20), "scene_id"),
+        ("scene_id with a newline", |r| r.scene_id = "a\nlevel=ERROR forged".into(), "scene_id"),
+        ("scene_id with NUL", |r| r.scene_id = "a\0b".into(), "scene_id"),
         ("missing pose", |r| r.ego_history[2].pose = None, "ego_history[2].pose"),
         ("negative speed", |r| r.ego_history[3].speed = -1.0, "ego_history[3].speed"),
         (
@@ -272,6 +276,11 @@ async fn invalid_requests_name_the_field_and_the_server_keeps_serving() {
     let e = c.plan(r).await.expect_err("model");
     assert_eq!(e.code(), Code::NotFound);
     assert!(e.message().starts_with("model") && e.message().contains("no-such-model"), "{e:?}");
+    // The longest scene id accepted, any printable characters: planned and echoed.
+    let mut r = good.clone();
+    r.scene_id = "é".repeat(128);
+    let ok = c.plan(r.clone()).await.expect("a 256-byte scene id").into_inner();
+    assert_eq!(ok.scene_id, r.scene_id);
     // num_samples 0 means one candidate: a valid request.
     let mut r = good.clone();
     r.sampling = Some(SamplingOptions { num_samples: 0, ..Default::default() });

@@ -16,6 +16,7 @@ data:
     max_batch_size = 16
     max_inflight_rows = 32
     max_queue_size = 256
+    max_queue_rows = 1024
     lanes = 1
     intra_threads = 2
 

@@ -91,11 +91,22 @@ impl Shared {
             if q.closed {
                 return Err(PlanError::Unavailable("server is shutting down".into()));
             }
-            if q.jobs.len() >= self.cfg.max_queue_size {
+            // Admission weighs a request by its rows (num_samples), which is what a lane and its
+            // memory pay for, as well as counting requests.
+            let job = Job { input, enqueued: Instant::now(), deadline, reply: tx };
+            let queued_rows: usize = q.jobs.iter().map(Job::rows).sum();
+            let cfg = &self.cfg;
+            if q.jobs.len() >= cfg.max_queue_size || queued_rows + job.rows() > cfg.max_queue_rows {
                 self.metrics.rejected.with_label_values(&["overloaded"]).inc();
-                return Err(PlanError::Overloaded(format!("queue full ({} requests)", q.jobs.len())));
+                return Err(PlanError::Overloaded(format!(
+                    "queue full ({} requests, {queued_rows} rows queued; this request has {} rows; capacity {} requests, {} rows)",
+                    q.jobs.len(),
+                    job.rows(),
+                    cfg.max_queue_size,
+                    cfg.max_queue_rows
+                )));
             }
-            q.jobs.push_back(Job { input, enqueued: Instant::now(), deadline, reply: tx });
+            q.jobs.push_back(job);
             self.metrics.queue_depth.set(q.jobs.len() as i64);
         }
         self.ready.notify_one();

@@ -195,7 +195,8 @@ impl Planner for PlannerService {
                     }
                 };
                 let start = Instant::now();
-                let span = tracing::info_span!("plan_stream_tick", scene_id = %msg.scene_id);
+                let span =
+                    tracing::info_span!("plan_stream_tick", scene_id = %validate::loggable_scene_id(&msg.scene_id));
                 let r = svc.stream_tick(&mut session, msg).instrument(span).await;
                 let r = svc.record("PlanStream", start, r);
                 let end = r.is_err();
@@ -222,7 +223,7 @@ impl Planner for PlannerService {
             .map(|d| start + d.saturating_sub((d / 5).min(Duration::from_millis(20))));
         let request_id = telemetry::request_id(request.metadata());
         let req = request.into_inner();
-        let span = telemetry::plan_span(&req.scene_id, &request_id);
+        let span = telemetry::plan_span(validate::loggable_scene_id(&req.scene_id), &request_id);
         let r = async {
             let input = validate::validate(&req, &self.model, &self.limits)?;
             let (out, queue_s) = self.scheduler.submit(input, deadline).await?;

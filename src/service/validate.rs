@@ -29,7 +29,39 @@ pub fn seed_from_scene(scene_id: &str) -> u64 {
     scene_id.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
+/// Longest `scene_id` accepted, in bytes: the id is logged, echoed in the reply and hashed into
+/// the sampling seed.
+pub const MAX_SCENE_ID_BYTES: usize = 256;
+
+/// Err unless `id` is at most [`MAX_SCENE_ID_BYTES`] long and has no control characters (which
+/// would forge lines in the text logs).
+pub fn scene_id(id: &str) -> Result<(), PlanError> {
+    if id.len() > MAX_SCENE_ID_BYTES {
+        return Err(PlanError::invalid(
+            "scene_id",
+            format!("expected at most {MAX_SCENE_ID_BYTES} bytes, got {}", id.len()),
+        ));
+    }
+    if let Some((at, c)) = id.char_indices().find(|(_, c)| c.is_control()) {
+        return Err(PlanError::invalid(
+            "scene_id",
+            format!("expected no control characters, got {:?} at byte {at}", c),
+        ));
+    }
+    Ok(())
+}
+
+/// The scene id as the logs may show it: itself when valid, else empty (its request is refused).
+pub fn loggable_scene_id(id: &str) -> &str {
+    if scene_id(id).is_ok() {
+        id
+    } else {
+        ""
+    }
+}
+
 pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<PlanInput, PlanError> {
+    scene_id(&req.scene_id)?;
     let m = &model.manifest;
     if !req.model.is_empty() && req.model != m.name {
         return Err(PlanError::ModelNotFound(req.model.clone()));
