@@ -75,6 +75,12 @@ pub struct Limits {
     pub max_num_samples: u32,
     /// Largest gRPC message accepted, in bytes.
     pub max_message_bytes: usize,
+    /// PlanStream sessions open at once, over every connection; one more is refused with
+    /// RESOURCE_EXHAUSTED.
+    pub max_stream_sessions: usize,
+    /// Seconds a PlanStream session may wait for its next tick; then it is closed with
+    /// DEADLINE_EXCEEDED and its history freed.
+    pub stream_idle_timeout_s: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -172,7 +178,7 @@ impl Default for SchedulerConfig {
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { max_num_samples: 16, max_message_bytes: 4 << 20 }
+        Self { max_num_samples: 16, max_message_bytes: 4 << 20, max_stream_sessions: 256, stream_idle_timeout_s: 60.0 }
     }
 }
 
@@ -262,6 +268,16 @@ impl Config {
             return Err(format!(
                 "limits.max_num_samples: {} exceeds scheduler.max_batch_size {} (candidates of one request share a batch)",
                 self.limits.max_num_samples, s.max_batch_size
+            ));
+        }
+        let l = &self.limits;
+        if !(1..=1_000_000).contains(&l.max_stream_sessions) {
+            return Err(format!("limits.max_stream_sessions: expected 1..=1000000, got {}", l.max_stream_sessions));
+        }
+        if !(l.stream_idle_timeout_s.is_finite() && l.stream_idle_timeout_s > 0.0) {
+            return Err(format!(
+                "limits.stream_idle_timeout_s: expected a positive number, got {}",
+                l.stream_idle_timeout_s
             ));
         }
         if self.limits.max_message_bytes < 1024 {

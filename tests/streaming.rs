@@ -113,3 +113,52 @@ async fn stream_refuses_a_partial_first_message() {
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     assert!(e.message().starts_with("ego_history"), "{}", e.message());
 }
+
+/// Opens a PlanStream whose ticks are sent through the returned sender.
+async fn open_stream(
+    ch: &tonic::transport::Channel,
+) -> (tokio::sync::mpsc::Sender<PlanRequest>, Result<tonic::Streaming<PlanResponse>, tonic::Status>) {
+    let (tx, rx) = tokio::sync::mpsc::channel::<PlanRequest>(4);
+    let r = PlannerClient::new(ch.clone()).plan_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await;
+    (tx, r.map(|r| r.into_inner()))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_are_capped_and_idle_ones_are_closed() {
+    let dir = TempDir::new("stream-cap");
+    let cfg = dir.path().join("dap.toml");
+    std::fs::write(&cfg, "[limits]\nmax_stream_sessions = 2\nstream_idle_timeout_s = 1.5\n").expect("config");
+    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    let ch = server.channel().await;
+    let first = scene_request(&fixtures().scenes[0]);
+
+    // Two sessions fill the cap (one of them planning a tick); a third is refused at once.
+    let (tx1, s1) = open_stream(&ch).await;
+    let mut s1 = s1.expect("first session");
+    tx1.send(first.clone()).await.expect("send");
+    assert!(s1.message().await.expect("tick").is_some_and(|r| r.trajectory.is_some()), "first tick planned");
+    let (_tx2, s2) = open_stream(&ch).await;
+    let mut s2 = s2.expect("second session");
+    let (_tx3, s3) = open_stream(&ch).await;
+    let e = s3.expect_err("a third session past the cap of 2");
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("limits.max_stream_sessions"), "{e:?}");
+    // Unary plans are not held up by the cap.
+    PlannerClient::new(ch.clone()).plan(first.clone()).await.expect("Plan while the sessions are capped");
+
+    // Neither session sends a tick: both are closed with DEADLINE_EXCEEDED after 1.5 s.
+    let t0 = std::time::Instant::now();
+    for (i, s) in [&mut s1, &mut s2].into_iter().enumerate() {
+        let e = s.message().await.expect_err("an idle session is closed");
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "session {i}: {e:?}");
+        assert!(e.message().contains("limits.stream_idle_timeout_s"), "session {i}: {e:?}");
+    }
+    let waited = t0.elapsed().as_secs_f64();
+    assert!(waited < 5.0, "idle sessions closed after {waited:.1} s");
+
+    // Their permits are back: a new session opens and plans.
+    let (tx4, s4) = open_stream(&ch).await;
+    let mut s4 = s4.expect("a session after the idle ones closed");
+    tx4.send(first).await.expect("send");
+    assert!(s4.message().await.expect("tick").is_some_and(|r| r.trajectory.is_some()), "new session planned");
+}

@@ -147,7 +147,14 @@ async fn run(cfg: Config) -> Result<(), String> {
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| format!("reflection: {e}"))?;
-    let svc = PlannerService { model: model.clone(), scheduler, metrics: metrics.clone(), limits: cfg.limits.clone() };
+    let sessions = Arc::new(tokio::sync::Semaphore::new(cfg.limits.max_stream_sessions));
+    let svc = PlannerService {
+        model: model.clone(),
+        scheduler,
+        metrics: metrics.clone(),
+        limits: cfg.limits.clone(),
+        sessions: sessions.clone(),
+    };
     let reloadable = Reloadable::new(svc);
     // SIGHUP: load cfg.model_dir again and switch new requests to it; accepted ones finish on the
     // old model. A model that fails to load is logged and the current one kept.
@@ -158,13 +165,13 @@ async fn run(cfg: Config) -> Result<(), String> {
             .map_err(|e| format!("SIGHUP handler: {e}"))?;
         tokio::spawn(async move {
             while hup.recv().await.is_some() {
-                let (c, f, m) = (cfg.clone(), finishing.clone(), metrics.clone());
+                let (c, f, m, s) = (cfg.clone(), finishing.clone(), metrics.clone(), sessions.clone());
                 let loaded = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
                     let model = Arc::new(Model::load(&c.model_dir).map_err(|e| e.to_string())?);
                     let env = runtime::environment(Some(&c.ort_dylib_path)).map_err(|e| e.to_string())?;
                     let scheduler = Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone())
                         .map_err(|e| e.to_string())?;
-                    Ok(PlannerService { model, scheduler, metrics: m, limits: c.limits.clone() })
+                    Ok(PlannerService { model, scheduler, metrics: m, limits: c.limits.clone(), sessions: s })
                 })
                 .await
                 .map_err(|e| e.to_string())

@@ -31,6 +31,9 @@ pub struct PlannerService {
     pub scheduler: Scheduler,
     pub metrics: Arc<Metrics>,
     pub limits: Limits,
+    /// One permit per open PlanStream session (`limits.max_stream_sessions`); shared by every
+    /// model generation of a server, so a reload does not reset the count.
+    pub sessions: Arc<tokio::sync::Semaphore>,
 }
 
 /// Parses a `grpc-timeout` header value ("<digits><unit>", unit one of H M S m u n).
@@ -123,19 +126,29 @@ impl PlannerService {
 
     /// Records the request metrics and maps the error, in one place for every method.
     fn record<T>(&self, method: &str, start: Instant, r: Result<T, PlanError>) -> Result<T, Status> {
-        let code = match &r {
-            Ok(_) => tonic::Code::Ok,
-            Err(e) => status::code(e),
-        };
+        match r {
+            Ok(v) => {
+                self.count(method, start, tonic::Code::Ok);
+                Ok(v)
+            }
+            Err(e) => Err(self.refuse(method, start, &e)),
+        }
+    }
+
+    /// The status of a failed call, counted in the request metrics.
+    fn refuse(&self, method: &str, start: Instant, e: &PlanError) -> Status {
+        let code = status::code(e);
+        self.count(method, start, code);
+        if code == tonic::Code::InvalidArgument || code == tonic::Code::NotFound {
+            self.metrics.rejected.with_label_values(&["invalid"]).inc();
+        }
+        status::to_status(e)
+    }
+
+    fn count(&self, method: &str, start: Instant, code: tonic::Code) {
         let label = status::label(code);
         self.metrics.requests.with_label_values(&[method, label]).inc();
         self.metrics.request_duration.with_label_values(&[method, label]).observe(start.elapsed().as_secs_f64());
-        r.map_err(|e| {
-            if code == tonic::Code::InvalidArgument || code == tonic::Code::NotFound {
-                self.metrics.rejected.with_label_values(&["invalid"]).inc();
-            }
-            status::to_status(&e)
-        })
     }
 
     fn finish<T>(&self, method: &str, start: Instant, r: Result<T, PlanError>) -> Result<Response<T>, Status> {
@@ -178,19 +191,38 @@ impl Planner for PlannerService {
         &self,
         request: Request<tonic::Streaming<PlanRequest>>,
     ) -> Result<Response<Self::PlanStreamStream>, Status> {
+        let Ok(permit) = self.sessions.clone().try_acquire_owned() else {
+            self.metrics.rejected.with_label_values(&["overloaded"]).inc();
+            let cap = self.limits.max_stream_sessions;
+            let e = PlanError::Overloaded(format!(
+                "{cap} PlanStream sessions are open, the most this server holds (limits.max_stream_sessions)"
+            ));
+            return Err(self.refuse("PlanStream", Instant::now(), &e));
+        };
         let mut inbound = request.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(2);
         let svc = self.clone();
         let m = &self.model.manifest;
         let mut session = session::Session::new(m.history_steps, m.dt_s);
+        let idle = Duration::from_secs_f64(self.limits.stream_idle_timeout_s);
         tokio::spawn(async move {
+            // Held as long as the session: its history and codes count against the cap.
+            let _permit = permit;
             // One tick at a time: replies stay in order and the session sees each tick once.
             loop {
-                let msg = match inbound.message().await {
-                    Ok(Some(msg)) => msg,
-                    Ok(None) => break,
-                    Err(e) => {
+                let msg = match tokio::time::timeout(idle, inbound.message()).await {
+                    Ok(Ok(Some(msg))) => msg,
+                    Ok(Ok(None)) => break,
+                    Ok(Err(e)) => {
                         tracing::debug!(error = %e, "stream closed by the client");
+                        break;
+                    }
+                    Err(_) => {
+                        let e = PlanError::DeadlineExceeded(format!(
+                            "(no tick for {} s, limits.stream_idle_timeout_s): the session is closed, open a new one",
+                            idle.as_secs_f64()
+                        ));
+                        let _ = tx.send(Err(svc.refuse("PlanStream", Instant::now(), &e))).await;
                         break;
                     }
                 };
