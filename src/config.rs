@@ -28,6 +28,32 @@ pub struct Config {
     pub tls: TlsConfig,
     pub auth: AuthConfig,
     pub drain: DrainConfig,
+    pub transport: TransportConfig,
+}
+
+/// HTTP/2 and TCP settings of the gRPC port.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TransportConfig {
+    /// Concurrent HTTP/2 streams (calls) one connection may open; a client waits for a free one.
+    pub max_concurrent_streams: u32,
+    /// Seconds between HTTP/2 pings on an idle connection.
+    pub http2_keepalive_interval_s: f64,
+    /// Seconds a ping may go unanswered before the connection is closed.
+    pub http2_keepalive_timeout_s: f64,
+    /// TCP keepalive idle time in seconds.
+    pub tcp_keepalive_s: f64,
+}
+
+impl Default for TransportConfig {
+    fn default() -> Self {
+        Self {
+            max_concurrent_streams: 128,
+            http2_keepalive_interval_s: 30.0,
+            http2_keepalive_timeout_s: 10.0,
+            tcp_keepalive_s: 60.0,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -147,6 +173,7 @@ impl Default for Config {
             tls: TlsConfig::default(),
             auth: AuthConfig::default(),
             drain: DrainConfig::default(),
+            transport: TransportConfig::default(),
         }
     }
 }
@@ -269,6 +296,19 @@ impl Config {
                 "limits.max_num_samples: {} exceeds scheduler.max_batch_size {} (candidates of one request share a batch)",
                 self.limits.max_num_samples, s.max_batch_size
             ));
+        }
+        let t = &self.transport;
+        if t.max_concurrent_streams == 0 {
+            return Err("transport.max_concurrent_streams: must be at least 1".into());
+        }
+        for (k, v) in [
+            ("transport.http2_keepalive_interval_s", t.http2_keepalive_interval_s),
+            ("transport.http2_keepalive_timeout_s", t.http2_keepalive_timeout_s),
+            ("transport.tcp_keepalive_s", t.tcp_keepalive_s),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
+                return Err(format!("{k}: expected seconds in (0, 86400], got {v}"));
+            }
         }
         let l = &self.limits;
         if !(1..=1_000_000).contains(&l.max_stream_sessions) {

@@ -162,3 +162,27 @@ async fn sessions_are_capped_and_idle_ones_are_closed() {
     tx4.send(first).await.expect("send");
     assert!(s4.message().await.expect("tick").is_some_and(|r| r.trajectory.is_some()), "new session planned");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_connection_opens_at_most_its_stream_limit() {
+    let dir = TempDir::new("stream-h2");
+    let cfg = dir.path().join("dap.toml");
+    std::fs::write(&cfg, "[transport]\nmax_concurrent_streams = 2\n").expect("config");
+    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    let ch = server.channel().await;
+    let (tx1, s1) = open_stream(&ch).await;
+    let s1 = s1.expect("first stream");
+    let (_tx2, s2) = open_stream(&ch).await;
+    let _s2 = s2.expect("second stream");
+    // A third call on the same connection waits for a free stream (SETTINGS_MAX_CONCURRENT_STREAMS).
+    let waited = tokio::time::timeout(std::time::Duration::from_millis(700), open_stream(&ch)).await;
+    assert!(waited.is_err(), "a third stream opened on a connection limited to 2");
+    // Another connection is not held up.
+    let other = server.channel().await;
+    PlannerClient::new(other).plan(scene_request(&fixtures().scenes[0])).await.expect("Plan on another connection");
+    // Closing one stream frees its slot on the first connection.
+    drop((tx1, s1));
+    let (_tx3, s3) =
+        tokio::time::timeout(std::time::Duration::from_secs(5), open_stream(&ch)).await.expect("a freed slot");
+    s3.expect("third stream once one closed");
+}

@@ -201,7 +201,12 @@ async fn run(cfg: Config) -> Result<(), String> {
     reporter.set_serving::<PlannerServer<Reloadable>>().await;
     reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
 
-    let mut builder = tonic::transport::Server::builder();
+    let t = &cfg.transport;
+    let secs = Duration::from_secs_f64;
+    let mut builder = tonic::transport::Server::builder()
+        .max_concurrent_streams(Some(t.max_concurrent_streams))
+        .http2_keepalive_interval(Some(secs(t.http2_keepalive_interval_s)))
+        .http2_keepalive_timeout(Some(secs(t.http2_keepalive_timeout_s)));
     let tls = dap::service::tls::server_config(&cfg.tls)?;
     let mode = match (&tls, cfg.tls.client_ca.as_os_str().is_empty()) {
         (None, _) => "plaintext",
@@ -221,7 +226,9 @@ async fn run(cfg: Config) -> Result<(), String> {
         .add_service(planner)
         // Without TCP_NODELAY, Nagle's algorithm and delayed ACKs add ~40 ms to small replies.
         .serve_with_incoming_shutdown(
-            tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+            tonic::transport::server::TcpIncoming::from(listener)
+                .with_nodelay(Some(true))
+                .with_keepalive(Some(secs(t.tcp_keepalive_s))),
             async {
                 let _ = stopped.await;
             },
