@@ -47,13 +47,6 @@ fn requests() -> Vec<PlanRequest> {
         .collect()
 }
 
-fn config(dir: &std::path::Path, body: &str) -> std::path::PathBuf {
-    std::fs::create_dir_all(dir).expect("dir");
-    let p = dir.join("dap.toml");
-    std::fs::write(&p, body).expect("config");
-    p
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn concurrent_requests_batch_and_match_their_solo_runs() {
     let server = start(&model_dir(), &[]).await;
@@ -92,11 +85,11 @@ async fn concurrent_requests_batch_and_match_their_solo_runs() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn full_queue_answers_resource_exhausted_and_keeps_serving() {
     let dir = TempDir::new("batching-q");
-    let cfg = config(
-        dir.path(),
+    let server = start_configured(
+        &dir,
         "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 2\n[limits]\nmax_num_samples = 1\n",
-    );
-    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    )
+    .await;
     let ch = server.channel().await;
     let good = scene_request(&fixtures().scenes[0]);
     let mut tasks = Vec::new();
@@ -141,12 +134,12 @@ async fn burst(ch: &tonic::transport::Channel, req: &PlanRequest, n: usize) -> (
 async fn admission_weighs_requests_by_their_rows() {
     // Room for 64 requests but only 16 queued rows; one batch of 16 rows at a time.
     let dir = TempDir::new("batching-rows");
-    let cfg = config(
-        dir.path(),
+    let server = start_configured(
+        &dir,
         "[scheduler]\nbatching = \"wave\"\nmax_batch_size = 16\nmax_inflight_rows = 16\nmax_queue_size = 64\n\
          max_queue_rows = 16\n[limits]\nmax_num_samples = 16\n",
-    );
-    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    )
+    .await;
     let ch = server.channel().await;
     let one = scene_request(&fixtures().scenes[0]);
     // Eight requests of one row each never fill 16 queued rows: all are planned.
@@ -169,11 +162,11 @@ async fn admission_weighs_requests_by_their_rows() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn short_deadlines_expire_and_free_capacity() {
     let dir = TempDir::new("batching-d");
-    let cfg = config(
-        dir.path(),
+    let server = start_configured(
+        &dir,
         "[scheduler]\nmax_batch_size = 1\nmax_inflight_rows = 1\nmax_queue_size = 64\n[limits]\nmax_num_samples = 1\n",
-    );
-    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    )
+    .await;
     let ch = server.channel().await;
     let good = scene_request(&fixtures().scenes[1]);
     let mut tasks = Vec::new();

@@ -126,9 +126,7 @@ async fn open_stream(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sessions_are_capped_and_idle_ones_are_closed() {
     let dir = TempDir::new("stream-cap");
-    let cfg = dir.path().join("dap.toml");
-    std::fs::write(&cfg, "[limits]\nmax_stream_sessions = 2\nstream_idle_timeout_s = 1.5\n").expect("config");
-    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    let server = start_configured(&dir, "[limits]\nmax_stream_sessions = 2\nstream_idle_timeout_s = 1.5\n").await;
     let ch = server.channel().await;
     let first = scene_request(&fixtures().scenes[0]);
 
@@ -166,9 +164,7 @@ async fn sessions_are_capped_and_idle_ones_are_closed() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_connection_opens_at_most_its_stream_limit() {
     let dir = TempDir::new("stream-h2");
-    let cfg = dir.path().join("dap.toml");
-    std::fs::write(&cfg, "[transport]\nmax_concurrent_streams = 2\n").expect("config");
-    let server = start(&model_dir(), &["--config", cfg.to_str().expect("utf-8")]).await;
+    let server = start_configured(&dir, "[transport]\nmax_concurrent_streams = 2\n").await;
     let ch = server.channel().await;
     let (tx1, s1) = open_stream(&ch).await;
     let s1 = s1.expect("first stream");

@@ -134,6 +134,13 @@ impl TempDir {
     }
 }
 
+/// The real server on the fixture model, with the TOML configuration `body` written into `dir`.
+pub async fn start_configured(dir: &TempDir, body: &str) -> Server {
+    let p = dir.path().join("dap.toml");
+    std::fs::write(&p, body).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    start(&model_dir(), &["--config", p.to_str().expect("utf-8")]).await
+}
+
 impl Drop for TempDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
