@@ -314,11 +314,10 @@ impl Config {
         if !(1..=1_000_000).contains(&l.max_stream_sessions) {
             return Err(format!("limits.max_stream_sessions: expected 1..=1000000, got {}", l.max_stream_sessions));
         }
-        if !(l.stream_idle_timeout_s.is_finite() && l.stream_idle_timeout_s > 0.0) {
-            return Err(format!(
-                "limits.stream_idle_timeout_s: expected a positive number, got {}",
-                l.stream_idle_timeout_s
-            ));
+        // Bounded above too: Duration::from_secs_f64 panics on a value that overflows it.
+        let idle = l.stream_idle_timeout_s;
+        if !(idle.is_finite() && idle > 0.0 && idle <= 86_400.0) {
+            return Err(format!("limits.stream_idle_timeout_s: expected seconds in (0, 86400], got {idle}"));
         }
         if self.limits.max_message_bytes < 1024 {
             return Err("limits.max_message_bytes: must be at least 1024".into());
@@ -475,6 +474,14 @@ mod tests {
             .validate()
             .unwrap_err()
             .starts_with("scheduler.max_queue_rows: 15 is below limits.max_num_samples 16"));
+        for bad in [0.0, -1.0, f64::NAN, 1e300] {
+            let mut c = Config::default();
+            c.limits.stream_idle_timeout_s = bad;
+            assert!(c.validate().unwrap_err().starts_with("limits.stream_idle_timeout_s"), "{bad}");
+        }
+        let mut c = Config::default();
+        c.transport.http2_keepalive_timeout_s = 1e300;
+        assert!(c.validate().unwrap_err().starts_with("transport.http2_keepalive_timeout_s"));
     }
 
     #[test]
