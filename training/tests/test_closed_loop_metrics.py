@@ -37,42 +37,70 @@ def test_leaving_the_road_gives_dac_zero():
     assert dac_of(x, y, np.full_like(x, math.atan2(6.0, 100.0)), lay) == 0.0
 
 
-def smooth_run(n=100, v=15.0):
-    t = np.arange(n) * DT
-    return t * v, np.zeros(n), np.zeros(n), np.full(n, v)
+W = M.COMFORT_WINDOW  # NAVSIM's 4 s plan: 41 states at 10 Hz
+T = np.arange(W) * DT
 
 
-def test_steady_driving_is_comfortable():
-    c, ext = M.comfort(DT, *smooth_run())
-    assert c == 1.0 and abs(ext["lon_acc_max"]) < 1e-9 and ext["jerk_abs"] < 1e-9
+def checks(lon_acc=None, lat_acc=None, yaw=None) -> dict:
+    z = np.zeros(W)
+    return M.comfort_checks(DT, z if lon_acc is None else lon_acc, z if lat_acc is None else lat_acc,
+                            z if yaw is None else yaw)
 
 
-def test_harsh_jerk_gives_comfort_zero():
-    n = 100
-    t = np.arange(n) * DT
-    # Acceleration flipping between +1.2 and -1.2 m/s² every 0.5 s: within the acceleration
-    # bounds, far beyond the 4.13 m/s³ longitudinal jerk bound.
-    acc = np.where((t // 0.5) % 2 == 0, 1.2, -1.2)
-    v = 15.0 + np.concatenate([[0.0], np.cumsum(acc[:-1] * DT)])
-    x = np.concatenate([[0.0], np.cumsum(v[:-1] * DT)])
-    c, ext = M.comfort(DT, x, np.zeros(n), np.zeros(n), v)
-    assert c == 0.0
-    assert ext["lon_jerk_abs"] > M.MAX_ABS_LON_JERK
-    assert M.MIN_LON_ACCEL <= ext["lon_acc_min"] and ext["lon_acc_max"] <= M.MAX_LON_ACCEL
+def test_steady_driving_passes_every_comfort_check():
+    assert all(checks().values())
+    c, info = M.comfort(DT, np.full(300, 15.0), np.zeros(300))
+    assert c == 1.0 and info["windows"] == len(M.comfort_windows(300, 5)) and not any(info["failed"].values())
 
 
-def test_hard_braking_gives_comfort_zero():
-    n = 60
-    v = np.maximum(20.0 - 6.0 * np.arange(n) * DT, 0.0)
-    c, ext = M.comfort(DT, np.cumsum(v) * DT, np.zeros(n), np.zeros(n), v)
-    assert c == 0.0 and ext["lon_acc_min"] < M.MIN_LON_ACCEL
+@pytest.mark.parametrize("key,bound,make", [
+    ("lon_acc", M.MAX_LON_ACCEL, lambda v: dict(lon_acc=np.full(W, v))),
+    ("lon_acc", M.MIN_LON_ACCEL, lambda v: dict(lon_acc=np.full(W, v))),
+    ("lat_acc", M.MAX_ABS_LAT_ACCEL, lambda v: dict(lat_acc=np.full(W, v))),
+    ("lat_acc", -M.MAX_ABS_LAT_ACCEL, lambda v: dict(lat_acc=np.full(W, v))),
+    # The jerk is the rate of change of the acceleration's magnitude: a lateral ramp.
+    ("jerk", M.MAX_ABS_MAG_JERK, lambda v: dict(lat_acc=v * T)),
+    ("lon_jerk", M.MAX_ABS_LON_JERK, lambda v: dict(lon_acc=v * T)),
+    ("lon_jerk", -M.MAX_ABS_LON_JERK, lambda v: dict(lon_acc=v * T)),
+    ("yaw_rate", M.MAX_ABS_YAW_RATE, lambda v: dict(yaw=v * T)),
+    ("yaw_rate", -M.MAX_ABS_YAW_RATE, lambda v: dict(yaw=v * T)),
+    ("yaw_acc", M.MAX_ABS_YAW_ACCEL, lambda v: dict(yaw=0.5 * v * T ** 2)),
+    ("yaw_acc", -M.MAX_ABS_YAW_ACCEL, lambda v: dict(yaw=0.5 * v * T ** 2)),
+])
+def test_each_comfort_bound_holds_just_inside_and_fails_just_outside(key, bound, make):
+    inward = -np.sign(bound) * 0.01
+    assert checks(**make(bound + inward))[key], f"{key} at {bound + inward}"
+    assert not checks(**make(bound - inward))[key], f"{key} at {bound - inward}"
+
+
+def test_comfort_signals_are_smoothed_as_navsim_smooths_them():
+    # A single 0.1 s spike of -6 m/s² inside a 4 s window is smoothed away (order-2 fit over the
+    # whole window), while a sustained -4.2 m/s² is not.
+    spike = np.zeros(W)
+    spike[20] = -6.0
+    assert checks(lon_acc=spike)["lon_acc"]
+    assert not checks(lon_acc=np.full(W, -4.2))["lon_acc"]
+
+
+def test_episode_comfort_scores_every_window():
+    assert M.comfort_windows(100, 5) == [(k, k + W) for k in range(0, 60, 5)] + [(59, 100)]
+    assert M.comfort_windows(30, 5) == [(0, 30)]
+    # Braking at 5 m/s² for 2 s in the middle of a 30 s episode fails the windows around it.
+    n = 300
+    acc = np.zeros(n)
+    acc[150:170] = -5.0
+    v = 20.0 + np.concatenate([[0.0], np.cumsum(acc[:-1] * DT)])
+    c, info = M.comfort(DT, v, np.zeros(n))
+    assert c == 0.0 and 0 < info["failed"]["lon_acc"] < info["windows"]
+    # The accelerations of executed states: the forward difference of the speed, and v·ψ̇.
+    ax, ay = M.executed_accelerations(DT, v, 0.02 * np.arange(n) * DT)
+    assert np.allclose(ax[:-1], acc[:-1]) and np.allclose(ay, v * 0.02)
 
 
 def test_savgol_derivatives_are_exact_on_a_parabola():
-    t = np.arange(30) * DT
-    y = 3.0 + 2.0 * t - 0.7 * t ** 2
-    assert np.allclose(M.savgol_derivative(y, DT, 1), 2.0 - 1.4 * t, atol=1e-9)
-    assert np.allclose(M.savgol_derivative(y, DT, 2), -1.4, atol=1e-9)
+    y = 3.0 + 2.0 * T - 0.7 * T ** 2
+    assert np.allclose(M._savgol(y, 5, 2, deriv=1, delta=DT), 2.0 - 1.4 * T, atol=1e-9)
+    assert np.allclose(M._savgol(y, 5, 3, deriv=2, delta=DT), -1.4, atol=1e-9)
 
 
 def test_standing_still_makes_no_progress():
@@ -101,16 +129,72 @@ def test_pdms_formula():
     assert M.pdms(0.5, 1, 1, 1, 1) == pytest.approx(0.5)
 
 
-def test_ttc_sees_a_close_vehicle_ahead_only():
-    ego = np.array([0.0, 0.0, 0.0, 5.0, 2.0])
-    ahead = np.array([[12.0, 0.0, 0.0, 5.0, 2.0, 0.0]])  # stopped 7 m ahead of the front bumper
-    assert M.ttc_violation(ego, 15.0, ahead)  # 15 m/s × 0.6 s closes the gap
-    assert not M.ttc_violation(ego, 5.0, ahead)  # 4.5 m in 0.9 s does not
-    assert not M.ttc_violation(ego, 0.0, ahead)  # a stopped ego is never at fault
-    behind = np.array([[-8.0, 0.0, 0.0, 5.0, 2.0, 30.0]])  # closing fast from behind
-    assert not M.ttc_violation(ego, 15.0, behind)
-    side = np.array([[12.0, 4.0, 0.0, 5.0, 2.0, 15.0]])  # the next lane, same speed
-    assert not M.ttc_violation(ego, 15.0, side)
+EGO = (5.0, 2.0)  # length, width
+
+
+def straight_plan(speed: float):
+    t = np.arange(0.0, 4.01, 0.5)
+    return t, np.stack([speed * t, np.zeros_like(t), np.zeros_like(t)], 1)
+
+
+def arc_plan(speed: float, radius: float):
+    t = np.arange(0.0, 4.01, 0.5)
+    a = speed * t / radius
+    return t, np.stack([radius * np.sin(a), radius * (1 - np.cos(a)), a], 1)
+
+
+def ttc_of(plan, speed: float, other_xy, other_yaw=0.0, multi=False, other_size=(5.0, 2.0)):
+    """TTC of one step at the origin, heading +x, with a stationary road user (its box the same at
+    every step), the ego on `plan` (times, poses)."""
+    t, poses = plan
+    ego = np.array([[0.0, 0.0, 0.0]])
+    fut = np.array([[M.pose_along_plan(ego[0], t, poses, 0.0, h * DT) for h in M.TTC_HORIZON_STEPS]])
+    other = np.array([[7, other_xy[0], other_xy[1], other_yaw, *other_size]])
+    return M.ttc_score(ego, np.array([speed]), fut, [other], np.array([multi]), EGO)[0]
+
+
+def test_ttc_bound_on_a_road_user_ahead_either_side_of_the_margin():
+    # 15 m/s for 0.9 s carries the front bumper from 2.5 m to 16.0 m: a stopped car whose rear
+    # is 5 cm short of that is a violation, 5 cm beyond it is not.
+    assert ttc_of(straight_plan(15.0), 15.0, (16.0 - 0.05 + 2.5, 0.0)) == 0.0
+    assert ttc_of(straight_plan(15.0), 15.0, (16.0 + 0.05 + 2.5, 0.0)) == 1.0
+
+
+def test_ttc_follows_the_planned_path_not_the_heading():
+    # A car stopped straight ahead, its rear 8 m from the ego's front: the heading projection at
+    # 10 m/s reaches it within 0.9 s, the plan that curves left (radius 15 m) passes it.
+    other = (13.0, -0.2)
+    assert ttc_of(straight_plan(10.0), 10.0, other) == 0.0
+    assert ttc_of(arc_plan(10.0, 15.0), 10.0, other) == 1.0
+
+
+def test_ttc_ignores_a_stopped_ego_and_road_users_behind():
+    ahead = (9.0, 0.0)
+    assert ttc_of(straight_plan(15.0), M.TTC_STOPPED_SPEED - 1e-3, ahead) == 1.0
+    assert ttc_of(straight_plan(15.0), M.TTC_STOPPED_SPEED + 1e-3, ahead) == 0.0
+    assert ttc_of(straight_plan(0.0), 15.0, (-5.0, 0.0)) == 1.0  # touching from behind
+
+
+def test_ttc_beside_the_ego_counts_only_off_its_lane():
+    # A car alongside (62° off the heading: neither ahead nor behind), its box touching the ego's:
+    # no violation while the ego keeps its lane, a violation in multiple lanes.
+    side = (1.0, 1.9)
+    assert ttc_of(straight_plan(10.0), 10.0, side, multi=False) == 1.0
+    assert ttc_of(straight_plan(10.0), 10.0, side, multi=True) == 0.0
+
+
+def test_ttc_uses_each_road_user_where_it_will_be():
+    # A car crossing from the left reaches the ego's lane 0.6 s from now, 9 m ahead: at 15 m/s
+    # the ego is there then. Seen at its present box alone, it is no conflict.
+    t, poses = straight_plan(15.0)
+    ego = np.array([[0.0, 0.0, 0.0]] * 10)
+    fut = np.array([[M.pose_along_plan(e, t, poses, 0.1 * k, h * DT) for h in M.TTC_HORIZON_STEPS]
+                    for k, e in enumerate(ego)])
+    cross = [np.array([[3, 11.0, 8.0 - 8.0 / 6 * k, -math.pi / 2, 5.0, 2.0]]) for k in range(10)]
+    frozen = [cross[0]] * 10
+    multi = np.zeros(10, bool)
+    assert M.ttc_score(ego, np.full(10, 15.0), fut, cross, multi, EGO) == (0.0, 0)
+    assert M.ttc_score(ego, np.full(10, 15.0), fut, frozen, multi, EGO) == (1.0, None)
 
 
 def test_collision_classes_and_fault():
@@ -119,11 +203,27 @@ def test_collision_classes_and_fault():
     rear = M.collision_type(ego, 10.0, np.array([-4.9, 0.0, 0.0, 5.0, 2.0]), 15.0)
     side = M.collision_type(ego, 10.0, np.array([0.5, 1.9, 0.0, 3.0, 2.0]), 10.0)
     assert (front, rear, side) == ("active_front", "active_rear", "active_lateral")
-    assert M.collision_type(ego, 0.0, np.array([4.9, 0.0, 0.0, 5.0, 2.0]), 5.0) == "stopped_ego"
-    assert M.collision_type(ego, 10.0, np.array([4.9, 0.0, 0.0, 5.0, 2.0]), 0.0) == "stopped_track"
-    assert M.at_fault("active_front", True) and M.at_fault("stopped_track", True)
-    assert not M.at_fault("active_rear", False) and not M.at_fault("stopped_ego", False)
-    assert M.at_fault("active_lateral", False) and not M.at_fault("active_lateral", True)
+    # Stopped thresholds 0.05 m/s, either side.
+    other = np.array([4.9, 0.0, 0.0, 5.0, 2.0])
+    assert M.collision_type(ego, M.STOPPED_SPEED - 1e-3, other, 5.0) == "stopped_ego"
+    assert M.collision_type(ego, M.STOPPED_SPEED + 1e-3, other, 5.0) == "active_front"
+    assert M.collision_type(ego, 10.0, other, M.STOPPED_SPEED - 1e-3) == "stopped_track"
+    # Behind is beyond 150° off the heading (from the ego's centre to the other's).
+    for deg, kind in ((149.0, "active_lateral"), (151.0, "active_rear")):
+        a = math.radians(deg)
+        o = np.array([3.0 * math.cos(a), 3.0 * math.sin(a), 0.0, 5.0, 2.0])
+        assert M.collision_type(ego, 10.0, o, 10.0) == kind, deg
+    assert M.at_fault("active_front", False) and M.at_fault("stopped_track", False)
+    assert not M.at_fault("active_rear", True) and not M.at_fault("stopped_ego", True)
+    assert M.at_fault("active_lateral", True) and not M.at_fault("active_lateral", False)
+
+
+def test_multiple_lanes_as_navsim():
+    tubes = M.LaneTubes([np.array([[0.0, 0.0], [100.0, 0.0]]), np.array([[0.0, -4.0], [100.0, -4.0]])], [4.0, 4.0])
+    corners = lambda y: M.box_corners(50.0, y, 0.0, 5.0, 2.0)
+    assert not M.in_multiple_lanes(tubes.containment(corners(0.0)))  # inside lane 0
+    assert M.in_multiple_lanes(tubes.containment(corners(-2.0)))  # across the divider
+    assert not M.in_multiple_lanes(tubes.containment(corners(2.0)))  # half off the road: one lane only
 
 
 def test_boxes_overlap_matches_geometry():

@@ -29,14 +29,15 @@ def server():
 
 
 def test_closed_loop_runner_on_the_fixture_model(server, tmp_path):
-    """Two simulator processes share one server (the runner starts its own with --model-dir)."""
-    args = harness.parser().parse_args(
-        ["--planner", "dap", "--model-dir", str(ROOT / "models" / "dap-fixture"), "--server-bin", str(SERVER),
-         "--label", "dap-fixture", "--episodes", "1", "--max-seconds", "3", "--workers", "2", "--out", str(tmp_path),
-         "--quiet"])
-    summary = harness.run(args)
-    assert summary["errors"] == 0, (tmp_path / "dap-fixture" / "episodes.jsonl").read_text()
-    recs = [json.loads(x) for x in (tmp_path / "dap-fixture" / "episodes.jsonl").read_text().splitlines()]
+    """Two simulator processes share one server (the runner starts its own with --model-dir); a
+    killed run resumes with the episodes it had not finished."""
+    argv = ["--planner", "dap", "--model-dir", str(ROOT / "models" / "dap-fixture"), "--server-bin", str(SERVER),
+            "--label", "dap-fixture", "--episodes", "1", "--max-seconds", "3", "--workers", "2", "--out", str(tmp_path),
+            "--quiet"]
+    summary = harness.run(harness.parse(argv))
+    path = tmp_path / "dap-fixture" / "episodes.jsonl"
+    assert summary["errors"] == 0, path.read_text()
+    recs = [json.loads(x) for x in path.read_text().splitlines()]
     assert sorted(r["family"] for r in recs) == ["highway", "intersection", "merge", "roundabout"]
     for r in recs:
         for k in FINITE:
@@ -48,6 +49,29 @@ def test_closed_loop_runner_on_the_fixture_model(server, tmp_path):
     assert summary["model_info"]["name"] == "dap-fixture" and summary["model_dir"].endswith("dap-fixture")
     md = table.table({"dap-fixture": recs})
     assert md.count("\n| dap-fixture | 4 |") == 1
+
+    # Killed after two episodes, the last line cut short: --resume runs the other two only.
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:2]) + "\n" + lines[2][:17])
+    again = harness.run(harness.parse(argv + ["--resume"]))
+    assert again["overall"]["episodes"] == 4 and again["errors"] == 0
+    resumed = [json.loads(x) for x in path.read_text().splitlines()]
+    assert [r["family"] for r in resumed] == [r["family"] for r in recs]
+    assert [r["wall_s"] for r in resumed[:2]] == [r["wall_s"] for r in recs[:2]]  # kept, not re-run
+    # A resume of a different run is refused.
+    with pytest.raises(SystemExit, match="different run"):
+        harness.run(harness.parse(argv + ["--resume", "--max-seconds", "4"]))
+
+
+@pytest.mark.parametrize("planner", ["expert-tracked", "lane-cv"])
+def test_the_tracked_baselines_drive(planner):
+    """The expert's own plan and constant speed along the lane, tracked: one short episode each."""
+    from dap_train.eval.closed_loop.planners import make_planner
+
+    rec = run_episode(make_planner(planner), "roundabout", 30_000_002, RasterSpec(), max_seconds=3.0,
+                      reference_progress_m=30.0)
+    assert rec["end"] != "error" and rec["plans"] == 6 and rec["progress_m"] > 5.0, rec
+    assert math.isfinite(rec["pdms"]) and rec["comfort"]["windows"] >= 1
 
 
 def test_sampled_candidates_run_in_closed_loop(server):

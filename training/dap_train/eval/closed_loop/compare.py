@@ -1,19 +1,52 @@
-"""The whole comparison in one command: the expert (EP's reference), constant velocity, and per
-model directory DAP with post-tuning, without it, and (with --num-samples K) with K sampled
-candidates ranked by the server; then the markdown table of docs/CLOSED_LOOP.md.
+"""The whole comparison in one command, every row on the same seeds: the IDM/MOBIL expert
+driving natively (EP's reference), the expert's own plan tracked, constant velocity, constant
+speed along the lane, and per model directory DAP with post-tuning (and, unless --no-ablation,
+without it; with --num-samples K, with K sampled candidates ranked by the server).
 
-    python -m dap_train.eval.closed_loop.compare --model dap-fixture=../models/dap-fixture \
-        --model dap-small=../models/dap-small --episodes 8 --out ../out/closed-loop
+    python -m dap_train.eval.closed_loop.compare --model dap-small-bc=../models/dap-small \\
+        --model dap-small-sac-bc=../models/dap-small/ablations/sac_bc --episodes 25 \\
+        --out ../out/closed-loop --records ../models/dap-small/closed_loop [--resume]
 
-Each model gets a dap-server of its own (started from <repo>/target/release/dap-server, or
---server-bin) for its rows; all rows run on the same seeds.
+Each model gets a dap-server of its own (<repo>/target/release/dap-server, or --server-bin) for
+its rows. With --records DIR every finished row's episodes are copied to DIR/<label>.jsonl and
+DIR/runs.json says how each row was run; `python -m dap_train.eval.closed_loop.card` makes the
+model card's table and figures from them. --resume keeps the episodes a killed run finished.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
+import shutil
+import time
 from pathlib import Path
 
 from dap_train.eval.closed_loop import harness, table
+
+
+def rows(models: list[tuple[str, str]], no_ablation: bool, no_post_tuning_of: set | None, num_samples: int,
+         temperature: float) -> list[list[str]]:
+    out = [["--planner", "expert"], ["--planner", "expert-tracked"], ["--planner", "cv"], ["--planner", "lane-cv"]]
+    for label, d in models:
+        base = ["--planner", "dap", "--model-dir", d]
+        out.append(base + ["--label", label])
+        if not no_ablation and (no_post_tuning_of is None or label in no_post_tuning_of):
+            out.append(base + ["--label", f"{label}-no-post-tuning", "--skip-post-tuning"])
+        if num_samples > 1:
+            out.append(base + ["--label", f"{label}-k{num_samples}-t{temperature:g}",
+                               "--num-samples", str(num_samples), "--temperature", str(temperature)])
+    return out
+
+
+def cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
 
 
 def main(argv=None) -> None:
@@ -21,40 +54,65 @@ def main(argv=None) -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", action="append", default=[], metavar="LABEL=DIR",
                    help="a model directory and its row label (repeatable)")
-    p.add_argument("--episodes", type=int, default=8, help="episodes per family")
+    p.add_argument("--episodes", type=int, default=25, help="episodes per family (every row runs the same seeds)")
+    p.add_argument("--split", choices=list(harness.SEED_BASES), default="test",
+                   help="val seeds for choosing recipes, test seeds for the card")
     p.add_argument("--max-seconds", type=float, default=harness.DEFAULT_MAX_SECONDS)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--families")
     p.add_argument("--num-samples", type=int, default=0, help="also a sampled row per model with K candidates")
     p.add_argument("--temperature", type=float, default=1.0, help="temperature of the sampled rows")
     p.add_argument("--no-ablation", action="store_true", help="skip the no-post-tuning rows")
+    p.add_argument("--no-post-tuning-of", help="comma-separated labels whose no-post-tuning row runs (default: every model's)")
+    p.add_argument("--only", help="comma-separated row labels to run (the others are skipped)")
     p.add_argument("--server-bin")
     p.add_argument("--out", default="../out/closed-loop")
+    p.add_argument("--records", help="copy each finished row's episodes to DIR/<label>.jsonl")
+    p.add_argument("--resume", action="store_true", help="keep the episodes of a killed run")
     a = p.parse_args(argv)
 
-    common = ["--episodes", str(a.episodes), "--max-seconds", str(a.max_seconds), "--workers", str(a.workers),
-              "--out", a.out, "--quiet"] + (["--families", a.families] if a.families else [])
-    if a.server_bin:
-        common += ["--server-bin", a.server_bin]
-    runs = [["--planner", "expert"], ["--planner", "cv"]]
+    models = []
     for m in a.model:
         label, _, d = m.partition("=")
-        if not d:
+        if not label or not d:
             raise SystemExit(f"--model {m!r}: expected LABEL=DIR")
-        base = ["--planner", "dap", "--model-dir", d]
-        runs.append(base + ["--label", label])
-        if not a.no_ablation:
-            runs.append(base + ["--label", f"{label}-no-post-tuning", "--skip-post-tuning"])
-        if a.num_samples > 1:
-            runs.append(base + ["--label", f"{label}-k{a.num_samples}-t{a.temperature:g}",
-                                "--num-samples", str(a.num_samples), "--temperature", str(a.temperature)])
+        if not (Path(d) / "manifest.json").exists():
+            raise SystemExit(f"--model {m!r}: {d}/manifest.json does not exist")
+        models.append((label, d))
+    common = ["--episodes", str(a.episodes), "--split", a.split, "--max-seconds", str(a.max_seconds),
+              "--workers", str(a.workers), "--out", a.out, "--quiet"] + (["--families", a.families] if a.families else [])
+    common += ["--server-bin", a.server_bin] if a.server_bin else []
+    common += ["--resume"] if a.resume else []
+    only = set(a.only.split(",")) if a.only else None
+    npt = set(a.no_post_tuning_of.split(",")) if a.no_post_tuning_of else None
+    records = Path(a.records) if a.records else None
+    runs_path = records / "runs.json" if records else None
+    runs_log = json.loads(runs_path.read_text()) if runs_path and runs_path.exists() else {}
     labels = []
-    for r in runs:
-        args = harness.parser().parse_args(r + common)
+    for r in rows(models, a.no_ablation, npt, a.num_samples, a.temperature):
+        args = harness.parse(r + common)
+        label = args.label or {"cv": "constant-velocity", "lane-cv": "lane-constant-velocity"}.get(args.planner, args.planner)
+        if only is not None and label not in only:
+            continue
         s = harness.run(args)
         labels.append(s["label"])
         o = s["overall"]
         print(f"{s['label']}: PDMS {o['pdms']:.3f} over {o['episodes']} episodes ({s['wall_s']} s)", flush=True)
+        if records:
+            records.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(Path(a.out) / s["label"] / "episodes.jsonl", records / f"{s['label']}.jsonl")
+            prev = runs_log.get(s["label"], {})
+            runs_log[s["label"]] = {
+                "args": r, "planner": args.planner, "model_dir": args.model_dir, "skip_post_tuning": args.skip_post_tuning,
+                "model_info": s["model_info"], "episodes_per_family": a.episodes, "split": a.split,
+                "seed_base": args.seed_base, "max_seconds": a.max_seconds, "workers": a.workers,
+                # A resumed row adds the wall time of its earlier part.
+                "wall_s": round(s["wall_s"] + (prev.get("wall_s", 0.0) if a.resume else 0.0), 1),
+                "errors": s["errors"], "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "machine": {"cpus": os.cpu_count(), "cpu": platform.processor() or platform.machine(),
+                            "cpu_flags": cpu_flags()},
+            }
+            runs_path.write_text(json.dumps(runs_log, indent=2, sort_keys=True) + "\n")
     runs_by_label = {lb: table.load(Path(a.out) / lb) for lb in labels}
     md = table.table(runs_by_label)
     (Path(a.out) / "table.md").write_text(md)

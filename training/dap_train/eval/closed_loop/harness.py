@@ -8,8 +8,9 @@ episode with the PDMS-style metrics of docs/CLOSED_LOOP.md.
         --episodes 8 --out ../out/closed-loop [--skip-post-tuning]
     python -m dap_train.eval.closed_loop.table ../out/closed-loop/*/episodes.jsonl
 
-Results go to OUT/LABEL/episodes.jsonl (one JSON record per episode) and OUT/LABEL/summary.json
-(means per family and overall). EP needs the expert's progress on the same seed: it is read
+Results go to OUT/LABEL/episodes.jsonl (one JSON record per episode, appended as each episode
+ends, so that `--resume` runs only the episodes a killed run did not finish) and
+OUT/LABEL/summary.json (means per family and overall). EP needs the expert's progress on the same seed: it is read
 from --reference (an expert run's episodes.jsonl, default OUT/expert/episodes.jsonl when it
 exists) or else the expert is run on the seed in the same worker.
 """
@@ -27,8 +28,13 @@ from pathlib import Path
 from dap_train.config import RasterSpec
 from dap_train.data.scenarios import FAMILIES
 from dap_train.eval.closed_loop import metrics as M
+from dap_train.eval.closed_loop.planners import PLANNERS
 
-SEED_BASE = 30_000_000  # training data uses 0.., val 10 000 000.., test 20 000 000..
+# Closed-loop seeds: 30 000 000.. are scored for the model card only; recipes are chosen on the
+# val seeds 31 000 000.. (`--split val`). The data uses 0.. (train), 10 000 000.. (val) and
+# 20 000 000.. (test).
+SEED_BASES = {"test": 30_000_000, "val": 31_000_000}
+SEED_BASE = SEED_BASES["test"]
 DEFAULT_MAX_SECONDS = 30.0
 
 _W: dict = {}
@@ -104,6 +110,22 @@ def summarise(records: list[dict]) -> dict:
     return out
 
 
+RUN_KEYS = ("label", "planner", "model", "skip_post_tuning", "sampling", "seed_base", "max_seconds", "families",
+            "history_steps", "model_info")
+
+
+def _read_done(path: Path) -> list[dict]:
+    """The records of a killed run (a last line cut short is dropped)."""
+    out = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return out
+
+
 def run(args) -> dict:
     """Runs the episodes; with --model-dir, around a dap-server of its own."""
     if args.planner == "dap" and args.model_dir and not args.server:
@@ -120,7 +142,7 @@ def run(args) -> dict:
 
 def _run_all(args) -> dict:
     out_root = Path(args.out)
-    label = args.label or {"cv": "constant-velocity"}.get(args.planner, args.planner)
+    label = args.label or {"cv": "constant-velocity", "lane-cv": "lane-constant-velocity"}.get(args.planner, args.planner)
     out_dir = out_root / label
     out_dir.mkdir(parents=True, exist_ok=True)
     info = None
@@ -142,18 +164,45 @@ def _run_all(args) -> dict:
     wargs = {"planner": args.planner, "server": args.server, "label": label, "model": args.model or "",
              "skip_post_tuning": args.skip_post_tuning, "raster": raster, "history_steps": history,
              "max_seconds": args.max_seconds, "reference": reference, "sampling": sampling}
-    t0 = time.time()
+    # What makes two runs the same run: a resumed run must match the killed one.
+    this_run = {"label": label, "planner": args.planner, "model": args.model or "", "skip_post_tuning": args.skip_post_tuning,
+                "sampling": sampling or None, "seed_base": args.seed_base, "max_seconds": args.max_seconds,
+                "families": fams, "history_steps": history,
+                "model_info": {k: v for k, v in (info or {}).items() if k != "parameters"} or None}
+    ep_path, run_path = out_dir / "episodes.jsonl", out_dir / "run.json"
     records = []
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(args.workers, initializer=_init, initargs=(wargs,)) as pool:
-        for i, rec in enumerate(pool.imap_unordered(_run, jobs)):
-            records.append(rec)
-            if not args.quiet:
-                msg = rec.get("error") or (f"pdms {rec['pdms']:.3f} nc {rec['nc']:.1f} dac {rec['dac']:.0f} "
-                                           f"ttc {rec['ttc']:.0f} ep {rec['ep']:.2f} c {rec['c']:.0f} {rec['end']}")
-                print(f"[{i + 1}/{len(jobs)}] {label} {rec['family']} s{rec['seed']}: {msg}", file=sys.stderr, flush=True)
+    if args.resume and ep_path.exists():
+        before = json.loads(run_path.read_text()) if run_path.exists() else None
+        if before is not None and {k: before.get(k) for k in RUN_KEYS} != {k: this_run.get(k) for k in RUN_KEYS}:
+            diff = [k for k in RUN_KEYS if before.get(k) != this_run.get(k)]
+            raise SystemExit(f"{run_path}: --resume of a different run ({', '.join(diff)} differ); use another --out or --label")
+        records = [r for r in _read_done(ep_path) if r.get("end") != "error"]
+        done = {(r["family"], r["seed"]) for r in records}
+        jobs = [j for j in jobs if j not in done]
+    run_path.write_text(json.dumps(this_run, indent=2))
+    t0 = time.time()
+    with open(ep_path, "w") as f:
+        for r in records:
+            f.write(json.dumps(r, allow_nan=True) + "\n")
+    if jobs:
+        from tqdm import tqdm
+
+        ctx = mp.get_context("spawn")
+        bar = tqdm(total=len(jobs) + len(records), initial=len(records), desc=label, unit="ep", file=sys.stderr,
+                   mininterval=1.0 if sys.stderr.isatty() else 30.0, dynamic_ncols=True)
+        with ctx.Pool(min(args.workers, len(jobs)), initializer=_init, initargs=(wargs,)) as pool, open(ep_path, "a") as f:
+            for rec in pool.imap_unordered(_run, jobs):
+                records.append(rec)
+                f.write(json.dumps(rec, allow_nan=True) + "\n")
+                f.flush()
+                bar.update(1)
+                if not args.quiet:
+                    msg = rec.get("error") or (f"pdms {rec['pdms']:.3f} nc {rec['nc']:.1f} dac {rec['dac']:.0f} "
+                                               f"ttc {rec['ttc']:.0f} ep {rec['ep']:.2f} c {rec['c']:.0f} {rec['end']}")
+                    bar.write(f"{label} {rec['family']} s{rec['seed']}: {msg}", file=sys.stderr)
+        bar.close()
     records.sort(key=lambda r: (fams.index(r["family"]), r["seed"]))
-    with open(out_dir / "episodes.jsonl", "w") as f:
+    with open(ep_path, "w") as f:
         for r in records:
             f.write(json.dumps(r, allow_nan=True) + "\n")
     summary = summarise(records)
@@ -169,7 +218,7 @@ def _run_all(args) -> dict:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dap_train.eval.closed_loop.harness", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--planner", default="dap", choices=["dap", "expert", "cv", "rammer"])
+    p.add_argument("--planner", default="dap", choices=list(PLANNERS))
     p.add_argument("--server", help="HOST:PORT of a running dap-server (planner dap)")
     p.add_argument("--model-dir", help="instead of --server: start dap-server with this model directory for the run")
     p.add_argument("--server-bin", help="the dap-server binary for --model-dir (default <repo>/target/release/dap-server)")
@@ -182,18 +231,28 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--top-p", type=float, default=0.0)
     p.add_argument("--episodes", type=int, default=8, help="episodes per family")
     p.add_argument("--families", help="comma-separated subset of " + ",".join(FAMILIES))
-    p.add_argument("--seed-base", type=int, default=SEED_BASE)
+    p.add_argument("--split", choices=list(SEED_BASES), default="test",
+                   help="the seeds: val (31 000 000..) for choosing recipes, test (30 000 000..) for the card")
+    p.add_argument("--seed-base", type=int, help="overrides --split")
     p.add_argument("--max-seconds", type=float, default=DEFAULT_MAX_SECONDS,
                    help="cap on the closed-loop time of an episode (s); the scenario's own limit applies too")
     p.add_argument("--workers", type=int, default=2, help="simulator processes (they share the one server)")
     p.add_argument("--reference", help="an expert run's episodes.jsonl for EP (default OUT/expert/episodes.jsonl)")
     p.add_argument("--out", default="../out/closed-loop")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no line per episode (the progress bar stays)")
+    p.add_argument("--resume", action="store_true", help="keep the episodes OUT/LABEL/episodes.jsonl already holds")
     return p
 
 
-def main(argv=None) -> None:
+def parse(argv=None):
     args = parser().parse_args(argv)
+    if args.seed_base is None:
+        args.seed_base = SEED_BASES[args.split]
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
     s = run(args)
     o = s["overall"]
     fmt = lambda v: "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"

@@ -1,15 +1,17 @@
-"""PDMS-style closed-loop metrics (NAVSIM's PDM score adapted to highway-env episodes).
+"""PDMS-style closed-loop metrics: NAVSIM v1's PDM score (pdm_scorer.py,
+pdm_comfort_metrics.py) applied to highway-env episodes.
 
 Every function here is pure (numpy arrays in, numbers out) so that the definitions can be
-tested on hand-built trajectories; `docs/CLOSED_LOOP.md` states them and where they differ
-from NAVSIM.
+tested on hand-built trajectories; `docs/CLOSED_LOOP.md` states them and every departure from
+NAVSIM with its reason.
 
 Per episode, from the executed 10 Hz ego states:
-- NC: 1, or 0 after an at-fault collision with a vehicle (0.5 with a static obstacle);
+- NC: 1, or 0 after an at-fault collision with a vehicle (0.5 with a static obstacle); the
+  collision classes and the fault rule are NAVSIM's;
 - DAC: 1, or 0 once a corner of the ego's box leaves the drivable area;
-- TTC: 1, or 0 once the ego, moving, would overlap a road user ahead of it under a
-  constant-velocity projection of both at 0, 0.3, 0.6 or 0.9 s;
-- C: 1 if nuPlan's comfort bounds hold over the whole executed trajectory;
+- TTC: 1, or 0 once the ego's box, carried 0, 0.3, 0.6 or 0.9 s on along its plan, overlaps a
+  road user's box at that time, for a road user ahead of it (NAVSIM's rule);
+- C: 1 if NAVSIM's six comfort checks hold in every 4 s window of the executed trajectory;
 - EP: progress along the route relative to the expert's on the same seed, in [0, 1];
 - PDMS = NC · DAC · (5·TTC + 5·EP + 2·C) / 12.
 """
@@ -19,21 +21,28 @@ import math
 
 import numpy as np
 
-# nuPlan's comfort bounds (as NAVSIM uses them).
+# NAVSIM's comfort bounds (pdm_comfort_metrics.py; nuPlan's), open intervals.
 MAX_ABS_MAG_JERK = 8.37  # m/s^3
 MAX_ABS_LAT_ACCEL = 4.89  # m/s^2
 MAX_LON_ACCEL, MIN_LON_ACCEL = 2.40, -4.05  # m/s^2
 MAX_ABS_YAW_ACCEL = 1.93  # rad/s^2
 MAX_ABS_LON_JERK = 4.13  # m/s^3
 MAX_ABS_YAW_RATE = 0.95  # rad/s
-# Savitzky–Golay derivative filter of the comfort metrics (nuPlan: polynomial order 2).
-SG_WINDOW, SG_ORDER = 7, 2
+# NAVSIM scores a 4 s plan of 41 states at 10 Hz; comfort here scores every such window.
+COMFORT_WINDOW = 41
+COMFORT_MIN_STATES = 5  # the yaw acceleration's order-3 filter needs more than 4 samples
+# NAVSIM smooths the acceleration over 8 samples before the jerk's derivative; an odd window
+# here (see _odd): 7.
+ACC_SMOOTH_WINDOW = 7
 
-TTC_HORIZONS_S = (0.0, 0.3, 0.6, 0.9)
+# TTC: projections 0, 0.3, 0.6 and 0.9 s ahead (NAVSIM's np.arange(0, 10, 3) steps of 0.1 s).
+TTC_HORIZON_STEPS = (0, 3, 6, 9)
+TTC_STOPPED_SPEED = 5e-3  # m/s, NAVSIM's stopped_speed_threshold of the TTC check
+STOPPED_SPEED = 5e-2  # m/s, nuPlan's stopped threshold of the collision classes
+AHEAD_DEG, BEHIND_DEG = 30.0, 150.0  # nuPlan's is_agent_ahead / is_agent_behind tolerances
 # A box corner counts as on the drivable area within this distance of a lane (highway-env's
 # drivable area is the union of its lane tubes, with slivers missing where lanes join).
 DAC_MARGIN_M = 0.5
-STOPPED_SPEED = 5e-2  # m/s, nuPlan's stopped-speed threshold
 EP_MIN_PROGRESS_M = 5.0  # NAVSIM: below this reference progress EP is 1
 WEIGHTS = {"ttc": 5.0, "ep": 5.0, "c": 2.0}
 
@@ -120,119 +129,278 @@ def project_on_polyline(line: np.ndarray, pt, near_s: float | None = None, windo
 
 
 # ---------------------------------------------------------------------------------------------
-# Comfort
+# Lanes (NAVSIM's "ego in multiple lanes")
 
 
-def savgol_derivative(y: np.ndarray, dt: float, deriv: int, window: int = SG_WINDOW, order: int = SG_ORDER) -> np.ndarray:
-    """Savitzky–Golay derivative of a uniformly sampled signal: a least-squares polynomial of
-    `order` over `window` samples around each sample (the first/last window at the ends)."""
-    y = np.asarray(y, np.float64)
-    n = len(y)
-    if n < 2:
-        return np.zeros(n)
-    w = min(window if window % 2 else window - 1, n if n % 2 else n - 1)
-    order = min(order, w - 1)
-    if w < 2 or order < deriv:
-        return np.zeros(n)
-    half = w // 2
-    out = np.empty(n)
-    ts = (np.arange(w) - half) * dt
-    vander = np.vander(ts, order + 1, increasing=True)
-    pinv = np.linalg.pinv(vander)  # [order+1, w]
-    for i in range(n):
-        lo = min(max(i - half, 0), n - w)
-        coef = pinv @ y[lo:lo + w]
-        tau = (i - (lo + half)) * dt
-        # d^deriv/dt^deriv of sum c_k t^k at tau
-        val = 0.0
-        for k in range(deriv, order + 1):
-            val += coef[k] * math.factorial(k) / math.factorial(k - deriv) * tau ** (k - deriv)
-        out[i] = val
-    return out
+class LaneTubes:
+    """The lane tubes of raster.MapLayers with the lane each piece belongs to, so that a point
+    can be tested against one lane at a time (NAVSIM's lane and lane-connector polygons)."""
+
+    def __init__(self, centres: list, widths: list):
+        a, b, hw, la, j, jhw, jl = [], [], [], [], [], [], []
+        for i, (line, w) in enumerate(zip(centres, widths)):
+            line = np.asarray(line, np.float64)
+            if len(line) < 2:
+                continue
+            a.append(line[:-1]), b.append(line[1:]), hw.append(np.full(len(line) - 1, 0.5 * w))
+            la.append(np.full(len(line) - 1, i))
+            j.append(line[1:-1]), jhw.append(np.full(len(line) - 2, 0.5 * w)), jl.append(np.full(len(line) - 2, i))
+        cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)
+        self.n = len(centres)
+        self.a, self.b, self.hw, self.lane = cat(a, (0, 2)), cat(b, (0, 2)), cat(hw, (0,)), cat(la, (0,)).astype(int)
+        self.j, self.jhw, self.jlane = cat(j, (0, 2)), cat(jhw, (0,)), cat(jl, (0,)).astype(int)
+
+    def containment(self, pts: np.ndarray) -> np.ndarray:
+        """[P, n_lanes] bool: whether point p lies on lane l (a segment's span within the half
+        width, or within the half width of an interior vertex)."""
+        p = np.asarray(pts, np.float64).reshape(-1, 2)
+        out = np.zeros((len(p), self.n), bool)
+        if len(self.a):
+            v = self.b - self.a
+            ll = np.maximum((v * v).sum(1), 1e-12)
+            d = p[:, None, :] - self.a[None]
+            t = (d * v[None]).sum(-1) / ll
+            perp = np.abs(d[..., 0] * v[None, :, 1] - d[..., 1] * v[None, :, 0]) / np.sqrt(ll)
+            hit = (t >= 0) & (t <= 1) & (perp <= self.hw[None])
+            for k in range(len(p)):
+                out[k, self.lane[hit[k]]] = True
+        if len(self.j):
+            hit = np.hypot(p[:, None, 0] - self.j[None, :, 0], p[:, None, 1] - self.j[None, :, 1]) <= self.jhw[None]
+            for k in range(len(p)):
+                out[k, self.jlane[hit[k]]] = True
+        return out
 
 
-def comfort(dt: float, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, speed: np.ndarray) -> tuple[float, dict]:
-    """C ∈ {0, 1} over a trajectory sampled every dt, and the extreme values (nuPlan's six
-    checks: longitudinal acceleration range, |lateral acceleration|, |jerk|, |longitudinal
-    jerk|, |yaw rate|, |yaw acceleration|)."""
-    yaw_u = np.unwrap(np.asarray(yaw, np.float64))
-    v = np.asarray(speed, np.float64)
-    if len(v) < 3:
-        return 1.0, {}
-    lon_acc = savgol_derivative(v, dt, 1)
-    yaw_rate = savgol_derivative(yaw_u, dt, 1)
-    yaw_acc = savgol_derivative(yaw_u, dt, 2)
-    lat_acc = v * yaw_rate
-    lon_jerk = savgol_derivative(lon_acc, dt, 1)
-    lat_jerk = savgol_derivative(lat_acc, dt, 1)
-    jerk = np.hypot(lon_jerk, lat_jerk)
-    ext = {"lon_acc_max": float(lon_acc.max()), "lon_acc_min": float(lon_acc.min()),
-           "lat_acc_abs": float(np.abs(lat_acc).max()), "jerk_abs": float(jerk.max()),
-           "lon_jerk_abs": float(np.abs(lon_jerk).max()), "yaw_rate_abs": float(np.abs(yaw_rate).max()),
-           "yaw_acc_abs": float(np.abs(yaw_acc).max())}
-    ok = (MIN_LON_ACCEL <= ext["lon_acc_min"] and ext["lon_acc_max"] <= MAX_LON_ACCEL
-          and ext["lat_acc_abs"] <= MAX_ABS_LAT_ACCEL and ext["jerk_abs"] <= MAX_ABS_MAG_JERK
-          and ext["lon_jerk_abs"] <= MAX_ABS_LON_JERK and ext["yaw_rate_abs"] <= MAX_ABS_YAW_RATE
-          and ext["yaw_acc_abs"] <= MAX_ABS_YAW_ACCEL)
-    return float(ok), ext
+def in_multiple_lanes(corner_lanes: np.ndarray) -> bool:
+    """NAVSIM: more than one lane holds a corner of the ego's box, and no lane holds all four.
+    `corner_lanes` is LaneTubes.containment of the four corners."""
+    c = np.asarray(corner_lanes, bool)
+    return bool((c.any(0).sum() > 1) and not c.all(0).any())
 
 
 # ---------------------------------------------------------------------------------------------
-# Time to collision and collisions
+# Comfort (NAVSIM v1, pdm_comfort_metrics.py)
 
 
-def ttc_violation(ego: np.ndarray, ego_speed: float, others: np.ndarray, horizons=TTC_HORIZONS_S) -> bool:
-    """ego: (x, y, yaw, length, width); others: [N, 6] (x, y, yaw, length, width, speed). Both
-    move on at constant velocity along their headings; a violation is an overlap at one of
-    the horizons with a road user whose centre is ahead of the ego's centre, while the ego
-    moves (NAVSIM ignores collisions from behind and when the ego is stopped)."""
-    if ego_speed <= STOPPED_SPEED or len(others) == 0:
-        return False
-    o = np.asarray(others, np.float64).reshape(-1, 6)
-    ex, ey, eyaw = float(ego[0]), float(ego[1]), float(ego[2])
-    hx, hy = math.cos(eyaw), math.sin(eyaw)
-    ahead = (o[:, 0] - ex) * hx + (o[:, 1] - ey) * hy > 0.0
-    near = np.hypot(o[:, 0] - ex, o[:, 1] - ey) < 10.0 + (ego_speed + o[:, 5]) * max(horizons) + float(ego[3])
-    o = o[ahead & near]
-    if len(o) == 0:
-        return False
-    for h in horizons:
-        e = np.array([ex + hx * ego_speed * h, ey + hy * ego_speed * h, eyaw, ego[3], ego[4]])
-        b = o[:, :5].copy()
-        b[:, 0] += np.cos(o[:, 2]) * o[:, 5] * h
-        b[:, 1] += np.sin(o[:, 2]) * o[:, 5] * h
-        if boxes_overlap(e, b).any():
-            return True
-    return False
+def _savgol(y: np.ndarray, window: int, order: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
+    from scipy.signal import savgol_filter
+
+    return savgol_filter(np.asarray(y, np.float64), window_length=window, polyorder=order, deriv=deriv, delta=delta)
+
+
+def _odd(w: int) -> int:
+    """An odd window (scipy centres an even one half a sample off in the interior but not in its
+    edge fits, which puts a step into any ramp)."""
+    return w if w % 2 else w - 1
+
+
+def comfort_signals(dt: float, lon_acc: np.ndarray, lat_acc: np.ndarray, yaw: np.ndarray) -> dict:
+    """NAVSIM's six smoothed comfort signals of one trajectory sampled every dt (NAVSIM scores its
+    4 s plans, 41 states): longitudinal and lateral acceleration smoothed by a Savitzky–Golay
+    filter of order 2 over the whole trajectory; jerk (of the acceleration's magnitude) and
+    longitudinal jerk as the order-2 Savitzky–Golay derivative over the whole trajectory of the
+    acceleration smoothed over ACC_SMOOTH_WINDOW samples; yaw rate and yaw acceleration as
+    Savitzky–Golay derivatives of the unwrapped heading over 5 samples (orders 2 and 3). Values
+    rounded to 1e-8 as NAVSIM does. Windows are odd (_odd)."""
+    ax, ay = np.asarray(lon_acc, np.float64), np.asarray(lat_acc, np.float64)
+    n = _odd(len(ax))
+    ax, ay, yaw = ax[-n:], ay[-n:], np.asarray(yaw, np.float64)[-n:]
+    yaw_u = np.unwrap(yaw)
+    r = lambda v: np.round(v, 8)
+    ws = min(ACC_SMOOTH_WINDOW, n)
+    w5 = min(5, n)
+    return {
+        "lon_acc": r(_savgol(ax, n, 2)),
+        "lat_acc": r(_savgol(ay, n, 2)),
+        "jerk": r(_savgol(r(_savgol(np.hypot(ax, ay), ws, 2)), n, 2, deriv=1, delta=dt)),
+        "lon_jerk": r(_savgol(r(_savgol(ax, ws, 2)), n, 2, deriv=1, delta=dt)),
+        "yaw_rate": r(_savgol(yaw_u, w5, 2, deriv=1, delta=dt)),
+        "yaw_acc": r(_savgol(yaw_u, w5, 3, deriv=2, delta=dt)),
+    }
+
+
+# Each signal's open interval (NAVSIM's _within_bound is strict on both sides).
+COMFORT_BOUNDS = {"lon_acc": (MIN_LON_ACCEL, MAX_LON_ACCEL), "lat_acc": (-MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL),
+                  "jerk": (-MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK), "lon_jerk": (-MAX_ABS_LON_JERK, MAX_ABS_LON_JERK),
+                  "yaw_rate": (-MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE), "yaw_acc": (-MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL)}
+
+
+def comfort_checks(dt: float, lon_acc, lat_acc, yaw) -> dict:
+    """{signal: within its bounds over the whole trajectory} for NAVSIM's six checks."""
+    sig = comfort_signals(dt, lon_acc, lat_acc, yaw)
+    return {k: bool(((v > COMFORT_BOUNDS[k][0]) & (v < COMFORT_BOUNDS[k][1])).all()) for k, v in sig.items()}
+
+
+def executed_accelerations(dt: float, speed: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Longitudinal acceleration (the forward difference of the speed: what highway-env's Euler
+    step applied) and lateral acceleration v·ψ̇ (ψ̇ the forward difference of the unwrapped
+    heading) of executed states; the last sample repeats the one before."""
+    v = np.asarray(speed, np.float64)
+    yaw_u = np.unwrap(np.asarray(yaw, np.float64))
+    if len(v) < 2:
+        return np.zeros(len(v)), np.zeros(len(v))
+    ax = np.append(np.diff(v) / dt, (v[-1] - v[-2]) / dt)
+    yr = np.append(np.diff(yaw_u) / dt, (yaw_u[-1] - yaw_u[-2]) / dt)
+    return ax, v * yr
+
+
+def comfort_windows(n: int, tick_every: int, window: int = COMFORT_WINDOW) -> list[tuple[int, int]]:
+    """The [start, end) windows of an n-state episode that comfort scores: one of `window`
+    states from every replanning tick that has a whole window ahead, and the last `window`
+    states (all of them when the episode is shorter)."""
+    if n <= window:
+        return [(0, n)]
+    out = [(k, k + window) for k in range(0, n - window + 1, tick_every)]
+    if out[-1][1] != n:
+        out.append((n - window, n))
+    return out
+
+
+def comfort(dt: float, speed: np.ndarray, yaw: np.ndarray, tick_every: int = 5) -> tuple[float, dict]:
+    """C ∈ {0, 1} of an executed trajectory: NAVSIM's six checks hold in every 4 s window
+    (comfort_windows), and per check the number of windows that failed it. An episode of fewer
+    than COMFORT_MIN_STATES states is not judged (C = 1)."""
+    v, yaw = np.asarray(speed, np.float64), np.asarray(yaw, np.float64)
+    fails = {k: 0 for k in COMFORT_BOUNDS}
+    if len(v) < COMFORT_MIN_STATES:
+        return 1.0, {"windows": 0, "failed": fails}
+    ax, ay = executed_accelerations(dt, v, yaw)
+    wins = comfort_windows(len(v), tick_every)
+    for lo, hi in wins:
+        for k, ok in comfort_checks(dt, ax[lo:hi], ay[lo:hi], yaw[lo:hi]).items():
+            fails[k] += int(not ok)
+    return float(not any(fails.values())), {"windows": len(wins), "failed": fails}
+
+
+# ---------------------------------------------------------------------------------------------
+# Polygons, headings
+
+
+def convex_overlap(p: np.ndarray, q: np.ndarray) -> bool:
+    """Separating-axis test of two convex polygons (or a polygon and a segment) given by their
+    vertices in order [k, 2]; touching counts as overlapping (shapely's `intersects`)."""
+    p, q = np.asarray(p, np.float64), np.asarray(q, np.float64)
+    for poly in (p, q):
+        m = len(poly)
+        for i in range(m if m > 2 else 1):
+            e = poly[(i + 1) % m] - poly[i]
+            ax = np.array([-e[1], e[0]])
+            if not ax.any():
+                continue
+            a, b = p @ ax, q @ ax
+            if a.max() < b.min() or b.max() < a.min():
+                return False
+    return True
+
+
+def relative_angle(ego_pose, point) -> float:
+    """Angle between the ego's heading and the direction from the ego to the point (rad, in
+    [0, π]); 0 where they coincide."""
+    d = np.asarray(point[:2], np.float64) - np.asarray(ego_pose[:2], np.float64)
+    n = math.hypot(d[0], d[1])
+    if n < 1e-9:
+        return 0.0
+    c = (d[0] * math.cos(ego_pose[2]) + d[1] * math.sin(ego_pose[2])) / n
+    return math.acos(max(-1.0, min(1.0, c)))
+
+
+def is_agent_ahead(ego_pose, point) -> bool:
+    return relative_angle(ego_pose, point) < math.radians(AHEAD_DEG)
+
+
+def is_agent_behind(ego_pose, point) -> bool:
+    return relative_angle(ego_pose, point) > math.radians(BEHIND_DEG)
+
+
+# ---------------------------------------------------------------------------------------------
+# Time to collision (NAVSIM v1, PDMScorer._calculate_ttc)
+
+
+def pose_along_plan(actual, plan_t: np.ndarray, plan_pose: np.ndarray, tau: float, h: float) -> np.ndarray:
+    """The ego's pose h seconds on along its plan: the plan's motion from its time tau to tau + h
+    (poses [T, 3] at times plan_t, world frame, interpolated), applied from the actual pose."""
+    tt = np.asarray(plan_t, np.float64)
+    pp = np.asarray(plan_pose, np.float64)
+    yaw_u = np.unwrap(pp[:, 2])
+
+    def at(s):
+        s = float(np.clip(s, tt[0], tt[-1]))
+        return np.array([np.interp(s, tt, pp[:, 0]), np.interp(s, tt, pp[:, 1]), np.interp(s, tt, yaw_u)])
+
+    a, b = at(tau), at(tau + h)
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    lx, ly = c * dx + s * dy, -s * dx + c * dy  # the plan's displacement in its frame at tau
+    x, y, yaw = float(actual[0]), float(actual[1]), float(actual[2])
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([x + c * lx - s * ly, y + s * lx + c * ly, yaw + (b[2] - a[2])])
+
+
+def ttc_score(ego: np.ndarray, ego_speed: np.ndarray, ego_future: np.ndarray, others: list,
+              multi_or_off: np.ndarray, size: tuple[float, float], horizon_steps=TTC_HORIZON_STEPS) -> tuple[float, int | None]:
+    """TTC ∈ {0, 1} and the first step of a violation.
+
+    ego [K, 3] the executed poses; ego_speed [K]; ego_future [K, len(horizon_steps), 3] the ego's
+    pose each horizon on along its plan (pose_along_plan); others: per step an [N, 6] array (id,
+    x, y, yaw, length, width) of the road users' actual boxes; multi_or_off [K] whether the ego is
+    in multiple lanes or off the drivable area. As NAVSIM: at step k, with the ego moving (speed
+    ≥ 5e-3 m/s), its box at horizon h overlapping a road user's box at step k + h is a violation
+    when the road user is ahead of the ego (within 30° of its heading) or, with the ego in
+    multiple lanes or off the drivable area, not behind it (beyond 150°); a road user whose overlap
+    is not a violation is ignored from then on. Past the last step, the road users keep their
+    last boxes."""
+    K = len(ego)
+    ignored: set = set()
+    for k in range(K):
+        if ego_speed[k] < TTC_STOPPED_SPEED:
+            continue
+        for hi, h in enumerate(horizon_steps):
+            o = others[min(k + h, K - 1)]
+            if len(o) == 0:
+                continue
+            e = ego_future[k, hi]
+            eb = box_corners(e[0], e[1], e[2], size[0], size[1])
+            near = np.hypot(o[:, 1] - e[0], o[:, 2] - e[1]) < 0.5 * (size[0] + np.hypot(o[:, 4], o[:, 5])) + 1.0
+            for row in o[near]:
+                tid = int(row[0])
+                if tid in ignored:
+                    continue
+                if not convex_overlap(eb, box_corners(row[1], row[2], row[3], row[4], row[5])):
+                    continue
+                if is_agent_ahead(ego[k], row[1:3]) or (multi_or_off[k] and not is_agent_behind(ego[k], row[1:3])):
+                    return 0.0, k
+                ignored.add(tid)
+    return 1.0, None
+
+
+# ---------------------------------------------------------------------------------------------
+# Collisions (NAVSIM v1, get_collision_type and PDMScorer._calculate_no_at_fault_collision)
 
 
 def collision_type(ego: np.ndarray, ego_speed: float, other: np.ndarray, other_speed: float) -> str:
-    """nuPlan's collision classes: stopped_ego, stopped_track, active_rear (the other is behind
-    the ego), active_front (the ego's front edge touches the other), else active_lateral."""
+    """ego (x, y, yaw, length, width), other the same: stopped_ego (ego ≤ 0.05 m/s),
+    stopped_track (the other ≤ 0.05 m/s), active_rear (the other's centre more than 150° off the
+    ego's heading), active_front (the ego's front edge touches the other's box), else
+    active_lateral."""
     if ego_speed <= STOPPED_SPEED:
         return "stopped_ego"
     if other_speed <= STOPPED_SPEED:
         return "stopped_track"
-    ex, ey, eyaw = float(ego[0]), float(ego[1]), float(ego[2])
-    hx, hy = math.cos(eyaw), math.sin(eyaw)
-    if (other[0] - ex) * hx + (other[1] - ey) * hy < 0.0:
+    if is_agent_behind(ego[:3], other[:2]):
         return "active_rear"
-    # The front edge as a thin box: the front 10% of the ego.
-    fl = 0.1 * float(ego[4])
-    front = np.array([ex + hx * (ego[3] / 2 - fl / 2), ey + hy * (ego[3] / 2 - fl / 2), eyaw, fl, ego[4]])
-    if boxes_overlap(front, np.asarray(other[:5])[None]).any():
+    corners = box_corners(*ego[:5])
+    front_edge = corners[[0, 3]]
+    if convex_overlap(front_edge, box_corners(*np.asarray(other[:5], np.float64))):
         return "active_front"
     return "active_lateral"
 
 
-def at_fault(kind: str, ego_in_one_lane: bool) -> bool:
-    """nuPlan: the ego is at fault when it hits a stopped road user, hits one with its front, or
-    collides sideways while not in a single lane (changing lanes, cutting a corner)."""
+def at_fault(kind: str, multi_or_off: bool) -> bool:
+    """NAVSIM: at fault when the ego hits a stopped road user, hits one with its front edge, or
+    collides sideways while in multiple lanes or off the drivable area."""
     if kind in ("stopped_track", "active_front"):
         return True
-    if kind == "active_lateral":
-        return not ego_in_one_lane
-    return False
+    return kind == "active_lateral" and bool(multi_or_off)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,8 +1,11 @@
-"""The planners the closed-loop harness compares: the IDM/MOBIL expert that generated the data,
-constant velocity, DAP through the gRPC server (one PlanStream session per episode), and a
-scripted planner that drives into the nearest vehicle ahead (for the tests)."""
+"""The planners the closed-loop harness compares: the IDM/MOBIL expert that generated the data
+(driving natively, or its own 4 s plan tracked like any other plan), constant velocity (straight
+ahead, or along the current lane's centre line), DAP through the gRPC server (one PlanStream
+session per episode), and a scripted planner that drives into the nearest vehicle ahead (for the
+tests)."""
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 import queue
@@ -12,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dap_train.data.world import pose_of
+from dap_train.data.world import mirror_xy, pose_of, wrap
 from dap_train.eval.closed_loop.sim import Observation, Plan, Planner
 
 ROOT = Path(__file__).resolve().parents[4]  # the repository: training/dap_train/eval/closed_loop/planners.py
@@ -39,6 +42,115 @@ class ConstantVelocity(Planner):
         v = float(obs.ego_history[-1, 3])
         xyyaw = np.stack([v * self.t, np.zeros_like(self.t), np.zeros_like(self.t)], 1)
         return Plan(self.t, xyyaw, np.full_like(self.t, v))
+
+
+def to_ego_frame(pose0, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """World-frame points [T, 2] and headings [T] → [T, 3] (x, y, yaw) in the ego frame of pose0."""
+    x0, y0, yaw0 = pose0
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    d = np.asarray(xy, np.float64) - [x0, y0]
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap(np.asarray(yaw) - yaw0)], 1)
+
+
+class LaneConstantVelocity(Planner):
+    """At the current speed along the centre line of the lane the ego is on, and on along the
+    lanes of its route where that lane ends (straight on past the end of the road)."""
+
+    label = "lane-constant-velocity"
+
+    def __init__(self, horizon_steps: int = HORIZON_STEPS, step_s: float = STEP_S):
+        self.t = step_s * np.arange(1, horizon_steps + 1)
+
+    def plan(self, obs: Observation) -> Plan:
+        ego, net = obs.world.ego, obs.world.road.network
+        v = float(obs.ego_history[-1, 3])
+        index = ego.lane_index
+        lane = net.get_lane(index)
+        s0 = float(lane.local_coordinates(ego.position)[0])
+        # The lanes ahead: the route's, or else the lane's first successor (deterministic).
+        chain = [(index, lane)]
+        total = lane.length - s0
+        while total < v * self.t[-1] + 1.0 and len(chain) < 16:
+            try:
+                nxt = net.next_lane(chain[-1][0], route=list(ego.route or []), position=ego.position,
+                                    np_random=np.random.RandomState(0))
+            except (KeyError, ValueError, IndexError):
+                break
+            if nxt == chain[-1][0] or nxt[:2] not in {(a, b) for a in net.graph for b in net.graph[a]}:
+                break
+            chain.append((nxt, net.get_lane(nxt)))
+            total += chain[-1][1].length
+        xy, yaw = [], []
+        for d in v * self.t:
+            s, k = s0 + d, 0
+            while k + 1 < len(chain) and s > chain[k][1].length:
+                s -= chain[k][1].length
+                k += 1
+            ln = chain[k][1]
+            if s <= ln.length:
+                p, h = ln.position(s, 0.0), ln.heading_at(s)
+            else:  # past the end of the road: straight on
+                end, h = ln.position(ln.length, 0.0), ln.heading_at(ln.length)
+                p = end + (s - ln.length) * np.array([math.cos(h), math.sin(h)])
+            xy.append(mirror_xy(p))
+            yaw.append(wrap(-h))
+        xyyaw = to_ego_frame(obs.ego_history[-1, :3], np.array(xy), np.array(yaw))
+        return Plan(self.t, xyyaw, np.full_like(self.t, v))
+
+
+class TrackedExpert(Planner):
+    """The expert's own plan, tracked: at each tick a copy of the road near the ego (the network
+    shared, the vehicles within NEAR_M copied) is stepped 4 s on at 10 Hz with the ego driven by
+    highway-env's IDM/MOBIL, as the native expert drives, and the ego's poses every 0.5 s are the
+    plan. The expert's lane decision carries over from one tick to the next: each copy starts
+    with the target lane (and MOBIL's timer) that the previous copy had reached at the next tick."""
+
+    label = "expert-tracked"
+    NEAR_M = 120.0  # farther road users cannot reach the ego within the 4 s of a plan
+
+    def __init__(self, horizon_steps: int = HORIZON_STEPS, step_s: float = STEP_S, sim_hz: int = 10):
+        self.t = step_s * np.arange(1, horizon_steps + 1)
+        self.per_step = int(round(step_s * sim_hz))
+        self.dt = 1.0 / sim_hz
+        self._carry = None
+
+    def begin(self, episode_id: str) -> None:
+        self._carry = None
+
+    def plan(self, obs: Observation) -> Plan:
+        road, ego = obs.world.road, obs.world.ego
+        vehicles, objects = road.vehicles, road.objects
+        near = lambda v: v is ego or float(np.hypot(*(v.position - ego.position))) < self.NEAR_M
+        memo = {id(road.network): road.network}
+        try:
+            road.vehicles, road.objects = [v for v in vehicles if near(v)], [o for o in objects if near(o)]
+            road2 = copy.deepcopy(road, memo)
+        finally:
+            road.vehicles, road.objects = vehicles, objects
+        ego2 = memo[id(ego)]
+        # The tracked ego's act is the tracker's (an instance attribute): the copy drives as the expert.
+        ego2.__dict__.pop("act", None)
+        target, timer = self._carry or (ego2.lane_index, getattr(ego2, "timer", 0.0))
+        try:
+            road2.network.get_lane(target)
+            near_target = abs(road2.network.get_lane(target).local_coordinates(ego2.position)[1]) < 6.0
+        except (KeyError, IndexError, ValueError):
+            near_target = False
+        ego2.target_lane_index = target if near_target else ego2.lane_index
+        ego2.timer = timer
+        xy, yaw, speed = [], [], []
+        for i in range(len(self.t)):
+            for _ in range(self.per_step):
+                road2.act()
+                road2.step(self.dt)
+            if i == 0:
+                self._carry = (ego2.target_lane_index, getattr(ego2, "timer", 0.0))
+            x, y, h = pose_of(ego2)
+            xy.append((x, y))
+            yaw.append(h)
+            speed.append(max(float(ego2.speed), 0.0))
+        xyyaw = to_ego_frame(obs.ego_history[-1, :3], np.array(xy), np.array(yaw))
+        return Plan(self.t, xyyaw, np.array(speed))
 
 
 class Rammer(Planner):
@@ -251,12 +363,19 @@ class DapServer(Planner):
         self.channel.close()
 
 
+PLANNERS = ("expert", "expert-tracked", "cv", "lane-cv", "dap", "rammer")
+
+
 def make_planner(kind: str, server: str | None = None, label: str | None = None, model: str = "",
                  skip_post_tuning: bool = False, **sampling) -> Planner:
     if kind == "expert":
         p = Expert()
+    elif kind == "expert-tracked":
+        p = TrackedExpert()
     elif kind in ("cv", "constant-velocity"):
         p = ConstantVelocity()
+    elif kind in ("lane-cv", "lane-constant-velocity"):
+        p = LaneConstantVelocity()
     elif kind == "rammer":
         p = Rammer()
     elif kind == "dap":
@@ -264,7 +383,7 @@ def make_planner(kind: str, server: str | None = None, label: str | None = None,
             raise ValueError("the dap planner needs --server HOST:PORT")
         p = DapServer(server, label=label or "dap", model=model, skip_post_tuning=skip_post_tuning, **sampling)
     else:
-        raise ValueError(f"unknown planner {kind!r}: expert, cv, dap or rammer")
+        raise ValueError(f"unknown planner {kind!r}: {', '.join(PLANNERS)}")
     if label:
         p.label = label
     return p

@@ -189,6 +189,52 @@ class Tracker:
 
 
 # ---------------------------------------------------------------------------------------------
+# Plans in the world frame (for TTC)
+
+
+def plan_world_poses(pose0, plan: Plan) -> np.ndarray:
+    """[T + 1, 3] world poses of a plan made at pose0: pose0 itself, then the planned poses."""
+    x0, y0, yaw0 = pose0
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    px = x0 + c * plan.xyyaw[:, 0] - s * plan.xyyaw[:, 1]
+    py = y0 + s * plan.xyyaw[:, 0] + c * plan.xyyaw[:, 1]
+    return np.concatenate([[[x0, y0, yaw0]], np.stack([px, py, yaw0 + plan.xyyaw[:, 2]], 1)])
+
+
+def plan_at(plans: list, t: float) -> int:
+    """Index of the plan in force at time t (the latest made at or before t), -1 before the first."""
+    k = -1
+    for i, (t0, _, _) in enumerate(plans):
+        if t0 <= t + 1e-9:
+            k = i
+    return k
+
+
+def ego_future(st: np.ndarray, plans: list, in_force: list, dt: float,
+               horizon_steps=M.TTC_HORIZON_STEPS) -> np.ndarray:
+    """[K, H, 3] the ego's pose each TTC horizon on from each executed state [K, 6] (t, x, y, yaw,
+    speed, acc): along the plan in force (M.pose_along_plan); without a plan (the native expert),
+    its own executed future, carried on at its last speed and heading past the episode's end."""
+    K = len(st)
+    out = np.zeros((K, len(horizon_steps), 3))
+    for k in range(K):
+        for hi, h in enumerate(horizon_steps):
+            i = in_force[k]
+            if i >= 0:
+                t0, times, poses = plans[i]
+                out[k, hi] = M.pose_along_plan(st[k, 1:4], times, poses, st[k, 0] - t0, h * dt)
+            else:
+                j = k + h
+                if j < K:
+                    out[k, hi] = st[j, 1:4]
+                else:
+                    x, y, yaw, v = st[-1, 1], st[-1, 2], st[-1, 3], st[-1, 4]
+                    d = v * (j - K + 1) * dt
+                    out[k, hi] = (x + d * math.cos(yaw), y + d * math.sin(yaw), yaw)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
 # Episode
 
 
@@ -198,12 +244,6 @@ class World:
     road: object
     ego: object
     layers: MapLayers
-
-
-def ego_in_one_lane(ego) -> bool:
-    lane = ego.lane
-    s, lat = lane.local_coordinates(ego.position)
-    return abs(lat) <= max(float(lane.width_at(s)) - float(ego.WIDTH), 0.0) / 2.0 + 0.1
 
 
 def _other_of_collision(road, ego, dt: float):
@@ -237,6 +277,7 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
     road, ego = ep.env.road, ep.ego
     lanes = extract_lanes(road.network)
     layers = MapLayers([ln.centre for ln in lanes], [ln.width for ln in lanes], painted_lines(lanes))
+    tubes = M.LaneTubes([ln.centre for ln in lanes], [ln.width for ln in lanes])
     world = World(ep, road, ego, layers)
     ego_box = (float(ego.LENGTH), float(ego.WIDTH))
     per_log = SIM_HZ // LOG_HZ
@@ -260,7 +301,8 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
     rasters: list[np.ndarray] = []
     route = None
     states = []  # [t, x, y, yaw, speed, accel] from the takeover on
-    corners_ok, ttc_bad = [], []
+    corners_ok, multi_or_off, others_at = [], [], []
+    plans = []  # (t0, times, world poses) of each plan
     progress_s = []
     latencies = []
     frames = []
@@ -292,9 +334,10 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
                 corners = M.box_corners(x, y, yaw, ego_box[0], ego_box[1])
                 lay = (layers.tube_a, layers.tube_b, layers.tube_hw, layers.joint, layers.joint_hw)
                 corners_ok.append(bool(M.points_on_drivable(corners, *lay, margin=M.DAC_MARGIN_M).all()))
+                multi_or_off.append(not corners_ok[-1] or M.in_multiple_lanes(tubes.containment(corners)))
                 centre_on = bool(M.points_on_drivable(np.array([[x, y]]), *lay)[0])
                 others = snapshot(road, ego, counter)
-                ttc_bad.append(M.ttc_violation(np.array([x, y, yaw, ego_box[0], ego_box[1]]), spd, others[:, 2:8]))
+                others_at.append(others[:, [0, 2, 3, 4, 5, 6]])
                 progress_s.append(M.project_on_polyline(route, (x, y), progress_s[-1] if progress_s else None))
                 if ego.crashed:
                     other = _other_of_collision(road, ego, dt)
@@ -306,7 +349,7 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
                         okind = "obstacle" if isinstance(other, Obstacle) else "vehicle"
                     else:
                         kind, okind = "active_front", "unknown"
-                    fault = M.at_fault(kind, ego_in_one_lane(ego))
+                    fault = M.at_fault(kind, multi_or_off[-1])
                     collision = {"t": round(t, 2), "kind": kind, "other": okind, "at_fault": fault}
                     end = "collision"
                     break
@@ -326,6 +369,7 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
                     p = planner.plan(obs)
                     latencies.append(time.perf_counter() - t_req)
                     tracker.set_plan(t, (x, y, yaw), spd, p)
+                    plans.append((t, tracker.times, plan_world_poses((x, y, yaw), p)))
                     if record_frames:
                         frames.append({"t": round(t, 2), "ego": [x, y, yaw, spd], "plan": tracker.path.tolist(),
                                        "raster": rasters[-1] if rasters else None, "extra": p.extra})
@@ -347,8 +391,9 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
     if collision and collision["at_fault"]:
         nc = 0.5 if collision["other"] == "obstacle" else 0.0
     dac = M.drivable_compliance(corners_ok) if end != "off_road" else 0.0
-    ttc = 0.0 if any(ttc_bad) else 1.0
-    c, ext = M.comfort(dt, st[:, 1], st[:, 2], st[:, 3], st[:, 4])
+    future = ego_future(st, plans, [plan_at(plans, t) for t in st[:, 0]], dt)
+    ttc, ttc_step = M.ttc_score(st[:, 1:4], st[:, 4], future, others_at, np.array(multi_or_off), ego_box)
+    c, ext = M.comfort(dt, st[:, 4], st[:, 3], tick_every=per_log)
     ref = progress if planner.native and reference_progress_m is None else reference_progress_m
     ep_score = M.ego_progress(progress, ref)
     completed = end == "finished" or (end == "time_limit" and family == "highway")
@@ -358,6 +403,7 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
         "collision": float(collision is not None), "at_fault_collision": float(bool(collision and collision["at_fault"])),
         "collision_detail": collision,
         "nc": nc, "dac": dac, "ttc": ttc, "c": c, "comfort": ext,
+        "ttc_t": None if ttc_step is None else round(float(st[ttc_step, 0]), 2),
         "progress_m": round(progress, 3), "reference_progress_m": None if ref is None else round(float(ref), 3),
         "ep": ep_score, "pdms": M.pdms(nc, dac, ttc, ep_score, c) if math.isfinite(ep_score) else float("nan"),
         "completed": float(completed), "mean_speed": float(st[:, 4].mean()) if len(st) else 0.0,

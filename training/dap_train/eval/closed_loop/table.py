@@ -1,9 +1,12 @@
-"""Markdown comparison table from saved closed-loop results: one row per planner/model label.
+"""Markdown tables of closed-loop results with 95% bootstrap intervals (stats.py): one row per
+planner/model label, on the (family, seed) episodes every row has.
 
-    python -m dap_train.eval.closed_loop.table ../out/closed-loop/*/episodes.jsonl [--out table.md] [--all-seeds]
+    python -m dap_train.eval.closed_loop.table ../out/closed-loop/*/episodes.jsonl [--out table.md] \\
+        [--baseline expert --baseline dap-small-bc]
 
-Each argument is an episodes.jsonl (or a folder holding one). By default only the (family,
-seed) pairs present in every file are scored, so that every row is on the same episodes.
+Each argument is an episodes.jsonl (or a folder holding one, or a <label>.jsonl of committed
+records). Only the (family, seed) pairs present in every file are scored, so that every row and
+every paired difference is on the same episodes.
 """
 from __future__ import annotations
 
@@ -12,12 +15,17 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from dap_train.data.scenarios import FAMILIES
-from dap_train.eval.closed_loop import metrics as M
+from dap_train.eval.closed_loop import stats
 
 COLUMNS = [("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("EP", "ep"), ("C", "c"),
-           ("collision rate", "collision"), ("at-fault rate", "at_fault_collision"),
-           ("route completion", "completed"), ("mean speed (m/s)", "mean_speed")]
+           ("collision rate", "collision"), ("at-fault rate", "at_fault_collision"), ("route completion", "completed"),
+           ("mean speed (m/s)", "mean_speed")]
+# The scores a contrast compares.
+CONTRAST_KEYS = [("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("EP", "ep"), ("C", "c"),
+                 ("collision rate", "collision")]
 
 
 def load(path: Path) -> list[dict]:
@@ -25,48 +33,142 @@ def load(path: Path) -> list[dict]:
     return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
 
 
-def _fmt(v: float, key: str) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "–"
-    return f"{v:.1f}" if key == "mean_speed" else f"{v:.3f}"
+def label_of(recs: list[dict], path: Path) -> str:
+    return next((r.get("label") or r.get("planner") for r in recs), path.stem)
 
 
-def table(runs: dict[str, list[dict]], common: bool = True) -> str:
+def common_episodes(runs: dict[str, list[dict]]) -> list[tuple[str, int]]:
+    """The (family, seed) pairs every run finished without an error, families in their order."""
     keys = None
-    if common:
-        for recs in runs.values():
-            k = {(r["family"], r["seed"]) for r in recs if r.get("end") != "error"}
-            keys = k if keys is None else keys & k
-    rows = []
-    fams_present = [f for f in FAMILIES if any(r["family"] == f for recs in runs.values() for r in recs)]
-    head = ["planner", "episodes"] + [c for c, _ in COLUMNS] + [f"PDMS {f}" for f in fams_present]
-    rows.append("| " + " | ".join(head) + " |")
-    rows.append("| " + " | ".join(["---"] + ["---:"] * (len(head) - 1)) + " |")
+    for recs in runs.values():
+        k = {(r["family"], int(r["seed"])) for r in recs if r.get("end") != "error"}
+        keys = k if keys is None else keys & k
+    order = {f: i for i, f in enumerate(FAMILIES)}
+    return sorted(keys or set(), key=lambda fs: (order.get(fs[0], len(order)), fs[1]))
+
+
+def column(recs: list[dict], keys: list, key: str) -> np.ndarray:
+    by = {(r["family"], int(r["seed"])): r for r in recs}
+    return np.array([float(by[k][key]) for k in keys], np.float64)
+
+
+def _num(v: float, key: str, signed: bool = False) -> str:
+    if v is None or not math.isfinite(v):
+        return "–"
+    f = "{:+.1f}" if key == "mean_speed" and signed else "{:.1f}" if key == "mean_speed" else "{:+.3f}" if signed else "{:.3f}"
+    return f.format(v)
+
+
+def cell(m: float, lo: float, hi: float, key: str, signed: bool = False) -> str:
+    return f"{_num(m, key, signed)} [{_num(lo, key, signed)}, {_num(hi, key, signed)}]"
+
+
+def _row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _head(names: list[str]) -> list[str]:
+    return [_row(names), _row(["---"] + ["---:"] * (len(names) - 1))]
+
+
+def scores_table(runs: dict[str, list[dict]], keys: list) -> str:
+    """Every score and rate per planner: mean [95% interval] over the episodes, stratified by family."""
+    fams = [k[0] for k in keys]
+    out = _head(["planner", "episodes"] + [c for c, _ in COLUMNS])
     for label, recs in runs.items():
-        ok = [r for r in recs if r.get("end") != "error" and (keys is None or (r["family"], r["seed"]) in keys)]
-        agg = M.aggregate(ok)
-        per = [M.aggregate([r for r in ok if r["family"] == f])["pdms"] for f in fams_present]
-        cells = [label, str(agg["episodes"])] + [_fmt(agg[k], k) for _, k in COLUMNS] + [_fmt(v, "pdms") for v in per]
-        rows.append("| " + " | ".join(cells) + " |")
-    note = ""
-    if common and keys is not None:
-        note = f"\n{len(keys)} episodes common to every row (family × seed).\n"
-    return "\n".join(rows) + "\n" + note
+        cells = [label, str(len(keys))]
+        for _, k in COLUMNS:
+            cells.append(cell(*stats.interval(column(recs, keys, k), fams), k))
+        out.append(_row(cells))
+    return "\n".join(out) + "\n"
+
+
+def family_table(runs: dict[str, list[dict]], keys: list) -> str:
+    """PDMS per family per planner: mean [95% interval] over that family's episodes."""
+    fams = [f for f in FAMILIES if any(k[0] == f for k in keys)]
+    out = _head(["planner"] + [f"PDMS {f}" for f in fams])
+    for label, recs in runs.items():
+        cells = [label]
+        for f in fams:
+            fk = [k for k in keys if k[0] == f]
+            cells.append(cell(*stats.interval(column(recs, fk, "pdms")), "pdms"))
+        out.append(_row(cells))
+    return "\n".join(out) + "\n"
+
+
+def family_intervals(runs: dict[str, list[dict]], keys: list) -> dict:
+    """{label: {family or "overall": (mean, low, high)}} of PDMS (for the figure)."""
+    out: dict = {}
+    fams = [f for f in FAMILIES if any(k[0] == f for k in keys)]
+    for label, recs in runs.items():
+        out[label] = {f: stats.interval(column(recs, [k for k in keys if k[0] == f], "pdms")) for f in fams}
+        out[label]["overall"] = stats.interval(column(recs, keys, "pdms"), [k[0] for k in keys])
+    return out
+
+
+def difference_table(runs: dict[str, list[dict]], keys: list, baselines: list[str]) -> str:
+    """PDMS of every planner less each baseline's, paired by episode: mean [95% interval], bold
+    where the interval excludes 0 (the difference is resolved)."""
+    fams = [k[0] for k in keys]
+    bases = [b for b in baselines if b in runs]
+    out = _head(["planner"] + [f"ΔPDMS vs {b}" for b in bases])
+    for label, recs in runs.items():
+        cells = [label]
+        for b in bases:
+            if b == label:
+                cells.append("–")
+                continue
+            m, lo, hi = stats.paired_interval(column(recs, keys, "pdms"), column(runs[b], keys, "pdms"), fams)
+            c = cell(m, lo, hi, "pdms", signed=True)
+            cells.append(f"**{c}**" if stats.resolved(lo, hi) else c)
+        out.append(_row(cells))
+    return "\n".join(out) + "\n"
+
+
+def contrast_table(runs: dict[str, list[dict]], keys: list, contrasts: list[tuple[str, str, str]]) -> str:
+    """Named contrasts A − B, paired by episode, on every score: mean [95% interval], bold where
+    resolved, and the list of the resolved scores."""
+    fams = [k[0] for k in keys]
+    out = _head(["contrast (A − B)"] + [f"Δ{c}" for c, _ in CONTRAST_KEYS] + ["resolved"])
+    for name, a, b in contrasts:
+        if a not in runs or b not in runs:
+            continue
+        cells, res = [f"{name} ({a} − {b})"], []
+        for c, k in CONTRAST_KEYS:
+            m, lo, hi = stats.paired_interval(column(runs[a], keys, k), column(runs[b], keys, k), fams)
+            s = cell(m, lo, hi, k, signed=True)
+            if stats.resolved(lo, hi):
+                res.append(c)
+                s = f"**{s}**"
+            cells.append(s)
+        cells.append(", ".join(res) if res else "none")
+        out.append(_row(cells))
+    return "\n".join(out) + "\n"
+
+
+def table(runs: dict[str, list[dict]], baselines: list[str] | None = None) -> str:
+    keys = common_episodes(runs)
+    parts = [scores_table(runs, keys), family_table(runs, keys)]
+    if baselines:
+        parts.append(difference_table(runs, keys, baselines))
+    n = {f: sum(1 for k in keys if k[0] == f) for f in FAMILIES if any(k[0] == f for k in keys)}
+    note = (f"{len(keys)} episodes common to every row ({', '.join(f'{v} {f}' for f, v in n.items())}); "
+            f"95% intervals from a {stats.N_BOOT:,}-resample bootstrap over episodes, stratified by family.\n")
+    return "\n".join(parts) + "\n" + note
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m dap_train.eval.closed_loop.table", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results", nargs="+", help="episodes.jsonl files or the folders holding them")
-    p.add_argument("--all-seeds", action="store_true", help="score every episode of each file, not only the common ones")
+    p.add_argument("--baseline", action="append", default=[], help="a label to difference every row against (paired)")
     p.add_argument("--out", help="also write the table to this file")
     a = p.parse_args(argv)
     runs: dict[str, list[dict]] = {}
     for path in a.results:
         recs = load(Path(path))
-        label = next((r.get("label") or r.get("planner") for r in recs), Path(path).parent.name)
-        runs[label] = recs
-    md = table(runs, common=not a.all_seeds)
+        runs[label_of(recs, Path(path))] = recs
+    md = table(runs, a.baseline)
     print(md)
     if a.out:
         Path(a.out).write_text(md)
