@@ -103,7 +103,7 @@ enum Cmd {
     },
     /// Draws one scene to a PNG: the current BEV with the ground-truth (green), post-tuned
     /// (red) and raw (blue) trajectories, the predicted BEV of the next three steps and the
-    /// ground-truth future rasters.
+    /// ground-truth future rasters, under a title and panel labels, over a colour legend.
     Render {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         server: String,
