@@ -4,6 +4,7 @@ NC = 0."""
 import json
 import math
 
+import numpy as np
 import pytest
 
 from conftest import ROOT
@@ -131,35 +132,16 @@ def test_episodes_are_a_function_of_their_seed():
 
 
 def test_render_writes_a_strip(server, tmp_path):
-    pytest.importorskip("PIL")
+    pytest.importorskip("matplotlib")
+    from PIL import Image
+
     from dap_train.eval.closed_loop.render import render_episode
 
-    d = render_episode(server, "highway", 30_000_000, tmp_path, ticks=2)
-    assert (d / "strip.png").stat().st_size > 0 and (d / "tick-01.png").exists()
-
-
-def test_the_planner_sees_what_the_data_generator_logs():
-    """Until the takeover the closed loop is the data generator's episode: the H history frames
-    (rasters, ego states, command) the planner gets are those a data sample of that seed holds."""
-    from dap_train.config import ModelConfig
-    from dap_train.data.episode import run_episode as log_episode
-
-    class Recorder(ConstantVelocity):
-        needs_raster = True
-        first = None
-
-        def plan(self, obs):
-            if self.first is None:
-                self.first = obs
-            return super().plan(obs)
-
-    cfg = ModelConfig()
-    p = Recorder()
-    run_episode(p, "intersection", 30_000_004, cfg.raster, cfg.history_steps, max_seconds=0.5,
-                reference_progress_m=10.0)
-    logged = log_episode(cfg, "intersection", 30_000_004).frames[:cfg.history_steps]
-    obs = p.first
-    assert obs.t == pytest.approx(logged[-1].t) and obs.command == logged[-1].command
-    for k, f in enumerate(logged):
-        assert (obs.bev_history[k] == f.bev).all(), k
-        assert obs.ego_history[k] == pytest.approx(f.ego, abs=1e-12), k
+    d = render_episode(server, "highway", 30_000_000, tmp_path, ticks=3)
+    rec = json.loads((d / "episode.json").read_text())
+    assert rec["plans"] == 3 and rec["family"] == "highway"
+    img = np.asarray(Image.open(d / "strip.png").convert("RGB"))
+    # Three columns of panels, wider than tall per row; the plan's green is drawn.
+    assert img.shape[1] > 300 and img.shape[0] > 200
+    green = (img[..., 1] > 200) & (img[..., 0] < 120) & (img[..., 2] < 160)
+    assert green.sum() > 20

@@ -20,9 +20,9 @@ import numpy as np
 from dap_train.data.scenarios import FAMILIES
 from dap_train.eval.closed_loop import stats
 
-COLUMNS = [("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("EP", "ep"), ("C", "c"),
-           ("collision rate", "collision"), ("at-fault rate", "at_fault_collision"), ("route completion", "completed"),
-           ("mean speed (m/s)", "mean_speed")]
+SCORES = [("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("EP", "ep"), ("C", "c")]
+RATES = [("collision rate", "collision"), ("at-fault rate", "at_fault_collision"), ("route completion", "completed"),
+         ("mean speed (m/s)", "mean_speed")]
 # The scores a contrast compares.
 CONTRAST_KEYS = [("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("EP", "ep"), ("C", "c"),
                  ("collision rate", "collision")]
@@ -71,13 +71,14 @@ def _head(names: list[str]) -> list[str]:
     return [_row(names), _row(["---"] + ["---:"] * (len(names) - 1))]
 
 
-def scores_table(runs: dict[str, list[dict]], keys: list) -> str:
-    """Every score and rate per planner: mean [95% interval] over the episodes, stratified by family."""
+def scores_table(runs: dict[str, list[dict]], keys: list, columns=SCORES) -> str:
+    """The scores (or, with RATES, the rates) per planner: mean [95% interval] over the episodes,
+    stratified by family."""
     fams = [k[0] for k in keys]
-    out = _head(["planner", "episodes"] + [c for c, _ in COLUMNS])
+    out = _head(["planner", "episodes"] + [c for c, _ in columns])
     for label, recs in runs.items():
         cells = [label, str(len(keys))]
-        for _, k in COLUMNS:
+        for _, k in columns:
             cells.append(cell(*stats.interval(column(recs, keys, k), fams), k))
         out.append(_row(cells))
     return "\n".join(out) + "\n"
@@ -148,7 +149,7 @@ def contrast_table(runs: dict[str, list[dict]], keys: list, contrasts: list[tupl
 
 def table(runs: dict[str, list[dict]], baselines: list[str] | None = None) -> str:
     keys = common_episodes(runs)
-    parts = [scores_table(runs, keys), family_table(runs, keys)]
+    parts = [scores_table(runs, keys), scores_table(runs, keys, RATES), family_table(runs, keys)]
     if baselines:
         parts.append(difference_table(runs, keys, baselines))
     n = {f: sum(1 for k in keys if k[0] == f) for f in FAMILIES if any(k[0] == f for k in keys)}
