@@ -1,14 +1,15 @@
 """Writes MODEL_CARD.md of a pipeline-trained model from what the run recorded.
 
-    python -m dap_train.export.model_card models/dap-small [--latency bench.json] [--closed-loop table.md]
+    python -m dap_train.export.model_card models/dap-small [--latency bench.json]
         [--data-info DATA/train.json] [--notes notes.md] [--served report.json]
 
 Every figure in the card comes from a file: OUT/training.json (the pipeline's record: data,
 steps, wall times, VQ-VAE statistics, open-loop metrics of every variant and of constant
 velocity), OUT/manifest.json (architecture, parameters, FLOPs), the `dap-cli bench --json`
 summary of the Rust server on this model (--latency), the `dap-cli score` report of the served,
-post-tuned plans on the same scenes (--served), a closed-loop table (--closed-loop) and
-hand-written notes (--notes: known limits and deviations), included verbatim.
+post-tuned plans on the same scenes (--served), the committed closed-loop records in
+OUT/closed_loop/ (dap_train.eval.closed_loop.card makes that section from them) and hand-written
+notes (--notes: known limits and deviations), included verbatim.
 """
 from __future__ import annotations
 
@@ -28,8 +29,15 @@ COLUMNS = [("l2_1s", "L2@1s"), ("l2_2s", "L2@2s"), ("l2_3s", "L2@3s"), ("l2_4s",
            ("ade", "ADE"), ("fde", "FDE")]
 
 
+CLOSED_LOOP_INTRO = ("Reproduce with `bench/closed_loop.sh` (highway-env at 10 Hz, a replan every 0.5 s over "
+                     "`PlanStream`, pure pursuit plus a speed controller between replans, every row on the same "
+                     "seeds; definitions, and where they depart from NAVSIM's, in `docs/CLOSED_LOOP.md`). Every "
+                     "DAP row decodes with its manifest's action rule. The section below is made from the "
+                     "per-episode records in `closed_loop/` by `python -m dap_train.eval.closed_loop.card`.")
+
+
 # render()'s optional input files, in the order of its parameters; each is the command line's --flag.
-INPUTS = ("latency", "closed_loop", "data_info", "notes", "served")
+INPUTS = ("latency", "data_info", "notes", "served")
 
 
 def _flag(name: str) -> str:
@@ -170,8 +178,8 @@ def _warmup_text(critic_warmup) -> str:
     return f" (its first {100 * critic_warmup:.0f}% train the critics and the BC term with the actor term off)"
 
 
-def render(out: Path, latency: Path | None = None, closed_loop: Path | None = None, data_info: Path | None = None,
-           notes: Path | None = None, served: Path | None = None) -> str:
+def render(out: Path, latency: Path | None = None, data_info: Path | None = None, notes: Path | None = None,
+           served: Path | None = None) -> str:
     card = json.loads((out / "training.json").read_text())
     man = json.loads((out / "manifest.json").read_text())
     m = man["model"]
@@ -303,8 +311,14 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
                   f"p50 {b.get('server_total_ms_p50', float('nan')):.1f} ms of which ONNX Runtime "
                   f"{b.get('runtime_ms_p50', float('nan')):.1f} ms; {b.get('plans_per_s', float('nan')):.1f} plans/s, "
                   f"{b.get('errors')} errors. The target is 40 ms or less at batch 1.", ""]
-    if closed_loop:
-        lines += ["## Closed-loop", "", closed_loop.read_text().strip(), ""]
+    if (out / "closed_loop" / "card.json").exists():
+        from dap_train.eval.closed_loop import card as closed_loop_card
+
+        lines += ["## Closed-loop", "", CLOSED_LOOP_INTRO, "", closed_loop_card.section(out).strip(), ""]
+        if (out / "closed_loop" / "collision.png").exists():
+            lines += ["One of the shipped model's at-fault collisions, tick by tick (`bench/closed_loop.sh` draws the "
+                      "first one among its records with `python -m dap_train.eval.closed_loop.render --pick collision`):",
+                      "", "![An at-fault collision of the shipped model](closed_loop/collision.png)", ""]
     par = card["parity"]
     lines += ["## Parity", "", f"Greedy tokens of the exported planner in ONNX Runtime against PyTorch on "
               f"{par['scenes']} scenes: {par['equal']} equal, {par['near_ties']} near ties; max |Δ action logit| "
@@ -312,7 +326,7 @@ def render(out: Path, latency: Path | None = None, closed_loop: Path | None = No
               "`tests/e2e_server.rs` (fixtures in `tests/fixtures/dap-small/`).", ""]
     if notes:
         lines += [notes.read_text().strip(), ""]
-    given = zip(INPUTS, (latency, closed_loop, data_info, notes, served))
+    given = zip(INPUTS, (latency, data_info, notes, served))
     lines += ["## This card", "", "Rendered from the files above by `cd training && $DAP_VENV/bin/python -m "
               f"dap_train.export.model_card ../models/{man['name']}"
               + "".join(f" {_flag(k)} {v}" for k, v in given if v is not None) + "`.", ""]

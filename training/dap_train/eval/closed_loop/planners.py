@@ -54,47 +54,61 @@ def to_ego_frame(pose0, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
 
 class LaneConstantVelocity(Planner):
     """At the current speed along the centre line of the lane the ego is on, and on along the
-    lanes of its route where that lane ends (straight on past the end of the road)."""
+    lanes of its route where that lane ends (straight on past the end of the road). Distances
+    are arc lengths of the centre line (highway-env's lane coordinate is not one on its sine
+    lanes)."""
 
     label = "lane-constant-velocity"
+    SAMPLE_M = 0.5
 
     def __init__(self, horizon_steps: int = HORIZON_STEPS, step_s: float = STEP_S):
         self.t = step_s * np.arange(1, horizon_steps + 1)
 
-    def plan(self, obs: Observation) -> Plan:
-        ego, net = obs.world.ego, obs.world.road.network
-        v = float(obs.ego_history[-1, 3])
+    def _centre_line(self, net, ego, reach: float) -> np.ndarray:
+        """The centre line ahead of the ego's projection on its lane, in highway-env's frame."""
         index = ego.lane_index
         lane = net.get_lane(index)
         s0 = float(lane.local_coordinates(ego.position)[0])
-        # The lanes ahead: the route's, or else the lane's first successor (deterministic).
-        chain = [(index, lane)]
-        total = lane.length - s0
-        while total < v * self.t[-1] + 1.0 and len(chain) < 16:
+        pts = [lane.position(s, 0.0) for s in np.arange(s0, max(lane.length, s0 + self.SAMPLE_M), self.SAMPLE_M)]
+        pts.append(lane.position(max(lane.length, s0), 0.0))
+        roads = {(a, b) for a in net.graph for b in net.graph[a]}
+        total = float(np.hypot(*np.diff(np.array(pts), axis=0).T).sum()) if len(pts) > 1 else 0.0
+        hops = 0
+        while total < reach and hops < 16:
+            hops += 1
             try:
-                nxt = net.next_lane(chain[-1][0], route=list(ego.route or []), position=ego.position,
+                nxt = net.next_lane(index, route=list(ego.route or []), position=ego.position,
                                     np_random=np.random.RandomState(0))
             except (KeyError, ValueError, IndexError):
                 break
-            if nxt == chain[-1][0] or nxt[:2] not in {(a, b) for a in net.graph for b in net.graph[a]}:
+            if nxt == index or nxt[:2] not in roads:
                 break
-            chain.append((nxt, net.get_lane(nxt)))
-            total += chain[-1][1].length
-        xy, yaw = [], []
-        for d in v * self.t:
-            s, k = s0 + d, 0
-            while k + 1 < len(chain) and s > chain[k][1].length:
-                s -= chain[k][1].length
-                k += 1
-            ln = chain[k][1]
-            if s <= ln.length:
-                p, h = ln.position(s, 0.0), ln.heading_at(s)
-            else:  # past the end of the road: straight on
-                end, h = ln.position(ln.length, 0.0), ln.heading_at(ln.length)
-                p = end + (s - ln.length) * np.array([math.cos(h), math.sin(h)])
-            xy.append(mirror_xy(p))
-            yaw.append(wrap(-h))
-        xyyaw = to_ego_frame(obs.ego_history[-1, :3], np.array(xy), np.array(yaw))
+            index, lane = nxt, net.get_lane(nxt)
+            q = [lane.position(s, 0.0) for s in np.arange(0.0, lane.length, self.SAMPLE_M)] + [lane.position(lane.length, 0.0)]
+            total += float(np.hypot(*np.diff(np.array([pts[-1]] + q), axis=0).T).sum())
+            pts += q
+        line = np.array(pts, np.float64)
+        if len(line) < 2 or total < reach:  # past the end of the road: straight on
+            end, h = (line[-1], float(lane.heading_at(lane.length))) if len(line) else (np.asarray(ego.position), float(ego.heading))
+            line = np.concatenate([line.reshape(-1, 2), [end + (reach - total + 1.0) * np.array([math.cos(h), math.sin(h)])]])
+        return line
+
+    def plan(self, obs: Observation) -> Plan:
+        ego, net = obs.world.ego, obs.world.road.network
+        v = float(obs.ego_history[-1, 3])
+        d = v * self.t
+        line = mirror_xy(self._centre_line(net, ego, float(d[-1]) + 1.0))
+        seg = np.hypot(*np.diff(line, axis=0).T)
+        keep = np.concatenate([[True], seg > 1e-9])
+        line = line[keep]
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+        xy = np.stack([np.interp(d, arc, line[:, 0]), np.interp(d, arc, line[:, 1])], 1)
+        # Headings from the centre line's direction at each point.
+        ahead = np.stack([np.interp(d + 0.5, arc, line[:, 0]), np.interp(d + 0.5, arc, line[:, 1])], 1)
+        behind = np.stack([np.interp(np.maximum(d - 0.5, 0.0), arc, line[:, 0]),
+                           np.interp(np.maximum(d - 0.5, 0.0), arc, line[:, 1])], 1)
+        yaw = np.arctan2(ahead[:, 1] - behind[:, 1], ahead[:, 0] - behind[:, 0])
+        xyyaw = to_ego_frame(obs.ego_history[-1, :3], xy, yaw)
         return Plan(self.t, xyyaw, np.full_like(self.t, v))
 
 
