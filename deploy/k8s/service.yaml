@@ -1,6 +1,9 @@
+# The Service clients use: the gRPC port only (TLS, bearer token). Metrics have their own
+# Service, metrics-service.yaml.
 # Headless: gRPC keeps one HTTP/2 connection per client, which a ClusterIP would pin to one pod.
 # DNS returns every ready pod's address and clients balance across them (dns:/// resolvers with
-# round_robin, or a mesh).
+# round_robin, or a mesh). Being headless, it forwards nothing itself: clients reach the pods'
+# addresses, and networkpolicy.yaml decides which of them may connect to which port.
 apiVersion: v1
 kind: Service
 metadata:
@@ -11,4 +14,3 @@ spec:
   selector: {app.kubernetes.io/name: dap-planner}
   ports:
     - {name: grpc, port: 50051, targetPort: grpc, protocol: TCP, appProtocol: grpc}
-    - {name: metrics, port: 9090, targetPort: metrics, protocol: TCP}

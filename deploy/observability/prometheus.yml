@@ -2,7 +2,8 @@
 #   dap-server --metrics-addr 127.0.0.1:9090 &
 #   prometheus --config.file=deploy/observability/prometheus.yml --web.listen-address=127.0.0.1:9091
 # (the planner's metrics default to port 9090, Prometheus's own default port, so move one of
-# them). In Kubernetes use prometheus-k8s.yml, which finds the pods by their annotations.
+# them). In Kubernetes use prometheus-k8s.yml, which finds the pods through the DNS name of
+# their metrics Service.
 # Rule files are resolved relative to this file.
 global:
   scrape_interval: 15s
