@@ -16,7 +16,7 @@ spec:
   ttlSecondsAfterFinished: 86400
   template:
     metadata:
-      labels: {app.kubernetes.io/name: dap-score}
+      labels: {app.kubernetes.io/name: dap-score, dap-planner/client: "true"}
     spec:
       restartPolicy: Never
       automountServiceAccountToken: false
