@@ -2,6 +2,8 @@
 # endpoints while preStop sleeps (clients re-resolve and stop sending), then SIGTERM: the server
 # reports NOT_SERVING, stops accepting RPCs, finishes every accepted one and exits 0.
 # terminationGracePeriodSeconds covers preStop (10 s) plus the longest request drain.
+# TLS and the bearer token come from two Secrets (examples/secrets.yaml says how to create them);
+# until both exist the pod does not start, and the ConfigMap turns neither off.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -19,8 +21,10 @@ spec:
     metadata:
       labels: {app.kubernetes.io/name: dap-planner}
       annotations:
-        # Prometheus' kubernetes_sd pod role (deploy/observability/prometheus-k8s.yml) keeps pods
-        # with these annotations.
+        # For Prometheus set-ups that discover pods by annotation (kubernetes_sd, pod role).
+        # deploy/observability/prometheus-k8s.yml finds them through the headless Service
+        # dap-planner-metrics instead. Either way only Prometheus pods may connect
+        # (networkpolicy.yaml).
         prometheus.io/scrape: "true"
         prometheus.io/port: "9090"
         prometheus.io/path: /metrics
@@ -31,6 +35,8 @@ spec:
         runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
+        # The Secret volumes' files are root-owned, mode 0440: the group lets the server read them.
+        fsGroup: 10001
         seccompProfile: {type: RuntimeDefault}
       containers:
         - name: dap-server
@@ -42,19 +48,21 @@ spec:
           ports:
             - {name: grpc, containerPort: 50051, protocol: TCP}
             - {name: metrics, containerPort: 9090, protocol: TCP}
-          # Native gRPC probes (grpc.health.v1). Readiness asks for dap.v1.Planner, which goes
-          # NOT_SERVING when draining; liveness asks for the overall status "", which stays
-          # SERVING until exit, so a draining pod is not restarted.
+          # Kubernetes' native gRPC probes cannot speak TLS, and the image has no TLS health
+          # client, so: startup and readiness open a TCP connection to the gRPC port, which the
+          # server binds only once the model, the certificate and the token are loaded, and
+          # closes on SIGTERM (the pod leaves the endpoints while it drains); liveness asks the
+          # plaintext metrics port, which answers until exit, so a draining pod is not restarted.
           startupProbe:
-            grpc: {port: 50051, service: dap.v1.Planner}
+            tcpSocket: {port: grpc}
             periodSeconds: 2
             failureThreshold: 30
           readinessProbe:
-            grpc: {port: 50051, service: dap.v1.Planner}
+            tcpSocket: {port: grpc}
             periodSeconds: 5
             failureThreshold: 1
           livenessProbe:
-            grpc: {port: 50051}
+            httpGet: {path: /metrics, port: metrics}
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
@@ -71,14 +79,14 @@ spec:
             capabilities: {drop: [ALL]}
           volumeMounts:
             - {name: config, mountPath: /etc/dap, readOnly: true}
+            - {name: tls, mountPath: /etc/dap-tls, readOnly: true}
+            - {name: token, mountPath: /etc/dap-auth, readOnly: true}
       volumes:
         - name: config
           configMap: {name: dap-planner-config}
-      # TLS and a bearer token (docs/DEPLOYMENT.md): mount a Secret, e.g.
-      #   - name: secrets
-      #     secret: {secretName: dap-planner-tls}   # tls.crt, tls.key, ca.crt, token
-      # at /etc/dap-secrets, and set in dap.toml
-      #   [tls]  cert = "/etc/dap-secrets/tls.crt"  key = "/etc/dap-secrets/tls.key"
-      #          client_ca = "/etc/dap-secrets/ca.crt"   (mutual TLS)
-      #   [auth] token_file = "/etc/dap-secrets/token"
-      # With TLS the native gRPC probes above cannot connect: use exec probes instead.
+        # tls.crt and tls.key: the ConfigMap's tls.cert and tls.key.
+        - name: tls
+          secret: {secretName: dap-planner-tls, defaultMode: 0440}
+        # token: the ConfigMap's auth.token_file.
+        - name: token
+          secret: {secretName: dap-planner-token, defaultMode: 0440}

@@ -2,6 +2,9 @@
 # pods; pod JOB_COMPLETION_INDEX takes every file whose position (sorted) modulo SHARDS equals its
 # index and runs `dap-cli score` against the planner Service, writing under /data/out/<index>/.
 # Keep SHARDS equal to completions. The volume claim dap-scenes holds scenes and results.
+# Its pods carry the client label that networkpolicy.yaml admits to the gRPC port. dap-cli has no
+# TLS and no bearer-token option yet, so this Job cannot score against the Deployment as shipped
+# (TLS and token on) until dap-cli gains both (docs/DEPLOYMENT.md).
 apiVersion: batch/v1
 kind: Job
 metadata:
