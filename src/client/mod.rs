@@ -1,6 +1,7 @@
-//! What `dap-cli` needs: requests from scene files (a shard record or the JSON form), open-loop
-//! scoring, rendering and the benchmark.
+//! What `dap-cli` needs: requests from scene files (a shard record or the JSON form), the
+//! connection options (TLS, the bearer token), open-loop scoring, rendering and the benchmark.
 pub mod bench;
+pub mod connect;
 pub mod render;
 pub mod score;
 
