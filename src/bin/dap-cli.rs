@@ -2,8 +2,8 @@
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use dap::client::connect::{ConnectArgs, Connector};
 use dap::client::read_request;
-use dap::proto::planner_client::PlannerClient;
 use dap::proto::{ActionDecode, GetModelInfoRequest, SamplingOptions};
 
 #[derive(Parser)]
@@ -17,9 +17,11 @@ struct Cli {
 enum Cmd {
     /// Plans one scene and prints the trajectory and the timings.
     Plan {
-        /// Server URL, e.g. http://127.0.0.1:50051.
+        /// Server URL, e.g. http://127.0.0.1:50051 (https://: TLS).
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         server: String,
+        #[command(flatten)]
+        conn: ConnectArgs,
         /// Scene file: FILE or FILE#index, for a scene shard (.dapscene) or a JSON scene list.
         #[arg(long)]
         scene: String,
@@ -39,12 +41,16 @@ enum Cmd {
     Health {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         server: String,
+        #[command(flatten)]
+        conn: ConnectArgs,
     },
     /// Sends N Plan requests from a scene list at a given concurrency and reports latency
     /// percentiles and the split between ONNX Runtime and everything else.
     Bench {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         server: String,
+        #[command(flatten)]
+        conn: ConnectArgs,
         /// Scene list (e.g. tests/fixtures/parity.json) or scene shard (.dapscene).
         #[arg(long)]
         scenes: String,
@@ -72,9 +78,12 @@ enum Cmd {
     /// plans against the ground truth (docs/SCORING.md): report.json, report.md, scenes.csv and
     /// predictions.jsonl in --out. Exits 1 when any scene or file failed (listed in the report).
     Score {
-        /// Server URL; repeat to balance over several (power of two choices, least pending).
+        /// Server URL; repeat to balance over several (power of two choices, least pending). The
+        /// TLS and token options apply to every one.
         #[arg(long, required = true)]
         server: Vec<String>,
+        #[command(flatten)]
+        conn: ConnectArgs,
         /// Scene shards (.dapscene); a path given twice is scored twice.
         #[arg(long, required = true, num_args = 1..)]
         scenes: Vec<String>,
@@ -107,6 +116,8 @@ enum Cmd {
     Render {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         server: String,
+        #[command(flatten)]
+        conn: ConnectArgs,
         /// FILE#index of a scene shard.
         #[arg(long)]
         scene: String,
@@ -117,6 +128,8 @@ enum Cmd {
     Info {
         #[arg(long, default_value = "http://127.0.0.1:50051")]
         server: String,
+        #[command(flatten)]
+        conn: ConnectArgs,
     },
 }
 
@@ -141,9 +154,24 @@ impl Decode {
     }
 }
 
+impl Cmd {
+    /// The connection options of the subcommand (every one talks to a server).
+    fn conn(&self) -> &ConnectArgs {
+        match self {
+            Cmd::Plan { conn, .. }
+            | Cmd::Health { conn, .. }
+            | Cmd::Bench { conn, .. }
+            | Cmd::Score { conn, .. }
+            | Cmd::Render { conn, .. }
+            | Cmd::Info { conn, .. } => conn,
+        }
+    }
+}
+
 async fn run(cli: Cli) -> Result<bool, String> {
+    let conn = Connector::new(cli.cmd.conn())?;
     match cli.cmd {
-        Cmd::Render { server, scene, out } => {
+        Cmd::Render { server, scene, out, .. } => {
             let (path, i) = scene.rsplit_once('#').unwrap_or((scene.as_str(), "0"));
             let i: usize = i.parse().map_err(|_| format!("{scene}: index after # must be a number"))?;
             let s = dap::scene::SceneReader::read_index(path, i).map_err(|e| e.to_string())?;
@@ -153,16 +181,29 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 max_backoff: std::time::Duration::from_secs(1),
                 deadline: std::time::Duration::from_secs(30),
             };
-            let mut p = dap::client::score::balance::Planner::new(&[server], policy, 2)?;
+            let mut p = dap::client::score::balance::Planner::new(&[server], &conn, policy, 2)?;
             dap::client::render::render(&mut p, &s, &out).await?;
             println!("{}", out.display());
         }
-        Cmd::Score { server, scenes, concurrency, out, resume, deadline_s, attempts, quiet, render, action_decode } => {
+        Cmd::Score {
+            server,
+            scenes,
+            concurrency,
+            out,
+            resume,
+            deadline_s,
+            attempts,
+            quiet,
+            render,
+            action_decode,
+            ..
+        } => {
             if !(deadline_s.is_finite() && deadline_s > 0.0) {
                 return Err(format!("--deadline-s: expected a positive number, got {deadline_s}"));
             }
             let o = dap::client::score::Options {
                 servers: server,
+                conn,
                 scenes,
                 concurrency,
                 out,
@@ -175,7 +216,7 @@ async fn run(cli: Cli) -> Result<bool, String> {
             };
             return dap::client::score::run(o).await;
         }
-        Cmd::Plan { server, scene, temperature, seed, action_decode, json } => {
+        Cmd::Plan { server, scene, temperature, seed, action_decode, json, .. } => {
             let sampling = SamplingOptions {
                 temperature,
                 seed,
@@ -183,8 +224,8 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 ..Default::default()
             };
             let req = read_request(&scene, Some(sampling))?;
-            let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;
-            let r = c.plan(req).await.map_err(|e| format!("{:?}: {}", e.code(), e.message()))?.into_inner();
+            let mut c = conn.planner(&server).await?;
+            let r = c.plan(req).await.map_err(|e| format!("{server}: {}", conn.explain(&e)))?.into_inner();
             if json {
                 println!("{}", serde_json::to_string_pretty(&plan_json(&r)).map_err(|e| e.to_string())?);
                 return Ok(true);
@@ -209,23 +250,21 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 );
             }
         }
-        Cmd::Health { server } => {
+        Cmd::Health { server, .. } => {
             use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
-            let ch = tonic::transport::Channel::from_shared(server.clone())
-                .map_err(|e| format!("{server}: {e}"))?
-                .connect()
-                .await
-                .map_err(|e| format!("{server}: {e}"))?;
+            let ch = conn.authed(conn.channel(&server).await?);
             let r = HealthClient::new(ch)
                 .check(HealthCheckRequest { service: "dap.v1.Planner".into() })
                 .await
-                .map_err(|e| format!("health: {}", e.message()))?;
+                .map_err(|e| format!("{server}: health: {}", conn.explain(&e)))?;
             if r.into_inner().status != 1 {
                 return Err("dap.v1.Planner is not SERVING".into());
             }
             println!("SERVING");
         }
-        Cmd::Bench { server, scenes, requests, concurrency, warmup, rate, arrival_seed, json, action_decode } => {
+        Cmd::Bench {
+            server, scenes, requests, concurrency, warmup, rate, arrival_seed, json, action_decode, ..
+        } => {
             let load = match rate {
                 Some(r) if r.is_finite() && r > 0.0 => {
                     dap::client::bench::Load::Poisson { rate: r, seed: arrival_seed }
@@ -234,7 +273,7 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 None => dap::client::bench::Load::Closed { clients: concurrency.max(1) },
             };
             let sampling = dap::client::greedy_sampling(action_decode.proto());
-            let summary = dap::client::bench::run(&server, &scenes, requests, load, warmup, sampling).await?;
+            let summary = dap::client::bench::run(&server, &conn, &scenes, requests, load, warmup, sampling).await?;
             println!("{}", summary.text());
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?;
@@ -245,9 +284,13 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 }
             }
         }
-        Cmd::Info { server } => {
-            let mut c = PlannerClient::connect(server.clone()).await.map_err(|e| format!("{server}: {e}"))?;
-            let i = c.get_model_info(GetModelInfoRequest {}).await.map_err(|e| e.message().to_string())?.into_inner();
+        Cmd::Info { server, .. } => {
+            let mut c = conn.planner(&server).await?;
+            let i = c
+                .get_model_info(GetModelInfoRequest {})
+                .await
+                .map_err(|e| format!("{server}: {}", conn.explain(&e)))?
+                .into_inner();
             println!("{i:#?}");
         }
     }

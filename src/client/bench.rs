@@ -9,6 +9,7 @@ use rand_core::{RngCore, SeedableRng};
 use serde::Serialize;
 use tokio::sync::Mutex;
 
+use crate::client::connect::{Authed, Connector};
 use crate::proto::planner_client::PlannerClient;
 use crate::proto::PlanRequest;
 
@@ -63,6 +64,8 @@ struct Samples {
     queue_s: Vec<f64>,
     batch: Vec<f64>,
     errors: usize,
+    /// The first failure, reported when no request succeeded.
+    first_error: Option<tonic::Status>,
 }
 
 pub fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -82,7 +85,9 @@ fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
 
-async fn one(c: &mut PlannerClient<tonic::transport::Channel>, req: PlanRequest, samples: &Mutex<Samples>) {
+type Client = PlannerClient<Authed<tonic::transport::Channel>>;
+
+async fn one(c: &mut Client, req: PlanRequest, samples: &Mutex<Samples>) {
     let t = Instant::now();
     let r = c.plan(req).await;
     let el = t.elapsed().as_secs_f64();
@@ -100,13 +105,15 @@ async fn one(c: &mut PlannerClient<tonic::transport::Channel>, req: PlanRequest,
         Err(e) => {
             s.errors += 1;
             tracing::warn!(code = ?e.code(), "{}", e.message());
+            s.first_error.get_or_insert(e);
         }
     }
 }
 
-/// `sampling`, when given, replaces every request's sampling options.
+/// `sampling`, when given, replaces every request's sampling options; `conn`: TLS and the token.
 pub async fn run(
     server: &str,
+    conn: &Connector,
     scenes: &str,
     requests: usize,
     load: Load,
@@ -120,14 +127,10 @@ pub async fn run(
     if reqs.is_empty() {
         return Err(format!("{scenes}: no scenes"));
     }
-    let ch = tonic::transport::Channel::from_shared(server.to_string())
-        .map_err(|e| format!("{server}: {e}"))?
-        .connect()
-        .await
-        .map_err(|e| format!("{server}: {e}"))?;
+    let ch = conn.authed(conn.channel(server).await?);
     let mut c = PlannerClient::new(ch.clone());
     for i in 0..warmup {
-        c.plan(reqs[i % reqs.len()].clone()).await.map_err(|e| format!("warm-up: {}", e.message()))?;
+        c.plan(reqs[i % reqs.len()].clone()).await.map_err(|e| format!("{server}: warm-up: {}", conn.explain(&e)))?;
     }
     let samples = Arc::new(Mutex::new(Samples::default()));
     let reqs = Arc::new(reqs);
@@ -174,6 +177,9 @@ pub async fn run(
     }
     let wall = t0.elapsed().as_secs_f64();
     let s = std::mem::take(&mut *samples.lock().await);
+    if let (true, Some(e)) = (s.client_s.is_empty(), &s.first_error) {
+        return Err(format!("{server}: every request failed ({}), the first: {}", s.errors, conn.explain(e)));
+    }
     let client = sorted(s.client_s.clone());
     let ms = |q| percentile(&client, q) * 1e3;
     Ok(Summary {

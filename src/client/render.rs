@@ -385,7 +385,7 @@ pub async fn render(
 ) -> Result<(), String> {
     let mut req = scene.to_request(None);
     req.decode_bev_forecast = true;
-    let a = planner.plan(req).await.map_err(|s| format!("{}: {:?}: {}", scene.scene_id, s.code(), s.message()))?;
+    let a = planner.plan(req).await.map_err(|s| format!("{}: {}", scene.scene_id, planner.explain(&s)))?;
     let png = draw(scene, &a.response)?.png()?;
     std::fs::write(out, png).map_err(|e| format!("{}: {e}", out.display()))
 }

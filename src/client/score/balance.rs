@@ -9,7 +9,7 @@ use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
 use tonic::codegen::http;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 use tonic::{Code, Status};
 use tower::balance::p2c::Balance;
 use tower::buffer::Buffer;
@@ -18,6 +18,7 @@ use tower::load::{CompleteOnResponse, PendingRequests};
 use tower::util::BoxCloneService;
 use tower::{Service, ServiceExt};
 
+use crate::client::connect::{Authed, Connector};
 use crate::proto::planner_client::PlannerClient;
 use crate::proto::{PlanRequest, PlanResponse};
 
@@ -99,8 +100,9 @@ pub struct RetryPolicy {
 /// A cloneable client over every endpoint.
 #[derive(Clone)]
 pub struct Planner {
-    client: PlannerClient<Balanced>,
+    client: PlannerClient<Authed<Balanced>>,
     policy: RetryPolicy,
+    conn: Arc<Connector>,
 }
 
 /// One answered plan: the reply, the client-side latency of the successful attempt, attempts.
@@ -118,11 +120,11 @@ fn retryable(s: &Status) -> bool {
 }
 
 impl Planner {
-    pub fn new(urls: &[String], policy: RetryPolicy, buffer: usize) -> Result<Planner, String> {
+    /// Every endpoint connects with `conn`'s TLS settings and sends its bearer token.
+    pub fn new(urls: &[String], conn: &Connector, policy: RetryPolicy, buffer: usize) -> Result<Planner, String> {
         let mut endpoints = Vec::with_capacity(urls.len());
         for u in urls {
-            let e = Endpoint::from_shared(u.clone()).map_err(|e| format!("--server {u}: {e}"))?;
-            let e = e.connect_timeout(Duration::from_secs(5));
+            let e = conn.endpoint(u).map_err(|e| format!("--server {e}"))?;
             let svc = Ejecting { inner: e.connect_lazy(), failures: Arc::default(), url: u.as_str().into() };
             endpoints.push(PendingRequests::new(svc, CompleteOnResponse::default()));
         }
@@ -131,7 +133,12 @@ impl Planner {
         }
         let balance: Balance<Endpoints, Req> = Balance::new(ServiceList::new(endpoints));
         let balanced = BoxCloneService::new(Buffer::new(balance, buffer.max(1)).map_err(ClientError));
-        Ok(Planner { client: PlannerClient::new(balanced), policy })
+        Ok(Planner { client: PlannerClient::new(conn.authed(balanced)), policy, conn: Arc::new(conn.clone()) })
+    }
+
+    /// A failed plan in words (`Connector::explain`).
+    pub fn explain(&self, s: &Status) -> String {
+        self.conn.explain(s)
     }
 
     /// Plans `req`, retrying retryable failures with exponential backoff.

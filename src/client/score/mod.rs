@@ -15,6 +15,7 @@ use std::time::Duration;
 use serde_json::json;
 use tokio::sync::{mpsc, Mutex};
 
+use crate::client::connect::{Connector, Probe};
 use crate::proto::{ActionDecode, SamplingOptions};
 use crate::scene::{Scene, SceneReader};
 use balance::{Planner, RetryPolicy};
@@ -23,6 +24,8 @@ use report::{Report, Row};
 
 pub struct Options {
     pub servers: Vec<String>,
+    /// TLS and the bearer token, for every server.
+    pub conn: Connector,
     pub scenes: Vec<String>,
     pub concurrency: usize,
     pub out: PathBuf,
@@ -125,7 +128,7 @@ async fn work(
             None => return,
             Some(Item::Failed { at, error }) => Done::Failed { at, error },
             Some(Item::Scene { key, scene }) => match planner.plan(scene.to_request(sampling.clone())).await {
-                Err(s) => Done::Failed { at: key, error: format!("{:?}: {}", s.code(), s.message()) },
+                Err(s) => Done::Failed { at: key, error: planner.explain(&s) },
                 Ok(a) => {
                     let pred = poses(&a.response);
                     match metrics::score(&scene, &pred) {
@@ -178,8 +181,35 @@ pub fn peak_rss_kb() -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
+/// Asks every server for its model first, so that settings no server accepts (the TLS
+/// handshake, the token) fail at once rather than scene by scene: an error when a server refuses
+/// them or none answers; a warning for each server that is away while another answers.
+async fn check_servers(servers: &[String], conn: &Connector) -> Result<(), String> {
+    let mut probes = tokio::task::JoinSet::new();
+    for url in servers {
+        let (url, conn) = (url.clone(), conn.clone());
+        probes.spawn(async move { conn.probe(&url, Duration::from_secs(5)).await });
+    }
+    let (mut refused, mut down) = (Vec::new(), Vec::new());
+    while let Some(p) = probes.join_next().await {
+        match p.map_err(|e| e.to_string())? {
+            Probe::Ready => {}
+            Probe::Down(why) => down.push(why),
+            Probe::Refused(why) => refused.push(why),
+        }
+    }
+    if !refused.is_empty() || down.len() == servers.len() {
+        return Err(refused.into_iter().chain(down).collect::<Vec<_>>().join("\n"));
+    }
+    for why in down {
+        eprintln!("warning: {why}; scoring on the other servers");
+    }
+    Ok(())
+}
+
 /// Scores every scene; Ok(true) when every scene was scored.
 pub async fn run(o: Options) -> Result<bool, String> {
+    check_servers(&o.servers, &o.conn).await?;
     std::fs::create_dir_all(&o.out).map_err(|e| io_err(&o.out, e))?;
     let (csv_path, pred_path) = (o.out.join("scenes.csv"), o.out.join("predictions.jsonl"));
     let mut report = Report { action_decode: o.action_decode.as_str_name().to_string(), ..Report::default() };
@@ -199,7 +229,7 @@ pub async fn run(o: Options) -> Result<bool, String> {
         deadline: o.deadline,
     };
     let workers = o.concurrency.max(1);
-    let mut planner = Planner::new(&o.servers, policy, workers * 2)?;
+    let mut planner = Planner::new(&o.servers, &o.conn, policy, workers * 2)?;
     let total = if o.progress { count(&o.scenes).saturating_sub(done.len() as u64) } else { 0 };
     let bar = if o.progress { indicatif::ProgressBar::new(total) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -256,6 +286,10 @@ pub async fn run(o: Options) -> Result<bool, String> {
     );
     if let Some(kb) = peak_rss_kb() {
         eprintln!("peak RSS (VmHWM): {kb} kB");
+    }
+    if let Some(f) = report.failures.first() {
+        let (at, error) = (f["where"].as_str().unwrap_or("?"), f["error"].as_str().unwrap_or("?"));
+        eprintln!("{} failed, the first: {at}: {error}", report.failures.len());
     }
     let mut ok = report.failures.is_empty();
     for (n, (_, key)) in worst.iter().enumerate() {
