@@ -1,6 +1,7 @@
 //! Shared helpers of the integration tests: the real server binary on loopback, the fixtures.
 #![allow(dead_code)]
 pub mod http;
+pub mod pki;
 pub mod prometheus;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
