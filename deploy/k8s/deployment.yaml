@@ -48,11 +48,12 @@ spec:
           ports:
             - {name: grpc, containerPort: 50051, protocol: TCP}
             - {name: metrics, containerPort: 9090, protocol: TCP}
-          # Kubernetes' native gRPC probes cannot speak TLS, and the image has no TLS health
-          # client, so: startup and readiness open a TCP connection to the gRPC port, which the
-          # server binds only once the model, the certificate and the token are loaded, and
-          # closes on SIGTERM (the pod leaves the endpoints while it drains); liveness asks the
-          # plaintext metrics port, which answers until exit, so a draining pod is not restarted.
+          # Kubernetes' native gRPC probes cannot speak TLS (an exec probe running `dap-cli health`
+          # with --tls-ca could, at a process per probe), so: startup and readiness open a TCP
+          # connection to the gRPC port, which the server binds only once the model, the
+          # certificate and the token are loaded, and closes on SIGTERM (the pod leaves the
+          # endpoints while it drains); liveness asks the plaintext metrics port, which answers
+          # until exit, so a draining pod is not restarted.
           startupProbe:
             tcpSocket: {port: grpc}
             periodSeconds: 2

@@ -2,9 +2,13 @@
 # pods; pod JOB_COMPLETION_INDEX takes every file whose position (sorted) modulo SHARDS equals its
 # index and runs `dap-cli score` against the planner Service, writing under /data/out/<index>/.
 # Keep SHARDS equal to completions. The volume claim dap-scenes holds scenes and results.
-# Its pods carry the client label that networkpolicy.yaml admits to the gRPC port. dap-cli has no
-# TLS and no bearer-token option yet, so this Job cannot score against the Deployment as shipped
-# (TLS and token on) until dap-cli gains both (docs/DEPLOYMENT.md).
+# Its pods carry the client label that networkpolicy.yaml admits to the gRPC port.
+# TLS and the bearer token, from the Deployment's own Secrets, mounted read-only (mode 0440, group
+# 10001): of dap-planner-tls only the certificate, tls.crt, as /etc/dap-tls/ca.crt (never the
+# key), which verifies the server when its certificate is self-signed; for a certificate a CA
+# signed, take that CA's certificate instead (cert-manager's `ca.crt` key of the same Secret: set
+# the item's key to ca.crt). dap-cli dials dap-planner.<namespace>.svc, the name the certificate
+# must carry (docs/DEPLOYMENT.md).
 apiVersion: batch/v1
 kind: Job
 metadata:
@@ -27,6 +31,8 @@ spec:
         runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
+        # The Secret volumes' files are root-owned, mode 0440: the group lets dap-cli read them.
+        fsGroup: 10001
         seccompProfile: {type: RuntimeDefault}
       containers:
         - name: score
@@ -43,7 +49,12 @@ spec:
           env:
             - {name: SHARDS, value: "8"}
             - {name: CONCURRENCY, value: "8"}
-            - {name: SERVER, value: "http://dap-planner:50051"}
+            - name: POD_NAMESPACE
+              valueFrom: {fieldRef: {fieldPath: metadata.namespace}}
+            # https:// and the CA: TLS, verifying the name dap-planner.<namespace>.svc.
+            - {name: SERVER, value: "https://dap-planner.$(POD_NAMESPACE).svc:50051"}
+            - {name: DAP_CLI_TLS_CA, value: /etc/dap-tls/ca.crt}
+            - {name: DAP_CLI_TOKEN_FILE, value: /etc/dap-auth/token}
           resources:
             requests: {cpu: 500m, memory: 256Mi}
             limits: {memory: 512Mi}
@@ -53,6 +64,22 @@ spec:
             capabilities: {drop: [ALL]}
           volumeMounts:
             - {name: data, mountPath: /data}
+            - {name: tls, mountPath: /etc/dap-tls, readOnly: true}
+            - {name: token, mountPath: /etc/dap-auth, readOnly: true}
       volumes:
         - name: data
           persistentVolumeClaim: {claimName: dap-scenes}
+        # The server's certificate only, as the CA that verifies it: DAP_CLI_TLS_CA.
+        - name: tls
+          secret:
+            secretName: dap-planner-tls
+            defaultMode: 0440
+            items:
+              - {key: tls.crt, path: ca.crt}
+        # token: DAP_CLI_TOKEN_FILE.
+        - name: token
+          secret:
+            secretName: dap-planner-token
+            defaultMode: 0440
+            items:
+              - {key: token, path: token}
