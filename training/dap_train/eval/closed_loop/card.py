@@ -54,7 +54,7 @@ def _resolved_summary(runs: dict, keys: list, contrasts: list) -> str:
             f"Not resolved: {'; '.join(no) or 'none'}.\n")
 
 
-def _runs_note(runs_info: dict, labels: list[str]) -> str:
+def _runs_note(runs_info: dict, labels: list[str], note: str = "") -> str:
     rows = [runs_info[lb] for lb in labels if lb in runs_info]
     if not rows:
         return ""
@@ -64,7 +64,7 @@ def _runs_note(runs_info: dict, labels: list[str]) -> str:
     simd = ", ".join(f for f in ("avx2", "avx512f", "avx512_vnni", "amx_tile") if f in flags) or "none of avx2/avx512f/avx512_vnni/amx_tile"
     per = ", ".join(f"{lb} {runs_info[lb]['wall_s'] / 60:.0f} min" for lb in labels if lb in runs_info)
     return (f"The comparison took {wall / 60:.0f} min of wall time on {m.get('cpus', '?')} cores ({simd}), "
-            f"{rows[0].get('workers', '?')} simulator workers: {per}.\n")
+            f"{rows[0].get('workers', '?')} simulator workers: {per}." + (f" {note}" if note else "") + "\n")
 
 
 def section(model_dir: Path) -> str:
@@ -99,7 +99,7 @@ def section(model_dir: Path) -> str:
         _resolved_summary(runs, keys, contrasts),
         f"![PDMS per family and planner, 95% intervals](closed_loop/{FIGURE})",
         "",
-        _runs_note(runs_info, list(runs)),
+        _runs_note(runs_info, list(runs), spec.get("timing_note", "")),
         END,
     ]
     return "\n".join(parts) + "\n"
@@ -129,7 +129,7 @@ def figure(model_dir: Path, out: Path) -> None:
         ax.bar(x, m, width, yerr=np.stack([m - lo, hi - m]), capsize=2, label=lb, color=cmap(i % 10),
                error_kw={"elinewidth": 0.8})
     ax.set_xticks(np.arange(len(groups)), groups)
-    ax.set_ylim(0.0, 1.0)
+    ax.set_ylim(0.0, 1.05)
     ax.set_ylabel("PDMS (mean, 95% interval)")
     ax.set_title(f"{model_dir.name}: closed-loop PDMS per family ({len(keys)} episodes per planner)")
     ax.grid(axis="y", alpha=0.3)
