@@ -91,7 +91,7 @@ def main(argv=None) -> None:
     labels = []
     for r in rows(models, a.no_ablation, npt, a.num_samples, a.temperature):
         args = harness.parse(r + common)
-        label = args.label or {"cv": "constant-velocity", "lane-cv": "lane-constant-velocity"}.get(args.planner, args.planner)
+        label = harness.row_label(args)
         if only is not None and label not in only:
             continue
         s = harness.run(args)

@@ -114,6 +114,11 @@ RUN_KEYS = ("label", "planner", "model", "skip_post_tuning", "sampling", "seed_b
             "history_steps", "model_info")
 
 
+def row_label(args) -> str:
+    """The row's name and output folder: --label, or the planner's name."""
+    return args.label or {"cv": "constant-velocity", "lane-cv": "lane-constant-velocity"}.get(args.planner, args.planner)
+
+
 def _read_done(path: Path) -> list[dict]:
     """The records of a killed run (a last line cut short is dropped)."""
     out = []
@@ -142,7 +147,7 @@ def run(args) -> dict:
 
 def _run_all(args) -> dict:
     out_root = Path(args.out)
-    label = args.label or {"cv": "constant-velocity", "lane-cv": "lane-constant-velocity"}.get(args.planner, args.planner)
+    label = row_label(args)
     out_dir = out_root / label
     out_dir.mkdir(parents=True, exist_ok=True)
     info = None
