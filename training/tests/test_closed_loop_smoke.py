@@ -49,7 +49,10 @@ def test_closed_loop_runner_on_the_fixture_model(server, tmp_path):
         assert math.isfinite(summary["overall"][k]), k
     assert summary["model_info"]["name"] == "dap-fixture" and summary["model_dir"].endswith("dap-fixture")
     md = table.table({"dap-fixture": recs})
-    assert md.count("\n| dap-fixture | 4 |") == 1
+    rows = [line for line in md.splitlines() if line.startswith("| dap-fixture |")]
+    assert len(rows) == 3, md  # the scores, the rates, PDMS per family
+    assert rows[0].startswith("| dap-fixture | 4 |") and rows[0].count(" [") == 6  # six scores, each with its interval
+    assert rows[2].count(" [") == 4  # one PDMS per family
 
     # Killed after two episodes, the last line cut short: --resume runs the other two only.
     lines = path.read_text().splitlines()
