@@ -20,7 +20,7 @@ port=$((20000 + RANDOM % 20000))
 "$py" bench/torch_eager.py --threads 2 > "$out/torch_eager.json"
 
 serve() {  # serve MODE: starts dap-server in that batching mode, waits until SERVING
-  printf '[scheduler]\nbatching = "%s"\nmax_batch_size = 32\nmax_inflight_rows = 64\nmax_queue_size = 1024\nmax_cohorts = %s\n' "$1" "${COHORTS:-2}" > "$out/$1.toml"
+  printf '[scheduler]\nbatching = "%s"\nmax_batch_size = 32\nmax_inflight_rows = 64\nmax_queue_size = 1024\n' "$1" > "$out/$1.toml"
   target/release/dap-server --addr "127.0.0.1:$port" --metrics-addr "127.0.0.1:$((port + 1))" \
     --config "$out/$1.toml" > "$out/server-$1.log" 2>&1 &
   pid=$!

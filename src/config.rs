@@ -63,8 +63,6 @@ pub struct SchedulerConfig {
     pub max_batch_size: usize,
     /// Most rows decoding at once per lane, over all its cohorts (continuous mode).
     pub max_inflight_rows: usize,
-    /// Most cohorts (batches admitted together) decoding at once per lane, continuous mode.
-    pub max_cohorts: usize,
     /// "continuous": new requests join between the decode steps of running ones;
     /// "wave": a lane admits a new batch only when the previous one has finished.
     pub batching: BatchingMode,
@@ -190,7 +188,6 @@ impl Default for SchedulerConfig {
         Self {
             max_batch_size: 16,
             max_inflight_rows: 32,
-            max_cohorts: 2,
             batching: BatchingMode::Continuous,
             max_queue_delay_ms: 2,
             max_queue_size: 256,
@@ -279,7 +276,6 @@ impl Config {
                 s.max_queue_rows, self.limits.max_num_samples
             ));
         }
-        pos("scheduler.max_cohorts", s.max_cohorts)?;
         if s.max_inflight_rows < s.max_batch_size {
             return Err(format!(
                 "scheduler.max_inflight_rows: {} is below scheduler.max_batch_size {}",

@@ -59,27 +59,45 @@ async fn concurrent_requests_batch_and_match_their_solo_runs() {
         let resp = c.plan(r.clone()).await.expect("solo").into_inner();
         solo.push(tokens(&resp));
     }
-    // All at once, staggered a little so that requests join while others are decoding.
+    // Then all of them, each arriving at a random time over 0.6 s (a fixed-seed LCG), so that
+    // requests join while others are decoding and share calls with rows at other steps.
+    let mut lcg = 0x2545_f491_4f6c_dd1du64;
     let mut tasks = Vec::new();
-    for (i, r) in reqs.iter().cloned().enumerate() {
+    for r in reqs.iter().cloned() {
+        lcg = lcg.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        let delay = Duration::from_millis((lcg >> 33) % 600);
         let ch = ch.clone();
         tasks.push(tokio::spawn(async move {
-            tokio::time::sleep(Duration::from_millis((i % 8) as u64 * 3)).await;
+            tokio::time::sleep(delay).await;
             PlannerClient::new(ch).plan(r).await.map(|r| r.into_inner())
         }));
     }
-    let mut max_batch = 0;
+    let (mut max_rows, mut mixed) = (0, 0);
     let mut ids = std::collections::HashSet::new();
     for (i, t) in tasks.into_iter().enumerate() {
         let resp = t.await.expect("join").expect("concurrent plan");
         let timing = resp.timing.clone().expect("timing");
-        max_batch = max_batch.max(timing.batch_size);
+        max_rows = max_rows.max(timing.batch_size);
+        mixed += u32::from(timing.mixed_step_calls > 0);
         ids.insert(timing.batch_id);
         assert_eq!(tokens(&resp), solo[i], "{}: tokens differ from its solo run", reqs[i].scene_id);
     }
-    assert!(max_batch > 1, "no batch larger than 1 formed (max {max_batch})");
+    assert!(max_rows > 1, "no call of more than 1 row (max {max_rows})");
     assert!(ids.len() > 1 && ids.len() < 64, "{} batches for 64 requests", ids.len());
-    eprintln!("64 concurrent requests: {} batches, largest {max_batch} rows", ids.len());
+    // The point of the test: rows at different steps shared calls, and still matched.
+    assert!(mixed > 0, "no plan shared a call with rows at another step");
+    let metrics = reqwest_metrics(&server.metrics_addr).await;
+    let mixed_calls = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("dap_planner_mixed_calls_total "))
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .unwrap_or(0.0);
+    assert!(mixed_calls > 0.0, "dap_planner_mixed_calls_total is {mixed_calls}");
+    eprintln!(
+        "64 requests at random times: {} batches, calls of up to {max_rows} rows, {mixed} plans in \
+         {mixed_calls} mixed-step calls",
+        ids.len()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

@@ -59,7 +59,10 @@ async fn greedy_parity(model: &std::path::Path, fixture_dir: &std::path::Path) {
             ));
         }
         let timing = r.timing.expect("timing");
-        assert_eq!(timing.forward_calls, 2 * info.horizon_steps, "{}: exactly 2T planner calls", s.scene_id);
+        // Alone on the server: H prefill chunks, then calls (a) and (b) of each of the T steps.
+        let want = info.history_steps + 2 * info.horizon_steps;
+        assert_eq!(timing.forward_calls, want, "{}: exactly H + 2T planner calls", s.scene_id);
+        assert_eq!(timing.mixed_step_calls, 0, "{}: alone, yet its calls carried rows at other steps", s.scene_id);
         assert_eq!(t.points.len(), info.horizon_steps as usize);
         assert_eq!(r.raw_trajectory.as_ref().map(|t| t.points.len()), Some(info.horizon_steps as usize));
         for p in t.points.iter().chain(r.raw_trajectory.iter().flat_map(|t| &t.points)) {

@@ -94,7 +94,13 @@ fn check_against_responses(text: &str, t: &Tally, tokens_per_trajectory: u64) {
     let batches = t.batches.len() as f64;
     assert_eq!(s.get("dap_batch_size_count", &[]), batches, "one observation per batch");
     assert_eq!(s.get("dap_batch_size_sum", &[]), t.batches.values().map(|b| f64::from(b.0)).sum::<f64>());
-    assert_eq!(s.get("dap_forward_calls_total", &[]), t.batches.values().map(|b| f64::from(b.1)).sum::<f64>());
+    // Planner calls are shared by every batch in flight: one count per call, each batch's share
+    // at most all of them, together at least all of them.
+    let calls = s.get("dap_forward_calls_total", &[]);
+    assert_eq!(s.get("dap_planner_call_rows_count", &[]), calls, "one dap_planner_call_rows observation per call");
+    let per_batch = t.batches.values().map(|b| f64::from(b.1));
+    assert!(per_batch.clone().all(|c| c <= calls), "a batch reports more calls than the server made ({calls})");
+    assert!(per_batch.sum::<f64>() >= calls, "the batches' calls do not cover the server's {calls}");
     assert_eq!(s.get("dap_tokens_decoded_total", &[]), (t.trajectories * tokens_per_trajectory) as f64);
     assert_eq!(s.get("dap_inflight_requests", &[]), 0.0);
     assert_eq!(s.get("dap_queue_depth", &[]), 0.0);

@@ -2,9 +2,11 @@
 use std::path::Path;
 use std::time::Instant;
 
+use ort::memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType};
 use ort::session::builder::GraphOptimizationLevel;
-use ort::session::Session;
-use ort::value::{Tensor, ValueType};
+use ort::session::{IoBinding, Session};
+use ort::value::{Shape, Tensor, TensorRefMut, ValueType};
+use ort::AsPointer;
 
 use std::sync::Arc;
 
@@ -134,15 +136,27 @@ impl Graphs {
         check_dims(&p, "output bev", dims(&bev_decoder, false, "bev"), &[-1, c, h, w])?;
         let planner = open(env, dir, &g.planner, opt)?;
         let p = dir.join(&g.planner.file);
-        let kv = [d.n_layers as i64, -1, d.n_heads as i64, -1, d.head_dim as i64];
-        check_dims(&p, "input past_key", dims(&planner, true, "past_key"), &kv)?;
-        check_dims(&p, "output present_key", dims(&planner, false, "present_key"), &kv)?;
-        check_dims(&p, "output logits", dims(&planner, false, "logits"), &[-1, -1, m.vocab.size as i64])?;
+        let kv = [-1, d.n_heads as i64, m.kv_capacity as i64, d.head_dim as i64];
+        for l in 0..d.n_layers {
+            for kind in ["key", "value"] {
+                check_dims(
+                    &p,
+                    &format!("input past_{kind}_{l}"),
+                    dims(&planner, true, &format!("past_{kind}_{l}")),
+                    &kv,
+                )?;
+                let out = format!("present_{kind}_{l}");
+                check_dims(&p, &format!("output {out}"), dims(&planner, false, &out), &kv)?;
+            }
+        }
+        let mask = [-1, -1, m.kv_capacity as i64];
+        check_dims(&p, "input attention_mask", dims(&planner, true, "attention_mask"), &mask)?;
+        check_dims(&p, "output logits", dims(&planner, false, "logits"), &[-1, m.vocab.size as i64])?;
         Ok(Self { bev_encoder, bev_decoder, planner, observer: None, armed: None })
     }
 }
 
-/// Inputs of one planner call, batch-major.
+/// Inputs of one planner call, batch-major; every row has `seq` new positions.
 pub struct PlannerInputs {
     pub batch: usize,
     pub seq: usize,
@@ -150,18 +164,91 @@ pub struct PlannerInputs {
     pub step_ids: Vec<i64>,
     pub slot_ids: Vec<i64>,
     pub type_ids: Vec<i64>,
-    /// bool[B, S, P+S]
+    /// bool[B, S, CAP]
     pub mask: Vec<bool>,
+    /// i64[B]: the cache position of each row's first new position.
+    pub write_index: Vec<i64>,
+    /// i64[N]: flat indices b·S + s of the positions whose logits are returned.
     pub logit_index: Vec<i64>,
-    pub n_logits: usize,
 }
 
-/// Outputs of one planner call: logits f32[B, N, V] and the present cache f32[L, B, h, P+S, d].
-pub struct PlannerOutputs {
-    pub logits: Vec<f32>,
-    pub present_key: Vec<f32>,
-    pub present_value: Vec<f32>,
-    pub seconds: f64,
+/// The planner's per-row KV cache, owned by the lane: one buffer per layer for keys and one for
+/// values (`k_0, v_0, k_1, …`), each `[rows, h, CAP, d]` with rows outermost, so that the first
+/// B rows are one contiguous `[B, h, CAP, d]` tensor. A call binds that prefix of every buffer
+/// as both the past input and the present output, and the graph's `TensorScatter` writes the
+/// new positions in place: nothing of the cache is copied per call.
+#[derive(Debug, Default)]
+pub struct KvCache {
+    pub bufs: Vec<Vec<f32>>,
+    /// h · CAP · d: floats per row in each buffer.
+    pub row_len: usize,
+    pub heads: usize,
+    pub capacity: usize,
+    pub head_dim: usize,
+}
+
+impl KvCache {
+    pub fn new(layers: usize, heads: usize, capacity: usize, head_dim: usize) -> Self {
+        Self { bufs: vec![Vec::new(); 2 * layers], row_len: heads * capacity * head_dim, heads, capacity, head_dim }
+    }
+
+    /// Rows the buffers hold now.
+    pub fn rows(&self) -> usize {
+        self.bufs.first().map_or(0, |b| b.len() / self.row_len.max(1))
+    }
+
+    /// Grows every buffer to hold at least `rows` rows (new rows zeroed; never shrinks).
+    pub fn reserve_rows(&mut self, rows: usize) {
+        if rows <= self.rows() {
+            return;
+        }
+        let n = rows.next_power_of_two() * self.row_len;
+        for b in &mut self.bufs {
+            b.resize(n, 0.0);
+        }
+    }
+
+    /// Copies the first `positions` positions of row `src` into row `dst`, in every buffer.
+    pub fn copy_row(&mut self, src: usize, dst: usize, positions: usize) {
+        let (cap, d) = (self.capacity, self.head_dim);
+        for b in &mut self.bufs {
+            for h in 0..self.heads {
+                let from = (src * self.heads + h) * cap * d;
+                let to = (dst * self.heads + h) * cap * d;
+                b.copy_within(from..from + positions * d, to);
+            }
+        }
+    }
+
+    /// Zeroes every buffer (after a failed call, so no stale value can reach a later row).
+    pub fn clear(&mut self) {
+        for b in &mut self.bufs {
+            b.iter_mut().for_each(|x| *x = 0.0);
+        }
+    }
+}
+
+/// Binds `value` as the input `name` of `binding` without the copy that `IoBinding::bind_input`
+/// makes of borrowed data: the cache is bound, uncopied, as both input and output.
+///
+/// # Safety
+/// `value` must stay alive, and its memory untouched by Rust, until the binding has run.
+unsafe fn bind_input_in_place(
+    binding: &mut IoBinding,
+    name: &str,
+    value: &ort::value::TensorRefMut<'_, f32>,
+) -> Result<(), String> {
+    let cname = std::ffi::CString::new(name).map_err(|e| e.to_string())?;
+    let api = ort::api();
+    // SAFETY: both pointers are live ONNX Runtime objects; the status is released below.
+    let status = unsafe { (api.BindInput)(binding.ptr_mut(), cname.as_ptr(), value.ptr()) };
+    if status.0.is_null() {
+        return Ok(());
+    }
+    // SAFETY: a non-null status carries a NUL-terminated message; it is released once.
+    let msg = unsafe { std::ffi::CStr::from_ptr((api.GetErrorMessage)(status.0)).to_string_lossy().into_owned() };
+    unsafe { (api.ReleaseStatus)(status.0) };
+    Err(msg)
 }
 
 /// Err naming the graph and output when any value is NaN or infinite.
@@ -247,46 +334,65 @@ impl Graphs {
         Ok((data, secs))
     }
 
-    pub fn plan_step(
-        &mut self,
-        inp: PlannerInputs,
-        past_key: Vec<f32>,
-        past_value: Vec<f32>,
-        kv_shape: [usize; 5],
-    ) -> Result<PlannerOutputs, EngineError> {
+    /// One planner call over the first `inp.batch` rows of `cache`, which it updates in place.
+    /// Returns the logits f32[N, V] and the call's seconds.
+    pub fn plan_call(&mut self, inp: PlannerInputs, cache: &mut KvCache) -> Result<(Vec<f32>, f64), EngineError> {
         let g = Graph::Planner;
-        let (b, s) = (inp.batch as i64, inp.seq as i64);
-        let p = kv_shape[3] as i64;
-        let bs = vec![b, s];
-        let kvs: Vec<i64> = kv_shape.iter().map(|d| *d as i64).collect();
-        let e = ort_err(g, "input");
-        let inputs = ort::inputs![
-            "input_ids" => Tensor::from_array((bs.clone(), inp.input_ids)).map_err(&e)?,
-            "step_ids" => Tensor::from_array((bs.clone(), inp.step_ids)).map_err(&e)?,
-            "slot_ids" => Tensor::from_array((bs.clone(), inp.slot_ids)).map_err(&e)?,
-            "type_ids" => Tensor::from_array((bs, inp.type_ids)).map_err(&e)?,
-            "attention_mask" => Tensor::from_array((vec![b, s, p + s], inp.mask)).map_err(&e)?,
-            "past_key" => Tensor::from_array((kvs.clone(), past_key)).map_err(&e)?,
-            "past_value" => Tensor::from_array((kvs, past_value)).map_err(&e)?,
-            "logit_index" => Tensor::from_array((vec![b, inp.n_logits as i64], inp.logit_index)).map_err(&e)?,
-        ];
-        let (mut out, seconds) = self.run_graph(g, |sess| {
-            let o = sess.run(inputs).map_err(ort_err(g, "run"))?;
-            let (logits, present_key) = (output(&o, g, "logits")?, output(&o, g, "present_key")?);
-            Ok(PlannerOutputs { logits, present_key, present_value: output(&o, g, "present_value")?, seconds: 0.0 })
+        let (b, s) = (inp.batch, inp.seq);
+        let cap = cache.capacity;
+        if b == 0 || cache.rows() < b || cache.bufs.is_empty() {
+            return Err(EngineError::Input(format!("planner call of {b} rows on a cache of {} rows", cache.rows())));
+        }
+        let (logits, seconds) = self.run_graph(g, |sess| {
+            let e = ort_err(g, "input");
+            let mut bind = sess.create_binding().map_err(ort_err(g, "io binding"))?;
+            let bs = vec![b as i64, s as i64];
+            bind.bind_input("input_ids", &Tensor::from_array((bs.clone(), inp.input_ids)).map_err(&e)?).map_err(&e)?;
+            bind.bind_input("step_ids", &Tensor::from_array((bs.clone(), inp.step_ids)).map_err(&e)?).map_err(&e)?;
+            bind.bind_input("slot_ids", &Tensor::from_array((bs.clone(), inp.slot_ids)).map_err(&e)?).map_err(&e)?;
+            bind.bind_input("type_ids", &Tensor::from_array((bs, inp.type_ids)).map_err(&e)?).map_err(&e)?;
+            let ms = vec![b as i64, s as i64, cap as i64];
+            bind.bind_input("attention_mask", &Tensor::from_array((ms, inp.mask)).map_err(&e)?).map_err(&e)?;
+            bind.bind_input("write_index", &Tensor::from_array((vec![b as i64], inp.write_index)).map_err(&e)?)
+                .map_err(&e)?;
+            let n = inp.logit_index.len() as i64;
+            bind.bind_input("logit_index", &Tensor::from_array((vec![n], inp.logit_index)).map_err(&e)?).map_err(&e)?;
+            let mem = MemoryInfo::new(AllocationDevice::CPU, 0, AllocatorType::Device, MemoryType::Default)
+                .map_err(ort_err(g, "memory info"))?;
+            let shape = [b, cache.heads, cap, cache.head_dim];
+            let used = b * cache.row_len;
+            // The views of the caches bound as inputs; alive until the call has run.
+            let mut held = Vec::with_capacity(cache.bufs.len());
+            for (i, buf) in cache.bufs.iter_mut().enumerate() {
+                let (kind, layer) = (if i % 2 == 0 { "key" } else { "value" }, i / 2);
+                let ptr = buf[..used].as_mut_ptr().cast::<std::ffi::c_void>();
+                // SAFETY: `ptr` addresses `used` floats of a buffer that this call borrows
+                // mutably and that outlives the views (dropped before returning).
+                let (vin, vout) = unsafe {
+                    (
+                        TensorRefMut::<f32>::from_raw(mem.clone(), ptr, Shape::from(shape)).map_err(&e)?,
+                        TensorRefMut::<f32>::from_raw(mem.clone(), ptr, Shape::from(shape)).map_err(&e)?,
+                    )
+                };
+                // SAFETY: `vin` is kept in `held` until after the run.
+                unsafe { bind_input_in_place(&mut bind, &format!("past_{kind}_{layer}"), &vin) }
+                    .map_err(|m| EngineError::runtime(g, format!("input past_{kind}_{layer}: {m}")))?;
+                bind.bind_output(format!("present_{kind}_{layer}"), vout).map_err(ort_err(g, "output"))?;
+                held.push(vin);
+            }
+            bind.bind_output_to_device("logits", &mem).map_err(ort_err(g, "output logits"))?;
+            let logits = {
+                let o = sess.run_binding(&bind).map_err(ort_err(g, "run"))?;
+                output::<f32>(&o, g, "logits")?
+            };
+            drop(bind);
+            drop(held);
+            Ok(logits)
         })?;
-        out.seconds = seconds;
         // A real guard, not a test hook: NaN or Inf logits would be sampled into a garbage
-        // trajectory (argmax and the sampler order NaN arbitrarily), so the batch fails instead.
-        non_finite(g, "logits", &out.logits)?;
-        Ok(out)
-    }
-}
-
-/// A fault corrupts the planner's logits.
-impl Corrupt for PlannerOutputs {
-    fn corrupt(&mut self, fault: Fault) {
-        self.logits.corrupt(fault);
+        // trajectory (argmax and the sampler order NaN arbitrarily), so the call fails instead.
+        non_finite(g, "logits", &logits)?;
+        Ok((logits, seconds))
     }
 }
 

@@ -10,10 +10,32 @@ use crate::error::ModelError;
 use crate::spec::{ActionSpec, RasterSpec, Vocab, VocabSpec};
 use crate::tokens::ActionTokenizer;
 
-pub const SCHEMA_VERSION: u32 = 1;
-pub const PLANNER_INPUTS: [&str; 8] =
-    ["input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "past_key", "past_value", "logit_index"];
-pub const PLANNER_OUTPUTS: [&str; 3] = ["logits", "present_key", "present_value"];
+/// Schema 2: the planner graph of form 2 (a fixed-capacity KV cache written in place,
+/// docs/ONNX_CONTRACT.md). Schema 1 (the concatenating cache) is refused with a message saying so.
+pub const SCHEMA_VERSION: u32 = 2;
+/// The planner's inputs before the per-layer caches.
+pub const PLANNER_INPUTS: [&str; 7] =
+    ["input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "write_index", "logit_index"];
+
+/// The planner graph's input names for `layers` layers, in order.
+pub fn planner_inputs(layers: usize) -> Vec<String> {
+    let mut v: Vec<String> = PLANNER_INPUTS.iter().map(|s| s.to_string()).collect();
+    for l in 0..layers {
+        v.push(format!("past_key_{l}"));
+        v.push(format!("past_value_{l}"));
+    }
+    v
+}
+
+/// The planner graph's output names for `layers` layers, in order.
+pub fn planner_outputs(layers: usize) -> Vec<String> {
+    let mut v = vec!["logits".to_string()];
+    for l in 0..layers {
+        v.push(format!("present_key_{l}"));
+        v.push(format!("present_value_{l}"));
+    }
+    v
+}
 
 /// `decoding`: how greedy plans pick their tokens.
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -62,6 +84,8 @@ pub struct Manifest {
     pub dt_s: f64,
     pub bev_tokens_per_step: usize,
     pub codebook_size: usize,
+    /// Positions of the planner's per-row KV cache: (H + T)(M + 1) + 1.
+    pub kv_capacity: usize,
     pub raster: RasterSpec,
     pub vocab: VocabSpec,
     pub actions: ActionSpec,
@@ -85,7 +109,16 @@ impl Manifest {
 
     fn check(&self) -> Result<(), String> {
         if self.schema_version != SCHEMA_VERSION {
-            return Err(format!("schema_version {} is not supported (expected {SCHEMA_VERSION})", self.schema_version));
+            let hint = if self.schema_version == 1 {
+                " (planner graph form 1, the concatenating KV cache: re-export the model with \
+                 `python -m dap_train.export.reform MODEL_DIR`)"
+            } else {
+                ""
+            };
+            return Err(format!(
+                "schema_version {} is not supported (expected {SCHEMA_VERSION}){hint}",
+                self.schema_version
+            ));
         }
         let pos = |name: &str, v: usize| if v == 0 { Err(format!("{name}: must be > 0")) } else { Ok(()) };
         pos("history_steps", self.history_steps)?;
@@ -126,7 +159,17 @@ impl Manifest {
         };
         io(&self.graphs.bev_encoder, "bev_encoder", &["bev"], &["tokens"])?;
         io(&self.graphs.bev_decoder, "bev_decoder", &["tokens"], &["bev"])?;
-        io(&self.graphs.planner, "planner", &PLANNER_INPUTS, &PLANNER_OUTPUTS)?;
+        let (pi, po) = (planner_inputs(d.n_layers), planner_outputs(d.n_layers));
+        let (pi, po): (Vec<&str>, Vec<&str>) =
+            (pi.iter().map(|s| s.as_str()).collect(), po.iter().map(|s| s.as_str()).collect());
+        io(&self.graphs.planner, "planner", &pi, &po)?;
+        let want = (self.history_steps + self.horizon_steps) * (self.bev_tokens_per_step + 1) + 1;
+        if self.kv_capacity != want {
+            return Err(format!(
+                "kv_capacity: {} positions, the decode layout needs (H + T)(M + 1) + 1 = {want}",
+                self.kv_capacity
+            ));
+        }
         Ok(())
     }
 

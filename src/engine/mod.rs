@@ -18,7 +18,8 @@ use crate::post_tune::{lane_likelihood, post_tune, LaneMap, Pose, PostTuneConfig
 use crate::spec::Vocab;
 use crate::tokens::{ActionTokenizer, KinematicPoint};
 pub use candidates::CandidateConfig;
-use decode::{Cohort, Forced, KvDims, Row, RowOut};
+pub use decode::{CallReport, DecodeStats};
+use decode::{Forced, KvDims, Pool, Row, RowOut};
 pub use error::EngineError;
 use fault::Fault;
 use graphs::{Graph, Graphs, SessionOptions};
@@ -46,7 +47,7 @@ impl Model {
 
     pub fn kv_dims(&self) -> KvDims {
         let d = &self.manifest.model;
-        KvDims { layers: d.n_layers, heads: d.n_heads, head_dim: d.head_dim }
+        KvDims { layers: d.n_layers, heads: d.n_heads, head_dim: d.head_dim, capacity: self.manifest.kv_capacity }
     }
 
     /// How a greedy plan picks its action tokens when the request does not say.
@@ -110,6 +111,8 @@ pub struct EngineTiming {
     pub runtime_s: f64,
     pub forward_calls: u32,
     pub batch_size: u32,
+    /// Planner calls of this plan that also carried rows at other steps or phases.
+    pub mixed_step_calls: u32,
     /// History rasters of this scene that went through the encoder.
     pub frames_encoded: u32,
     /// Set by the scheduler: the batch this plan ran in.
@@ -149,23 +152,21 @@ fn batch_fault(inputs: &[PlanInput]) -> Option<Fault> {
     inputs.iter().find_map(|i| i.fault)
 }
 
-/// A batch in flight: its scenes, their encoded history and the decoding cohort.
+/// A batch admitted together: its scenes and their encoded history. Its rows decode in the
+/// lane's pool (`Executor::admit`), mixed with every other batch in flight there.
 pub struct InFlight {
     pub inputs: Vec<PlanInput>,
     pub history_codes: Vec<i64>,
-    pub cohort: Cohort,
     pub encode_s: f64,
     pub encode_runtime_s: f64,
     /// Per scene: history rasters that went through the encoder (the others had known codes).
     pub frames_encoded: Vec<u32>,
-    /// Wall seconds spent in this batch's planner calls.
-    pub decode_s: f64,
-}
-
-impl InFlight {
-    pub fn done(&self, model: &Model) -> bool {
-        self.cohort.done(&model.layout)
-    }
+    /// Rows of the batch: num_samples per scene.
+    pub rows: usize,
+    /// Prefixes and rows, until admitted.
+    pending: Option<(Vec<layout::Tokens>, Vec<Vec<Row>>)>,
+    /// Set by admit: when its decoding started.
+    admitted: Option<Instant>,
 }
 
 /// The history codes of a batch: [scenes × H × M].
@@ -176,42 +177,100 @@ struct History {
     runtime_s: f64,
 }
 
+/// A planner call that failed: the error and the batches it carried (all evicted).
+pub struct StepFailure {
+    pub error: EngineError,
+    pub groups: Vec<u64>,
+}
+
 pub struct Executor {
     pub graphs: Graphs,
+    pool: Pool,
 }
 
 impl Executor {
     pub fn open(model: &Model, env: &ort::environment::Environment, opt: &SessionOptions) -> Result<Self, ModelError> {
-        Ok(Self { graphs: Graphs::open(env, &model.dir, &model.manifest, opt)? })
+        Ok(Self { graphs: Graphs::open(env, &model.dir, &model.manifest, opt)?, pool: Pool::new(model.kv_dims()) })
     }
 
     /// Encodes every history raster of every scene in one encoder call and sets up the rows:
-    /// num_samples per scene, each with its own seeded sampler.
-    pub fn prepare(&mut self, model: &Model, inputs: Vec<PlanInput>) -> Result<InFlight, EngineError> {
+    /// num_samples per scene, each with its own seeded sampler. `group` names the batch in the
+    /// pool.
+    pub fn prepare(&mut self, model: &Model, group: u64, inputs: Vec<PlanInput>) -> Result<InFlight, EngineError> {
         let t0 = Instant::now();
         self.graphs.arm(batch_fault(&inputs));
         let history = self.encode_history(model, &inputs)?;
         let lay = &model.layout;
         let per_scene = lay.h * lay.m;
         let mut prefixes = Vec::with_capacity(inputs.len());
-        let mut rows = Vec::new();
+        let mut rows = Vec::with_capacity(inputs.len());
+        let mut n = 0;
         for (i, inp) in inputs.iter().enumerate() {
             let hist_actions = model.tokenizer.tokenize(&inp.poses);
             prefixes.push(lay.prefix(inp.command, &history.codes[i * per_scene..(i + 1) * per_scene], &hist_actions));
-            for k in 0..inp.num_samples.max(1) {
-                let params = SamplingParams { seed: candidate_seed(inp.sampling.seed, k), ..inp.sampling };
-                rows.push(Row::new(i, Sampler::new(params), inp.forced.clone(), inp.record_logits));
-            }
+            let cands: Vec<Row> = (0..inp.num_samples.max(1))
+                .map(|k| {
+                    let params = SamplingParams { seed: candidate_seed(inp.sampling.seed, k), ..inp.sampling };
+                    Row::new(group, i, k, Sampler::new(params), inp.forced.clone(), inp.record_logits)
+                })
+                .collect();
+            n += cands.len();
+            rows.push(cands);
         }
         Ok(InFlight {
             inputs,
             history_codes: history.codes,
-            cohort: Cohort::new(prefixes, rows),
             encode_s: t0.elapsed().as_secs_f64(),
             encode_runtime_s: history.runtime_s,
             frames_encoded: history.frames_encoded,
-            decode_s: 0.0,
+            rows: n,
+            pending: Some((prefixes, rows)),
+            admitted: None,
         })
+    }
+
+    /// Puts a prepared batch's rows into the pool: they join the next planner call.
+    pub fn admit(&mut self, group: u64, b: &mut InFlight) {
+        if let Some((prefixes, rows)) = b.pending.take() {
+            self.pool.admit(group, prefixes, rows, batch_fault(&b.inputs));
+            b.admitted = Some(Instant::now());
+        }
+    }
+
+    /// Rows decoding in the pool now.
+    pub fn rows_in_flight(&self) -> usize {
+        self.pool.rows_in_flight()
+    }
+
+    pub fn idle(&self) -> bool {
+        self.pool.is_empty()
+    }
+
+    /// Drops the rows of batch `group` whose scene `alive` says is no longer wanted.
+    pub fn retain_scenes(&mut self, group: u64, alive: &[bool]) {
+        self.pool.retain(group, |r| alive.get(r.scene).copied().unwrap_or(false));
+    }
+
+    /// Drops a batch from the pool.
+    pub fn evict(&mut self, group: u64) {
+        self.pool.evict(group);
+    }
+
+    /// One planner call for every row in the pool; returns the batches it finished. A failed
+    /// call fails (and evicts) every batch it carried.
+    pub fn step(&mut self, model: &Model) -> Result<(CallReport, Vec<u64>), StepFailure> {
+        // Each entry point arms the fault of its own batch, so none inherits another's.
+        self.graphs.arm(self.pool.fault());
+        let carried = self.pool.groups_in_flight();
+        match self.pool.step(&mut self.graphs, &model.layout, &model.tokenizer, model.action_rule()) {
+            Ok(report) => Ok((report, self.pool.done_groups())),
+            Err(error) => {
+                for g in &carried {
+                    self.pool.evict(*g);
+                }
+                Err(StepFailure { error, groups: carried })
+            }
+        }
     }
 
     /// The BEV codes of every history frame: known codes where a request has them (a stream's
@@ -273,29 +332,22 @@ impl Executor {
         Ok(History { codes, frames_encoded, runtime_s })
     }
 
-    /// One planner call for every row of the batch.
-    pub fn advance(&mut self, model: &Model, b: &mut InFlight) -> Result<(), EngineError> {
-        let t0 = Instant::now();
-        // Each entry point arms the fault of its own batch, so none inherits another's.
-        self.graphs.arm(batch_fault(&b.inputs));
-        b.cohort.advance(&mut self.graphs, &model.layout, model.kv_dims(), &model.tokenizer, model.action_rule())?;
-        b.decode_s += t0.elapsed().as_secs_f64();
-        Ok(())
-    }
-
     /// The finished batch's plans, one per scene, in order: each row's candidate scored,
     /// detokenized and post-tuned; each scene's candidates ranked; the best one's BEV forecast
-    /// decoded where asked.
+    /// decoded where asked. None while its rows are still decoding.
     pub fn finish(
         &mut self,
         model: &Model,
+        group: u64,
         b: InFlight,
         pt: &PostTuneConfig,
         cc: &CandidateConfig,
     ) -> Result<Vec<PlanOutput>, EngineError> {
+        let (rows, stats) =
+            self.pool.take(group).ok_or_else(|| EngineError::Input(format!("batch {group} is not done decoding")))?;
+        let decode_s = b.admitted.map_or(0.0, |t| t.elapsed().as_secs_f64());
         let per_scene = model.layout.h * model.layout.m;
         self.graphs.arm(batch_fault(&b.inputs));
-        let rows = b.cohort.rows;
         let collisions = candidates::predicted_collisions(&mut self.graphs, model, &b.inputs, &rows, cc)?;
         // Candidate scoring (a bev_decoder call when K > 1) is not post-tuning.
         let t_post = Instant::now();
@@ -312,7 +364,6 @@ impl Executor {
             results[row.scene].candidates.push(candidate(model, inp, row.out, pt, score, hits)?);
         }
         let post_tune_s = t_post.elapsed().as_secs_f64() / b.inputs.len().max(1) as f64;
-        let stats = b.cohort.stats;
         for (i, res) in results.iter_mut().enumerate() {
             // Best first; a stable sort keeps candidate order among equal scores.
             res.candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
@@ -322,11 +373,12 @@ impl Executor {
             res.timing = EngineTiming {
                 encode_s: b.encode_s,
                 prefill_s: stats.prefill_s,
-                decode_s: b.decode_s,
+                decode_s,
                 post_tune_s,
                 runtime_s: b.encode_runtime_s + stats.runtime_s,
                 forward_calls: stats.forward_calls,
                 batch_size: stats.max_rows,
+                mixed_step_calls: stats.mixed_calls,
                 frames_encoded: b.frames_encoded[i],
                 batch_id: 0,
             };
@@ -340,18 +392,27 @@ impl Executor {
         Ok(self.graphs.decode_bev(tokens, bev_tokens.len(), model.layout.m)?.0)
     }
 
-    /// Plans a batch start to finish; an ONNX Runtime failure fails the whole batch.
+    /// Plans a batch start to finish, alone in the pool (tests and tools); an ONNX Runtime
+    /// failure fails the whole batch.
     pub fn plan(
         &mut self,
         model: &Model,
         inputs: &[PlanInput],
         pt: &PostTuneConfig,
     ) -> Result<Vec<PlanOutput>, EngineError> {
-        let mut b = self.prepare(model, inputs.to_vec())?;
-        while !b.done(model) {
-            self.advance(model, &mut b)?;
+        const SOLO: u64 = u64::MAX;
+        let mut b = self.prepare(model, SOLO, inputs.to_vec())?;
+        self.admit(SOLO, &mut b);
+        loop {
+            let (_, done) = self.step(model).map_err(|f| f.error)?;
+            if done.contains(&SOLO) {
+                break;
+            }
+            if self.idle() {
+                return Err(EngineError::Input("the pool emptied before the batch finished".into()));
+            }
         }
-        self.finish(model, b, pt, &CandidateConfig::default())
+        self.finish(model, SOLO, b, pt, &CandidateConfig::default())
     }
 }
 

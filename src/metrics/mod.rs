@@ -44,6 +44,8 @@ pub struct Metrics {
     pub model_info: IntGaugeVec,
     pub tokens_decoded: IntCounter,
     pub forward_calls: IntCounter,
+    pub call_rows: Histogram,
+    pub mixed_calls: IntCounter,
 }
 
 fn hist(name: &str, help: &str, buckets: &[f64]) -> HistogramOpts {
@@ -90,6 +92,15 @@ impl Metrics {
             model_info: IntGaugeVec::new(Opts::new("dap_model_info", "The loaded model (1 while loaded)"), &["name", "version"])?,
             tokens_decoded: IntCounter::new("dap_tokens_decoded_total", "BEV and action tokens decoded")?,
             forward_calls: IntCounter::new("dap_forward_calls_total", "Planner graph calls")?,
+            call_rows: Histogram::with_opts(hist(
+                "dap_planner_call_rows",
+                "Rows in one planner call: every row in flight on the lane, whatever its step",
+                BATCH_BUCKETS,
+            ))?,
+            mixed_calls: IntCounter::new(
+                "dap_planner_mixed_calls_total",
+                "Planner calls whose rows were at more than one step or phase (requests that joined others mid-decode)",
+            )?,
         };
         let r = &m.registry;
         r.register(Box::new(m.request_duration.clone()))?;
@@ -105,6 +116,8 @@ impl Metrics {
         r.register(Box::new(m.model_info.clone()))?;
         r.register(Box::new(m.tokens_decoded.clone()))?;
         r.register(Box::new(m.forward_calls.clone()))?;
+        r.register(Box::new(m.call_rows.clone()))?;
+        r.register(Box::new(m.mixed_calls.clone()))?;
         // Counters that exist from the start read 0, not "no data", so rates and ratios over
         // them are defined before the first rejection.
         for reason in REJECT_REASONS {
@@ -124,9 +137,13 @@ impl Metrics {
         s.with_label_values(&[STAGES[3]]).observe(t.post_tune_s);
     }
 
-    /// Records one finished batch: its planner calls.
-    pub fn observe_batch(&self, forward_calls: u32) {
-        self.forward_calls.inc_by(u64::from(forward_calls));
+    /// Records one planner call: its rows, and whether they were at mixed steps.
+    pub fn observe_call(&self, rows: usize, mixed: bool) {
+        self.forward_calls.inc();
+        self.call_rows.observe(rows as f64);
+        if mixed {
+            self.mixed_calls.inc();
+        }
     }
 
     /// Marks `name`/`version` as the loaded model.

@@ -23,7 +23,9 @@ fn exercised() -> Metrics {
     m.forward_duration.with_label_values(&["planner"]).observe(0.0015);
     m.forward_duration.with_label_values(&["bev_encoder"]).observe(0.001);
     m.batch_size.observe(8.0);
-    m.observe_batch(16);
+    for rows in [3, 16] {
+        m.observe_call(rows, rows == 16);
+    }
     m.tokens_decoded.inc_by(264);
     m.queue_depth.set(3);
     m.queue_capacity.set(256);
@@ -109,6 +111,8 @@ fn metrics_text_parses_and_follows_the_conventions() {
         ("dap_model_info", "gauge", &["name", "version"]),
         ("dap_tokens_decoded_total", "counter", &[]),
         ("dap_forward_calls_total", "counter", &[]),
+        ("dap_planner_call_rows", "histogram", &[]),
+        ("dap_planner_mixed_calls_total", "counter", &[]),
     ];
     for (name, ty, labels) in want {
         assert_eq!(types.get(name).map(String::as_str), Some(ty), "{name}: missing or of the wrong type");

@@ -1,13 +1,14 @@
 //! The request queue and the executor lanes.
 //!
 //! A bounded queue (full → RESOURCE_EXHAUSTED at once, never blocking) feeds lanes, each a
-//! dedicated OS thread (never a tokio worker) owning its ONNX Runtime sessions. An idle lane
-//! takes up to `max_batch_size` rows, waiting up to `max_queue_delay` only while a full batch
-//! cannot be formed (Triton's dynamic batcher). In `continuous` mode a busy lane admits newly
-//! queued requests as a new cohort between the planner calls of the running ones and
-//! interleaves the cohorts call by call, so nobody waits for a whole wave to finish; in `wave`
-//! mode it admits only when idle. Requests whose deadline passed or whose caller went away are
-//! dropped from the queue and from running cohorts, freeing their rows.
+//! dedicated OS thread (never a tokio worker) owning its ONNX Runtime sessions and its pool of
+//! rows in flight (`engine::decode::Pool`). An idle lane takes up to `max_batch_size` rows,
+//! waiting up to `max_queue_delay` only while a full batch cannot be formed (Triton's dynamic
+//! batcher). Each lane step is one planner call over every row in its pool, whatever their
+//! steps. In `continuous` mode a busy lane admits newly queued requests between calls (up to
+//! `max_inflight_rows`), and they join the very next call; in `wave` mode it admits only when
+//! idle. Requests whose deadline passed or whose caller went away are dropped from the queue
+//! and from the pool, freeing their rows.
 mod queue;
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -58,7 +59,7 @@ impl Scheduler {
             let (sh, m, f) = (shared.clone(), model.clone(), finishing.clone());
             std::thread::Builder::new()
                 .name(format!("dap-lane-{i}"))
-                .spawn(move || Lane { sh, model: m, ex, finishing: f, active: Vec::new(), turn: 0 }.run())
+                .spawn(move || Lane { sh, model: m, ex, finishing: f, active: Vec::new() }.run())
                 .map_err(|e| ModelError::file(&model.dir, format!("cannot start executor lane: {e}")))?;
         }
         Ok(Self { shared })
@@ -84,18 +85,13 @@ impl Scheduler {
     }
 }
 
-/// A running cohort and the callers of its scenes (None once a caller is gone).
+/// A batch decoding in the lane's pool and the callers of its scenes (None once a caller is
+/// gone).
 struct Running {
     batch: InFlight,
     jobs: Vec<Option<Job>>,
     admitted: Instant,
     batch_id: u64,
-}
-
-impl Running {
-    fn rows(&self) -> usize {
-        self.batch.cohort.rows.len()
-    }
 }
 
 struct Lane {
@@ -104,7 +100,6 @@ struct Lane {
     ex: Executor,
     finishing: Finishing,
     active: Vec<Running>,
-    turn: usize,
 }
 
 /// The message of a caught panic.
@@ -139,6 +134,7 @@ impl Lane {
                     let e = PlanError::Internal(format!("executor lane panicked: {}", panic_message(&*p)));
                     tracing::error!(error = %e, "executor lane restarted");
                     for r in self.active.drain(..) {
+                        self.ex.evict(r.batch_id);
                         fail(r.jobs, &e);
                     }
                 }
@@ -148,10 +144,10 @@ impl Lane {
 
     fn serve(&mut self) {
         loop {
-            let in_flight: usize = self.active.iter().map(Running::rows).sum();
+            let in_flight = self.ex.rows_in_flight();
             let cfg = &self.sh.cfg;
             let may_admit = match cfg.batching {
-                BatchingMode::Continuous => in_flight < cfg.max_inflight_rows && self.active.len() < cfg.max_cohorts,
+                BatchingMode::Continuous => in_flight < cfg.max_inflight_rows,
                 BatchingMode::Wave => self.active.is_empty(),
             };
             if may_admit {
@@ -179,9 +175,10 @@ impl Lane {
         let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
         let batch_id = self.sh.next_batch_id();
         let (ex, model) = (&mut self.ex, &self.model);
-        match contain("engine (encode)", || ex.prepare(model, inputs)) {
-            Ok(batch) => {
-                self.sh.metrics.batch_size.observe(batch.cohort.rows.len() as f64);
+        match contain("engine (encode)", || ex.prepare(model, batch_id, inputs)) {
+            Ok(mut batch) => {
+                self.sh.metrics.batch_size.observe(batch.rows as f64);
+                self.ex.admit(batch_id, &mut batch);
                 self.active.push(Running { batch, jobs: jobs.into_iter().map(Some).collect(), admitted, batch_id });
             }
             Err(e) => fail(jobs.into_iter().map(Some).collect(), &e),
@@ -191,39 +188,60 @@ impl Lane {
     /// Drops the rows of callers that are gone or out of time.
     fn prune(&mut self) {
         let now = Instant::now();
-        let kv = self.model.kv_dims();
         for r in &mut self.active {
             let mut alive = Vec::with_capacity(r.jobs.len());
             for slot in &mut r.jobs {
                 *slot = slot.take().and_then(|j| queue::reap(j, now, &self.sh.metrics));
                 alive.push(slot.is_some());
             }
-            r.batch.cohort.retain(kv, |row| alive[row.scene]);
+            if alive.iter().all(|a| !*a) {
+                self.ex.evict(r.batch_id);
+            } else if alive.iter().any(|a| !*a) {
+                self.ex.retain_scenes(r.batch_id, &alive);
+            }
         }
-        self.active.retain(|r| r.rows() > 0);
+        self.active.retain(|r| r.jobs.iter().any(Option::is_some));
     }
 
-    /// One planner call for the next cohort in turn; a finished cohort replies and leaves.
+    /// One planner call for every row in the pool; the batches it finished reply and leave.
     fn step(&mut self) {
-        if self.active.is_empty() {
-            return;
-        }
-        let i = self.turn % self.active.len();
-        self.turn = self.turn.wrapping_add(1);
-        let r = &mut self.active[i];
         let (ex, model) = (&mut self.ex, &self.model);
-        let res = contain("engine (decode)", || ex.advance(model, &mut r.batch));
-        if let Err(e) = res {
-            let r = self.active.swap_remove(i);
-            tracing::error!(error = %e, batch_id = r.batch_id, "batch failed");
-            fail(r.jobs, &e);
-            return;
+        let res = match catch_unwind(AssertUnwindSafe(|| ex.step(model))) {
+            Ok(r) => r,
+            Err(p) => {
+                // The pool's state is unknown after a panic: every batch in it fails.
+                let e = PlanError::Internal(format!("engine (decode) panicked: {}", panic_message(&*p)));
+                tracing::error!(error = %e, "planner call panicked");
+                for r in self.active.drain(..) {
+                    self.ex.evict(r.batch_id);
+                    fail(r.jobs, &e);
+                }
+                return;
+            }
+        };
+        let done = match res {
+            Ok((report, done)) => {
+                self.sh.metrics.observe_call(report.rows, report.mixed);
+                done
+            }
+            Err(f) => {
+                let e = engine_failure(f.error);
+                for id in f.groups {
+                    if let Some(i) = self.active.iter().position(|r| r.batch_id == id) {
+                        let r = self.active.swap_remove(i);
+                        tracing::error!(error = %e, batch_id = r.batch_id, "batch failed");
+                        fail(r.jobs, &e);
+                    }
+                }
+                return;
+            }
+        };
+        for id in done {
+            if let Some(i) = self.active.iter().position(|r| r.batch_id == id) {
+                let r = self.active.swap_remove(i);
+                self.complete(r);
+            }
         }
-        if !r.batch.done(&self.model) {
-            return;
-        }
-        let r = self.active.swap_remove(i);
-        self.complete(r);
     }
 
     fn complete(&mut self, r: Running) {
@@ -231,11 +249,8 @@ impl Lane {
         let started = r.admitted;
         let (batch_id, jobs) = (r.batch_id, r.jobs);
         let (ex, model, f) = (&mut self.ex, &self.model, &self.finishing);
-        match contain("engine (finish)", || ex.finish(model, r.batch, &f.post_tune, &f.candidates)) {
+        match contain("engine (finish)", || ex.finish(model, batch_id, r.batch, &f.post_tune, &f.candidates)) {
             Ok(outs) => {
-                if let Some(o) = outs.first() {
-                    m.observe_batch(o.timing.forward_calls);
-                }
                 let per_row = ((self.model.layout.m + 1) * self.model.layout.t) as u64;
                 tracing::debug!(batch_id, scenes = jobs.len(), seconds = started.elapsed().as_secs_f64(), "batch done");
                 for (job, mut out) in jobs.into_iter().zip(outs) {

@@ -118,6 +118,7 @@ impl PlannerService {
                 batch_id: t.batch_id,
                 frames_encoded: t.frames_encoded,
                 prefill_s: t.prefill_s,
+                mixed_step_calls: t.mixed_step_calls,
             }),
             model: m.name.clone(),
             model_version: m.version.clone(),

@@ -25,7 +25,8 @@ pub struct Tally {
     pub total_s: f64,
     /// Trajectories returned (best plus candidates), over OK responses.
     pub trajectories: u64,
-    /// Per batch id: (Timing.batch_size, Timing.forward_calls), as its responses reported them.
+    /// Per batch id: (its rows, Timing.forward_calls): the rows of its OK responses (num_samples
+    /// each), and the planner calls its responses reported.
     pub batches: BTreeMap<u64, (u32, u32)>,
     /// Largest batch a single-sample request ran in: batching across scenes.
     pub max_batch_single: u32,
@@ -61,7 +62,8 @@ impl Tally {
         self.problems.extend(o.problems);
     }
 
-    fn ok(&mut self, id: &str, single: bool, r: &PlanResponse, client_s: f64) {
+    fn ok(&mut self, id: &str, rows: u32, r: &PlanResponse, client_s: f64) {
+        let single = rows == 1;
         let Some(t) = r.timing else {
             self.problems.push(format!("{id}: no timing"));
             return;
@@ -82,7 +84,7 @@ impl Tally {
         self.post_tune_s += t.post_tune_s;
         self.total_s += t.total_s;
         self.trajectories += 1 + r.candidates.len() as u64;
-        self.batches.insert(t.batch_id, (t.batch_size, t.forward_calls));
+        self.batches.entry(t.batch_id).or_insert((0, t.forward_calls)).0 += rows;
         if single {
             self.max_batch_single = self.max_batch_single.max(t.batch_size);
         }
@@ -92,7 +94,7 @@ impl Tally {
 
 /// Sends one Plan tagged with `id` and tallies the reply.
 pub async fn plan(c: &mut PlannerClient<Channel>, req: PlanRequest, id: &str, tally: &mut Tally) {
-    let single = req.sampling.as_ref().map_or(1, |s| s.num_samples.max(1)) == 1;
+    let rows = req.sampling.as_ref().map_or(1, |s| s.num_samples.max(1));
     let mut r = tonic::Request::new(req);
     r.metadata_mut().insert(REQUEST_ID, id.parse().expect("ascii id"));
     let t0 = Instant::now();
@@ -107,7 +109,7 @@ pub async fn plan(c: &mut PlannerClient<Channel>, req: PlanRequest, id: &str, ta
         tally.problems.push(format!("{id}: reply carries x-request-id {:?}", md.get(REQUEST_ID)));
     }
     if let Ok(resp) = res {
-        tally.ok(id, single, resp.get_ref(), el);
+        tally.ok(id, rows, resp.get_ref(), el);
     }
 }
 
