@@ -204,3 +204,24 @@ def planner_parameter_count(cfg: ModelConfig) -> int:
     block = 2 * (2 * d) + attn + moe  # two LayerNorms
     return emb + L * block + 2 * d + vocab * d  # final LayerNorm, bias-free shared head
 
+
+
+def config_from_manifest(m: dict) -> ModelConfig:
+    """The configuration a model directory's manifest.json describes, as far as the planner and
+    the decode layout need it (the VQ-VAE's channel widths are not in the manifest: its stage
+    count is, through M, and the widths are left 0)."""
+    r, d = m["raster"], m["model"]
+    h, w, n_tok = r["height"], r["width"], m["bev_tokens_per_step"]
+    stages = next((n for n in range(8) if (h >> n) * (w >> n) == n_tok and h % (1 << n) == 0 and w % (1 << n) == 0), None)
+    if stages is None:
+        raise ValueError(f"manifest: no encoder depth gives {n_tok} tokens for a {h}x{w} raster")
+    rule = manifest_action_rule(m)
+    return ModelConfig(name=m["name"], version=m["version"], history_steps=m["history_steps"],
+                       horizon_steps=m["horizon_steps"], dt_s=m["dt_s"],
+                       raster=RasterSpec(channels=tuple(r["channels"]), height=h, width=w,
+                                         meters_per_pixel=r["meters_per_pixel"], ego_row=r["ego_row"],
+                                         ego_col=r["ego_col"], orientation=r.get("orientation", "row0_front_col0_left")),
+                       actions=ActionSpec.from_manifest(m["actions"]), codebook_size=m["codebook_size"],
+                       n_layers=d["n_layers"], n_heads=d["n_heads"], d_model=d["d_model"], n_experts=d["n_experts"],
+                       expert_top_k=d["expert_top_k"], d_expert=d["d_expert"], n_commands=m["vocab"]["command"][1],
+                       action_decode=rule, vq_channels=(0,) * stages)

@@ -1,22 +1,24 @@
-"""ONNX export of the three graphs plus manifest.json (the contract: docs/ONNX_CONTRACT.md)."""
+"""ONNX export of the three graphs plus manifest.json (the contract: docs/ONNX_CONTRACT.md). The
+BEV graphs go through torch.onnx (dynamo); the planner graph, form 2, is built node by node
+(dap_train.export.planner_graph)."""
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
+import onnx
 import torch
 
 from dap_train.config import ModelConfig
+from dap_train.export.planner_graph import planner_inputs, planner_outputs, save_planner_graph
 from dap_train.model.layout import Layout
-from dap_train.model.planner import Planner, PlannerGraph, block_mask, count_parameters
+from dap_train.model.planner import Planner, count_parameters
 from dap_train.model.vqvae import VQVAE, BevDecoderGraph, BevEncoderGraph
 
-SCHEMA_VERSION = 1
-OPSET = 18
-
-PLANNER_INPUTS = ["input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "past_key", "past_value", "logit_index"]
-PLANNER_OUTPUTS = ["logits", "present_key", "present_value"]
+SCHEMA_VERSION = 2
+OPSET = 18  # the BEV graphs; the planner graph is opset 24 (planner_graph.OPSET)
 
 
 def _sha256(p: Path) -> str:
@@ -24,28 +26,78 @@ def _sha256(p: Path) -> str:
 
 
 def _export(module, args, path: Path, input_names, output_names, dynamic_shapes) -> None:
+    """torch.onnx (dynamo) export to `path`. A file already there that holds the same graph (the
+    same nodes and weights; only the exporter's per-node metadata, its source paths and module
+    names, may differ) is left as it is, so that re-exporting unchanged weights keeps the file."""
     module.eval()
     prog = torch.onnx.export(module, args, dynamo=True, input_names=input_names,
                              output_names=output_names, dynamic_shapes=dynamic_shapes,
                              opset_version=OPSET, optimize=True, external_data=False)
-    prog.save(str(path))
+    tmp = path.with_name(f".{path.name}.new")
+    prog.save(str(tmp))
+    if path.exists() and _same_graph(path, tmp):
+        tmp.unlink()
+    else:
+        os.replace(tmp, path)
 
 
-def _planner_example(cfg: ModelConfig, planner: Planner):
-    B, P, S = 2, 5, 3
-    lay = Layout(cfg)
-    types = [1] * (P + S)
-    steps = [0] * (P + S)
-    mask = block_mask(types, steps, P).unsqueeze(0).expand(B, -1, -1).contiguous()
-    ids = torch.full((B, S), lay.vocab.bev(0), dtype=torch.int64)
-    z = torch.zeros(B, S, dtype=torch.int64)
-    pk = torch.randn(cfg.n_layers, B, cfg.n_heads, P, cfg.head_dim)
-    li = torch.tensor([[S - 2, S - 1]] * B, dtype=torch.int64)
-    return (ids, z, z.clone(), z + 1, mask, pk, pk.clone(), li)
+def _same_graph(a: Path, b: Path) -> bool:
+    def bare(p: Path) -> bytes:
+        m = onnx.load(str(p))
+        for n in m.graph.node:
+            del n.metadata_props[:]
+        del m.metadata_props[:]
+        m.producer_version = ""
+        return m.graph.SerializeToString() + b"|" + m.SerializeToString()
+
+    try:
+        return bare(a) == bare(b)
+    except Exception:  # noqa: BLE001 - an unreadable old file is simply replaced
+        return False
+
+
+def check_loads(path: Path) -> None:
+    """ONNX Runtime (CPU) loads the graph with every graph optimisation, as the server does."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    try:
+        ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - ONNX Runtime raises its own exception types
+        raise ValueError(f"{path}: ONNX Runtime cannot load the graph: {e}") from e
+
+
+def write_planner(planner: Planner, out: Path) -> dict:
+    """out/planner.onnx (form 2), checked; its manifest entry (`graphs.planner`)."""
+    path = out / "planner.onnx"
+    save_planner_graph(planner, path)
+    check_loads(path)
+    L = planner.cfg.n_layers
+    return {"file": "planner.onnx", "sha256": _sha256(path), "inputs": planner_inputs(L), "outputs": planner_outputs(L)}
+
+
+def manifest_v2(manifest: dict, planner: Planner, planner_entry: dict) -> dict:
+    """A manifest rewritten for form 2: schema_version 2, `kv_capacity` after `codebook_size`,
+    the new `graphs.planner`; every other field as it was, in its place."""
+    out = {}
+    for k, v in manifest.items():
+        if k == "kv_capacity":
+            continue
+        out[k] = SCHEMA_VERSION if k == "schema_version" else v
+        if k == "codebook_size":
+            out["kv_capacity"] = planner.kv_capacity()
+    if "kv_capacity" not in out:
+        out["kv_capacity"] = planner.kv_capacity()
+    out["graphs"] = {**manifest["graphs"], "planner": planner_entry}
+    return out
 
 
 def planner_flops_per_plan(cfg: ModelConfig) -> float:
-    """Multiply-adds × 2 the model needs for one plan: 2T calls, active experts only."""
+    """Multiply-adds × 2 the model needs for one plan, active experts only, attention over the
+    real context: the prefix once, then per step [A_{s-1}, Q block] and the V block. It counts
+    what the model needs, not what the fixed-capacity calls execute (they also run a PAD per
+    step and attend over the whole capacity under the mask)."""
     lay = Layout(cfg)
     d, L, V = cfg.d_model, cfg.n_layers, lay.vocab.size
     per_token = L * (2 * 4 * d * d + cfg.expert_top_k * 2 * 2 * d * cfg.d_expert + 2 * d * cfg.n_experts)
@@ -78,20 +130,12 @@ def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra
     planner.eval()
     lay = Layout(cfg)
     r = cfg.raster
-    # Dynamic axes: batch, sequence, past and the number of logit positions; the exporter
-    # derives the mask's last axis (past + seq) itself.
     dyn = torch.export.Dim.DYNAMIC
-    batch = seq = past = nlog = dyn
-
     bev = torch.rand(2, r.num_channels, r.height, r.width)
-    _export(BevEncoderGraph(vq), (bev,), out / "bev_encoder.onnx", ["bev"], ["tokens"], ({0: batch},))
+    _export(BevEncoderGraph(vq), (bev,), out / "bev_encoder.onnx", ["bev"], ["tokens"], ({0: dyn},))
     toks = torch.randint(0, cfg.codebook_size, (2, cfg.bev_tokens))
-    _export(BevDecoderGraph(vq), (toks,), out / "bev_decoder.onnx", ["tokens"], ["bev"], ({0: batch},))
-    ex = _planner_example(cfg, planner)
-    bs = {0: batch, 1: seq}
-    kv = {1: batch, 3: past}
-    _export(PlannerGraph(planner), ex, out / "planner.onnx", PLANNER_INPUTS, PLANNER_OUTPUTS,
-            (bs, bs, bs, bs, {0: batch, 1: seq, 2: dyn}, kv, kv, {0: batch, 1: nlog}))
+    _export(BevDecoderGraph(vq), (toks,), out / "bev_decoder.onnx", ["tokens"], ["bev"], ({0: dyn},))
+    planner_entry = write_planner(planner, out)
 
     params = count_parameters(planner) + count_parameters(vq)
     a = cfg.actions
@@ -104,6 +148,7 @@ def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra
         "dt_s": cfg.dt_s,
         "bev_tokens_per_step": cfg.bev_tokens,
         "codebook_size": cfg.codebook_size,
+        "kv_capacity": planner.kv_capacity(),
         "raster": {"channels": list(r.channels), "height": r.height, "width": r.width,
                    "meters_per_pixel": r.meters_per_pixel, "ego_row": r.ego_row, "ego_col": r.ego_col,
                    "orientation": r.orientation, "lane_centre_channel": "lane_centerline"},
@@ -122,8 +167,7 @@ def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra
                             "inputs": ["bev"], "outputs": ["tokens"]},
             "bev_decoder": {"file": "bev_decoder.onnx", "sha256": _sha256(out / "bev_decoder.onnx"),
                             "inputs": ["tokens"], "outputs": ["bev"]},
-            "planner": {"file": "planner.onnx", "sha256": _sha256(out / "planner.onnx"),
-                        "inputs": PLANNER_INPUTS, "outputs": PLANNER_OUTPUTS},
+            "planner": planner_entry,
         },
     }
     if extra:

@@ -1,6 +1,8 @@
-"""Reference decoder: exactly 2T planner calls with a KV cache, batched over rows that share
-the layout. The same loop runs on PyTorch or on the exported graphs in ONNX Runtime, so the
-two can be compared token for token and logit for logit."""
+"""Reference decoder: the call layout of the planner graph (docs/DECODING.md), H prefill calls
+and then two calls per future step, each with S = M + 1 new positions per row, into a
+fixed-capacity KV cache; rows are batched in lockstep. The same loop runs on PyTorch
+(`TorchBackend`, `Planner.forward_capacity`) or on the exported graph in ONNX Runtime
+(`OrtBackend`), so the two can be compared token for token and logit for logit."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,7 +13,8 @@ import torch
 from dap_train.config import ACTION_DECODE_RULES
 from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.layout import Layout, Tokens
-from dap_train.model.planner import Planner, block_mask
+from dap_train.export.planner_graph import planner_inputs
+from dap_train.model.planner import Planner, capacity_mask
 from dap_train.model.vocab import TYPE_ACTION, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY
 
 
@@ -33,29 +36,79 @@ class Decoded:
 
 
 class TorchBackend:
+    """`Planner.forward_capacity` (the PyTorch reference of the graph). `run` leaves the given
+    cache arrays as they are and returns new ones."""
+
     def __init__(self, planner: Planner):
         self.planner = planner.eval()
+        self.capacity = planner.kv_capacity()
+
+    def new_cache(self, batch: int) -> Cache:
+        c = self.planner.cfg
+        return new_cache(c.n_layers, batch, c.n_heads, self.capacity, c.head_dim)
 
     @torch.no_grad()
-    def run(self, ids, steps, slots, types, mask, pk, pv, logit_index):
+    def run(self, ids, steps, slots, types, mask, write_index, logit_index, cache: Cache):
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
-        logits, k, v, _ = self.planner(t(ids), t(steps), t(slots), t(types), t(mask), t(pk), t(pv), t(logit_index))
-        return logits.numpy(), k.numpy(), v.numpy()
+        keys, values = cache
+        logits, k, v = self.planner.forward_capacity(
+            t(ids), t(steps), t(slots), t(types), t(mask), t(write_index),
+            [t(a) for a in keys], [t(a) for a in values], t(logit_index))
+        return logits.numpy(), ([a.numpy() for a in k], [a.numpy() for a in v])
 
 
 class OrtBackend:
-    def __init__(self, path: str):
+    """planner.onnx (form 2) in ONNX Runtime on the CPU. As the server does, each present output
+    is bound to the buffer of its past input, so `run` updates the given cache arrays in place
+    (and returns them)."""
+
+    def __init__(self, path: str, threads: int = 1):
         import onnxruntime as ort
 
+        self._ort = ort
         so = ort.SessionOptions()
-        so.intra_op_num_threads = 1
-        self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        so.intra_op_num_threads = threads
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001 - ONNX Runtime raises its own exception types
+            raise ValueError(f"{path}: ONNX Runtime cannot load the planner graph: {e}") from e
+        names = [i.name for i in self.sess.get_inputs()]
+        self.n_layers = (len(names) - 7) // 2
+        if self.n_layers < 1 or names != planner_inputs(self.n_layers):
+            raise ValueError(f"{path}: not a form-2 planner graph (inputs {names})")
+        shape = self.sess.get_inputs()[7].shape  # [batch, h, CAP, d]
+        self.heads, self.capacity, self.head_dim = (int(v) for v in shape[1:])
+        self.path = path
 
-    def run(self, ids, steps, slots, types, mask, pk, pv, logit_index):
-        out = self.sess.run(None, {
-            "input_ids": ids, "step_ids": steps, "slot_ids": slots, "type_ids": types,
-            "attention_mask": mask, "past_key": pk, "past_value": pv, "logit_index": logit_index})
-        return out[0], out[1], out[2]
+    def new_cache(self, batch: int) -> Cache:
+        return new_cache(self.n_layers, batch, self.heads, self.capacity, self.head_dim)
+
+    def run(self, ids, steps, slots, types, mask, write_index, logit_index, cache: Cache):
+        keys, values = cache
+        io = self.sess.io_binding()
+        for name, a in zip(("input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "write_index",
+                            "logit_index"), (ids, steps, slots, types, mask, write_index, logit_index)):
+            io.bind_cpu_input(name, np.ascontiguousarray(a))
+        io.bind_output("logits")  # first: the outputs come back in the order they are bound
+        for i in range(self.n_layers):
+            for kind, arr in (("key", keys[i]), ("value", values[i])):
+                if not (arr.flags.c_contiguous and arr.flags.writeable and arr.dtype == np.float32):
+                    raise ValueError(f"{self.path}: cache {kind} {i} must be a writeable C-contiguous float32 array")
+                v = self._ort.OrtValue.ortvalue_from_numpy(arr)
+                io.bind_ortvalue_input(f"past_{kind}_{i}", v)
+                io.bind_ortvalue_output(f"present_{kind}_{i}", v)
+        self.sess.run_with_iobinding(io)
+        return io.copy_outputs_to_cpu()[0], cache
+
+
+Cache = tuple[list[np.ndarray], list[np.ndarray]]
+
+
+def new_cache(n_layers: int, batch: int, heads: int, capacity: int, head_dim: int) -> Cache:
+    """Zeroed per-layer keys and values [B,h,CAP,d]."""
+    shape = (batch, heads, capacity, head_dim)
+    return [np.zeros(shape, np.float32) for _ in range(n_layers)], [np.zeros(shape, np.float32) for _ in range(n_layers)]
 
 
 def encode_scene_codes(vq, scenes: list[Scene]) -> np.ndarray:
@@ -85,53 +138,50 @@ def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], c
     rule = action_rule or cfg.action_decode
     if rule not in ACTION_DECODE_RULES:
         raise ValueError(f"action_rule must be one of {ACTION_DECODE_RULES}, got {rule!r}")
-    B, T, M = len(scenes), layout.T, layout.M
-    L, nh, hd = cfg.n_layers, cfg.n_heads, cfg.head_dim
-    pk = np.zeros((L, B, nh, 0, hd), np.float32)
-    pv = pk.copy()
-    # Every row has the same layout, so the type/step sequence of the whole cache is shared.
-    hist_types: list[int] = []
-    hist_steps: list[int] = []
-    prev_actions: list[Tokens] = [Tokens() for _ in range(B)]
-    for b, s in enumerate(scenes):
-        hist_actions = tok.tokenize_history(s.poses.tolist())
-        prev_actions[b] = layout.prefix(s.command, codes[b].tolist(), hist_actions)
+    B, T, M, S = len(scenes), layout.T, layout.M, layout.width
+    cap = layout.kv_capacity()
+    if backend.capacity != cap:
+        raise ValueError(f"the planner's KV capacity is {backend.capacity}, the layout needs {cap}")
+    cache = backend.new_cache(B)
+    prefixes = [layout.prefix(s.command, codes[b].tolist(), tok.tokenize_history(s.poses.tolist()))
+                for b, s in enumerate(scenes)]
     out_bev = np.zeros((B, T, M), np.int64)
     out_act = np.zeros((B, T), np.int64)
     log_bev = np.zeros((B, T, M, voc.n_codes), np.float32)
     log_act = np.zeros((B, T, voc.n_actions), np.float32)
     margin = np.full(B, np.inf)
+    rows_b = np.arange(B, dtype=np.int64)
 
-    def call(rows: list[Tokens], n_logits: int):
-        types = hist_types + rows[0].types
-        steps = hist_steps + rows[0].steps
-        past = len(hist_types)
-        mask = block_mask(types, steps, past).numpy()
-        s = len(rows[0])
+    def call(rows: list[Tokens], w: int, logit_pos: list[int]) -> np.ndarray:
+        """One call with every row at write index w; logits [B, len(logit_pos), V]."""
+        nonlocal cache
+        r0 = rows[0]
+        if len(r0) != S:
+            raise ValueError(f"a call carries {S} positions per row, not {len(r0)}")
+        mask = capacity_mask(r0.types, r0.steps, w, cap, pad=[i == voc.pad_id for i in r0.ids]).numpy()
         arr = lambda f: np.array([getattr(r, f) for r in rows], np.int64)
-        li = np.tile(np.arange(s - n_logits, s, dtype=np.int64), (B, 1))
-        logits, k, v = backend.run(arr("ids"), arr("steps"), arr("slots"), arr("types"),
-                                   np.broadcast_to(mask, (B, *mask.shape)).copy(), pk, pv, li)
-        return logits, k, v, types, steps
+        li = (rows_b[:, None] * S + np.asarray(logit_pos, np.int64)[None, :]).reshape(-1)
+        logits, cache = backend.run(arr("ids"), arr("steps"), arr("slots"), arr("types"),
+                                    np.broadcast_to(mask, (B, S, cap)).copy(), np.full(B, w, np.int64), li, cache)
+        return logits.reshape(B, len(logit_pos), voc.size)
 
+    # Every row has the same layout, so the calls' write indices and masks are shared.
+    chunks = [layout.prefill_chunks(p) for p in prefixes]
+    for j in range(layout.H):
+        call([c[j][1] for c in chunks], chunks[0][j][0], [])
+    prev_actions = [p.slice(len(p) - 1, len(p)) for p in prefixes]  # A_0
     for s in range(1, T + 1):
-        # (a) [A_{s-1}, Q block] (step 1: [prefix, Q block]) → V_s, in parallel.
-        rows = [prev_actions[b] + layout.query_block(s) for b in range(B)]
-        logits, k, v, types, steps = call(rows, M)
-        keep = len(types) - M  # drop the Q positions from the cache
-        pk, pv = k[:, :, :, :keep], v[:, :, :, :keep]
-        hist_types, hist_steps = types[:keep], steps[:keep]
+        w = layout.step_write_index(s)
+        # (a) [A_{s-1}, Q block] → V_s, in parallel (logits at the M queries).
+        logits = call([prev_actions[b] + layout.query_block(s) for b in range(B)], w, list(range(1, M + 1)))
         bl = logits[:, :, voc.bev_start: voc.bev_start + voc.n_codes]
         log_bev[:, s - 1] = bl
         codes_s = bl.argmax(-1) if forced is None else np.stack([f[0][s - 1] for f in forced])
         out_bev[:, s - 1] = codes_s
         for b in range(B):
             margin[b] = min(margin[b], _margin(bl[b]))
-        # (b) [V_s] → A_s.
-        rows = [layout.bev_block(s, codes_s[b].tolist()) for b in range(B)]
-        logits, k, v, types, steps = call(rows, 1)
-        pk, pv = k, v
-        hist_types, hist_steps = types, steps
+        # (b) [V_s, PAD] over the Q block → A_s (logits at the last V).
+        logits = call([layout.bev_block(s, codes_s[b].tolist()) + layout.pad(s) for b in range(B)], w + 1, [M - 1])
         al = logits[:, 0, voc.action_start: voc.action_start + voc.n_actions]
         log_act[:, s - 1] = al
         if forced is not None:
@@ -156,5 +206,5 @@ def full_sequence(layout: Layout, prefix: Tokens, bev: np.ndarray, act: np.ndarr
     return seq
 
 
-__all__ = ["Scene", "Decoded", "TorchBackend", "OrtBackend", "decode", "encode_scene_codes",
+__all__ = ["Scene", "Decoded", "TorchBackend", "OrtBackend", "Cache", "new_cache", "decode", "encode_scene_codes",
            "full_sequence", "TYPE_ACTION", "TYPE_BEV", "TYPE_COMMAND", "TYPE_QUERY"]

@@ -1,10 +1,12 @@
 """Sequence layout shared by training and decoding (docs/DECODING.md, the decode layout).
 
-Prefix: [C, V_{-H+1}, A_{-H+1}, …, V_0, A_0]. Each future step s = 1 … T is decoded in two
-planner calls: (a) [A_{s-1}, Q_1 … Q_M] (the first call also carries the prefix), whose Q
-outputs give V_s; the Q positions are then dropped from the cache; (b) [V_s], whose last
-output gives A_s. Positions are factorised into step, slot-in-step and type ids; a Q token
-takes the step and slot of the V token it predicts.
+Prefix: [C, V_{-H+1}, A_{-H+1}, …, V_0, A_0]. The planner graph writes a fixed-capacity KV
+cache of CAP = (H + T)·W + 1 positions (W = M + 1), and every call carries S = W new positions
+per row: H prefill chunks of the prefix, then per future step s = 1 … T call (a)
+[A_{s-1}, Q_1 … Q_M], whose Q outputs give V_s, and call (b) [V_s, PAD], written over the Q
+block, whose last V output gives A_s; the PAD sits where A_s is written by the next call (a).
+Positions are factorised into step, slot-in-step and type ids; a Q token takes the step and
+slot of the V token it predicts.
 """
 from __future__ import annotations
 
@@ -30,6 +32,9 @@ class Tokens:
         self.slots.append(slot)
         self.types.append(typ)
         return self
+
+    def slice(self, start: int, stop: int) -> "Tokens":
+        return Tokens(self.ids[start:stop], self.steps[start:stop], self.slots[start:stop], self.types[start:stop])
 
     def __add__(self, other: "Tokens") -> "Tokens":
         return Tokens(self.ids + other.ids, self.steps + other.steps, self.slots + other.slots,
@@ -71,5 +76,30 @@ class Layout:
     def action(self, s: int, a: int) -> Tokens:
         return Tokens().push(self.vocab.action(a), self.future_step(s), 0, TYPE_ACTION)
 
+    def pad(self, s: int) -> Tokens:
+        """The PAD that closes call (b) of step s: where A_s will be written."""
+        return Tokens().push(self.vocab.pad_id, self.future_step(s), 0, TYPE_ACTION)
+
     def prefix_len(self) -> int:
         return 1 + self.H * (self.M + 1)
+
+    # The fixed-capacity call layout (docs/DECODING.md): every call writes W = M + 1 positions.
+    @property
+    def width(self) -> int:
+        return self.M + 1
+
+    def kv_capacity(self) -> int:
+        """CAP = (H + T)·W + 1: the last call (b) writes up to position CAP - 1."""
+        return (self.H + self.T) * self.width + 1
+
+    def prefill_chunks(self, prefix: Tokens) -> list[tuple[int, Tokens]]:
+        """(write index, tokens) of the H prefill calls: prefix[j·W : (j+1)·W] at j·W. The
+        prefix's last token, A_0, opens call (a) of step 1."""
+        if len(prefix) != self.prefix_len():
+            raise ValueError(f"prefix of {len(prefix)} positions, expected {self.prefix_len()}")
+        w = self.width
+        return [(j * w, prefix.slice(j * w, (j + 1) * w)) for j in range(self.H)]
+
+    def step_write_index(self, s: int) -> int:
+        """Write index of call (a) of step s (1 … T); call (b) writes one position later."""
+        return self.H * self.width + (s - 1) * self.width

@@ -1,5 +1,8 @@
 """Decoder-only planning Transformer with sparse MoE (paper §3.1b), the block attention mask of
-docs/DECODING.md (the decode layout) and an explicit KV cache, in the layout the ONNX graph exports."""
+docs/DECODING.md (the decode layout), and two cached forms: `Planner.forward` (the cache is a
+concatenation of past and new, used by training with an empty cache) and
+`Planner.forward_capacity`, the PyTorch reference of the exported graph (a fixed-capacity cache
+written at a per-row index, attention over the whole capacity under the caller's mask)."""
 from __future__ import annotations
 
 import math
@@ -34,6 +37,33 @@ def block_mask(types: list[int], steps: list[int], past_len: int = 0) -> torch.T
     return torch.where(qj, qi & same, torch.where(qi, c < r, real))
 
 
+def capacity_mask(types: list[int], steps: list[int], write_index: int, capacity: int,
+                  pad: list[bool] | None = None) -> torch.Tensor:
+    """Attention mask bool[S, capacity] of one row of a fixed-capacity call (True = attend).
+
+    The S new positions, described by `types`/`steps`, are written at cache positions
+    write_index … write_index+S-1; every cache position before write_index holds a real token of
+    the row, every one from write_index+S on is unused. So: the columns before write_index are
+    attended, those after the new block are not, and among the new positions the rules of
+    `block_mask` hold, except for the positions flagged in `pad`: no other position attends to a
+    pad, and a pad attends causally (every earlier column and itself), so that its keys and
+    values stay finite."""
+    s = len(types)
+    if len(steps) != s or (pad is not None and len(pad) != s):
+        raise ValueError(f"capacity_mask: {s} types, {len(steps)} steps, {None if pad is None else len(pad)} pad flags")
+    if write_index < 0 or write_index + s > capacity:
+        raise ValueError(f"capacity_mask: positions {write_index} … {write_index + s - 1} outside the capacity {capacity}")
+    new = block_mask(types, steps)
+    if pad is not None:
+        p = torch.as_tensor(pad, dtype=torch.bool)
+        causal = torch.ones(s, s, dtype=torch.bool).tril()
+        new = torch.where(p.unsqueeze(1), causal, new & ~p.unsqueeze(0))
+    m = torch.zeros(s, capacity, dtype=torch.bool)
+    m[:, :write_index] = True
+    m[:, write_index:write_index + s] = new
+    return m
+
+
 class CausalSelfAttention(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -59,6 +89,28 @@ class CausalSelfAttention(nn.Module):
         y = y.transpose(1, 2).reshape(b, s, self.h * self.d)
         return self.proj(y), k, v
 
+    def forward_capacity(self, x, mask, write_index, past_k, past_v):
+        """The exported form: the new keys and values written into copies of the fixed-capacity
+        caches [B,h,CAP,d] at positions write_index[b] …, attention over the whole capacity
+        under `mask` [B,S,CAP] (explicit masked softmax)."""
+        b, s, _ = x.shape
+        cap = past_k.shape[2]
+        q, k, v = self.qkv(x).split(self.h * self.d, dim=-1)
+        q = q.view(b, s, self.h, self.d).transpose(1, 2)
+        k = k.view(b, s, self.h, self.d).transpose(1, 2)
+        v = v.view(b, s, self.h, self.d).transpose(1, 2)
+        pos = write_index.view(b, 1) + torch.arange(s)
+        if bool((write_index < 0).any()) or bool((pos[:, -1] >= cap).any()):
+            raise ValueError(f"write_index {write_index.tolist()} + {s} positions do not fit the capacity {cap}")
+        idx = pos.view(b, 1, s, 1).expand(b, self.h, s, self.d)
+        pk = past_k.clone().scatter_(2, idx, k)
+        pv = past_v.clone().scatter_(2, idx, v)
+        att = (q @ pk.transpose(-1, -2)) * (1.0 / math.sqrt(self.d))
+        att = torch.where(mask.unsqueeze(1), att, torch.full_like(att, NEG))
+        y = F.softmax(att, dim=-1) @ pv
+        y = y.transpose(1, 2).reshape(b, s, self.h * self.d)
+        return self.proj(y), pk, pv
+
 
 class Block(nn.Module):
     def __init__(self, cfg: ModelConfig):
@@ -70,6 +122,12 @@ class Block(nn.Module):
 
     def forward(self, x, mask, past_k, past_v):
         a, k, v = self.attn(self.ln1(x), mask, past_k, past_v)
+        x = x + a
+        x = x + self.moe(self.ln2(x))
+        return x, k, v
+
+    def forward_capacity(self, x, mask, write_index, past_k, past_v):
+        a, k, v = self.attn.forward_capacity(self.ln1(x), mask, write_index, past_k, past_v)
         x = x + a
         x = x + self.moe(self.ln2(x))
         return x, k, v
@@ -123,17 +181,34 @@ class Planner(nn.Module):
         return logits, torch.stack(keys), torch.stack(values), aux
 
 
-class PlannerGraph(nn.Module):
-    """Export wrapper with the ONNX contract's inputs and outputs."""
+    def kv_capacity(self) -> int:
+        """CAP: H + T steps of M + 1 positions, and one for the pad of the last call."""
+        c = self.cfg
+        return (c.history_steps + c.horizon_steps) * (c.bev_tokens + 1) + 1
 
-    def __init__(self, planner: Planner):
-        super().__init__()
-        self.planner = planner
+    def capacity_cache(self, batch: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Zeroed per-layer caches [B,h,CAP,d] for `forward_capacity`."""
+        c = self.cfg
+        shape = (batch, c.n_heads, self.kv_capacity(), c.head_dim)
+        return [torch.zeros(shape) for _ in range(c.n_layers)], [torch.zeros(shape) for _ in range(c.n_layers)]
 
-    def forward(self, input_ids, step_ids, slot_ids, type_ids, attention_mask, past_key, past_value, logit_index):
-        logits, pk, pv, _ = self.planner(input_ids, step_ids, slot_ids, type_ids, attention_mask,
-                                         past_key, past_value, logit_index)
-        return logits, pk, pv
+    def forward_capacity(self, input_ids, step_ids, slot_ids, type_ids, attention_mask, write_index,
+                         past_keys, past_values, logit_index=None):
+        """The PyTorch reference of the exported graph (docs/ONNX_CONTRACT.md, planner.onnx):
+        S new positions per row written at cache positions write_index[b] … of the per-layer
+        caches `past_keys`/`past_values` ([B,h,CAP,d] each, not modified), `attention_mask`
+        bool[B,S,CAP]. Returns (logits, present_keys, present_values): logits [N,V] at the flat
+        indices `logit_index` (b·S + s) into the B·S new positions, or [B,S,V] without it."""
+        x = self.tok_emb(input_ids) + self.step_emb(step_ids) + self.slot_emb(slot_ids) + self.type_emb(type_ids)
+        keys, values = [], []
+        for i, blk in enumerate(self.blocks):
+            x, k, v = blk.forward_capacity(x, attention_mask, write_index, past_keys[i], past_values[i])
+            keys.append(k)
+            values.append(v)
+        x = self.ln_f(x)
+        if logit_index is not None:
+            x = x.reshape(-1, x.shape[-1])[logit_index]
+        return self.head(x), keys, values
 
 
 def count_parameters(m: nn.Module) -> int:

@@ -61,17 +61,19 @@ def zero_bin(spec) -> int:
     return spec.kappa_bins // 2
 
 
-def teacher_forced_logits(backend, sb, chunk: int = 32) -> np.ndarray:
-    """[B,T,A] action logits of `backend` with the logged sequences of `sb` as the inputs."""
-    voc, out = sb.vocab, []
+def teacher_forced_logits(backend, layout, tok, scenes, codes: np.ndarray, sb, chunk: int = 32) -> np.ndarray:
+    """[B,T,A] action logits of `backend` (decode.TorchBackend or OrtBackend) with the logged
+    future tokens of `sb` (its BEV blocks and actions) forced as the inputs, in the decode loop."""
+    from dap_train.model.decode import decode
+
+    voc, M = sb.vocab, layout.M
+    bev = (sb.ids[:, sb.v_target_pos] - voc.bev_start).numpy().reshape(len(sb), layout.T, M)
+    act = sb.actions.numpy()
+    out = []
     for i in range(0, len(sb), chunk):
-        ids = sb.ids[i:i + chunk]
-        b = ids.shape[0]
-        mask = sb.mask.unsqueeze(0).expand(b, -1, -1).numpy()
-        at = sb.a_pred_pos.unsqueeze(0).expand(b, -1).numpy()
-        logits = backend.run(ids.numpy(), sb.steps[:b].numpy(), sb.slots[:b].numpy(), sb.types[:b].numpy(), mask,
-                             *backend.empty_cache(b), at)[0]
-        out.append(np.asarray(logits)[..., voc.action_start:voc.action_start + voc.n_actions])
+        j = slice(i, i + chunk)
+        forced = list(zip(bev[j], act[j]))
+        out.append(np.stack([d.action_logits for d in decode(backend, layout, tok, scenes[j], codes[j], forced=forced)]))
     return np.concatenate(out)
 
 
@@ -84,11 +86,12 @@ def evaluate(cfg, vq, backend, samples) -> dict:
     lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
     zero, na = zero_bin(cfg.actions), tok.n_accel
     scenes = [s.to_scene() for s in samples]
-    pred = np.array([d.action_tokens for d in decode(backend, lay, tok, scenes, encode_scene_codes(vq, scenes))]) // na
+    codes = encode_scene_codes(vq, scenes)
+    pred = np.array([d.action_tokens for d in decode(backend, lay, tok, scenes, codes)]) // na
     # The Stage-I sequences hold the fitted targets (their `actions`) and the teacher-forced inputs.
     sb = SequenceBatch.from_samples(cfg, vq, samples)
     target = sb.actions.numpy() // na
-    mass = straight_mass(teacher_forced_logits(backend, sb), tok.n_kappa, na, zero)
+    mass = straight_mass(teacher_forced_logits(backend, lay, tok, scenes, codes, sb), tok.n_kappa, na, zero)
     fams = np.array([getattr(s, "family", "") for s in samples])
 
     def one(keep: np.ndarray) -> dict:
@@ -102,19 +105,6 @@ def evaluate(cfg, vq, backend, samples) -> dict:
     for f in sorted(set(fams)):
         out[f] = one(fams == f)
     return out
-
-
-class _Planner:
-    """A backend (decode.TorchBackend or OrtBackend) with the empty KV cache of the model."""
-
-    def __init__(self, backend, planner):
-        self.backend, self.planner = backend, planner
-
-    def run(self, *args):
-        return self.backend.run(*args)
-
-    def empty_cache(self, b: int):
-        return tuple(t.numpy() for t in self.planner.empty_cache(b))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -135,7 +125,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg, vq, pl = load_model(a.model)
     if a.graph is not None and not a.graph.is_file():
         ap.error(f"--graph {a.graph}: no such file")
-    backend = _Planner(OrtBackend(str(a.graph)) if a.graph else TorchBackend(pl), pl)
+    backend = OrtBackend(str(a.graph)) if a.graph else TorchBackend(pl)
     print(json.dumps(evaluate(cfg, vq, backend, samples), indent=1))
 
 
