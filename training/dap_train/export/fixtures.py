@@ -6,6 +6,11 @@ greedy tokens and logits; shared κ–a tokenizer test vectors.
     python -m dap_train.export.fixtures ... --from-checkpoint   # re-export after a code change, no training
     python -m dap_train.export.fixtures --model-out ../models/dap-small --fixtures-out ../tests/fixtures/dap-small \
         --scenes ../data --split test   # parity scenes of a pipeline-trained model, from simulator data
+    python -m dap_train.export.fixtures --model-out ../models/dap-small --fixtures-out ../tests/fixtures/dap-small \
+        --scenes-json ../tests/fixtures/dap-small/parity.json   # the same scenes again, from a parity.json
+
+With --scenes or --scenes-json the model's graphs are kept as they are (re-export a pipeline-trained
+model's planner with `python -m dap_train.export.reform`); only the parity fixtures are written.
 """
 from __future__ import annotations
 
@@ -178,6 +183,17 @@ def simulator_scenes(data: Path, split: str, n: int) -> list[tuple[str, object]]
     return [(s.scene_id, s.to_scene()) for s in picked]
 
 
+def scenes_from_parity(path: Path) -> list[tuple[str, object]]:
+    """The scenes ((id, decode.Scene)) of an earlier parity.json, in its order."""
+    from dap_train.data.client_scene import scene_from_json
+
+    try:
+        fx = json.loads(path.read_text())
+        return [(s["scene_id"], scene_from_json(s)) for s in fx["scenes"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"{path}: cannot read its parity scenes: {e}") from e
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-out", type=Path, required=True)
@@ -193,7 +209,19 @@ def main() -> None:
                     help="with --from-checkpoint: parity scenes from this generated data folder (its --split) "
                          "for a pipeline-trained model, whose graphs are kept as they are")
     ap.add_argument("--split", default="test")
+    ap.add_argument("--scenes-json", type=Path, default=None,
+                    help="parity scenes taken from this parity.json (e.g. the committed one, to regenerate it "
+                         "for a pipeline-trained model without its simulator data); the graphs are kept")
     a = ap.parse_args()
+    if a.scenes is not None and a.scenes_json is not None:
+        ap.error("--scenes and --scenes-json are exclusive")
+    if a.scenes_json is not None:
+        from dap_train.train.run_files import load_model
+
+        scenes = scenes_from_parity(a.scenes_json)
+        cfg, vq, planner = load_model(a.model_out)
+        write_parity(cfg, vq, planner, a.model_out, a.fixtures_out, scenes)
+        return
     if a.scenes is not None:
         from dap_train.train.run_files import load_model
 
