@@ -61,7 +61,7 @@ impl Default for TransportConfig {
 pub struct SchedulerConfig {
     /// Most rows (scenes × samples) in one batch.
     pub max_batch_size: usize,
-    /// Most rows decoding at once per lane, over all its cohorts (continuous mode).
+    /// Most rows decoding at once per lane: its pool, all in one planner call per step.
     pub max_inflight_rows: usize,
     /// "continuous": new requests join between the decode steps of running ones;
     /// "wave": a lane admits a new batch only when the previous one has finished.

@@ -125,7 +125,7 @@ fn contain<T>(what: &str, f: impl FnOnce() -> Result<T, EngineError>) -> Result<
 
 impl Lane {
     /// Serves until the queue is closed and drained. A panic outside the contained engine
-    /// calls fails the running cohorts and restarts the loop; the queued requests stay queued.
+    /// calls fails the batches in flight and restarts the loop; the queued requests stay queued.
     fn run(mut self) {
         loop {
             match catch_unwind(AssertUnwindSafe(|| self.serve())) {

@@ -56,7 +56,10 @@ impl Tally {
         self.post_tune_s += o.post_tune_s;
         self.total_s += o.total_s;
         self.trajectories += o.trajectories;
-        self.batches.extend(o.batches);
+        // A batch's rows come from several clients' responses: their counts add up.
+        for (id, (rows, calls)) in o.batches {
+            self.batches.entry(id).or_insert((0, calls)).0 += rows;
+        }
         self.max_batch_single = self.max_batch_single.max(o.max_batch_single);
         self.client_s.extend(o.client_s);
         self.problems.extend(o.problems);
