@@ -4,7 +4,9 @@
 # It measures the fp32 GEMM peak (2048³ MatMul in ONNX Runtime, 2 threads), PyTorch eager
 # generate at batch 1, then the Rust server: 1 and 32 closed-loop clients, and Poisson arrivals
 # at 70% of the 32-client throughput with continuous and with wave-by-wave batching, and the
-# reference Python server (bench/python_server.py) at 32 clients.
+# reference Python server (bench/python_server.py) at 32 clients on the same model directory,
+# then the planner graph's two forms at batch 1 (bench/graph_forms.py). The CPU's flags
+# (AVX-512, VNNI, AMX) go with the results.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-bench/out}
@@ -16,13 +18,15 @@ cli=target/release/dap-cli
 scenes=tests/fixtures/parity.json
 port=$((20000 + RANDOM % 20000))
 
+model=${DAP_BENCH_MODEL:-models/dap-small}
+"$py" -c "import json,re; f=set(open('/proc/cpuinfo').read().split('flags')[1].split(chr(10))[0].split()); m=re.search(r'model name\s*:\s*(.*)', open('/proc/cpuinfo').read()); print(json.dumps({'model': m.group(1) if m else '', 'flags': sorted(f & {'avx2','avx512f','avx512_vnni','avx_vnni','amx_tile','amx_bf16','amx_int8'})}))" > "$out/cpu.json"
 "$py" bench/gemm_peak.py --threads 2 > "$out/gemm.json"
 "$py" bench/torch_eager.py --threads 2 > "$out/torch_eager.json"
 
 serve() {  # serve MODE: starts dap-server in that batching mode, waits until SERVING
   printf '[scheduler]\nbatching = "%s"\nmax_batch_size = 32\nmax_inflight_rows = 64\nmax_queue_size = 1024\n' "$1" > "$out/$1.toml"
   target/release/dap-server --addr "127.0.0.1:$port" --metrics-addr "127.0.0.1:$((port + 1))" \
-    --config "$out/$1.toml" > "$out/server-$1.log" 2>&1 &
+    --model-dir "$model" --config "$out/$1.toml" > "$out/server-$1.log" 2>&1 &
   pid=$!
   for _ in $(seq 100); do "$cli" health --server "http://127.0.0.1:$port" >/dev/null 2>&1 && return 0; sleep 0.2; done
   echo "server did not start" >&2; exit 1
@@ -32,13 +36,14 @@ stop() { kill "$pid"; wait "$pid" 2>/dev/null || true; }
 serve continuous
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 100 --concurrency 1 --json "$out/closed1.json"
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 320 --concurrency 32 --json "$out/closed32.json"
+"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 384 --concurrency 64 --json "$out/closed64.json"
 rate=$("$py" -c "import json;print(round(0.7*json.load(open('$out/closed32.json'))['plans_per_s'],2))")
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-continuous.json"
 flops=$("$cli" info --server "http://127.0.0.1:$port" | sed -n 's/.*flops_per_plan: \([0-9.e+]*\).*/\1/p')
 stop
 # Peer (b): the reference Python server (grpcio + onnxruntime), same graphs and scenes.
 pport=$((port + 2))
-"$py" bench/python_server.py --addr "127.0.0.1:$pport" > "$out/python-server.log" 2>&1 &
+"$py" bench/python_server.py --addr "127.0.0.1:$pport" --model-dir "$model" > "$out/python-server.log" 2>&1 &
 ppid=$!
 for _ in $(seq 150); do "$cli" plan --server "http://127.0.0.1:$pport" --scene "$scenes#0" >/dev/null 2>&1 && break; sleep 0.2; done
 "$cli" bench --server "http://127.0.0.1:$pport" --scenes $scenes --requests 320 --concurrency 32 --json "$out/python32.json"
@@ -47,27 +52,34 @@ kill "$ppid"; wait "$ppid" 2>/dev/null || true
 serve wave
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-wave.json"
 stop
+# The graph forms at batch 1, same weights: form 1 (concatenating cache, dense MoE) and form 2.
+"$py" bench/graph_forms.py --model-dir "$model" --scenes $scenes > "$out/graph_forms.json"
 
 "$py" - "$out" "$flops" <<'PY'
 import json, sys
 out, flops = sys.argv[1], float(sys.argv[2])
 j = lambda n: json.load(open(f"{out}/{n}.json"))
 g, te, c1, c32, pc, pw = j("gemm"), j("torch_eager"), j("closed1"), j("closed32"), j("poisson-continuous"), j("poisson-wave")
-py32 = j("python32")
-eff = c32["plans_per_s"] * flops / (g["gflops"] * 1e9)
+py32, c64, gf, cpu = j("python32"), j("closed64"), j("graph_forms"), j("cpu")
+sat = max(c32, c64, key=lambda c: c["plans_per_s"])
+eff = sat["plans_per_s"] * flops / (g["gflops"] * 1e9)
 rows = [
+    ("CPU", f"{cpu['model']}; {' '.join(cpu['flags'])}"),
     ("GEMM peak (2048³, 2 threads)", f"{g['gflops']:.1f} GFLOP/s"),
-    ("efficiency at 32 clients: plans/s × flops_per_plan / peak", f"{100 * eff:.1f}% ({c32['plans_per_s']:.1f} plans/s × {flops / 1e6:.0f} MFLOP)"),
+    ("efficiency at saturation (best of 32 and 64 clients): plans/s × flops_per_plan / peak", f"{100 * eff:.1f}% ({sat['plans_per_s']:.1f} plans/s × {flops / 1e6:.0f} MFLOP)"),
+    ("throughput 64 clients", f"{c64['plans_per_s']:.1f} plans/s, p99 {c64['latency_ms']['p99']:.0f} ms"),
     ("throughput 32 clients / 1 client", f"{c32['plans_per_s'] / c1['plans_per_s']:.2f}× ({c32['plans_per_s']:.1f} vs {c1['plans_per_s']:.1f} plans/s)"),
     ("32 clients: Rust server / Python reference server, throughput", f"{c32['plans_per_s'] / py32['plans_per_s']:.2f}× ({c32['plans_per_s']:.1f} vs {py32['plans_per_s']:.1f} plans/s)"),
     ("32 clients: Rust server / Python reference server, p99", f"{c32['latency_ms']['p99'] / py32['latency_ms']['p99']:.2f}× ({c32['latency_ms']['p99']:.0f} vs {py32['latency_ms']['p99']:.0f} ms)"),
     ("batch-1 p50: PyTorch eager / Rust server", f"{te['p50_ms'] / c1['latency_ms']['p50']:.2f}× ({te['p50_ms']:.1f} vs {c1['latency_ms']['p50']:.1f} ms)"),
     ("batch 1: everything but ONNX Runtime, share of latency", f"{100 * (1 - c1['runtime_fraction_of_latency']):.1f}%"),
-    (f"p99 at Poisson {pc['load'].split()[-2]} req/s: continuous vs wave", f"{pc['latency_ms']['p99']:.1f} vs {pw['latency_ms']['p99']:.1f} ms"),
+    (f"p99 at Poisson {pc['load'].split()[-2]} req/s: continuous vs wave", f"{pc['latency_ms']['p99']:.1f} vs {pw['latency_ms']['p99']:.1f} ms ({pc['latency_ms']['p99'] / pw['latency_ms']['p99']:.2f}×)"),
+    ("batch-1 generate p50 in ONNX Runtime, form 2 / form 1 (bench/graph_forms.py)", json.dumps(gf.get("ratio_new_old", gf.get("ratio")))),
 ]
 print("| figure | measured |\n| --- | --- |")
 for k, v in rows:
     print(f"| {k} | {v} |")
-json.dump({"gemm": g, "torch_eager": te, "closed1": c1, "closed32": c32, "python32": py32, "poisson_continuous": pc,
-           "poisson_wave": pw, "flops_per_plan": flops, "efficiency": eff}, open(f"{out}/results.json", "w"), indent=1)
+json.dump({"cpu": cpu, "gemm": g, "torch_eager": te, "closed1": c1, "closed32": c32, "closed64": c64, "python32": py32,
+           "poisson_continuous": pc, "poisson_wave": pw, "graph_forms": gf, "flops_per_plan": flops, "efficiency": eff},
+          open(f"{out}/results.json", "w"), indent=1)
 PY
