@@ -115,7 +115,18 @@ def test_export_onnx_matches_pytorch_and_manifest_checksums(tiny_cfg, tmp_path):
     man = export_model(cfg, vq, pl, tmp_path)
     for g in man["graphs"].values():
         assert hashlib.sha256((tmp_path / g["file"]).read_bytes()).hexdigest() == g["sha256"]
-    assert json.loads((tmp_path / "manifest.json").read_text())["vocab"]["size"] == pl.vocab.size
+    written = json.loads((tmp_path / "manifest.json").read_text())
+    assert written["vocab"]["size"] == pl.vocab.size
+    assert written["schema_version"] == 2 and written["kv_capacity"] == pl.kv_capacity() == Layout(cfg).kv_capacity()
+    L = cfg.n_layers
+    assert written["graphs"]["planner"]["inputs"] == [
+        "input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "write_index", "logit_index",
+        *[f"past_{kv}_{i}" for i in range(L) for kv in ("key", "value")]]
+    assert written["graphs"]["planner"]["outputs"] == ["logits", *[f"present_{kv}_{i}" for i in range(L) for kv in ("key", "value")]]
+    # Exporting the same weights again keeps every file as it is.
+    before = {g["file"]: (tmp_path / g["file"]).read_bytes() for g in man["graphs"].values()}
+    export_model(cfg, vq, pl, tmp_path)
+    assert all((tmp_path / f).read_bytes() == b for f, b in before.items())
     lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
     scenes = [make_scene(cfg, 50 + i)[0] for i in range(3)]
     codes = encode_scene_codes(vq, scenes)
@@ -164,3 +175,27 @@ def test_committed_fixture_tokens_reproduce_in_pytorch_and_onnxruntime():
         assert r.bev_tokens.tolist() == want["bev_tokens"] == o.bev_tokens.tolist()
         differ += want["action_tokens"] != s["expected"]["action_tokens"]
     assert differ > 0, "the two rules pick the same tokens on every fixture scene: the check would not tell them apart"
+
+
+def test_committed_dap_small_tokens_reproduce_in_pytorch_and_onnxruntime():
+    """The shipped model: its checkpoint (PyTorch) and its form-2 graph (ONNX Runtime) both give
+    the committed greedy tokens of tests/fixtures/dap-small under both action rules."""
+    from dap_train.data.client_scene import scenes_from_fixture
+    from dap_train.train.run_files import load_model
+
+    model_dir = ROOT / "models/dap-small"
+    cfg, vq, pl = load_model(model_dir)
+    fx = json.loads((ROOT / "tests/fixtures/dap-small/parity.json").read_text())
+    assert fx["planner_sha256"] == json.loads((model_dir / "manifest.json").read_text())["graphs"]["planner"]["sha256"]
+    scenes = scenes_from_fixture(fx)
+    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+    codes = encode_scene_codes(vq, scenes)
+    for rule, key in ((cfg.action_decode, None), ("argmax", "other_rule")):
+        ref = decode(TorchBackend(pl), lay, tok, scenes, codes, action_rule=rule)
+        onx = decode(OrtBackend(str(model_dir / "planner.onnx")), lay, tok, scenes, codes, action_rule=rule)
+        for s, r, o in zip(fx["scenes"], ref, onx):
+            want = s["expected"] if key is None else s["expected"][key]
+            assert want["action_rule"] == rule
+            assert r.action_tokens.tolist() == want["action_tokens"] == o.action_tokens.tolist()
+            assert r.bev_tokens.tolist() == want["bev_tokens"] == o.bev_tokens.tolist()
+            np.testing.assert_allclose(o.action_logits, r.action_logits, atol=1e-4, rtol=0)

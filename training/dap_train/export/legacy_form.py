@@ -57,7 +57,7 @@ def export_planner(planner: Planner, path: Path) -> None:
     dyn = torch.export.Dim.DYNAMIC
     bs = {0: dyn, 1: dyn}
     kv = {1: dyn, 3: dyn}
-    prog = torch.onnx.export(PlannerGraph(planner), example_inputs(planner.cfg), dynamo=True, input_names=INPUTS,
+    prog = torch.onnx.export(PlannerGraph(planner).eval(), example_inputs(planner.cfg), dynamo=True, input_names=INPUTS,
                              output_names=OUTPUTS, dynamic_shapes=(bs, bs, bs, bs, {0: dyn, 1: dyn, 2: dyn}, kv, kv, bs),
                              opset_version=OPSET, optimize=True, external_data=False)
     prog.save(str(path))

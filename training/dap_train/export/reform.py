@@ -7,9 +7,10 @@ manifest field stay as they are.
 
 Without a checkpoint the planner's weights are recovered from the form-1 graph: the embeddings,
 LayerNorms and biases are initializers under their parameter names; each Linear weight is an
-initializer holding the transposed matrix, named by the exporter (val_NN), and is identified by
-the MatMul that consumes it, whose metadata names the module (`pkg.torch.onnx.name_scopes`) and
-the parameter (`pkg.torch.onnx.fx_node`). Either way the weights are checked against the form-1
+initializer holding the transposed matrix, named by the exporter (val_NN). Every parameter is
+identified by the node that applies it (an embedding's Gather, a LayerNormalization, a Linear's
+MatMul and bias Add), whose metadata names the module (`pkg.torch.onnx.name_scopes`) and, for a
+MatMul, the parameter (`pkg.torch.onnx.fx_node`). Either way the weights are checked against the form-1
 graph before anything is written: its logits and caches on random inputs against
 `Planner.forward` (within 1e-5), then whole greedy decodes of random scenes in both forms
 (logits within 1e-4, tokens equal but at near ties).
@@ -29,7 +30,7 @@ import torch
 from onnx import numpy_helper
 
 from dap_train.config import ModelConfig, config_from_manifest
-from dap_train.export.legacy_form import LegacyOrtBackend, LegacyTorchBackend, legacy_decode
+from dap_train.export.legacy_form import INPUTS, LegacyOrtBackend, LegacyTorchBackend, legacy_decode
 from dap_train.export.onnx import SCHEMA_VERSION, manifest_v2, write_planner
 from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.decode import OrtBackend, Scene, decode
@@ -45,34 +46,66 @@ class ReformError(Exception):
     pass
 
 
-def _linear_param(node: onnx.NodeProto) -> str | None:
-    """The Linear weight a MatMul node applies, from the exporter's metadata: the module path in
-    `name_scopes`, checked against the parameter named in `fx_node`."""
-    meta = {p.key: p.value for p in node.metadata_props}
-    scopes = meta.get("pkg.torch.onnx.name_scopes")
+def _meta(node: onnx.NodeProto) -> dict[str, str]:
+    return {p.key: p.value for p in node.metadata_props}
+
+
+def _module(node: onnx.NodeProto) -> str | None:
+    """The innermost planner module a node was exported from (`pkg.torch.onnx.name_scopes`),
+    without the wrapper's `planner.` prefix."""
+    scopes = _meta(node).get("pkg.torch.onnx.name_scopes")
     if scopes is None:
         return None
     try:
         names = ast.literal_eval(scopes)
     except (ValueError, SyntaxError):
         return None
-    modules = [n for n in names if n.startswith("planner.")]
-    if not modules:
-        return None
-    key = modules[-1].removeprefix("planner.") + ".weight"
-    fx = meta.get("pkg.torch.onnx.fx_node", "")
-    m = re.search(r"aten\.linear\.default\]\(args = \(%\w+, %p_planner_(\w+?)(?:, |\))", fx)
-    if m is not None and m.group(1) != key.replace(".", "_"):
-        raise ReformError(f"MatMul {node.name}: its module {modules[-1]} and its parameter p_planner_{m.group(1)} disagree")
-    return key
+    modules = [n for n in names if isinstance(n, str) and n.startswith("planner.")]
+    return modules[-1].removeprefix("planner.") if modules else None
+
+
+def _is_linear(node: onnx.NodeProto) -> bool:
+    return "torch.nn.modules.linear.Linear" in _meta(node).get("pkg.torch.onnx.class_hierarchy", "")
+
+
+def _node_params(node: onnx.NodeProto, inits: dict) -> list[tuple[str, str, bool]]:
+    """(parameter, initializer, transposed) for each weight `node` applies: an embedding's
+    Gather, a LayerNormalization's scale and bias, a Linear's MatMul (the weight transposed) and
+    its bias Add. Other initializers are the exporter's constants."""
+    mod = _module(node)
+    if mod is None:
+        return []
+    ins = list(node.input)
+    if node.op_type == "Gather" and ins and ins[0] in inits:
+        return [(f"{mod}.weight", ins[0], False)]
+    if node.op_type == "LayerNormalization":
+        return [(f"{mod}.{p}", i, False) for p, i in zip(("weight", "bias"), ins[1:3]) if i in inits]
+    if not _is_linear(node):
+        return []
+    if node.op_type == "MatMul" and len(ins) == 2 and ins[1] in inits:
+        fx = _meta(node).get("pkg.torch.onnx.fx_node", "")
+        m = re.search(r"aten\.linear\.default\]\(args = \(%\w+, %p_planner_(\w+?)(?:, |\))", fx)
+        if m is not None and m.group(1) != f"{mod}.weight".replace(".", "_"):
+            raise ReformError(f"MatMul {node.name}: its module {mod} and its parameter p_planner_{m.group(1)} disagree")
+        return [(f"{mod}.weight", ins[1], True)]
+    if node.op_type == "Add":
+        return [(f"{mod}.bias", i, False) for i in ins if i in inits and len(inits[i].dims) == 1]
+    return []
 
 
 def recover_state_dict(path: Path, planner: Planner) -> dict[str, torch.Tensor]:
-    """The state dict of `planner`'s architecture read out of the form-1 graph at `path`."""
+    """The state dict of `planner`'s architecture read out of the form-1 graph at `path`.
+
+    Each parameter is found through the node that applies it (the exporter may merge equal
+    initializers, e.g. zero biases, under one name); an initializer named after a parameter
+    must hold the same values."""
     try:
         model = onnx.load(str(path))
     except Exception as e:  # noqa: BLE001 - onnx raises several types for unreadable files
         raise ReformError(f"{path}: cannot read the graph: {e}") from e
+    names = [i.name for i in model.graph.input]
+    if names != INPUTS:
+        raise ReformError(f"{path}: not a form-1 planner graph (inputs {names})")
     want = {k: tuple(v.shape) for k, v in planner.state_dict().items()}
     inits = {i.name: i for i in model.graph.initializer}
     state: dict[str, torch.Tensor] = {}
@@ -80,22 +113,24 @@ def recover_state_dict(path: Path, planner: Planner) -> dict[str, torch.Tensor]:
     def put(key: str, arr: np.ndarray, source: str) -> None:
         if key not in want:
             raise ReformError(f"{path}: {source} maps to {key}, which the planner does not have")
-        if key in state:
-            raise ReformError(f"{path}: {key} found twice (again in {source})")
         if tuple(arr.shape) != want[key]:
             raise ReformError(f"{path}: {source} has shape {list(arr.shape)}, {key} needs {list(want[key])}")
-        state[key] = torch.from_numpy(np.array(arr, np.float32))
+        t = torch.from_numpy(np.array(arr, np.float32))
+        if key in state and not torch.equal(state[key], t):
+            raise ReformError(f"{path}: {key} found twice with different values (again in {source})")
+        state[key] = t
 
+    try:
+        for node in model.graph.node:
+            for key, name, transposed in _node_params(node, inits):
+                a = numpy_helper.to_array(inits[name])
+                put(key, a.T if transposed else a, f"{name} ({node.op_type} {node.name})")
+    except ReformError as e:
+        raise ReformError(f"{path}: {e}") from e
     for name, init in inits.items():
-        if name.startswith("planner.") and name.removeprefix("planner.") in want:
-            put(name.removeprefix("planner."), numpy_helper.to_array(init), name)
-    for node in model.graph.node:
-        if node.op_type != "MatMul" or len(node.input) != 2 or node.input[1] not in inits:
-            continue
-        key = _linear_param(node)
-        if key is None:
-            raise ReformError(f"{path}: MatMul {node.name} applies {node.input[1]}, but its metadata names no module")
-        put(key, numpy_helper.to_array(inits[node.input[1]]).T, f"{node.input[1]} (MatMul {node.name})")
+        key = name.removeprefix("planner.")
+        if name.startswith("planner.") and key in want:
+            put(key, numpy_helper.to_array(init), name)
     missing = sorted(set(want) - set(state))
     if missing:
         raise ReformError(f"{path}: no initializer found for {missing}")
