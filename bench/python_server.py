@@ -1,9 +1,12 @@
 """Peer (b): a reference Python server, the way one would write it first: grpcio with
-onnxruntime's Python API, the same graphs, the same 2T-call decode loop (dap_train.model.decode) and
-simple batching (a thread takes up to --max-batch queued requests, waiting --delay-ms for more).
-It serves dap.v1.Planner.Plan from the same proto, greedy only, without post-tuning.
+onnxruntime's Python API, the same graphs (the planner in form 2, manifest schema_version 2), the
+reference decode loop (dap_train.model.decode: H prefill calls, then two calls per step, every
+call S = M + 1 positions per row into the fixed-capacity cache, bound in place) and simple
+batching: a thread takes up to --max-batch queued requests, waiting --delay-ms for more, and
+decodes them in lockstep, one call for all of them. It serves dap.v1.Planner.Plan from the same
+proto, greedy only, without post-tuning.
 
-    python bench/python_server.py --addr 127.0.0.1:50061 --model-dir models/dap-fixture
+    python bench/python_server.py --addr 127.0.0.1:50061 [--model-dir models/dap-small]
 """
 import argparse
 import json
@@ -20,52 +23,34 @@ import onnxruntime as ort
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "training"))
-from dap_train.config import ActionSpec, ModelConfig, RasterSpec, manifest_action_rule  # noqa: E402
+from dap_train.config import config_from_manifest  # noqa: E402
 from dap_train.eval.closed_loop.planners import load_stubs  # noqa: E402
 from dap_train.model.action_tokens import ActionTokenizer  # noqa: E402
 from dap_train.model.decode import OrtBackend, Scene, decode  # noqa: E402
 from dap_train.model.layout import Layout  # noqa: E402
 
 
-def config_from_manifest(m: dict) -> ModelConfig:
-    r = m["raster"]
-    d = m["model"]
-    return ModelConfig(name=m["name"], history_steps=m["history_steps"], horizon_steps=m["horizon_steps"],
-                       dt_s=m["dt_s"], raster=RasterSpec(channels=tuple(r["channels"]), height=r["height"],
-                                                         width=r["width"], meters_per_pixel=r["meters_per_pixel"],
-                                                         ego_row=r["ego_row"], ego_col=r["ego_col"]),
-                       actions=ActionSpec.from_manifest(m["actions"]), codebook_size=m["codebook_size"], n_layers=d["n_layers"],
-                       n_heads=d["n_heads"], d_model=d["d_model"], n_experts=d["n_experts"],
-                       expert_top_k=d["expert_top_k"], d_expert=d["d_expert"],
-                       action_decode=manifest_action_rule(m),
-                       vq_channels=(0,) * stages(r["height"], r["width"], m["bev_tokens_per_step"]))
-
-
-def stages(h: int, w: int, m: int) -> int:
-    """Stride-2 stages of the encoder: (h >> n)·(w >> n) = M tokens per frame."""
-    for n in range(8):
-        if (h >> n) * (w >> n) == m:
-            return n
-    raise SystemExit(f"manifest: no encoder depth gives {m} tokens for a {h}x{w} raster")
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--addr", default="127.0.0.1:50061")
-    ap.add_argument("--model-dir", default=str(ROOT / "models/dap-fixture"))
+    ap.add_argument("--model-dir", default=str(ROOT / "models/dap-small"))
     ap.add_argument("--max-batch", type=int, default=32)
     ap.add_argument("--delay-ms", type=float, default=2.0)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     pb, pbg = load_stubs()
     md = Path(a.model_dir)
-    man = json.loads((md / "manifest.json").read_text())
-    cfg = config_from_manifest(man)
+    try:
+        man = json.loads((md / "manifest.json").read_text())
+        cfg = config_from_manifest(man)
+    except (OSError, ValueError, KeyError) as e:
+        raise SystemExit(f"{md / 'manifest.json'}: {e}") from e
+    if man.get("schema_version") != 2:
+        raise SystemExit(f"{md / 'manifest.json'}: schema_version {man.get('schema_version')}; this server needs 2")
     so = ort.SessionOptions()
     so.intra_op_num_threads = a.threads
     enc = ort.InferenceSession(str(md / "bev_encoder.onnx"), so)
-    backend = OrtBackend(str(md / "planner.onnx"))
-    backend.sess = ort.InferenceSession(str(md / "planner.onnx"), so)
+    backend = OrtBackend(str(md / man["graphs"]["planner"]["file"]), threads=a.threads)
     lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
     H, r = cfg.history_steps, cfg.raster
     work: "queue.Queue" = queue.Queue()
@@ -106,7 +91,8 @@ def main():
                     fut.set_result(pb.PlanResponse(scene_id=req.scene_id, trajectory=traj, raw_trajectory=traj,
                                                    model=man["name"], model_version=man["version"],
                                                    timing=pb.Timing(encode_s=t1 - t0, decode_s=t2 - t1, total_s=t2 - t0,
-                                                                    runtime_s=t2 - t0, forward_calls=2 * cfg.horizon_steps,
+                                                                    runtime_s=t2 - t0,
+                                                                    forward_calls=cfg.history_steps + 2 * cfg.horizon_steps,
                                                                     batch_size=len(items))))
             except Exception as e:  # noqa: BLE001 - every waiting caller gets the error
                 for _, fut in items:

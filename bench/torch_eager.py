@@ -1,5 +1,6 @@
 """Peer (a): the PyTorch reference's own generate loop, eager on CPU, batch 1, on the fixture
-scenes: encode with the VQ-VAE, then the same 2T-call decode with a KV cache."""
+scenes: encode with the VQ-VAE, then the reference decode loop (H prefill calls and two calls
+per step into the fixed-capacity KV cache) on Planner.forward_capacity."""
 import argparse
 import json
 import sys

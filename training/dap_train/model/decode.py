@@ -151,6 +151,7 @@ def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], c
     log_act = np.zeros((B, T, voc.n_actions), np.float32)
     margin = np.full(B, np.inf)
     rows_b = np.arange(B, dtype=np.int64)
+    pad_id = voc.pad_id
 
     def call(rows: list[Tokens], w: int, logit_pos: list[int]) -> np.ndarray:
         """One call with every row at write index w; logits [B, len(logit_pos), V]."""
@@ -158,7 +159,7 @@ def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], c
         r0 = rows[0]
         if len(r0) != S:
             raise ValueError(f"a call carries {S} positions per row, not {len(r0)}")
-        mask = capacity_mask(r0.types, r0.steps, w, cap, pad=[i == voc.pad_id for i in r0.ids]).numpy()
+        mask = capacity_mask(r0.types, r0.steps, w, cap, pad=[i == pad_id for i in r0.ids]).numpy()
         arr = lambda f: np.array([getattr(r, f) for r in rows], np.int64)
         li = (rows_b[:, None] * S + np.asarray(logit_pos, np.int64)[None, :]).reshape(-1)
         logits, cache = backend.run(arr("ids"), arr("steps"), arr("slots"), arr("types"),

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -53,15 +54,19 @@ def capacity_mask(types: list[int], steps: list[int], write_index: int, capacity
         raise ValueError(f"capacity_mask: {s} types, {len(steps)} steps, {None if pad is None else len(pad)} pad flags")
     if write_index < 0 or write_index + s > capacity:
         raise ValueError(f"capacity_mask: positions {write_index} … {write_index + s - 1} outside the capacity {capacity}")
-    new = block_mask(types, steps)
+    t, st = np.asarray(types), np.asarray(steps)
+    r, c = np.arange(s)[:, None], np.arange(s)[None, :]
+    qi, qj = t[:, None] == TYPE_QUERY, t[None, :] == TYPE_QUERY
+    same = st[:, None] == st[None, :]
+    real = (c <= r) | ((t[:, None] == TYPE_BEV) & (t[None, :] == TYPE_BEV) & same)
+    new = np.where(qj, qi & same, np.where(qi, c < r, real))  # block_mask's rules
     if pad is not None:
-        p = torch.as_tensor(pad, dtype=torch.bool)
-        causal = torch.ones(s, s, dtype=torch.bool).tril()
-        new = torch.where(p.unsqueeze(1), causal, new & ~p.unsqueeze(0))
-    m = torch.zeros(s, capacity, dtype=torch.bool)
+        p = np.asarray(pad, dtype=bool)
+        new = np.where(p[:, None], c <= r, new & ~p[None, :])
+    m = np.zeros((s, capacity), dtype=bool)
     m[:, :write_index] = True
     m[:, write_index:write_index + s] = new
-    return m
+    return torch.from_numpy(m)
 
 
 class CausalSelfAttention(nn.Module):
