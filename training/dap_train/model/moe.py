@@ -19,9 +19,11 @@ class Expert(nn.Module):
 class SparseMoE(nn.Module):
     """Each token goes to its top-k experts, weighted by the renormalised router softmax.
 
-    The experts are evaluated densely and combined with zero weight for the unselected ones:
-    the same function as token dispatch, simple to export; `flops_active` counts only the k
-    selected experts, which is what the model needs.
+    In evaluation the experts are evaluated densely and combined with zero weight for the
+    unselected ones: the same function as token dispatch (`_dispatch`, used in training). The
+    exported planner graph dispatches (each expert runs on its routed tokens only, in index
+    order, dap_train.export.planner_graph); the FLOPs in the manifest count only the k selected
+    experts, which is what the model needs.
     """
 
     def __init__(self, d_model: int, d_hidden: int, n_experts: int, top_k: int):
