@@ -12,6 +12,7 @@ Prints JSON with both forms, the ratio new/old, and the CPU's relevant flags.
     python bench/graph_forms.py [--model-dir models/dap-fixture] [--scenes tests/fixtures/parity.json]
 """
 import argparse
+import contextlib
 import json
 import platform
 import sys
@@ -106,7 +107,9 @@ def main() -> None:
     codes = encode_scene_codes(vq, scenes)
     with tempfile.TemporaryDirectory(prefix="dap-forms-") as tmp:
         old_path, new_path = Path(tmp) / "planner_form1.onnx", Path(tmp) / "planner_form2.onnx"
-        legacy_form.export_planner(planner, old_path)
+        # The exporter prints its progress on stdout: keep stdout for the JSON result.
+        with contextlib.redirect_stdout(sys.stderr):
+            legacy_form.export_planner(planner, old_path)
         save_planner_graph(planner, new_path)
         old = Timed(legacy_form.LegacyOrtBackend(str(old_path), threads=a.threads))
         new = Timed(OrtBackend(str(new_path), threads=a.threads))

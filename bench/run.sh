@@ -54,13 +54,15 @@ serve wave
 stop
 # The graph forms at batch 1, same weights: form 1 (concatenating cache, dense MoE) and form 2.
 "$py" bench/graph_forms.py --model-dir "$model" --scenes $scenes > "$out/graph_forms.json"
+# The MoE layers, sparse (shipped) against dense, call by call at batches 1, 4 and 32.
+"$py" bench/moe_forms.py --model-dir "$model" > "$out/moe_forms.json"
 
 "$py" - "$out" "$flops" <<'PY'
 import json, sys
 out, flops = sys.argv[1], float(sys.argv[2])
 j = lambda n: json.load(open(f"{out}/{n}.json"))
 g, te, c1, c32, pc, pw = j("gemm"), j("torch_eager"), j("closed1"), j("closed32"), j("poisson-continuous"), j("poisson-wave")
-py32, c64, gf, cpu = j("python32"), j("closed64"), j("graph_forms"), j("cpu")
+py32, c64, gf, cpu, mf = j("python32"), j("closed64"), j("graph_forms"), j("cpu"), j("moe_forms")
 sat = max(c32, c64, key=lambda c: c["plans_per_s"])
 eff = sat["plans_per_s"] * flops / (g["gflops"] * 1e9)
 rows = [
@@ -74,12 +76,15 @@ rows = [
     ("batch-1 p50: PyTorch eager / Rust server", f"{te['p50_ms'] / c1['latency_ms']['p50']:.2f}× ({te['p50_ms']:.1f} vs {c1['latency_ms']['p50']:.1f} ms)"),
     ("batch 1: everything but ONNX Runtime, share of latency", f"{100 * (1 - c1['runtime_fraction_of_latency']):.1f}%"),
     (f"p99 at Poisson {pc['load'].split()[-2]} req/s: continuous vs wave", f"{pc['latency_ms']['p99']:.1f} vs {pw['latency_ms']['p99']:.1f} ms ({pc['latency_ms']['p99'] / pw['latency_ms']['p99']:.2f}×)"),
-    ("batch-1 generate p50 in ONNX Runtime, form 2 / form 1 (bench/graph_forms.py)", json.dumps(gf.get("ratio_new_old", gf.get("ratio")))),
+    ("batch-1 generate p50 in ONNX Runtime, form 2 / form 1, same weights (bench/graph_forms.py)",
+     f"{gf['ratio_new_over_old']['generate_p50']:.2f}× ({gf['form2']['generate_ms']['p50']:.1f} vs {gf['form1']['generate_ms']['p50']:.1f} ms; tokens equal on {gf['same_tokens']})"),
+    ("MoE dense / sparse, one call at batch 1, 4, 32 (bench/moe_forms.py)",
+     ", ".join(f"{mf['batches'][b]['dense_over_sparse']:.2f}×" for b in ("1", "4", "32"))),
 ]
 print("| figure | measured |\n| --- | --- |")
 for k, v in rows:
     print(f"| {k} | {v} |")
 json.dump({"cpu": cpu, "gemm": g, "torch_eager": te, "closed1": c1, "closed32": c32, "closed64": c64, "python32": py32,
-           "poisson_continuous": pc, "poisson_wave": pw, "graph_forms": gf, "flops_per_plan": flops, "efficiency": eff},
+           "poisson_continuous": pc, "poisson_wave": pw, "graph_forms": gf, "moe_forms": mf, "flops_per_plan": flops, "efficiency": eff},
           open(f"{out}/results.json", "w"), indent=1)
 PY

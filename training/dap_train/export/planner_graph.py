@@ -114,8 +114,38 @@ def _moe(g: _Builder, x: str, moe, prefix: str, d_model: int) -> str:
     return g.op("Reshape", [out, g.op("Shape", [x], f"{prefix}.in_shape")], f"{prefix}.out")
 
 
-def build_planner_graph(planner: Planner, capacity: int | None = None) -> onnx.ModelProto:
-    """planner.onnx, form 2, with `planner`'s weights inside (contract: docs/ONNX_CONTRACT.md)."""
+def _moe_dense(g: _Builder, x: str, moe, prefix: str, d_model: int) -> str:
+    """The same function with every expert on every token, as one batched MatMul per layer of
+    the experts ([E, D, H] weights) and the unrouted experts weighted 0: fewer nodes, k/E of
+    the expert FLOPs useful. Only for measuring against the sparse form (bench/moe_forms.py);
+    the shipped graphs are sparse."""
+    flat = g.op("Reshape", [x, g.const([-1, d_model])], f"{prefix}.flat")
+    probs = g.op("Softmax", [g.op("MatMul", [flat, g.weight(f"{prefix}.router.weight_t", moe.router.weight.t())],
+                                  f"{prefix}.router")], f"{prefix}.probs", axis=-1)
+    top_w, top_i = g.op("TopK", [probs, g.const([moe.top_k])], f"{prefix}.topk", n_out=2, axis=-1, largest=1, sorted=1)
+    top_w = g.op("Div", [top_w, g.op("ReduceSum", [top_w, g.const([-1])], f"{prefix}.topk_sum", keepdims=1)],
+                 f"{prefix}.gates_k")
+    zeros = g.op("Mul", [probs, g.const(0.0, np.float32)], f"{prefix}.zeros")
+    gates = g.op("ScatterElements", [zeros, top_i, top_w], f"{prefix}.gates", axis=1)  # [T,E]
+    ex = moe.experts
+    w1 = g.weight(f"{prefix}.experts.fc1.weight_t", torch.stack([e.fc1.weight.t() for e in ex]))
+    b1 = g.weight(f"{prefix}.experts.fc1.bias", torch.stack([e.fc1.bias for e in ex]).unsqueeze(1))
+    w2 = g.weight(f"{prefix}.experts.fc2.weight_t", torch.stack([e.fc2.weight.t() for e in ex]))
+    b2 = g.weight(f"{prefix}.experts.fc2.bias", torch.stack([e.fc2.bias for e in ex]).unsqueeze(1))
+    x3 = g.op("Unsqueeze", [flat, g.const([0])], f"{prefix}.x3")  # [1,T,D]
+    h = g.op("Gelu", [g.op("Add", [g.op("MatMul", [x3, w1], f"{prefix}.fc1"), b1], f"{prefix}.fc1_b")],
+             f"{prefix}.gelu", approximate="none")  # [E,T,H]
+    y = g.op("Add", [g.op("MatMul", [h, w2], f"{prefix}.fc2"), b2], f"{prefix}.fc2_b")  # [E,T,D]
+    gt = g.op("Unsqueeze", [g.op("Transpose", [gates], f"{prefix}.gates_t", perm=[1, 0]), g.const([2])],
+              f"{prefix}.gates_col")  # [E,T,1]
+    out = g.op("ReduceSum", [g.op("Mul", [y, gt], f"{prefix}.weighted"), g.const([0])], f"{prefix}.sum", keepdims=0)
+    return g.op("Reshape", [out, g.op("Shape", [x], f"{prefix}.in_shape")], f"{prefix}.out")
+
+
+def build_planner_graph(planner: Planner, capacity: int | None = None, dense_moe: bool = False) -> onnx.ModelProto:
+    """planner.onnx, form 2, with `planner`'s weights inside (contract: docs/ONNX_CONTRACT.md).
+    `dense_moe` builds the dense expert evaluation instead, for measurement only."""
+    moe_layer = _moe_dense if dense_moe else _moe
     cfg = planner.cfg
     cap = capacity if capacity is not None else planner.kv_capacity()
     L, nh, hd, d = cfg.n_layers, cfg.n_heads, cfg.head_dim, cfg.d_model
@@ -141,7 +171,8 @@ def build_planner_graph(planner: Planner, capacity: int | None = None) -> onnx.M
             y = g.op("Reshape", [g.op("Transpose", [y], f"{p}.attn.y_bshd", perm=[0, 2, 1, 3]), g.const([0, 0, d])],
                      f"{p}.attn.y_bsd")
             x = g.op("Add", [x, _linear(g, y, blk.attn.proj, f"{p}.attn.proj")], f"{p}.resid1")
-            x = g.op("Add", [x, _moe(g, _layer_norm(g, x, blk.ln2, f"{p}.ln2"), blk.moe, f"{p}.moe", d)], f"{p}.resid2")
+            x = g.op("Add", [x, moe_layer(g, _layer_norm(g, x, blk.ln2, f"{p}.ln2"), blk.moe, f"{p}.moe", d)],
+                     f"{p}.resid2")
         x = _layer_norm(g, x, planner.ln_f, "ln_f")
         picked = g.op("Gather", [g.op("Reshape", [x, g.const([-1, d])], "ln_f.flat"), "logit_index"], "picked", axis=0)
         g.op("MatMul", [picked, g.weight("head.weight_t", planner.head.weight.t())], "logits")
