@@ -2,7 +2,8 @@
 experts only, NonZero/Gather/ScatterND) against dense (every expert on every token, one batched
 MatMul, the unrouted weighted 0), built from the same weights, timed call by call in ONNX
 Runtime with the caches bound in place as the server binds them: one call of S = M + 1
-positions per row at batches 1, 4 and 32, the two forms alternating, median of the reps.
+positions per row at batches 1, 4 and 32 (`--batches`), the two forms alternating in blocks of
+consecutive calls, median of the calls.
 Prints JSON with both and the ratio dense/sparse, and the largest logit difference.
 
     python bench/moe_forms.py [--model-dir models/dap-small] [--threads 2]
@@ -40,6 +41,7 @@ def main() -> None:
     ap.add_argument("--model-dir", type=Path, default=ROOT / "models/dap-small")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--batches", default="1,4,32", help="comma-separated batch sizes")
     a = ap.parse_args()
     cfg, _, planner = load_model(a.model_dir)
     cap = planner.kv_capacity()
@@ -50,7 +52,7 @@ def main() -> None:
                 for name, dense in (("sparse", False), ("dense", True))}
     rng = np.random.default_rng(0)
     out = {"model_dir": str(a.model_dir), "threads": a.threads, "onnxruntime": ort.__version__, "batches": {}}
-    for batch in (1, 4, 32):
+    for batch in (int(b) for b in a.batches.split(",")):
         f = feeds(cfg, cap, batch, rng)
         shape = (batch, cfg.n_heads, cap, cfg.head_dim)
         cache = {f"{kv}_{i}": rng.standard_normal(shape).astype(np.float32)
@@ -68,12 +70,17 @@ def main() -> None:
             s.run_with_iobinding(io)
             logits[name] = io.copy_outputs_to_cpu()[0]
             bindings[name] = (s, io)
+        # Blocks of consecutive calls per form, the forms alternating block by block: calls
+        # of one form back to back, as a server makes them (alternating call by call, each
+        # form's caches evict the other's).
         times = {name: [] for name in sessions}
-        for _ in range(a.reps if batch < 32 else max(3, a.reps // 3)):
+        reps = a.reps if batch < 16 else max(6, a.reps // 2)
+        for _ in range(3):
             for name, (s, io) in bindings.items():
-                t0 = time.perf_counter()
-                s.run_with_iobinding(io)
-                times[name].append(time.perf_counter() - t0)
+                for _ in range(max(2, reps // 3)):
+                    t0 = time.perf_counter()
+                    s.run_with_iobinding(io)
+                    times[name].append(time.perf_counter() - t0)
         med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
         out["batches"][str(batch)] = {"sparse_ms": round(med["sparse"], 3), "dense_ms": round(med["dense"], 3),
                                       "dense_over_sparse": round(med["dense"] / med["sparse"], 3),
