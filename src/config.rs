@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::engine::graphs::SessionOptions;
-use crate::engine::CandidateConfig;
+use crate::engine::{CandidateConfig, Precision};
 use crate::post_tune::PostTuneConfig;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -20,6 +20,9 @@ pub struct Config {
     pub model_dir: PathBuf,
     /// ONNX Runtime shared library; empty: ORT_DYLIB_PATH, beside the binary, the build's path.
     pub ort_dylib_path: String,
+    /// The planner graph the lanes run: "fp32" (`graphs.planner`) or "int8"
+    /// (`graphs.planner_int8`); a precision the model's manifest lacks is refused at start.
+    pub precision: Precision,
     pub scheduler: SchedulerConfig,
     pub limits: Limits,
     pub log: LogConfig,
@@ -163,6 +166,7 @@ impl Default for Config {
             metrics_addr: "127.0.0.1:9090".into(),
             model_dir: default_model_dir(),
             ort_dylib_path: String::new(),
+            precision: Precision::Fp32,
             scheduler: SchedulerConfig::default(),
             limits: Limits::default(),
             log: LogConfig::default(),

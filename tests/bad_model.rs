@@ -112,3 +112,29 @@ fn unknown_action_rule_is_named() {
     assert!(!ok);
     assert!(err.contains("manifest.json") && err.contains("beam") && err.contains("expected"), "{err}");
 }
+
+#[test]
+fn absent_precision_is_refused_naming_the_manifest() {
+    let tmp = scratch("precision");
+    let d = tmp.path();
+    copy_model(d);
+    // The same model without its int8 planner, if it ships one.
+    let p = d.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");
+    if let Some(g) = m["graphs"].as_object_mut() {
+        g.remove("planner_int8");
+    }
+    std::fs::write(&p, serde_json::to_string(&m).expect("ser")).expect("write");
+    let (mut cmd, _, _) = server_command(d, &[]);
+    cmd.env("DAP_PRECISION", "int8");
+    let out = cmd.stdout(Stdio::null()).stderr(Stdio::piped()).output().expect("run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "served int8 from a manifest without it: {err}");
+    assert!(
+        err.contains("manifest.json")
+            && err.contains("\"int8\"")
+            && err.contains("planner_int8")
+            && err.contains("fp32"),
+        "{err}"
+    );
+}

@@ -52,6 +52,10 @@ fn layers_and_refusals() {
         &["scheduler.max_batch_size", "DAP_SCHEDULER__MAX_BATCH_SIZE"],
     );
     refused(&server(&[], &[("DAP_SCHEDULER__BATCHING", "sometimes")]), &["scheduler.batching"]);
+    // An unknown precision, from the environment and from the file, names the key and the value.
+    refused(&server(&[], &[("DAP_PRECISION", "fp16")]), &["precision", "fp16", "fp32", "int8"]);
+    std::fs::write(&file, "precision = \"bf16\"\n").unwrap();
+    refused(&server(&["--config", f], &[]), &["dap.toml", "precision", "bf16"]);
     refused(&server(&[], &[("DAP_LIMITS__MAX_BYTES", "1")]), &["DAP_LIMITS__MAX_BYTES", "limits.max_bytes"]);
     // A valid type but an invalid value, and an invalid flag.
     refused(&server(&[], &[("DAP_SCHEDULER__LANES", "0")]), &["scheduler.lanes"]);

@@ -314,6 +314,11 @@ async fn model_info_describes_the_manifest() {
     assert!(i.parameters > 0 && i.flops_per_plan > 0.0);
     let r = i.raster.expect("raster");
     assert_eq!(r.channels.len(), 5);
+    // The default precision, and what the manifest ships.
+    assert_eq!(i.precision, "fp32");
+    let int8 = m["graphs"].get("planner_int8").is_some();
+    let want: Vec<&str> = if int8 { vec!["fp32", "int8"] } else { vec!["fp32"] };
+    assert_eq!(i.precisions, want);
 }
 
 /// Passes request bytes through untouched, so that the test can send what no client would.

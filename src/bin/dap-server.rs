@@ -120,11 +120,11 @@ async fn shutdown_signal() {
 }
 
 async fn run(cfg: Config) -> Result<(), String> {
-    let model = Arc::new(Model::load(&cfg.model_dir).map_err(|e| e.to_string())?);
+    let model = Arc::new(Model::load_with(&cfg.model_dir, cfg.precision).map_err(|e| e.to_string())?);
     let m = &model.manifest;
     let env = runtime::environment(Some(&cfg.ort_dylib_path)).map_err(|e| e.to_string())?;
     let metrics = Arc::new(Metrics::new().map_err(|e| format!("metrics: {e}"))?);
-    metrics.set_model(&m.name, &m.version);
+    metrics.set_model(&m.name, &m.version, cfg.precision.name());
     metrics.queue_capacity.set(i64::try_from(cfg.scheduler.max_queue_size).unwrap_or(i64::MAX));
     let finishing = Finishing { post_tune: cfg.post_tune.clone(), candidates: cfg.candidates.clone() };
     let scheduler = Scheduler::start(model.clone(), env, cfg.scheduler.clone(), finishing.clone(), metrics.clone())
@@ -167,7 +167,7 @@ async fn run(cfg: Config) -> Result<(), String> {
             while hup.recv().await.is_some() {
                 let (c, f, m, s) = (cfg.clone(), finishing.clone(), metrics.clone(), sessions.clone());
                 let loaded = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
-                    let model = Arc::new(Model::load(&c.model_dir).map_err(|e| e.to_string())?);
+                    let model = Arc::new(Model::load_with(&c.model_dir, c.precision).map_err(|e| e.to_string())?);
                     let env = runtime::environment(Some(&c.ort_dylib_path)).map_err(|e| e.to_string())?;
                     let scheduler = Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone())
                         .map_err(|e| e.to_string())?;
@@ -180,7 +180,7 @@ async fn run(cfg: Config) -> Result<(), String> {
                     Ok(svc) => {
                         let mf = &svc.model.manifest;
                         tracing::info!(model = %mf.name, version = %mf.version, dir = %cfg.model_dir.display(), "model reloaded");
-                        metrics.set_model(&mf.name, &mf.version);
+                        metrics.set_model(&mf.name, &mf.version, c.precision.name());
                         planner.switch(svc);
                     }
                     Err(e) => {

@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use super::error::EngineError;
 use super::fault::{Corrupt, Fault};
-use super::manifest::{read_graph, GraphSpec, Manifest};
+use super::manifest::{read_graph, GraphSpec, Manifest, Precision};
 use crate::error::ModelError;
 
 /// Settings of the sessions of one executor lane.
@@ -119,9 +119,11 @@ impl Graphs {
         env: &ort::environment::Environment,
         dir: &Path,
         m: &Manifest,
+        precision: Precision,
         opt: &SessionOptions,
     ) -> Result<Self, ModelError> {
         let g = &m.graphs;
+        let planner_spec = m.planner_graph(precision).map_err(|e| ModelError::file(&dir.join("manifest.json"), e))?;
         let r = &m.raster;
         let (c, h, w) = (r.num_channels() as i64, r.height as i64, r.width as i64);
         let mt = m.bev_tokens_per_step as i64;
@@ -134,8 +136,8 @@ impl Graphs {
         let p = dir.join(&g.bev_decoder.file);
         check_dims(&p, "input tokens", dims(&bev_decoder, true, "tokens"), &[-1, mt])?;
         check_dims(&p, "output bev", dims(&bev_decoder, false, "bev"), &[-1, c, h, w])?;
-        let planner = open(env, dir, &g.planner, opt)?;
-        let p = dir.join(&g.planner.file);
+        let planner = open(env, dir, planner_spec, opt)?;
+        let p = dir.join(&planner_spec.file);
         let kv = [-1, d.n_heads as i64, m.kv_capacity as i64, d.head_dim as i64];
         for l in 0..d.n_layers {
             for kind in ["key", "value"] {

@@ -2,7 +2,7 @@
 //! (docs/ONNX_CONTRACT.md). Everything the server needs about the model is read from here.
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::sample::ActionRule;
@@ -72,6 +72,34 @@ pub struct Graphs {
     pub bev_encoder: GraphSpec,
     pub bev_decoder: GraphSpec,
     pub planner: GraphSpec,
+    /// The int8 planner (static QDQ quantization; docs/ONNX_CONTRACT.md), same inputs and
+    /// outputs; absent when the model ships fp32 only.
+    #[serde(default)]
+    pub planner_int8: Option<GraphSpec>,
+}
+
+/// The planner graph a server runs (config `precision`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    Fp32,
+    Int8,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Fp32 => "fp32",
+            Self::Int8 => "int8",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -163,6 +191,9 @@ impl Manifest {
         let (pi, po): (Vec<&str>, Vec<&str>) =
             (pi.iter().map(|s| s.as_str()).collect(), po.iter().map(|s| s.as_str()).collect());
         io(&self.graphs.planner, "planner", &pi, &po)?;
+        if let Some(q) = &self.graphs.planner_int8 {
+            io(q, "planner_int8", &pi, &po)?;
+        }
         let want = (self.history_steps + self.horizon_steps) * (self.bev_tokens_per_step + 1) + 1;
         if self.kv_capacity != want {
             return Err(format!(
@@ -171,6 +202,30 @@ impl Manifest {
             ));
         }
         Ok(())
+    }
+
+    /// The precisions this model ships, fp32 first.
+    pub fn precisions(&self) -> Vec<Precision> {
+        let mut v = vec![Precision::Fp32];
+        if self.graphs.planner_int8.is_some() {
+            v.push(Precision::Int8);
+        }
+        v
+    }
+
+    /// The planner graph of `precision`; Err naming what the manifest has when it lacks it.
+    pub fn planner_graph(&self, precision: Precision) -> Result<&GraphSpec, String> {
+        match precision {
+            Precision::Fp32 => Ok(&self.graphs.planner),
+            Precision::Int8 => self.graphs.planner_int8.as_ref().ok_or_else(|| {
+                let have: Vec<&str> = self.precisions().iter().map(|p| p.name()).collect();
+                format!(
+                    "precision \"int8\" was asked for (config `precision`), but the manifest has no \
+                     graphs.planner_int8: this model ships {have:?} (add it with \
+                     `python -m dap_train.export.quantize MODEL_DIR`)"
+                )
+            }),
+        }
     }
 
     pub fn vocab(&self) -> Vocab {

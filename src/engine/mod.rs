@@ -25,11 +25,14 @@ use fault::Fault;
 use graphs::{Graph, Graphs, SessionOptions};
 use layout::Layout;
 use manifest::Manifest;
+pub use manifest::Precision;
 use sample::{ActionRule, Sampler, SamplingParams};
 
 /// A loaded, checked model directory (immutable, shared by every lane).
 pub struct Model {
     pub manifest: Manifest,
+    /// Which planner graph the lanes run.
+    pub precision: Precision,
     pub dir: PathBuf,
     pub vocab: Vocab,
     pub tokenizer: ActionTokenizer,
@@ -37,12 +40,19 @@ pub struct Model {
 }
 
 impl Model {
+    /// Loads `dir` for the fp32 planner.
     pub fn load(dir: &Path) -> Result<Self, ModelError> {
-        let (manifest, _) = Manifest::load(dir)?;
+        Self::load_with(dir, Precision::Fp32)
+    }
+
+    /// Loads `dir` for the planner of `precision`; Err naming the manifest when it lacks it.
+    pub fn load_with(dir: &Path, precision: Precision) -> Result<Self, ModelError> {
+        let (manifest, path) = Manifest::load(dir)?;
+        manifest.planner_graph(precision).map_err(|e| ModelError::file(&path, e))?;
         let vocab = manifest.vocab();
         let layout =
             Layout { vocab, h: manifest.history_steps, t: manifest.horizon_steps, m: manifest.bev_tokens_per_step };
-        Ok(Self { tokenizer: manifest.action_tokenizer(), vocab, layout, dir: dir.to_path_buf(), manifest })
+        Ok(Self { tokenizer: manifest.action_tokenizer(), vocab, layout, dir: dir.to_path_buf(), manifest, precision })
     }
 
     pub fn kv_dims(&self) -> KvDims {
@@ -190,7 +200,10 @@ pub struct Executor {
 
 impl Executor {
     pub fn open(model: &Model, env: &ort::environment::Environment, opt: &SessionOptions) -> Result<Self, ModelError> {
-        Ok(Self { graphs: Graphs::open(env, &model.dir, &model.manifest, opt)?, pool: Pool::new(model.kv_dims()) })
+        Ok(Self {
+            graphs: Graphs::open(env, &model.dir, &model.manifest, model.precision, opt)?,
+            pool: Pool::new(model.kv_dims()),
+        })
     }
 
     /// Encodes every history raster of every scene in one encoder call and sets up the rows:

@@ -89,7 +89,10 @@ impl Metrics {
                 Opts::new("dap_rejected_total", "Rejected requests, by reason: overloaded, deadline, cancelled, invalid"),
                 &["reason"],
             )?,
-            model_info: IntGaugeVec::new(Opts::new("dap_model_info", "The loaded model (1 while loaded)"), &["name", "version"])?,
+            model_info: IntGaugeVec::new(
+                Opts::new("dap_model_info", "The loaded model (1 while loaded), and the precision of its planner graph"),
+                &["name", "version", "precision"],
+            )?,
             tokens_decoded: IntCounter::new("dap_tokens_decoded_total", "BEV and action tokens decoded")?,
             forward_calls: IntCounter::new("dap_forward_calls_total", "Planner graph calls")?,
             call_rows: Histogram::with_opts(hist(
@@ -146,10 +149,10 @@ impl Metrics {
         }
     }
 
-    /// Marks `name`/`version` as the loaded model.
-    pub fn set_model(&self, name: &str, version: &str) {
+    /// Marks `name`/`version` as the loaded model, running its planner at `precision`.
+    pub fn set_model(&self, name: &str, version: &str, precision: &str) {
         self.model_info.reset();
-        self.model_info.with_label_values(&[name, version]).set(1);
+        self.model_info.with_label_values(&[name, version, precision]).set(1);
     }
 
     /// The Prometheus text exposition format (version 0.0.4).

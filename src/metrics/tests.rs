@@ -30,7 +30,7 @@ fn exercised() -> Metrics {
     m.queue_depth.set(3);
     m.queue_capacity.set(256);
     m.inflight.set(4);
-    m.set_model("dap-fixture", "1");
+    m.set_model("dap-fixture", "1", "fp32");
     m
 }
 
@@ -108,7 +108,7 @@ fn metrics_text_parses_and_follows_the_conventions() {
         ("dap_inflight_requests", "gauge", &[]),
         ("dap_requests_total", "counter", &["method", "code"]),
         ("dap_rejected_total", "counter", &["reason"]),
-        ("dap_model_info", "gauge", &["name", "version"]),
+        ("dap_model_info", "gauge", &["name", "version", "precision"]),
         ("dap_tokens_decoded_total", "counter", &[]),
         ("dap_forward_calls_total", "counter", &[]),
         ("dap_planner_call_rows", "histogram", &[]),

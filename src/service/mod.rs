@@ -302,6 +302,8 @@ impl Planner for PlannerService {
                 ActionRule::Argmax => ActionDecode::Argmax,
                 ActionRule::Expected => ActionDecode::Expected,
             } as i32,
+            precision: self.model.precision.name().to_string(),
+            precisions: m.precisions().iter().map(|p| p.name().to_string()).collect(),
         };
         self.finish("GetModelInfo", start, Ok(info))
     }
