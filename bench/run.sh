@@ -23,8 +23,8 @@ model=${DAP_BENCH_MODEL:-models/dap-small}
 "$py" bench/gemm_peak.py --threads 2 > "$out/gemm.json"
 "$py" bench/torch_eager.py --threads 2 > "$out/torch_eager.json"
 
-serve() {  # serve MODE: starts dap-server in that batching mode, waits until SERVING
-  printf '[scheduler]\nbatching = "%s"\nmax_batch_size = 32\nmax_inflight_rows = 64\nmax_queue_size = 1024\n' "$1" > "$out/$1.toml"
+serve() {  # serve MODE [PRECISION]: starts dap-server in that batching mode, waits until SERVING
+  printf 'precision = "%s"\n[scheduler]\nbatching = "%s"\nmax_batch_size = 32\nmax_inflight_rows = 64\nmax_queue_size = 1024\n' "${2:-fp32}" "$1" > "$out/$1.toml"
   target/release/dap-server --addr "127.0.0.1:$port" --metrics-addr "127.0.0.1:$((port + 1))" \
     --model-dir "$model" --config "$out/$1.toml" > "$out/server-$1.log" 2>&1 &
   pid=$!
@@ -52,13 +52,22 @@ kill "$ppid"; wait "$ppid" 2>/dev/null || true
 serve wave
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-wave.json"
 stop
+# The int8 planner (precision = "int8"), the same clients, when the model ships one.
+if grep -q '"planner_int8"' "$model/manifest.json"; then
+  serve continuous int8
+  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 100 --concurrency 1 --json "$out/int8-closed1.json"
+  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 320 --concurrency 32 --json "$out/int8-closed32.json"
+  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 384 --concurrency 64 --json "$out/int8-closed64.json"
+  stop
+  "$py" bench/precision_forms.py --model-dir "$model" > "$out/precision_forms.json"
+fi
 # The graph forms at batch 1, same weights: form 1 (concatenating cache, dense MoE) and form 2.
 "$py" bench/graph_forms.py --model-dir "$model" --scenes $scenes > "$out/graph_forms.json"
 # The MoE layers, sparse (shipped) against dense, call by call at batches 1, 4 and 32.
 "$py" bench/moe_forms.py --model-dir "$model" > "$out/moe_forms.json"
 
 "$py" - "$out" "$flops" <<'PY'
-import json, sys
+import json, os, sys
 out, flops = sys.argv[1], float(sys.argv[2])
 j = lambda n: json.load(open(f"{out}/{n}.json"))
 g, te, c1, c32, pc, pw = j("gemm"), j("torch_eager"), j("closed1"), j("closed32"), j("poisson-continuous"), j("poisson-wave")
@@ -81,10 +90,21 @@ rows = [
     ("MoE dense / sparse, one call at batch 1, 4, 32 (bench/moe_forms.py)",
      ", ".join(f"{mf['batches'][b]['dense_over_sparse']:.2f}×" for b in ("1", "4", "32"))),
 ]
+int8 = {}
+if os.path.exists(f"{out}/int8-closed1.json"):
+    i1, i32, i64 = j("int8-closed1"), j("int8-closed32"), j("int8-closed64")
+    isat = max(i32, i64, key=lambda c: c["plans_per_s"])
+    int8 = {"closed1": i1, "closed32": i32, "closed64": i64}
+    rows += [
+        ("int8 / fp32, throughput at saturation (best of 32 and 64 clients)", f"{isat['plans_per_s'] / sat['plans_per_s']:.2f}× ({isat['plans_per_s']:.1f} vs {sat['plans_per_s']:.1f} plans/s)"),
+        ("int8 / fp32, batch-1 p50", f"{i1['latency_ms']['p50'] / c1['latency_ms']['p50']:.2f}× ({i1['latency_ms']['p50']:.1f} vs {c1['latency_ms']['p50']:.1f} ms)"),
+    ]
+    if os.path.exists(f"{out}/precision_forms.json"):
+        int8["precision_forms"] = j("precision_forms")
 print("| figure | measured |\n| --- | --- |")
 for k, v in rows:
     print(f"| {k} | {v} |")
 json.dump({"cpu": cpu, "gemm": g, "torch_eager": te, "closed1": c1, "closed32": c32, "closed64": c64, "python32": py32,
-           "poisson_continuous": pc, "poisson_wave": pw, "graph_forms": gf, "moe_forms": mf, "flops_per_plan": flops, "efficiency": eff},
+           "poisson_continuous": pc, "poisson_wave": pw, "graph_forms": gf, "moe_forms": mf, "int8": int8, "flops_per_plan": flops, "efficiency": eff},
           open(f"{out}/results.json", "w"), indent=1)
 PY
