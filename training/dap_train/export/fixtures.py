@@ -121,11 +121,28 @@ def load_checkpoint(model_dir: Path) -> tuple[ModelConfig, VQVAE, Planner]:
 
 def write_fixtures(cfg: ModelConfig, vq: VQVAE, planner: Planner, model_out: Path, fixtures_out: Path, card: dict) -> None:
     """Exports the graphs and writes the fixture scenes with the reference decoder's tokens."""
-    manifest = export_model(cfg, vq, planner, model_out, extra=card)
+    manifest = export_model(cfg, vq, planner, model_out, extra=card, **int8_options(model_out))
     print(f"exported {model_out} ({manifest['model']['parameters']} parameters)")
     fx = [make_scene(cfg, FIXTURE_SEED_BASE + i)[0] for i in range(N_FIXTURE_SCENES)]
     write_parity(cfg, vq, planner, model_out, fixtures_out, [(f"fixture-{i:02d}", s) for i, s in enumerate(fx)])
     (fixtures_out / "action_tokens.json").write_text(json.dumps(action_vectors(cfg, np.random.default_rng(7))) + "\n")
+
+
+def int8_options(model_dir: Path) -> dict:
+    """export_model's int8 options that rebuild the int8 planner a model directory has
+    (`graphs.planner_int8`), with the same fp32 exclusion and calibration scenes; none if it has
+    none."""
+    try:
+        m = json.loads((model_dir / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    if "planner_int8" not in m.get("graphs", {}):
+        return {}
+    from dap_train.export.quantize import ROOT
+
+    q = m.get("quantization", {})
+    scenes = [ROOT / p for p in q.get("calibration_scenes", [])] or None
+    return {"int8": q.get("fp32_exclusion", "auto"), "int8_scenes": scenes}
 
 
 def write_parity(cfg: ModelConfig, vq: VQVAE, planner: Planner, model_dir: Path, fixtures_out: Path,

@@ -123,7 +123,13 @@ def encoder_flops(cfg: ModelConfig, vq: VQVAE) -> float:
     return flops * cfg.history_steps
 
 
-def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra: dict | None = None) -> dict:
+def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra: dict | None = None,
+                 int8: str | None = None, int8_scenes: list[Path] | None = None) -> dict:
+    """Writes the three graphs and manifest.json into `out`. With `int8` also the int8 planner
+    (`planner.int8.onnx`, `graphs.planner_int8` and `quantization`; dap_train.export.quantize),
+    calibrated on the scenes of `int8_scenes` (parity.json files; default the committed fixture
+    scenes): `int8` names the MatMuls kept fp32 (an exclusion set, e.g. "router"), or "auto" to
+    choose them by measurement."""
     cfg.validate()
     out.mkdir(parents=True, exist_ok=True)
     vq.eval()
@@ -173,4 +179,9 @@ def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra
     if extra:
         manifest.update(extra)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    if int8 is not None:
+        from dap_train.export.quantize import add_int8
+
+        add_int8(out, int8_scenes, exclusion=None if int8 == "auto" else int8)
+        manifest = json.loads((out / "manifest.json").read_text())
     return manifest
