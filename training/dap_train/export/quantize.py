@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import logging
 import os
 import re
 import sys
@@ -171,7 +172,7 @@ class ModelScenes:
     """A model directory's manifest, layout and tokenizer, and the scenes' history codes."""
 
     def __init__(self, model_dir: Path, scene_paths: list[Path]):
-        self.dir = Path(model_dir)
+        self.dir = Path(model_dir).resolve()
         try:
             self.manifest = json.loads((self.dir / "manifest.json").read_text())
         except (OSError, ValueError) as e:
@@ -226,9 +227,6 @@ class FeedReader:
 
     def get_next(self):
         return next(self._it, None)
-
-    def __len__(self):  # noqa: D105 - some calibrators ask for it
-        return 0
 
 
 def experts_3d(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -290,6 +288,7 @@ def quantize_static_planner(src: Path, dst: Path, feeds: list[dict], exclude: li
     class Reader(FeedReader, CalibrationDataReader):
         pass
 
+    src, dst = Path(src).resolve(), Path(dst).resolve()  # the calibrator runs in a temporary directory
     model = experts_3d(onnx.load(str(src)))
     nodes = [m["node"] for m in weight_matmuls(model) if m["node"] not in set(exclude)]
     with tempfile.TemporaryDirectory(prefix="dap-quant-") as tmp:
@@ -298,6 +297,8 @@ def quantize_static_planner(src: Path, dst: Path, feeds: list[dict], exclude: li
         cwd = os.getcwd()
         os.chdir(tmp)
         ort.set_default_logger_severity(3)
+        level = logging.getLogger().level
+        logging.getLogger().setLevel(logging.ERROR)  # its advice to pre-process (shape inference) first
         try:
             quantize_static(model, str(dst), Reader(feeds), quant_format=QuantFormat.QDQ,
                             op_types_to_quantize=["MatMul"], nodes_to_quantize=nodes, per_channel=True,
@@ -309,6 +310,7 @@ def quantize_static_planner(src: Path, dst: Path, feeds: list[dict], exclude: li
                                            "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1},
                                            "OpTypesToExcludeOutputQuantization": ["MatMul"]})
         finally:
+            logging.getLogger().setLevel(level)
             ort.set_default_logger_severity(2)
             os.chdir(cwd)
     _restamp(dst, src)
@@ -504,8 +506,7 @@ def quantized_matmuls(model: onnx.ModelProto) -> int:
                and prod[n.input[1]].op_type == "DequantizeLinear")
 
 
-def write_int8(ms: ModelScenes, exclusion: str, feeds: list[dict], measurements: dict | None = None,
-               weights: str = WEIGHTS) -> dict:
+def write_int8(ms: ModelScenes, exclusion: str, feeds: list[dict], weights: str = WEIGHTS) -> dict:
     """MODEL_DIR/planner.int8.onnx with `exclusion` kept fp32, loaded by ONNX Runtime as the
     server loads it; the manifest gets `graphs.planner_int8` and `quantization` (replacing
     earlier ones), every other field as it was."""
@@ -517,6 +518,10 @@ def write_int8(ms: ModelScenes, exclusion: str, feeds: list[dict], measurements:
     tmp = ms.dir / f".{INT8_FILE}.new"
     try:
         quantize_static_planner(ms.fp32, tmp, feeds, excl, weights=weights)
+        try:
+            onnx.checker.check_model(str(tmp), full_check=True)
+        except onnx.checker.ValidationError as e:
+            raise ValueError(f"{tmp}: the int8 planner graph does not pass onnx.checker: {e}") from e
         check_loads(tmp)
         os.replace(tmp, path)
     finally:
@@ -541,19 +546,13 @@ def write_int8(ms: ModelScenes, exclusion: str, feeds: list[dict], measurements:
         "calibration_calls": len(feeds),
         "quantized_matmuls": quantized_matmuls(q),
         "fp32_exclusion": exclusion, "fp32_nodes": sorted(excl),
-        "agreement": agree,
+        "agreement": {"next_token": agree["next_token"],
+                      "free_running": {k: v for k, v in agree["free_running"].items()
+                                       if k != "first_different_action_step"},
+                      "plans": agree["plans"]},
         "min_action_agreement": MIN_ACTION_AGREEMENT,
         "source_sha256": planner["sha256"],
     }
-    if measurements is not None:
-        quant["measurements"] = {
-            n: {"weights": r["weights"], "method": r["method"], "fp32_weight_fraction": r["fp32_weight_fraction"],
-                "next_token_action": r["agreement"]["next_token"]["action"],
-                "next_token_bev": r["agreement"]["next_token"]["bev"],
-                "free_running_action": r["agreement"]["free_running"]["action"],
-                "free_running_bev": r["agreement"]["free_running"]["bev"],
-                "call_ratio_over_fp32": r["call_ratio_over_fp32"]}
-            for n, r in measurements["candidates"].items()}
     man = {k: v for k, v in ms.manifest.items() if k != "quantization"}
     man["graphs"] = {**ms.manifest["graphs"], "planner_int8": entry}
     man["quantization"] = quant
@@ -584,7 +583,7 @@ def add_int8(model_dir: Path, scene_paths: list[Path] | None = None, exclusion: 
             measured = measure(ms, feeds, EXCLUSIONS, Path(tmp), dynamic=dynamic, threads=threads, weights=weights)
         exclusion = pick(measured["candidates"], weights)
         print(f"{ms.dir}: keeps fp32: {exclusion}", file=sys.stderr)
-    man = write_int8(ms, exclusion, feeds, measured, weights=weights)
+    man = write_int8(ms, exclusion, feeds, weights=weights)
     return {"model_dir": _rel(ms.dir), "scenes": [_rel(p) for p in paths], "n_scenes": len(ms.scenes),
             "calibration_calls": len(feeds), "weights": weights, "picked": exclusion,
             "min_action_agreement": MIN_ACTION_AGREEMENT, "planner_int8": man["graphs"]["planner_int8"],
