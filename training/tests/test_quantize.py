@@ -78,6 +78,8 @@ def test_committed_int8_graph_is_static_qdq_and_runs_integer_matmuls(model_dir, 
     n_int8 = len(weight_matmuls) - len(kept)
     assert n_int8 > 0 and Q.quantized_matmuls(model) == n_int8 == q["quantized_matmuls"]
     assert ops["MatMul"] == len(weight_matmuls), "the same MatMuls, quantized or kept"
+    assert [(o.domain, o.version) for o in model.opset_import] == [("", 24)]
+    assert all(n.domain == "" for n in model.graph.node), "standard operators only"
     assert not DYNAMIC_OPS & set(ops), "no scale computed at run time"
     # A quantized MatMul reads its weight through a DequantizeLinear of an integer initializer
     # and its activation through a QuantizeLinear → DequantizeLinear pair.
@@ -117,13 +119,14 @@ def test_committed_int8_graph_agrees_with_fp32_on_the_fixture_scenes(model_dir):
         assert a[how]["bev"] >= 0.9, (how, a)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("model_dir", MODEL_DIRS)
-def test_committed_int8_graphs_are_bitwise_batch_invariant(model_dir):
+def test_committed_int8_graphs_are_bitwise_batch_invariant(model_dir, threads):
     from dap_train.config import config_from_manifest
 
     d = ROOT / model_dir
     cfg = config_from_manifest(_manifest(d))
-    check_bitwise_batch_invariance(d / "planner.int8.onnx", Layout(cfg), threads=2, seed=1)
+    check_bitwise_batch_invariance(d / "planner.int8.onnx", Layout(cfg), threads=threads, seed=1)
 
 
 @pytest.mark.parametrize("model_dir", MODEL_DIRS)
