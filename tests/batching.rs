@@ -86,7 +86,7 @@ async fn concurrent_requests_batch_and_match_their_solo_runs() {
     assert!(ids.len() > 1 && ids.len() < 64, "{} batches for 64 requests", ids.len());
     // The point of the test: rows at different steps shared calls, and still matched.
     assert!(mixed > 0, "no plan shared a call with rows at another step");
-    let metrics = reqwest_metrics(&server.metrics_addr).await;
+    let metrics = scrape(&server.metrics_addr);
     let mixed_calls = metrics
         .lines()
         .find_map(|l| l.strip_prefix("dap_planner_mixed_calls_total "))
@@ -226,7 +226,7 @@ async fn short_deadlines_expire_and_free_capacity() {
     assert!(served >= 8, "served {served}");
     // Every expired request was dropped by the server and counted: as a deadline when the
     // server answered, as cancelled when the client gave up first.
-    let metrics = reqwest_metrics(&server.metrics_addr).await;
+    let metrics = scrape(&server.metrics_addr);
     let count = |reason: &str| -> f64 {
         let key = format!("dap_rejected_total{{reason=\"{reason}\"}} ");
         metrics.lines().find_map(|l| l.strip_prefix(&key)).and_then(|v| v.trim().parse().ok()).unwrap_or(0.0)
@@ -236,14 +236,9 @@ async fn short_deadlines_expire_and_free_capacity() {
     assert!(count("deadline") >= 1.0, "no DEADLINE_EXCEEDED answered by the server");
 }
 
-/// GET /metrics over a raw TCP connection (no HTTP client dependency).
-async fn reqwest_metrics(addr: &str) -> String {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(addr).await.expect("metrics connect");
-    s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes())
-        .await
-        .expect("write");
-    let mut buf = String::new();
-    s.read_to_string(&mut buf).await.expect("read");
-    buf
+/// The server's /metrics text (`common::http`).
+fn scrape(addr: &str) -> String {
+    let (code, text) = http::get(addr, "/metrics").expect("GET /metrics");
+    assert_eq!(code, 200, "GET /metrics");
+    text
 }

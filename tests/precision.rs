@@ -68,7 +68,7 @@ async fn int8_plans_agree_with_fp32_and_keep_batch_invariance() {
             assert_eq!(action_tokens(&r), solo[k], "{}: int8 tokens differ from the solo run", fx.scenes[k].scene_id);
         }
         assert!(max_rows > 1, "no int8 call of more than one row");
-        let metrics = metrics_text(&server.metrics_addr).await;
+        let metrics = scrape(&server.metrics_addr);
         assert!(
             metrics
                 .lines()
@@ -78,14 +78,9 @@ async fn int8_plans_agree_with_fp32_and_keep_batch_invariance() {
     }
 }
 
-/// GET /metrics over a raw TCP connection.
-async fn metrics_text(addr: &str) -> String {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(addr).await.expect("metrics connect");
-    s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes())
-        .await
-        .expect("write");
-    let mut buf = String::new();
-    s.read_to_string(&mut buf).await.expect("read");
-    buf
+/// The server's /metrics text (`common::http`).
+fn scrape(addr: &str) -> String {
+    let (code, text) = http::get(addr, "/metrics").expect("GET /metrics");
+    assert_eq!(code, 200, "GET /metrics");
+    text
 }

@@ -548,22 +548,7 @@ fn pick_action(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::spec::Vocab;
-
-    fn layout() -> Layout {
-        let vocab = Vocab {
-            size: 20,
-            command_start: 0,
-            n_commands: 4,
-            bev_start: 4,
-            n_codes: 6,
-            action_start: 10,
-            n_actions: 8,
-            query: 18,
-            pad: 19,
-        };
-        Layout { vocab, h: 2, t: 2, m: 2 }
-    }
+    use crate::engine::layout::tests::layout;
 
     #[test]
     fn call_b_mask_hides_the_pad_and_keeps_the_block_bidirectional() {

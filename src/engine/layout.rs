@@ -112,10 +112,11 @@ pub fn block_mask(past: usize, new: &Tokens) -> Vec<bool> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn layout() -> Layout {
+    /// A tiny layout (H = T = M = 2, 20 tokens), shared by the engine's unit tests.
+    pub(crate) fn layout() -> Layout {
         let vocab = Vocab {
             size: 20,
             command_start: 0,
