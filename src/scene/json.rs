@@ -77,6 +77,7 @@ impl SceneJson {
             skip_post_tuning: false,
             model: String::new(),
             decode_bev_forecast: false,
+            ..Default::default()
         })
     }
 }

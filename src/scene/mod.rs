@@ -138,6 +138,7 @@ impl Scene {
             skip_post_tuning: false,
             model: String::new(),
             decode_bev_forecast: false,
+            ..Default::default()
         }
     }
 }

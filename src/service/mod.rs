@@ -122,6 +122,7 @@ impl PlannerService {
             }),
             model: m.name.clone(),
             model_version: m.version.clone(),
+            error: None,
         })
     }
 
@@ -304,6 +305,7 @@ impl Planner for PlannerService {
             } as i32,
             precision: self.model.precision.name().to_string(),
             precisions: m.precisions().iter().map(|p| p.name().to_string()).collect(),
+            ego_size: None,
         };
         self.finish("GetModelInfo", start, Ok(info))
     }
