@@ -46,6 +46,14 @@ pub struct TransportConfig {
     pub http2_keepalive_timeout_s: f64,
     /// TCP keepalive idle time in seconds.
     pub tcp_keepalive_s: f64,
+    /// Open connections on the gRPC port; one more is closed at once.
+    pub max_connections: usize,
+    /// Seconds from the TCP accept within which a connection must finish its TLS handshake
+    /// (when TLS is on) and send the HTTP/2 connection preface; else it is closed.
+    pub handshake_timeout_s: f64,
+    /// Seconds a unary call may take from its arrival to its reply (the client's own gRPC
+    /// deadline applies when it is shorter); then it is answered DEADLINE_EXCEEDED.
+    pub request_timeout_s: f64,
 }
 
 impl Default for TransportConfig {
@@ -55,6 +63,9 @@ impl Default for TransportConfig {
             http2_keepalive_interval_s: 30.0,
             http2_keepalive_timeout_s: 10.0,
             tcp_keepalive_s: 60.0,
+            max_connections: 1024,
+            handshake_timeout_s: 10.0,
+            request_timeout_s: 60.0,
         }
     }
 }
@@ -301,10 +312,15 @@ impl Config {
         if t.max_concurrent_streams == 0 {
             return Err("transport.max_concurrent_streams: must be at least 1".into());
         }
+        if !(1..=1_000_000).contains(&t.max_connections) {
+            return Err(format!("transport.max_connections: expected 1..=1000000, got {}", t.max_connections));
+        }
         for (k, v) in [
             ("transport.http2_keepalive_interval_s", t.http2_keepalive_interval_s),
             ("transport.http2_keepalive_timeout_s", t.http2_keepalive_timeout_s),
             ("transport.tcp_keepalive_s", t.tcp_keepalive_s),
+            ("transport.handshake_timeout_s", t.handshake_timeout_s),
+            ("transport.request_timeout_s", t.request_timeout_s),
         ] {
             if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
                 return Err(format!("{k}: expected seconds in (0, 86400], got {v}"));

@@ -1,6 +1,8 @@
 //! dap-server: loads the model, starts the executor lanes, serves gRPC (Planner, health,
 //! reflection) and /metrics on its own port.
+use std::future::Future;
 use std::path::PathBuf;
+use std::pin::Pin;
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
@@ -13,6 +15,7 @@ use dap::proto::planner_server::PlannerServer;
 use dap::reload::Reloadable;
 use dap::scheduler::{Finishing, Scheduler};
 use dap::service::auth::BearerAuth;
+use dap::service::transport::{self, ConnectionLimits};
 use dap::service::PlannerService;
 use tonic::service::interceptor::InterceptedService;
 
@@ -119,6 +122,39 @@ async fn shutdown_signal() {
     let _ = ctrl_c.await;
 }
 
+/// Seconds the probe plans of a reload may take, queue included.
+const PROBE_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// Loads `cfg.model_dir` and opens its lanes; Err(outcome label of dap_model_reloads_total, why)
+/// when it does not load, breaks the serving contract, or fails its probe plans.
+async fn reload(
+    current: &Reloadable,
+    cfg: &Config,
+    finishing: &Finishing,
+    metrics: &Arc<Metrics>,
+    sessions: &Arc<tokio::sync::Semaphore>,
+) -> Result<PlannerService, (&'static str, String)> {
+    let (c, f, m, s) = (cfg.clone(), finishing.clone(), metrics.clone(), sessions.clone());
+    let svc = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
+        let model = Arc::new(Model::load_with(&c.model_dir, c.precision).map_err(|e| e.to_string())?);
+        let env = runtime::environment(Some(&c.ort_dylib_path)).map_err(|e| e.to_string())?;
+        let scheduler =
+            Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone()).map_err(|e| e.to_string())?;
+        Ok(PlannerService { model, scheduler, metrics: m, limits: c.limits.clone(), sessions: s })
+    })
+    .await
+    .map_err(|e| e.to_string())
+    .and_then(|r| r)
+    .map_err(|e| ("load_failed", e))?;
+    // Dropping `svc` on a refusal closes its lanes.
+    dap::reload::compatible(&current.current().0.model.manifest, &svc.model.manifest)
+        .map_err(|e| ("incompatible", e))?;
+    dap::reload::probe(&svc.model, &svc.scheduler, &cfg.limits, PROBE_TIMEOUT)
+        .await
+        .map_err(|e| ("probe_failed", e))?;
+    Ok(svc)
+}
+
 async fn run(cfg: Config) -> Result<(), String> {
     let model = Arc::new(Model::load_with(&cfg.model_dir, cfg.precision).map_err(|e| e.to_string())?);
     let m = &model.manifest;
@@ -156,8 +192,9 @@ async fn run(cfg: Config) -> Result<(), String> {
         sessions: sessions.clone(),
     };
     let reloadable = Reloadable::new(svc);
-    // SIGHUP: load cfg.model_dir again and switch new requests to it; accepted ones finish on the
-    // old model. A model that fails to load is logged and the current one kept.
+    // SIGHUP: load cfg.model_dir again, check it against the serving contract, plan probe scenes
+    // on its lanes, and only then switch new requests to it; accepted ones finish on the old
+    // model. Whatever fails is logged and counted, and the current model kept.
     #[cfg(unix)]
     {
         let (planner, cfg, metrics) = (reloadable.clone(), cfg.clone(), metrics.clone());
@@ -165,27 +202,22 @@ async fn run(cfg: Config) -> Result<(), String> {
             .map_err(|e| format!("SIGHUP handler: {e}"))?;
         tokio::spawn(async move {
             while hup.recv().await.is_some() {
-                let (c, f, m, s) = (cfg.clone(), finishing.clone(), metrics.clone(), sessions.clone());
-                let loaded = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
-                    let model = Arc::new(Model::load_with(&c.model_dir, c.precision).map_err(|e| e.to_string())?);
-                    let env = runtime::environment(Some(&c.ort_dylib_path)).map_err(|e| e.to_string())?;
-                    let scheduler = Scheduler::start(model.clone(), env, c.scheduler.clone(), f, m.clone())
-                        .map_err(|e| e.to_string())?;
-                    Ok(PlannerService { model, scheduler, metrics: m, limits: c.limits.clone(), sessions: s })
-                })
-                .await
-                .map_err(|e| e.to_string())
-                .and_then(|r| r);
-                match loaded {
+                let outcome = reload(&planner, &cfg, &finishing, &metrics, &sessions).await;
+                let dir = cfg.model_dir.display();
+                match &outcome {
                     Ok(svc) => {
                         let mf = &svc.model.manifest;
-                        tracing::info!(model = %mf.name, version = %mf.version, dir = %cfg.model_dir.display(), "model reloaded");
-                        metrics.set_model(&mf.name, &mf.version, c.precision.name());
-                        planner.switch(svc);
+                        tracing::info!(model = %mf.name, version = %mf.version, %dir, "model reloaded");
                     }
-                    Err(e) => {
-                        tracing::error!(error = %e, dir = %cfg.model_dir.display(), "model reload failed; keeping the current model")
+                    Err((why, e)) => {
+                        tracing::error!(outcome = why, error = %e, %dir, "model reload refused; keeping the current model")
                     }
+                }
+                let label = outcome.as_ref().map_or_else(|(why, _)| *why, |_| "ok");
+                metrics.reloads.with_label_values(&[label]).inc();
+                if let Ok(svc) = outcome {
+                    metrics.set_model(&svc.model.manifest.name, &svc.model.manifest.version, cfg.precision.name());
+                    planner.switch(svc);
                 }
             }
         });
@@ -206,33 +238,39 @@ async fn run(cfg: Config) -> Result<(), String> {
     let mut builder = tonic::transport::Server::builder()
         .max_concurrent_streams(Some(t.max_concurrent_streams))
         .http2_keepalive_interval(Some(secs(t.http2_keepalive_interval_s)))
-        .http2_keepalive_timeout(Some(secs(t.http2_keepalive_timeout_s)));
+        .http2_keepalive_timeout(Some(secs(t.http2_keepalive_timeout_s)))
+        .timeout(secs(t.request_timeout_s));
     let tls = dap::service::tls::server_config(&cfg.tls)?;
     let mode = match (&tls, cfg.tls.client_ca.as_os_str().is_empty()) {
         (None, _) => "plaintext",
         (Some(_), true) => "tls",
         (Some(_), false) => "mtls",
     };
-    if let Some(t) = tls {
-        builder = builder.tls_config(t).map_err(|e| format!("tls: {e}"))?;
-    }
     let addr: std::net::SocketAddr = cfg.addr.parse().map_err(|e| format!("addr {}: {e}", cfg.addr))?;
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("addr {addr}: cannot bind: {e}"))?;
-    tracing::info!(%addr, metrics = %cfg.metrics_addr, transport = mode, auth = auth.enabled(), "serving");
+    tracing::info!(%addr, metrics = %cfg.metrics_addr, transport = mode, auth = auth.enabled(), max_connections = t.max_connections, "serving");
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = builder
-        .add_service(health)
-        .add_service(reflection)
-        .add_service(planner)
-        // Without TCP_NODELAY, Nagle's algorithm and delayed ACKs add ~40 ms to small replies.
-        .serve_with_incoming_shutdown(
-            tonic::transport::server::TcpIncoming::from(listener)
-                .with_nodelay(Some(true))
-                .with_keepalive(Some(secs(t.tcp_keepalive_s))),
-            async {
-                let _ = stopped.await;
-            },
-        );
+    let router = builder.add_service(health).add_service(reflection).add_service(planner);
+    let limits = ConnectionLimits {
+        max_connections: t.max_connections,
+        handshake_timeout: secs(t.handshake_timeout_s),
+        tcp_keepalive: secs(t.tcp_keepalive_s),
+    };
+    let shutdown = async {
+        let _ = stopped.await;
+    };
+    // Connections come from transport::incoming (the cap, the handshake deadline, TLS); TCP_NODELAY
+    // is set there: without it, Nagle's algorithm and delayed ACKs add ~40 ms to small replies.
+    let server: Pin<Box<dyn Future<Output = Result<(), tonic::transport::Error>> + Send>> = match tls {
+        None => {
+            let conns = transport::incoming(listener, limits, metrics.clone(), |tcp| async move { Ok(tcp) });
+            Box::pin(router.serve_with_incoming_shutdown(conns, shutdown))
+        }
+        Some(acceptor) => {
+            let conns = transport::incoming(listener, limits, metrics.clone(), move |tcp| acceptor.clone().accept(tcp));
+            Box::pin(router.serve_with_incoming_shutdown(conns, shutdown))
+        }
+    };
     tokio::pin!(server);
     // Drain: on SIGTERM the Planner reports NOT_SERVING, the listener closes and open connections
     // get GOAWAY (no new RPCs), and every accepted request, queued or decoding, runs to its reply;
@@ -248,7 +286,11 @@ async fn run(cfg: Config) -> Result<(), String> {
                     r.map_err(|e| format!("server: {e}"))?;
                     tracing::info!("drained");
                 }
-                Err(_) => tracing::warn!(timeout_s = cfg.drain.timeout_s, "drain timed out; exiting with requests unfinished"),
+                Err(_) => {
+                    tracing::warn!(timeout_s = cfg.drain.timeout_s, "drain timed out; exiting with requests unfinished");
+                    reloadable.current().0.scheduler.close();
+                    return Err(format!("drain timed out after drain.timeout_s = {} s with requests unfinished", cfg.drain.timeout_s));
+                }
             }
         }
     }

@@ -28,6 +28,11 @@ pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24
 pub const STAGES: [&str; 4] = ["encode", "prefill", "decode", "post_tune"];
 /// The `reason` label values of `dap_rejected_total`.
 pub const REJECT_REASONS: [&str; 4] = ["overloaded", "deadline", "cancelled", "invalid"];
+/// The `reason` label values of `dap_connections_refused_total`: over `transport.max_connections`,
+/// no handshake within `transport.handshake_timeout_s`, a failed TLS handshake.
+pub const REFUSE_REASONS: [&str; 3] = ["limit", "handshake_timeout", "tls"];
+/// The `outcome` label values of `dap_model_reloads_total`.
+pub const RELOAD_OUTCOMES: [&str; 4] = ["ok", "load_failed", "incompatible", "probe_failed"];
 
 pub struct Metrics {
     pub registry: Registry,
@@ -46,6 +51,9 @@ pub struct Metrics {
     pub forward_calls: IntCounter,
     pub call_rows: Histogram,
     pub mixed_calls: IntCounter,
+    pub open_connections: IntGauge,
+    pub connections_refused: IntCounterVec,
+    pub reloads: IntCounterVec,
 }
 
 fn hist(name: &str, help: &str, buckets: &[f64]) -> HistogramOpts {
@@ -104,6 +112,21 @@ impl Metrics {
                 "dap_planner_mixed_calls_total",
                 "Planner calls whose rows were at more than one step or phase (requests that joined others mid-decode)",
             )?,
+            open_connections: IntGauge::new("dap_open_connections", "Open connections on the gRPC port")?,
+            connections_refused: IntCounterVec::new(
+                Opts::new(
+                    "dap_connections_refused_total",
+                    "Connections closed before HTTP/2, by reason: limit, handshake_timeout, tls",
+                ),
+                &["reason"],
+            )?,
+            reloads: IntCounterVec::new(
+                Opts::new(
+                    "dap_model_reloads_total",
+                    "Model reloads (SIGHUP), by outcome: ok, load_failed, incompatible, probe_failed",
+                ),
+                &["outcome"],
+            )?,
         };
         let r = &m.registry;
         r.register(Box::new(m.request_duration.clone()))?;
@@ -121,10 +144,19 @@ impl Metrics {
         r.register(Box::new(m.forward_calls.clone()))?;
         r.register(Box::new(m.call_rows.clone()))?;
         r.register(Box::new(m.mixed_calls.clone()))?;
+        r.register(Box::new(m.open_connections.clone()))?;
+        r.register(Box::new(m.connections_refused.clone()))?;
+        r.register(Box::new(m.reloads.clone()))?;
         // Counters that exist from the start read 0, not "no data", so rates and ratios over
         // them are defined before the first rejection.
         for reason in REJECT_REASONS {
             let _ = m.rejected.with_label_values(&[reason]);
+        }
+        for reason in REFUSE_REASONS {
+            let _ = m.connections_refused.with_label_values(&[reason]);
+        }
+        for outcome in RELOAD_OUTCOMES {
+            let _ = m.reloads.with_label_values(&[outcome]);
         }
         let _ = m.requests.with_label_values(&["Plan", "OK"]);
         Ok(m)

@@ -113,6 +113,9 @@ fn metrics_text_parses_and_follows_the_conventions() {
         ("dap_forward_calls_total", "counter", &[]),
         ("dap_planner_call_rows", "histogram", &[]),
         ("dap_planner_mixed_calls_total", "counter", &[]),
+        ("dap_open_connections", "gauge", &[]),
+        ("dap_connections_refused_total", "counter", &["reason"]),
+        ("dap_model_reloads_total", "counter", &["outcome"]),
     ];
     for (name, ty, labels) in want {
         assert_eq!(types.get(name).map(String::as_str), Some(ty), "{name}: missing or of the wrong type");

@@ -4,6 +4,7 @@ pub mod codec;
 pub mod session;
 pub mod status;
 pub mod tls;
+pub mod transport;
 pub mod validate;
 
 use std::sync::Arc;

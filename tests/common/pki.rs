@@ -97,7 +97,11 @@ pub async fn health(ch: Channel) -> Result<i32, tonic::Status> {
 /// A server with TLS (and mutual TLS, and the token): the TLS handshake waits for health over
 /// TLS, so `start` (plaintext health) cannot be used; this waits itself.
 pub async fn start_tls(pki: &Pki, mtls: bool, auth: bool) -> Server {
-    let file = pki.config(mtls, auth);
+    start_tls_with(pki, &pki.config(mtls, auth)).await
+}
+
+/// As `start_tls`, with the configuration file `file` (a client certificate is offered).
+pub async fn start_tls_with(pki: &Pki, file: &std::path::Path) -> Server {
     let (mut cmd, addr, metrics_addr) =
         super::server_command(&super::model_dir(), &["--config", file.to_str().unwrap()]);
     let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
