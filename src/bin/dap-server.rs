@@ -142,11 +142,15 @@ async fn run(cfg: Config) -> Result<(), String> {
     });
 
     let (reporter, health) = tonic_health::server::health_reporter();
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(dap::proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| format!("reflection: {e}"))?;
+    // Reflection in both versions: grpc.reflection.v1, and v1alpha for the clients that speak
+    // only that (grpcio-reflection's Python client, several GUI tools).
+    let reflect = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(dap::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection = reflect().build_v1().map_err(|e| format!("reflection: {e}"))?;
+    let reflection_v1alpha = reflect().build_v1alpha().map_err(|e| format!("reflection v1alpha: {e}"))?;
     let sessions = Arc::new(tokio::sync::Semaphore::new(cfg.limits.max_stream_sessions));
     let svc = PlannerService {
         model: model.clone(),
@@ -198,6 +202,7 @@ async fn run(cfg: Config) -> Result<(), String> {
         auth.clone(),
     );
     let reflection = InterceptedService::new(reflection, auth.clone());
+    let reflection_v1alpha = InterceptedService::new(reflection_v1alpha, auth.clone());
     reporter.set_serving::<PlannerServer<Reloadable>>().await;
     reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
 
@@ -223,6 +228,7 @@ async fn run(cfg: Config) -> Result<(), String> {
     let server = builder
         .add_service(health)
         .add_service(reflection)
+        .add_service(reflection_v1alpha)
         .add_service(planner)
         // Without TCP_NODELAY, Nagle's algorithm and delayed ACKs add ~40 ms to small replies.
         .serve_with_incoming_shutdown(
