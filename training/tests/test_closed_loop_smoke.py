@@ -13,15 +13,12 @@ from dap_train.eval.closed_loop import harness, table
 from dap_train.eval.closed_loop.planners import ConstantVelocity, DapServer, Rammer, start_server
 from dap_train.eval.closed_loop.sim import run_episode
 
-SERVER = ROOT / "target" / "release" / "dap-server"
 FINITE = ("pdms", "nc", "dac", "ttc", "ep", "c", "progress_m", "mean_speed", "collision", "completed")
 
 
 @pytest.fixture(scope="module")
-def server():
-    if not SERVER.exists():
-        pytest.skip(f"{SERVER} is missing: build it with `cargo build --release` (scripts/test.sh does)")
-    p, addr = start_server(ROOT / "models" / "dap-fixture", SERVER)
+def server(server_bin):
+    p, addr = start_server(ROOT / "models" / "dap-fixture", server_bin)
     try:
         yield addr
     finally:
@@ -29,10 +26,10 @@ def server():
         p.wait()
 
 
-def test_closed_loop_runner_on_the_fixture_model(server, tmp_path):
+def test_closed_loop_runner_on_the_fixture_model(server, server_bin, tmp_path):
     """Two simulator processes share one server (the runner starts its own with --model-dir); a
     killed run resumes with the episodes it had not finished."""
-    argv = ["--planner", "dap", "--model-dir", str(ROOT / "models" / "dap-fixture"), "--server-bin", str(SERVER),
+    argv = ["--planner", "dap", "--model-dir", str(ROOT / "models" / "dap-fixture"), "--server-bin", str(server_bin),
             "--label", "dap-fixture", "--episodes", "1", "--max-seconds", "3", "--workers", "2", "--out", str(tmp_path),
             "--quiet"]
     summary = harness.run(harness.parse(argv))

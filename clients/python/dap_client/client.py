@@ -17,6 +17,7 @@ it. The token must be printable ASCII without spaces (the server's rule); it is 
 `authorization: Bearer <token>` with every call and never printed."""
 from __future__ import annotations
 
+import collections
 import os
 import queue
 from pathlib import Path
@@ -81,6 +82,38 @@ def _split_target(target: str) -> tuple[str, bool]:
     return t, https
 
 
+class _CallDetails(collections.namedtuple("_CallDetails", ("method", "timeout", "metadata", "credentials",
+                                                           "wait_for_ready", "compression")),
+                   grpc.ClientCallDetails):
+    pass
+
+
+class _BearerToken(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInterceptor,
+                   grpc.StreamUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    """Adds `authorization: Bearer <token>` to every call of the channel (the Planner's, and
+    reflection's or health's on the same channel)."""
+
+    def __init__(self, metadata: tuple):
+        self._metadata = metadata
+
+    def _details(self, d):
+        md = list(d.metadata or ()) + list(self._metadata)
+        return _CallDetails(d.method, d.timeout, md, d.credentials, getattr(d, "wait_for_ready", None),
+                            getattr(d, "compression", None))
+
+    def intercept_unary_unary(self, continuation, details, request):
+        return continuation(self._details(details), request)
+
+    def intercept_unary_stream(self, continuation, details, request):
+        return continuation(self._details(details), request)
+
+    def intercept_stream_unary(self, continuation, details, request_iterator):
+        return continuation(self._details(details), request_iterator)
+
+    def intercept_stream_stream(self, continuation, details, request_iterator):
+        return continuation(self._details(details), request_iterator)
+
+
 def build_request(request=None, fields: Mapping[str, Any] | None = None):
     """A PlanRequest: `request` as given, or one built from keyword fields (messages, or dicts
     and lists of them, as the protobuf constructor takes them)."""
@@ -107,7 +140,8 @@ class Planner:
         given = {"ca": ca, "cert": cert, "key": key, "token_file": token_file, "server_name": server_name}
         if env:
             for name, var in ENV.items():
-                if given[name] is None and os.environ.get(var):
+                # A token given as an argument wins over DAP_CLI_TOKEN_FILE too.
+                if given[name] is None and os.environ.get(var) and not (name == "token_file" and token is not None):
                     given[name] = os.environ[var]
         ca, cert, key, token_file, server_name = (given[k] for k in ("ca", "cert", "key", "token_file", "server_name"))
         self.target, https = _split_target(target)
@@ -128,7 +162,6 @@ class Planner:
         elif token is not None:
             token = _token_text(token, "token")
         self.has_token = token is not None
-        self._metadata = (("authorization", f"Bearer {token}"),) if token is not None else ()
 
         opts = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
                 ("grpc.max_send_message_length", MAX_MESSAGE_BYTES), *options]
@@ -141,10 +174,15 @@ class Planner:
             if server_name:
                 opts.append(("grpc.ssl_target_name_override", server_name))
             creds = grpc.ssl_channel_credentials(root_certificates=root, private_key=pkey, certificate_chain=chain)
-            self.channel = grpc.secure_channel(self.target, creds, options=opts)
+            channel = grpc.secure_channel(self.target, creds, options=opts)
         else:
-            self.channel = grpc.insecure_channel(self.target, options=opts)
-        self.stub = pbg.PlannerStub(self.channel)
+            channel = grpc.insecure_channel(self.target, options=opts)
+        if token is not None:
+            channel = grpc.intercept_channel(channel, _BearerToken((("authorization", f"Bearer {token}"),)))
+        # Every call on `channel` carries the token: stubs of other services (reflection,
+        # health) made on it by the caller too.
+        self.channel = channel
+        self.stub = pbg.PlannerStub(channel)
 
     # -- errors -----------------------------------------------------------------------------
 
@@ -170,16 +208,11 @@ class Planner:
 
     def _call(self, method, request, timeout):
         try:
-            return method(request, timeout=self.timeout if timeout is None else timeout, metadata=self._metadata)
+            return method(request, timeout=self.timeout if timeout is None else timeout)
         except grpc.RpcError as e:
             raise self.error(e) from None
 
     # -- calls ------------------------------------------------------------------------------
-
-    @property
-    def metadata(self) -> tuple:
-        """The call metadata (the bearer token), for stubs made on `channel` by the caller."""
-        return self._metadata
 
     def model_info(self, *, timeout: float | None = None):
         """The server's ModelInfo (horizon, raster spec, vocabulary, cost)."""
@@ -232,7 +265,7 @@ class Session:
         self._q: queue.Queue = queue.Queue()
         self._closed = False
         self.ticks = 0
-        self._responses = planner.stub.PlanStream(self._requests(), timeout=timeout, metadata=planner.metadata)
+        self._responses = planner.stub.PlanStream(self._requests(), timeout=timeout)
 
     def _requests(self) -> Iterator:
         while True:

@@ -6,6 +6,8 @@ episode with the PDMS-style metrics of docs/CLOSED_LOOP.md.
     python -m dap_train.eval.closed_loop.harness --planner cv --episodes 8 --out ../out/closed-loop
     python -m dap_train.eval.closed_loop.harness --planner dap --server 127.0.0.1:50051 --label dap-fixture \
         --episodes 8 --out ../out/closed-loop [--skip-post-tuning]
+    python -m dap_train.eval.closed_loop.harness --planner dap --server dap.example:443 --tls-ca ca.pem \
+        --token-file token --label dap --out ../out/closed-loop     # TLS and the bearer token (dap-cli's flags)
     python -m dap_train.eval.closed_loop.table ../out/closed-loop/*/episodes.jsonl
 
 Results go to OUT/LABEL/episodes.jsonl (one JSON record per episode, appended as each episode
@@ -28,7 +30,7 @@ from pathlib import Path
 from dap_train.config import RasterSpec
 from dap_train.data.scenarios import FAMILIES
 from dap_train.eval.closed_loop import metrics as M
-from dap_train.eval.closed_loop.planners import PLANNERS
+from dap_train.eval.closed_loop.planners import PLANNERS, add_connect_args
 
 # Closed-loop seeds: 30 000 000.. are scored for the model card only; recipes are chosen on the
 # val seeds 31 000 000.. (`--split val`). The data uses 0.. (train), 10 000 000.. (val) and
@@ -53,7 +55,7 @@ def _init(args: dict) -> None:
     _W["args"] = args
     _W["planner"] = make_planner(args["planner"], server=args.get("server"), label=args.get("label"),
                                  model=args.get("model", ""), skip_post_tuning=args.get("skip_post_tuning", False),
-                                 **args.get("sampling", {}))
+                                 connect=args.get("connect"), **args.get("sampling", {}))
     _W["expert"] = make_planner("expert")
     _W["raster"] = RasterSpec.from_json(args["raster"])
 
@@ -138,14 +140,15 @@ def run(args) -> dict:
 
         proc, args.server = start_server(args.model_dir, args.server_bin)
         try:
-            return _run_all(args)
+            # The server of its own is plaintext on loopback, whatever the DAP_CLI_* variables say.
+            return _run_all(args, connect={"env": False})
         finally:
             proc.kill()
             proc.wait()
     return _run_all(args)
 
 
-def _run_all(args) -> dict:
+def _run_all(args, connect: dict | None = None) -> dict:
     out_root = Path(args.out)
     label = row_label(args)
     out_dir = out_root / label
@@ -154,9 +157,10 @@ def _run_all(args) -> dict:
     raster = RasterSpec().to_json()
     history = 4
     if args.planner == "dap":
-        from dap_train.eval.closed_loop.planners import model_info
+        from dap_train.eval.closed_loop.planners import connect_options, model_info
 
-        info = model_info(args.server)
+        connect = connect if connect is not None else connect_options(args)
+        info = model_info(args.server, connect=connect)
         raster, history = info["raster"], int(info["history_steps"])
     ref_path = Path(args.reference) if args.reference else out_root / "expert" / "episodes.jsonl"
     reference = {} if args.planner == "expert" else load_reference(ref_path, args.max_seconds)
@@ -168,7 +172,8 @@ def _run_all(args) -> dict:
     jobs = episode_jobs(fams, args.episodes, args.seed_base)
     wargs = {"planner": args.planner, "server": args.server, "label": label, "model": args.model or "",
              "skip_post_tuning": args.skip_post_tuning, "raster": raster, "history_steps": history,
-             "max_seconds": args.max_seconds, "reference": reference, "sampling": sampling}
+             "max_seconds": args.max_seconds, "reference": reference, "sampling": sampling,
+             "connect": connect}
     # What makes two runs the same run: a resumed run must match the killed one.
     this_run = {"label": label, "planner": args.planner, "model": args.model or "", "skip_post_tuning": args.skip_post_tuning,
                 "sampling": sampling or None, "seed_base": args.seed_base, "max_seconds": args.max_seconds,
@@ -246,6 +251,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="../out/closed-loop")
     p.add_argument("--quiet", action="store_true", help="no line per episode (the progress bar stays)")
     p.add_argument("--resume", action="store_true", help="keep the episodes OUT/LABEL/episodes.jsonl already holds")
+    add_connect_args(p)
     return p
 
 

@@ -8,9 +8,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import math
-import queue
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -202,38 +200,52 @@ class Rammer(Planner):
 # DAP over gRPC
 
 
-_STUBS = None
+CONNECT_FLAGS = (("--tls-ca", "ca", "DAP_CLI_TLS_CA", "PEM CA certificate(s) that verify the server (turns TLS on)"),
+                 ("--tls-domain", "server_name", "DAP_CLI_TLS_DOMAIN", "name the server's certificate must carry"),
+                 ("--tls-cert", "cert", "DAP_CLI_TLS_CERT", "PEM client certificate, for mutual TLS (needs --tls-key)"),
+                 ("--tls-key", "key", "DAP_CLI_TLS_KEY", "PEM private key of --tls-cert"),
+                 ("--token-file", "token_file", "DAP_CLI_TOKEN_FILE", "file of the bearer token"))
+
+
+def dap_client():
+    """The dap_client package of this checkout (clients/python). The training environment is
+    keyed on requirements.txt alone and shared between checkouts, so a copy installed into it
+    could belong to another checkout or an older proto; the checkout's own source is put first
+    on sys.path instead (it is pure Python)."""
+    src = str(ROOT / "clients" / "python")
+    if src not in sys.path:
+        sys.path.insert(0, src)
+    import dap_client as client
+
+    return client
 
 
 def load_stubs():
-    """planner_pb2, planner_pb2_grpc generated from proto/dap/v1/planner.proto (grpc_tools)."""
-    global _STUBS
-    if _STUBS is None:
-        from grpc_tools import protoc
-
-        # Once imported, the modules live in sys.modules and the generated files are not needed again
-        # (a worker process, which ends without running atexit hooks, would otherwise leave them behind).
-        with tempfile.TemporaryDirectory(prefix="dap-pb-") as out:
-            rc = protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"--python_out={out}", f"--grpc_python_out={out}",
-                              str(ROOT / "proto/dap/v1/planner.proto")])
-            if rc != 0:
-                raise RuntimeError("grpc_tools.protoc failed on proto/dap/v1/planner.proto")
-            sys.path.insert(0, out)
-            try:
-                from dap.v1 import planner_pb2, planner_pb2_grpc  # type: ignore
-            finally:
-                sys.path.remove(out)
-        _STUBS = (planner_pb2, planner_pb2_grpc)
-    return _STUBS
+    """planner_pb2, planner_pb2_grpc of proto/dap/v1/planner.proto (dap_client's committed stubs)."""
+    c = dap_client()
+    return c.pb, c.pb_grpc
 
 
-def model_info(server: str, timeout: float = 30.0) -> dict:
-    import grpc
+def add_connect_args(p) -> None:
+    """dap-cli's connection flags on an argparse parser (each defaults to its DAP_CLI_* variable,
+    read by dap_client.Planner)."""
+    g = p.add_argument_group("connection to --server: TLS and the bearer token (default: the DAP_CLI_* variables)")
+    for flag, dest, var, text in CONNECT_FLAGS:
+        g.add_argument(flag, dest=f"connect_{dest}", metavar="FILE" if dest != "server_name" else "NAME",
+                       help=f"{text} (${var})")
 
-    pb, pbg = load_stubs()
-    with grpc.insecure_channel(server) as ch:
-        grpc.channel_ready_future(ch).result(timeout=timeout)
-        mi = pbg.PlannerStub(ch).GetModelInfo(pb.GetModelInfoRequest(), timeout=timeout)
+
+def connect_options(args) -> dict:
+    """The dap_client.Planner keywords of the flags add_connect_args added."""
+    return {dest: getattr(args, f"connect_{dest}") for _, dest, _, _ in CONNECT_FLAGS
+            if getattr(args, f"connect_{dest}", None) is not None}
+
+
+def model_info(server: str, timeout: float = 30.0, connect: dict | None = None) -> dict:
+    """The server's ModelInfo as a dict (the harness's record of the model); `connect` holds
+    dap_client.Planner's TLS and token keywords."""
+    with dap_client().Planner(server, timeout=timeout, **(connect or {})) as p:
+        mi = p.wait_ready(timeout=timeout)
     r = mi.raster
     return {"name": mi.name, "version": mi.version, "history_steps": mi.history_steps,
             "horizon_steps": mi.horizon_steps, "step_seconds": mi.step_seconds, "parameters": mi.parameters,
@@ -242,9 +254,12 @@ def model_info(server: str, timeout: float = 30.0) -> dict:
                        "orientation": "row0_front_col0_left"}}
 
 
-def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.0):
+def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.0, args: tuple = (),
+                 connect: dict | None = None):
     """Starts dap-server (default <repo>/target/release/dap-server) on free loopback ports with
-    `model_dir`; returns (process, "127.0.0.1:PORT") once it answers GetModelInfo."""
+    `model_dir` and the extra command-line `args` (e.g. --config FILE); returns (process,
+    "127.0.0.1:PORT") once it answers GetModelInfo, asked with `connect` (dap_client.Planner's
+    keywords; default: plaintext, the DAP_CLI_* variables ignored)."""
     import socket
     import subprocess
     import time
@@ -259,34 +274,38 @@ def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.
         raise FileNotFoundError(f"{exe} is missing: build it with `cargo build --release`")
     addr = f"127.0.0.1:{free_port()}"
     proc = subprocess.Popen([str(exe), "--addr", addr, "--metrics-addr", f"127.0.0.1:{free_port()}",
-                             "--model-dir", str(model_dir)], stdout=subprocess.DEVNULL)
+                             "--model-dir", str(model_dir), *map(str, args)], stdout=subprocess.DEVNULL)
+    client = dap_client()
     t0 = time.time()
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError(f"dap-server exited with status {proc.returncode} (model dir {model_dir})")
-        try:
-            model_info(addr, timeout=1.0)
-            return proc, addr
-        except Exception:
-            if time.time() - t0 > timeout:
-                proc.kill()
-                raise RuntimeError(f"dap-server did not answer in {timeout:.0f} s")
-            time.sleep(0.2)
+    with client.Planner(addr, timeout=1.0, **(connect or {"env": False})) as p:
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"dap-server exited with status {proc.returncode} (model dir {model_dir})")
+            try:
+                p.model_info(timeout=1.0)
+                return proc, addr
+            except client.PlannerError as e:
+                if time.time() - t0 > timeout:
+                    proc.kill()
+                    raise RuntimeError(f"dap-server did not answer in {timeout:.0f} s: {e}") from None
+                time.sleep(0.2)
 
 
 class DapServer(Planner):
-    """DAP through the server: one PlanStream session per episode. The first message carries
-    the H-frame history, every later one the newest ego state and raster; poses are in the
-    data's world frame and `t` is the simulation clock (the session frame and clock)."""
+    """DAP through the server (dap_client): one PlanStream session per episode. The first
+    message carries the H-frame history, every later one the newest ego state and raster; poses
+    are in the data's world frame and `t` is the simulation clock (the session frame and clock).
+    `connect` holds dap_client.Planner's TLS and token keywords (default: the DAP_CLI_*
+    variables). A tick the server refuses, in band or with a status, fails the episode."""
 
     needs_raster = True
 
     def __init__(self, server: str, label: str = "dap", model: str = "", skip_post_tuning: bool = False,
                  return_bev_forecast: bool = False, decode_bev_forecast: bool = False, timeout_s: float = 30.0,
-                 num_samples: int = 0, temperature: float = 0.0, top_k: int = 0, top_p: float = 0.0):
-        import grpc
-
-        self.pb, pbg = load_stubs()
+                 num_samples: int = 0, temperature: float = 0.0, top_k: int = 0, top_p: float = 0.0,
+                 connect: dict | None = None):
+        client = dap_client()
+        self.pb, self.obs = client.pb, client.observations
         self.label = label
         self.model = model
         self.skip_post_tuning = skip_post_tuning
@@ -294,38 +313,23 @@ class DapServer(Planner):
         self.decode_bev_forecast = decode_bev_forecast
         self.timeout_s = timeout_s
         self.sampling = dict(num_samples=num_samples, temperature=temperature, top_k=top_k, top_p=top_p)
-        self.channel = grpc.insecure_channel(server)
-        grpc.channel_ready_future(self.channel).result(timeout=timeout_s)
-        self.stub = pbg.PlannerStub(self.channel)
-        self._q = None
-        self._responses = None
+        self.client = client.Planner(server, timeout=timeout_s, **(connect or {}))
+        self.client.wait_ready(timeout=timeout_s)
+        self._session = None
 
     def begin(self, episode_id: str) -> None:
         self.episode_id = episode_id
         self._tick = 0
         self._seed = int.from_bytes(hashlib.sha256(episode_id.encode()).digest()[:6], "little")
-        self._q = queue.Queue()
         self._first = True
-        q = self._q
-
-        def requests():
-            while True:
-                m = q.get()
-                if m is None:
-                    return
-                yield m
-
         # A deadline on the whole session, so that a stuck server fails the episode, not the run.
-        self._responses = self.stub.PlanStream(requests(), timeout=STREAM_TIMEOUT_S)
+        self._session = self.client.session(timeout=STREAM_TIMEOUT_S)
 
     def _ego(self, row, t: float):
-        pb = self.pb
-        return pb.EgoState(pose=pb.Pose2D(x=float(row[0]), y=float(row[1]), yaw=float(row[2])), t=float(t),
-                           speed=max(float(row[3]), 0.0), acceleration=float(row[4]))
+        return self.obs.ego_state(row[0], row[1], row[2], t, row[3], row[4])
 
     def _raster(self, r: np.ndarray):
-        c, h, w = r.shape
-        return self.pb.BevRaster(channels=c, height=h, width=w, data=np.ascontiguousarray(r, np.uint8).tobytes())
+        return self.obs.bev_raster(np.ascontiguousarray(r, np.uint8))
 
     def plan(self, obs: Observation) -> Plan:
         pb = self.pb
@@ -343,12 +347,10 @@ class DapServer(Planner):
         if self.sampling["num_samples"] > 1 or self.sampling["temperature"] > 0:
             # A seed per episode and tick: reproducible, and not the same draw at every tick.
             sampling = pb.SamplingOptions(seed=self._seed * 1000 + self._tick, **self.sampling)
-        req = pb.PlanRequest(scene_id=self.episode_id, command=int(obs.command), ego_history=egos, bev_history=bevs,
-                             skip_post_tuning=self.skip_post_tuning, model=self.model, sampling=sampling,
-                             return_bev_forecast=self.return_bev_forecast,
-                             decode_bev_forecast=self.decode_bev_forecast)
-        self._q.put(req)
-        resp = next(self._responses)
+        resp = self._session.tick(scene_id=self.episode_id, command=int(obs.command), ego_history=egos,
+                                  bev_history=bevs, skip_post_tuning=self.skip_post_tuning, model=self.model,
+                                  sampling=sampling, return_bev_forecast=self.return_bev_forecast,
+                                  decode_bev_forecast=self.decode_bev_forecast)
         pts = resp.trajectory.points
         t = np.array([p.t for p in pts])
         xyyaw = np.array([[p.pose.x, p.pose.y, p.pose.yaw] for p in pts]).reshape(-1, 3)
@@ -363,25 +365,19 @@ class DapServer(Planner):
         return Plan(t, xyyaw, speed, extra)
 
     def end(self) -> None:
-        if self._q is not None:
-            self._q.put(None)
-            if self._responses is not None:
-                try:
-                    for _ in self._responses:
-                        pass
-                except Exception:  # the stream may already have failed; the episode reports it
-                    pass
-        self._q = self._responses = None
+        if self._session is not None:
+            self._session.close()
+        self._session = None
 
     def close(self) -> None:
-        self.channel.close()
+        self.client.close()
 
 
 PLANNERS = ("expert", "expert-tracked", "cv", "lane-cv", "dap", "rammer")
 
 
 def make_planner(kind: str, server: str | None = None, label: str | None = None, model: str = "",
-                 skip_post_tuning: bool = False, **sampling) -> Planner:
+                 skip_post_tuning: bool = False, connect: dict | None = None, **sampling) -> Planner:
     if kind == "expert":
         p = Expert()
     elif kind == "expert-tracked":
@@ -395,7 +391,8 @@ def make_planner(kind: str, server: str | None = None, label: str | None = None,
     elif kind == "dap":
         if not server:
             raise ValueError("the dap planner needs --server HOST:PORT")
-        p = DapServer(server, label=label or "dap", model=model, skip_post_tuning=skip_post_tuning, **sampling)
+        p = DapServer(server, label=label or "dap", model=model, skip_post_tuning=skip_post_tuning, connect=connect,
+                      **sampling)
     else:
         raise ValueError(f"unknown planner {kind!r}: {', '.join(PLANNERS)}")
     if label:
