@@ -23,10 +23,10 @@ def tiny_cfg():
 
 
 @pytest.fixture(scope="session")
-def server_bin():
+def server_bin(tmp_path_factory):
     """The dap-server binary of this checkout, built by cargo now (incremental; CARGO_TARGET_DIR
-    honoured): tests that need the server's current behaviour cannot take whatever binary a
-    target directory last held."""
+    honoured) and copied out of the target directory, so that a later build into a shared one
+    does not change it under the session's tests."""
     import json
     import shutil
     import subprocess
@@ -40,4 +40,4 @@ def server_bin():
             if m.get("reason") == "compiler-artifact" and m.get("target", {}).get("name") == "dap-server"
             and m.get("executable")]
     assert exes, "cargo built no dap-server executable"
-    return Path(exes[-1])
+    return Path(shutil.copy2(exes[-1], tmp_path_factory.mktemp("bin") / "dap-server"))
