@@ -255,11 +255,8 @@ async fn run(cfg: Config) -> Result<(), String> {
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("addr {addr}: cannot bind: {e}"))?;
     tracing::info!(%addr, metrics = %cfg.metrics_addr, transport = mode, auth = auth.enabled(), max_connections = t.max_connections, "serving");
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let router = builder
-        .add_service(health)
-        .add_service(reflection)
-        .add_service(reflection_v1alpha)
-        .add_service(planner);
+    let router =
+        builder.add_service(health).add_service(reflection).add_service(reflection_v1alpha).add_service(planner);
     let limits = ConnectionLimits {
         max_connections: t.max_connections,
         handshake_timeout: secs(t.handshake_timeout_s),
