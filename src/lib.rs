@@ -4,7 +4,8 @@
 //! A request goes service → scheduler → engine (encode, decode, sample) → post_tune → reply.
 //! Each module imports only modules below it (tests/layers.rs checks it), bottom first:
 //! - `spec` (the manifest's raster and vocabulary spec), `error`, `memory`, `proto`;
-//! - `tokens` (κ–a), `post_tune` (paper §3.3), `scene` (the scene file format);
+//! - `tokens` (κ–a), `post_tune` (paper §3.3), `scene` (the scene file format), `raster`
+//!   (structured observations drawn as the model's raster);
 //! - `engine` (ONNX Runtime graphs, encode, decode, sample);
 //! - `config`, `metrics`, `telemetry`;
 //! - `scheduler` (queue, batches, executor lanes);
@@ -17,6 +18,7 @@ pub mod error;
 pub mod memory;
 pub mod metrics;
 pub mod post_tune;
+pub mod raster;
 pub mod reload;
 pub mod scene;
 pub mod scheduler;

@@ -5,7 +5,7 @@
 //! | layer | modules | what they are |
 //! | --- | --- | --- |
 //! | 0 | spec, error, memory, proto | the manifest's raster and vocabulary spec, boundary errors, the allocator, generated gRPC types |
-//! | 1 | tokens, post_tune, scene | κ–a tokens, paper §3.3, the scene file format |
+//! | 1 | tokens, post_tune, scene, raster | κ–a tokens, paper §3.3, the scene file format, observations → raster |
 //! | 2 | engine | ONNX Runtime graphs, encode, decode, sample |
 //! | 3 | config, metrics, telemetry | the server's settings, Prometheus, logging |
 //! | 4 | scheduler | the queue and the executor lanes |
@@ -16,7 +16,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-const LAYERS: [(&str, u8); 16] = [
+const LAYERS: [(&str, u8); 17] = [
     ("spec", 0),
     ("error", 0),
     ("memory", 0),
@@ -24,6 +24,7 @@ const LAYERS: [(&str, u8); 16] = [
     ("tokens", 1),
     ("post_tune", 1),
     ("scene", 1),
+    ("raster", 1),
     ("engine", 2),
     ("config", 3),
     ("metrics", 3),

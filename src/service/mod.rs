@@ -19,7 +19,7 @@ use crate::error::PlanError;
 use crate::metrics::Metrics;
 use crate::proto::{
     planner_server::Planner, ActionDecode, BevForecast, BevRaster, GetModelInfoRequest, ModelInfo, PlanRequest,
-    PlanResponse, Pose2D, RasterSpec, Timing, Trajectory, TrajectoryPoint,
+    PlanResponse, Pose2D, RasterSpec, Timing, Trajectory, TrajectoryPoint, VehicleSize,
 };
 use crate::scheduler::Scheduler;
 use crate::telemetry;
@@ -305,7 +305,7 @@ impl Planner for PlannerService {
             } as i32,
             precision: self.model.precision.name().to_string(),
             precisions: m.precisions().iter().map(|p| p.name().to_string()).collect(),
-            ego_size: None,
+            ego_size: Some(VehicleSize { length_m: r.ego_length_m, width_m: r.ego_width_m }),
         };
         self.finish("GetModelInfo", start, Ok(info))
     }

@@ -5,7 +5,8 @@ use crate::engine::fault::Fault;
 use crate::engine::sample::{ActionRule, SamplingParams};
 use crate::engine::{Model, PlanInput};
 use crate::error::PlanError;
-use crate::proto::{ActionDecode, DrivingCommand, PlanRequest};
+use crate::proto::{ActionDecode, DrivingCommand, PlanRequest, Pose2D};
+use crate::raster;
 
 /// Tolerance on history timestamps (s) and on the current pose being the frame origin.
 const T_TOL: f64 = 0.05;
@@ -116,13 +117,35 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
     }
 
     let r = &m.raster;
-    if req.bev_history.len() != h {
-        return Err(PlanError::invalid("bev_history", format!("expected {h} rasters, got {}", req.bev_history.len())));
+    let drawn;
+    let rasters = if req.observations.is_empty() {
+        &req.bev_history
+    } else {
+        if !req.bev_history.is_empty() {
+            return Err(PlanError::invalid(
+                "bev_history",
+                format!(
+                    "expected no rasters when observations are sent (the server draws them), got {} rasters and {} observations",
+                    req.bev_history.len(),
+                    req.observations.len()
+                ),
+            ));
+        }
+        let pose = |p: &[f64; 3]| Pose2D { x: p[0], y: p[1], yaw: p[2] };
+        let frames: Vec<Pose2D> = poses.iter().map(pose).collect();
+        drawn = raster::rasterize_history(r, &frames, &req.observations, req.ego_size.as_ref())?;
+        &drawn
+    };
+    if rasters.len() != h {
+        return Err(PlanError::invalid(
+            "bev_history",
+            format!("expected {h} rasters (or {h} observations), got {}", rasters.len()),
+        ));
     }
     let (c, hh, w) = (r.num_channels() as u64, r.height as u64, r.width as u64);
     let frame = r.bytes();
     let mut bev = Vec::with_capacity(h * frame);
-    for (i, b) in req.bev_history.iter().enumerate() {
+    for (i, b) in rasters.iter().enumerate() {
         // Compare the dimensions before any product of client-given numbers is formed.
         if (b.channels as u64, b.height as u64, b.width as u64) != (c, hh, w) || b.data.len() != frame {
             return Err(PlanError::invalid(

@@ -12,6 +12,26 @@ pub struct RasterSpec {
     pub ego_col: u32,
     pub orientation: String,
     pub lane_centre_channel: String,
+    /// The ego box the model was trained with (m), drawn in the `ego` channel when the server
+    /// rasterizes observations and the request gives no `ego_size`. Absent: highway-env's ego
+    /// (`Vehicle.LENGTH`, `Vehicle.WIDTH`), which every shipped model was trained on.
+    #[serde(default = "default_ego_length_m")]
+    pub ego_length_m: f64,
+    #[serde(default = "default_ego_width_m")]
+    pub ego_width_m: f64,
+}
+
+/// highway-env's `Vehicle.LENGTH` (m): the ego of the training data.
+pub const DEFAULT_EGO_LENGTH_M: f64 = 5.0;
+/// highway-env's `Vehicle.WIDTH` (m).
+pub const DEFAULT_EGO_WIDTH_M: f64 = 2.0;
+
+fn default_ego_length_m() -> f64 {
+    DEFAULT_EGO_LENGTH_M
+}
+
+fn default_ego_width_m() -> f64 {
+    DEFAULT_EGO_WIDTH_M
 }
 
 impl RasterSpec {
@@ -54,6 +74,11 @@ impl RasterSpec {
         }
         if !(self.meters_per_pixel.is_finite() && self.meters_per_pixel > 0.0) {
             return Err("raster.meters_per_pixel: expected a positive number".into());
+        }
+        for (name, v) in [("ego_length_m", self.ego_length_m), ("ego_width_m", self.ego_width_m)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("raster.{name}: expected a positive number, got {v}"));
+            }
         }
         if self.channel(&self.lane_centre_channel).is_none() {
             return Err(format!(
