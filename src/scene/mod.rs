@@ -12,7 +12,10 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use crate::proto::{BevRaster, EgoState, PlanRequest, SamplingOptions};
+use crate::proto::{
+    Agent as ObservedAgent, AgentClass, BevRaster, EgoState, Lane as ObservedLane, LaneBoundary, PlanRequest, Point2,
+    SamplingOptions, SceneObservation,
+};
 use crate::spec::RasterSpec;
 pub use format::{is_scene_shard, SceneError, FORMAT_VERSION};
 use json::{ego_states, EgoJson};
@@ -140,6 +143,60 @@ impl Scene {
             decode_bev_forecast: false,
             ..Default::default()
         }
+    }
+}
+
+/// A side-line type of the shard ("none", "striped", "continuous") as a `LaneBoundary`.
+fn boundary(kind: &str) -> LaneBoundary {
+    match kind {
+        "none" => LaneBoundary::None,
+        "striped" => LaneBoundary::Striped,
+        "continuous" => LaneBoundary::Continuous,
+        _ => LaneBoundary::Unknown,
+    }
+}
+
+impl Scene {
+    /// What a simulator would send for history frame `k` (docs/OBSERVATIONS.md): the agents
+    /// present at that step and the lanes with their side lines, in the ego frame at t = 0 like
+    /// the ego history. `None` past the history.
+    pub fn observation(&self, k: usize) -> Option<SceneObservation> {
+        if k >= self.ego_history.len() {
+            return None;
+        }
+        let pts = |v: &[[f64; 2]]| v.iter().map(|p| Point2 { x: p[0], y: p[1] }).collect();
+        let agents = self
+            .truth
+            .agents
+            .iter()
+            .filter_map(|a| {
+                let b = a.boxes.get(k).copied().flatten()?;
+                let class = if a.kind == "obstacle" { AgentClass::Obstacle } else { AgentClass::Vehicle };
+                Some(ObservedAgent {
+                    x: b.x,
+                    y: b.y,
+                    yaw: b.yaw,
+                    speed: b.speed,
+                    length: b.length,
+                    width: b.width,
+                    class: class as i32,
+                })
+            })
+            .collect();
+        let lanes = self
+            .truth
+            .lanes
+            .iter()
+            .map(|l| ObservedLane {
+                centerline: pts(&l.centre),
+                width_m: l.width,
+                left_boundary: boundary(&l.left_type) as i32,
+                right_boundary: boundary(&l.right_type) as i32,
+                left_line: pts(&l.left),
+                right_line: pts(&l.right),
+            })
+            .collect();
+        Some(SceneObservation { agents, lanes })
     }
 }
 
