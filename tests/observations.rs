@@ -156,3 +156,103 @@ fn offset_side_lines_draw_the_stored_dividers() {
     println!("lane_divider pixels that differ with derived side lines:\n{}", report.join("\n"));
     assert!(differing.is_empty(), "lane_divider pixels that differ:\n{}", differing.join("\n"));
 }
+
+/// The scene's request with its history as observations instead of rasters.
+fn observed_request(s: &Scene) -> PlanRequest {
+    let mut req = s.to_request(None);
+    req.bev_history.clear();
+    req.observations = (0..s.ego_history.len()).map(|k| s.observation(k).expect("frame")).collect();
+    req
+}
+
+/// A plan from observations is the plan from the rasters the library draws from them; a plan
+/// from the stored rasters is not asserted equal (the drivable edge ties above may move a code).
+#[tokio::test]
+async fn plans_from_observations_equal_plans_from_their_rasters() {
+    let server = start(&model_dir(), &[]).await;
+    let mut c = PlannerClient::new(server.channel().await);
+    let info = c.get_model_info(dap::proto::GetModelInfoRequest {}).await.expect("info").into_inner();
+    let size = info.ego_size.expect("ModelInfo.ego_size");
+    assert_eq!((size.length_m, size.width_m), (5.0, 2.0), "the training ego (highway-env's Vehicle)");
+    let spec = scenes()[0].raster.clone();
+    let mut checked = 0;
+    for s in &scenes() {
+        let obs = observed_request(s);
+        let poses: Vec<Pose2D> = (0..s.ego_history.len()).map(|k| pose(s, k)).collect();
+        let mut drawn = s.to_request(None);
+        drawn.bev_history = rasterize_history(&spec, &poses, &obs.observations, None).expect("rasterize");
+        let a = c.plan(obs).await.unwrap_or_else(|e| panic!("{}: {e}", s.scene_id)).into_inner();
+        let b = c.plan(drawn).await.unwrap_or_else(|e| panic!("{}: {e}", s.scene_id)).into_inner();
+        let (ta, tb) = (a.trajectory.expect("trajectory"), b.trajectory.expect("trajectory"));
+        assert_eq!(ta.action_tokens.len(), info.horizon_steps as usize, "{}", s.scene_id);
+        assert_eq!(ta.action_tokens, tb.action_tokens, "{}", s.scene_id);
+        assert_eq!(ta.points, tb.points, "{}", s.scene_id);
+        assert_eq!(a.raw_trajectory, b.raw_trajectory, "{}", s.scene_id);
+        checked += 1;
+    }
+    assert_eq!(checked, 8);
+}
+
+#[tokio::test]
+async fn bad_observations_are_refused_naming_the_field() {
+    let server = start(&model_dir(), &[]).await;
+    let mut c = PlannerClient::new(server.channel().await);
+    let s = &scenes()[0];
+    let good = observed_request(s);
+    assert!(!good.observations[0].lanes.is_empty() && !good.observations[0].agents.is_empty());
+    let agent = Agent { length: 4.0, width: 2.0, ..Default::default() };
+    type Mutate = Box<dyn Fn(&mut PlanRequest)>;
+    let cases: Vec<(&str, &str, Mutate)> = vec![
+        (
+            "a lane with one point",
+            "observations[0].lanes[2].centerline: expected at least 2 points, got 1",
+            Box::new(|r| r.observations[0].lanes[2].centerline.truncate(1)),
+        ),
+        (
+            "a NaN coordinate",
+            "observations[1].agents[0].y: expected a finite number",
+            Box::new(|r| r.observations[1].agents[0].y = f64::NAN),
+        ),
+        (
+            "a huge coordinate",
+            "observations[3].lanes[0].left_line[1].x: expected a finite number with |value| <= 10000 m, got 1000000000000",
+            Box::new(|r| r.observations[3].lanes[0].left_line[1] = Point2 { x: 1e12, y: 0.0 }),
+        ),
+        (
+            "100,000 agents",
+            "observations[2].agents: expected at most 512 agents per frame, got 100000",
+            Box::new(move |r| r.observations[2].agents = vec![agent.clone(); 100_000]),
+        ),
+        (
+            "an agent of no size",
+            "observations[0].agents[1].width: expected a size > 0",
+            Box::new(|r| r.observations[0].agents[1].width = 0.0),
+        ),
+        (
+            "fewer observations than ego states",
+            "observations: expected one observation per ego_history entry (4), got 3",
+            Box::new(|r| {
+                r.observations.pop();
+            }),
+        ),
+        (
+            "rasters and observations",
+            "bev_history: expected no rasters when observations are sent",
+            Box::new(|r| r.bev_history = scenes()[0].bev_history.clone()),
+        ),
+        (
+            "an ego of no length",
+            "ego_size.length_m: expected a size > 0",
+            Box::new(|r| r.ego_size = Some(VehicleSize { length_m: 0.0, width_m: 2.0 })),
+        ),
+    ];
+    for (what, want, mutate) in cases {
+        let mut r = good.clone();
+        mutate(&mut r);
+        let e = c.plan(r).await.expect_err(what);
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{what}: {e:?}");
+        assert!(e.message().starts_with(want), "{what}: {:?} should start with {want:?}", e.message());
+        let ok = c.plan(good.clone()).await.unwrap_or_else(|e| panic!("after {what}: {e}")).into_inner();
+        assert!(ok.trajectory.is_some_and(|t| !t.points.is_empty()), "after {what}");
+    }
+}
