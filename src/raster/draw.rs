@@ -4,6 +4,10 @@
 //! same expressions, in the same order, as the Python ones.
 use crate::spec::RasterSpec;
 
+/// Pixels beyond a test's threshold that a bounding box still takes in (pixel units): room for
+/// the rounding of the box's own corners, far below any margin the tests resolve.
+const SLACK: f64 = 1e-6;
+
 /// One channel plane under construction: `true` where the pixel is drawn.
 pub struct Plane {
     pub h: usize,
@@ -76,8 +80,10 @@ impl Plane {
         };
         let p0 = [a[0] + t0 * d[0], a[1] + t0 * d[1]];
         let p1 = [a[0] + t1 * d[0], a[1] + t1 * d[1]];
-        let lo = [p0[0].min(p1[0]) - m, p0[1].min(p1[1]) - m];
-        let hi = [p0[0].max(p1[0]) + m, p0[1].max(p1[1]) + m];
+        // A pixel of the plane within thr of the segment is within thr of its clipped part.
+        let e = thr + SLACK;
+        let lo = [p0[0].min(p1[0]) - e, p0[1].min(p1[1]) - e];
+        let hi = [p0[0].max(p1[0]) + e, p0[1].max(p1[1]) + e];
         let (rows, cols) = self.span(lo, hi);
         let ll = (d[0] * d[0] + d[1] * d[1]).max(1e-12);
         let norm = ll.sqrt();
@@ -102,7 +108,8 @@ impl Plane {
 
     /// Pixels within `thr` of the point p (`_stamp_discs`).
     pub fn disc(&mut self, p: [f64; 2], thr: f64) {
-        let (rows, cols) = self.span([p[0] - thr - 1.0, p[1] - thr - 1.0], [p[0] + thr + 1.0, p[1] + thr + 1.0]);
+        let e = thr + SLACK;
+        let (rows, cols) = self.span([p[0] - e, p[1] - e], [p[0] + e, p[1] + e]);
         for r in rows {
             for c in cols.clone() {
                 if (r as f64 - p[0]).hypot(c as f64 - p[1]) <= thr {

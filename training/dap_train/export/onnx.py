@@ -19,6 +19,10 @@ from dap_train.model.vqvae import VQVAE, BevDecoderGraph, BevEncoderGraph
 
 SCHEMA_VERSION = 2
 OPSET = 18  # the BEV graphs; the planner graph is opset 24 (planner_graph.OPSET)
+# The ego box of the training data (m): highway-env's Vehicle.LENGTH and WIDTH, which every
+# episode's ego has (data/episode.py draws ego.LENGTH x ego.WIDTH and stores it in the shards).
+EGO_LENGTH_M = 5.0
+EGO_WIDTH_M = 2.0
 
 
 def _sha256(p: Path) -> str:
@@ -157,7 +161,9 @@ def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra
         "kv_capacity": planner.kv_capacity(),
         "raster": {"channels": list(r.channels), "height": r.height, "width": r.width,
                    "meters_per_pixel": r.meters_per_pixel, "ego_row": r.ego_row, "ego_col": r.ego_col,
-                   "orientation": r.orientation, "lane_centre_channel": "lane_centerline"},
+                   "orientation": r.orientation, "lane_centre_channel": "lane_centerline",
+                   # The ego box of the training data (the server's default PlanRequest.ego_size).
+                   "ego_length_m": EGO_LENGTH_M, "ego_width_m": EGO_WIDTH_M},
         "vocab": lay.vocab.to_manifest(),
         "actions": {"kappa_edges": a.kappa_edges(), "kappa_centers": a.kappa_centers(),
                     "accel_centers": a.accel_centers(), "accel_min": a.accel_min,
