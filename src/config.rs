@@ -105,6 +105,9 @@ pub struct Limits {
     /// PlanStream sessions open at once, over every connection; one more is refused with
     /// RESOURCE_EXHAUSTED.
     pub max_stream_sessions: usize,
+    /// PlanStream sessions one connection (the peer's ip:port) may hold open at once; one more
+    /// is refused with RESOURCE_EXHAUSTED.
+    pub max_stream_sessions_per_connection: usize,
     /// Seconds a PlanStream session may wait for its next tick; then it is closed with
     /// DEADLINE_EXCEEDED and its history freed.
     pub stream_idle_timeout_s: f64,
@@ -206,7 +209,13 @@ impl Default for SchedulerConfig {
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { max_num_samples: 16, max_message_bytes: 4 << 20, max_stream_sessions: 256, stream_idle_timeout_s: 60.0 }
+        Self {
+            max_num_samples: 16,
+            max_message_bytes: 4 << 20,
+            max_stream_sessions: 1024,
+            max_stream_sessions_per_connection: 64,
+            stream_idle_timeout_s: 60.0,
+        }
     }
 }
 
@@ -313,6 +322,10 @@ impl Config {
         let l = &self.limits;
         if !(1..=1_000_000).contains(&l.max_stream_sessions) {
             return Err(format!("limits.max_stream_sessions: expected 1..=1000000, got {}", l.max_stream_sessions));
+        }
+        let per = l.max_stream_sessions_per_connection;
+        if !(1..=1_000_000).contains(&per) {
+            return Err(format!("limits.max_stream_sessions_per_connection: expected 1..=1000000, got {per}"));
         }
         // Bounded above too: Duration::from_secs_f64 panics on a value that overflows it.
         let idle = l.stream_idle_timeout_s;
@@ -479,6 +492,9 @@ mod tests {
             c.limits.stream_idle_timeout_s = bad;
             assert!(c.validate().unwrap_err().starts_with("limits.stream_idle_timeout_s"), "{bad}");
         }
+        let mut c = Config::default();
+        c.limits.max_stream_sessions_per_connection = 0;
+        assert!(c.validate().unwrap_err().starts_with("limits.max_stream_sessions_per_connection"));
         let mut c = Config::default();
         c.transport.http2_keepalive_timeout_s = 1e300;
         assert!(c.validate().unwrap_err().starts_with("transport.http2_keepalive_timeout_s"));

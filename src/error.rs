@@ -26,6 +26,10 @@ pub enum PlanError {
     ModelNotFound(String),
     #[error("server overloaded: {0}")]
     Overloaded(String),
+    /// The request is well formed but cannot be planned in the server's present state (a
+    /// PlanStream session whose history does not yet cover the model's H frames).
+    #[error("failed precondition: {0}")]
+    FailedPrecondition(String),
     #[error("deadline exceeded {0}")]
     DeadlineExceeded(String),
     #[error("request cancelled")]

@@ -147,7 +147,7 @@ async fn run(cfg: Config) -> Result<(), String> {
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| format!("reflection: {e}"))?;
-    let sessions = Arc::new(tokio::sync::Semaphore::new(cfg.limits.max_stream_sessions));
+    let sessions = Arc::new(dap::service::session::Registry::new(&cfg.limits, metrics.open_sessions.clone()));
     let svc = PlannerService {
         model: model.clone(),
         scheduler,

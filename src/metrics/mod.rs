@@ -39,6 +39,7 @@ pub struct Metrics {
     pub queue_depth: IntGauge,
     pub queue_capacity: IntGauge,
     pub inflight: IntGauge,
+    pub open_sessions: IntGauge,
     pub requests: IntCounterVec,
     pub rejected: IntCounterVec,
     pub model_info: IntGaugeVec,
@@ -81,6 +82,7 @@ impl Metrics {
             queue_depth: IntGauge::new("dap_queue_depth", "Requests waiting in the queue")?,
             queue_capacity: IntGauge::new("dap_queue_capacity", "Queue size beyond which requests are rejected as overloaded")?,
             inflight: IntGauge::new("dap_inflight_requests", "Requests being handled (queued or planning)")?,
+            open_sessions: IntGauge::new("dap_open_sessions", "PlanStream sessions open (over every connection)")?,
             requests: IntCounterVec::new(
                 Opts::new("dap_requests_total", "Finished gRPC requests, by method and gRPC code"),
                 &["method", "code"],
@@ -114,6 +116,7 @@ impl Metrics {
         r.register(Box::new(m.queue_depth.clone()))?;
         r.register(Box::new(m.queue_capacity.clone()))?;
         r.register(Box::new(m.inflight.clone()))?;
+        r.register(Box::new(m.open_sessions.clone()))?;
         r.register(Box::new(m.requests.clone()))?;
         r.register(Box::new(m.rejected.clone()))?;
         r.register(Box::new(m.model_info.clone()))?;

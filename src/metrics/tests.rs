@@ -106,6 +106,7 @@ fn metrics_text_parses_and_follows_the_conventions() {
         ("dap_queue_depth", "gauge", &[]),
         ("dap_queue_capacity", "gauge", &[]),
         ("dap_inflight_requests", "gauge", &[]),
+        ("dap_open_sessions", "gauge", &[]),
         ("dap_requests_total", "counter", &["method", "code"]),
         ("dap_rejected_total", "counter", &["reason"]),
         ("dap_model_info", "gauge", &["name", "version", "precision"]),

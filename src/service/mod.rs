@@ -31,9 +31,9 @@ pub struct PlannerService {
     pub scheduler: Scheduler,
     pub metrics: Arc<Metrics>,
     pub limits: Limits,
-    /// One permit per open PlanStream session (`limits.max_stream_sessions`); shared by every
-    /// model generation of a server, so a reload does not reset the count.
-    pub sessions: Arc<tokio::sync::Semaphore>,
+    /// The open PlanStream sessions, capped per server and per connection; shared by every
+    /// model generation of a server, so a reload does not reset the counts.
+    pub sessions: Arc<session::Registry>,
 }
 
 /// Parses a `grpc-timeout` header value ("<digits><unit>", unit one of H M S m u n).
@@ -52,6 +52,16 @@ pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     })
+}
+
+/// When a request's own `deadline_ms` (from its arrival at `start`; 0: none) or the call's
+/// deadline, whichever is first, passes.
+pub fn deadline(start: Instant, deadline_ms: u32, call: Option<Instant>) -> Option<Instant> {
+    let own = (deadline_ms > 0).then(|| start + Duration::from_millis(deadline_ms as u64));
+    match (own, call) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    }
 }
 
 fn point(t: f64, p: &KinematicPoint) -> TrajectoryPoint {
@@ -157,15 +167,64 @@ impl PlannerService {
         self.record(method, start, r).map(Response::new)
     }
 
-    /// One tick of a PlanStream session.
-    async fn stream_tick(&self, session: &mut session::Session, msg: PlanRequest) -> Result<PlanResponse, PlanError> {
+    /// A reply without a plan: a recorded tick, or (with `error`) a refused one.
+    fn bare_reply(&self, scene_id: String) -> PlanResponse {
+        let m = &self.model.manifest;
+        PlanResponse { scene_id, model: m.name.clone(), model_version: m.version.clone(), ..Default::default() }
+    }
+
+    /// Validates a request's input, then queues it unless its deadline has already passed
+    /// (the work is dropped before it is encoded); a DEADLINE_EXCEEDED names `deadline_ms`
+    /// when the request set one.
+    async fn run_plan(
+        &self,
+        req: &PlanRequest,
+        known_codes: Vec<Vec<i64>>,
+        deadline: Option<Instant>,
+    ) -> Result<(PlanOutput, f64), PlanError> {
+        let mut input = validate::validate(req, &self.model, &self.limits)?;
+        input.known_codes = known_codes;
+        let own = |e: PlanError| match e {
+            PlanError::DeadlineExceeded(m) if req.deadline_ms > 0 => {
+                PlanError::DeadlineExceeded(format!("{m} (deadline_ms = {} from arrival)", req.deadline_ms))
+            }
+            e => e,
+        };
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            return Err(own(PlanError::DeadlineExceeded("before the plan was queued".into())));
+        }
+        self.scheduler.submit(input, deadline).await.map_err(own)
+    }
+
+    /// One tick of a PlanStream session (docs/STREAMING.md). The tick's frame joins the history
+    /// only if the tick is answered: planned, recorded (`skip_plan`), or not yet covered.
+    async fn stream_tick(
+        &self,
+        session: &mut session::Session,
+        mut msg: PlanRequest,
+    ) -> Result<PlanResponse, PlanError> {
         let start = Instant::now();
-        let (req, known) = session.tick(msg)?;
-        let mut input = validate::validate(&req, &self.model, &self.limits)?;
-        input.known_codes = known;
-        let (out, queue_s) = self.scheduler.submit(input, None).await?;
-        session.store_codes(&out.history_codes);
-        self.response(&req, out, queue_s, start.elapsed().as_secs_f64())
+        let deadline = deadline(start, msg.deadline_ms, None);
+        let pending = session.accept(&mut msg, &self.model.manifest.raster)?;
+        if msg.skip_plan {
+            validate::scene_id(&msg.scene_id)?;
+            session.commit(pending);
+            return Ok(self.bare_reply(msg.scene_id));
+        }
+        let mut built = match session.build(&pending, &msg) {
+            Ok(b) => b,
+            Err(e @ PlanError::FailedPrecondition(_)) => {
+                // A valid frame that only leaves the history short: it is kept.
+                session.commit(pending);
+                return Err(e);
+            }
+            Err(e) => return Err(e),
+        };
+        let known = std::mem::take(&mut built.known);
+        let (out, queue_s) = self.run_plan(&built.request, known, deadline).await?;
+        session.commit(pending);
+        session.store_codes(&built, &out.history_codes);
+        self.response(&built.request, out, queue_s, start.elapsed().as_secs_f64())
     }
 }
 
@@ -193,13 +252,12 @@ impl Planner for PlannerService {
         &self,
         request: Request<tonic::Streaming<PlanRequest>>,
     ) -> Result<Response<Self::PlanStreamStream>, Status> {
-        let Ok(permit) = self.sessions.clone().try_acquire_owned() else {
-            self.metrics.rejected.with_label_values(&["overloaded"]).inc();
-            let cap = self.limits.max_stream_sessions;
-            let e = PlanError::Overloaded(format!(
-                "{cap} PlanStream sessions are open, the most this server holds (limits.max_stream_sessions)"
-            ));
-            return Err(self.refuse("PlanStream", Instant::now(), &e));
+        let permit = match self.sessions.open(request.remote_addr()) {
+            Ok(p) => p,
+            Err(e) => {
+                self.metrics.rejected.with_label_values(&["overloaded"]).inc();
+                return Err(self.refuse("PlanStream", Instant::now(), &e));
+            }
         };
         let mut inbound = request.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(2);
@@ -231,10 +289,21 @@ impl Planner for PlannerService {
                 let start = Instant::now();
                 let span =
                     tracing::info_span!("plan_stream_tick", scene_id = %validate::loggable_scene_id(&msg.scene_id));
+                let scene_id = validate::loggable_scene_id(&msg.scene_id).to_string();
                 let r = svc.stream_tick(&mut session, msg).instrument(span).await;
-                let r = svc.record("PlanStream", start, r);
-                let end = r.is_err();
-                if tx.send(r).await.is_err() || end {
+                // A refused tick is answered in band and the session goes on; only the
+                // transport (the client's stream, the idle timeout) ends it.
+                let reply = match r {
+                    Ok(resp) => {
+                        svc.count("PlanStream", start, tonic::Code::Ok);
+                        resp
+                    }
+                    Err(e) => {
+                        svc.refuse("PlanStream", start, &e);
+                        PlanResponse { error: Some(status::tick_error(&e)), ..svc.bare_reply(scene_id) }
+                    }
+                };
+                if tx.send(Ok(reply)).await.is_err() {
                     break;
                 }
             }
@@ -246,7 +315,7 @@ impl Planner for PlannerService {
         let start = Instant::now();
         // Decremented on drop, so a cancelled call (client gone) does not leak the gauge.
         let _inflight = InflightGuard::new(&self.metrics);
-        let deadline = request
+        let call_deadline = request
             .metadata()
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
@@ -257,10 +326,10 @@ impl Planner for PlannerService {
             .map(|d| start + d.saturating_sub((d / 5).min(Duration::from_millis(20))));
         let request_id = telemetry::request_id(request.metadata());
         let req = request.into_inner();
+        let deadline = deadline(start, req.deadline_ms, call_deadline);
         let span = telemetry::plan_span(validate::loggable_scene_id(&req.scene_id), &request_id);
         let r = async {
-            let input = validate::validate(&req, &self.model, &self.limits)?;
-            let (out, queue_s) = self.scheduler.submit(input, deadline).await?;
+            let (out, queue_s) = self.run_plan(&req, Vec::new(), deadline).await?;
             telemetry::record_batch(out.timing.batch_id);
             self.response(&req, out, queue_s, start.elapsed().as_secs_f64())
         }

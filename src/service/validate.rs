@@ -5,7 +5,8 @@ use crate::engine::fault::Fault;
 use crate::engine::sample::{ActionRule, SamplingParams};
 use crate::engine::{Model, PlanInput};
 use crate::error::PlanError;
-use crate::proto::{ActionDecode, DrivingCommand, PlanRequest};
+use crate::proto::{ActionDecode, BevRaster, DrivingCommand, EgoState, PlanRequest};
+use crate::spec::RasterSpec;
 
 /// Tolerance on history timestamps (s) and on the current pose being the frame origin.
 const T_TOL: f64 = 0.05;
@@ -60,6 +61,43 @@ pub fn loggable_scene_id(id: &str) -> &str {
     }
 }
 
+/// The checks of one ego state that hold in any frame (a unary request's ego frame or a
+/// session's own): a pose, finite numbers, a speed in 0..=MAX_SPEED. `field` names the state,
+/// e.g. `ego_history[2]`. Returns its pose.
+pub fn ego_state(field: &str, e: &EgoState) -> Result<[f64; 3], PlanError> {
+    let f = |name: &str| format!("{field}.{name}");
+    let p = e.pose.as_ref().ok_or_else(|| PlanError::invalid(f("pose"), "required"))?;
+    let pose = [finite(f("pose.x"), p.x)?, finite(f("pose.y"), p.y)?, finite(f("pose.yaw"), p.yaw)?];
+    finite(f("t"), e.t)?;
+    let speed = finite(f("speed"), e.speed)?;
+    if !(0.0..=MAX_SPEED).contains(&speed) {
+        return Err(PlanError::invalid(f("speed"), format!("expected 0..={MAX_SPEED} m/s, got {speed}")));
+    }
+    finite(f("acceleration"), e.acceleration)?;
+    Ok(pose)
+}
+
+/// One raster's shape and byte length against the model's raster spec; `field` names it.
+pub fn raster(field: &str, b: &BevRaster, r: &RasterSpec) -> Result<(), PlanError> {
+    let (c, hh, w) = (r.num_channels() as u64, r.height as u64, r.width as u64);
+    let frame = r.bytes();
+    // Compare the dimensions before any product of client-given numbers is formed.
+    if (b.channels as u64, b.height as u64, b.width as u64) != (c, hh, w) || b.data.len() != frame {
+        return Err(PlanError::invalid(
+            field,
+            format!(
+                "expected {c}x{hh}x{w} uint8 ({frame} bytes, channels {:?}), got {}x{}x{} with {} bytes",
+                r.channels,
+                b.channels,
+                b.height,
+                b.width,
+                b.data.len()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<PlanInput, PlanError> {
     scene_id(&req.scene_id)?;
     let m = &model.manifest;
@@ -81,26 +119,20 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
     let mut speed = 0.0;
     for (i, e) in req.ego_history.iter().enumerate() {
         let f = |name: &str| format!("ego_history[{i}].{name}");
-        let p = e.pose.as_ref().ok_or_else(|| PlanError::invalid(f("pose"), "required"))?;
-        let (x, y, yaw) = (finite(f("pose.x"), p.x)?, finite(f("pose.y"), p.y)?, finite(f("pose.yaw"), p.yaw)?);
+        let [x, y, yaw] = ego_state(&format!("ego_history[{i}]"), e)?;
         for (name, v) in [("pose.x", x), ("pose.y", y)] {
             if v.abs() > MAX_COORD {
                 return Err(PlanError::invalid(f(name), format!("expected |{name}| <= {MAX_COORD} m, got {v}")));
             }
         }
-        let t = finite(f("t"), e.t)?;
         let want_t = (i as f64 - (h - 1) as f64) * m.dt_s;
-        if (t - want_t).abs() > T_TOL {
+        if (e.t - want_t).abs() > T_TOL {
             return Err(PlanError::invalid(
                 f("t"),
-                format!("expected {want_t:.2} s (oldest first, {} s apart, the last at 0), got {t}", m.dt_s),
+                format!("expected {want_t:.2} s (oldest first, {} s apart, the last at 0), got {}", m.dt_s, e.t),
             ));
         }
-        speed = finite(f("speed"), e.speed)?;
-        if !(0.0..=MAX_SPEED).contains(&speed) {
-            return Err(PlanError::invalid(f("speed"), format!("expected 0..={MAX_SPEED} m/s, got {speed}")));
-        }
-        finite(f("acceleration"), e.acceleration)?;
+        speed = e.speed;
         poses.push([x, y, yaw]);
     }
     if let Some(last) = poses.last() {
@@ -119,24 +151,9 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
     if req.bev_history.len() != h {
         return Err(PlanError::invalid("bev_history", format!("expected {h} rasters, got {}", req.bev_history.len())));
     }
-    let (c, hh, w) = (r.num_channels() as u64, r.height as u64, r.width as u64);
-    let frame = r.bytes();
-    let mut bev = Vec::with_capacity(h * frame);
+    let mut bev = Vec::with_capacity(h * r.bytes());
     for (i, b) in req.bev_history.iter().enumerate() {
-        // Compare the dimensions before any product of client-given numbers is formed.
-        if (b.channels as u64, b.height as u64, b.width as u64) != (c, hh, w) || b.data.len() != frame {
-            return Err(PlanError::invalid(
-                format!("bev_history[{i}]"),
-                format!(
-                    "expected {c}x{hh}x{w} uint8 ({frame} bytes, channels {:?}), got {}x{}x{} with {} bytes",
-                    r.channels,
-                    b.channels,
-                    b.height,
-                    b.width,
-                    b.data.len()
-                ),
-            ));
-        }
+        raster(&format!("bev_history[{i}]"), b, r)?;
         bev.extend_from_slice(&b.data);
     }
 
