@@ -102,16 +102,28 @@ async fn stream_session_matches_unary_plans_and_encodes_one_frame_per_tick() {
 }
 
 #[tokio::test]
-async fn stream_refuses_a_partial_first_message() {
+async fn a_first_tick_alone_is_answered_in_band_until_the_history_is_covered() {
     let server = start(&model_dir(), &[]).await;
     let mut c = PlannerClient::new(server.channel().await);
-    let mut m = scene_request(&fixtures().scenes[0]);
-    m.ego_history.truncate(1);
-    m.bev_history.truncate(1);
-    let mut stream = c.plan_stream(tokio_stream::iter(vec![m])).await.expect("stream").into_inner();
-    let e = stream.message().await.expect_err("must refuse");
-    assert_eq!(e.code(), tonic::Code::InvalidArgument);
-    assert!(e.message().starts_with("ego_history"), "{}", e.message());
+    let full = scene_request(&fixtures().scenes[0]);
+    let mut one = full.clone();
+    one.ego_history.truncate(1);
+    one.bev_history.truncate(1);
+    let mut two = full.clone();
+    two.ego_history.truncate(2);
+    two.bev_history.truncate(2);
+    let mut stream = c.plan_stream(tokio_stream::iter(vec![one, two, full])).await.expect("stream").into_inner();
+    let r = stream.message().await.expect("tick").expect("a reply");
+    let e = r.error.expect("one frame does not cover the history");
+    assert_eq!(e.code, tonic::Code::FailedPrecondition as u32, "{e:?}");
+    assert!(e.message.contains("history not yet covered"), "{e:?}");
+    // Two frames are neither one nor a full history: refused in band, naming the field.
+    let r = stream.message().await.expect("tick").expect("a reply");
+    let e = r.error.expect("two frames refused");
+    assert_eq!((e.code, e.field.as_str()), (tonic::Code::InvalidArgument as u32, "ego_history"), "{e:?}");
+    // The session went on: a full history plans.
+    let r = stream.message().await.expect("tick").expect("a reply");
+    assert!(r.error.is_none() && r.trajectory.is_some(), "{:?}", r.error);
 }
 
 /// Opens a PlanStream whose ticks are sent through the returned sender.
