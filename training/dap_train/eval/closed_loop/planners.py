@@ -349,6 +349,10 @@ class DapServer(Planner):
                              decode_bev_forecast=self.decode_bev_forecast)
         self._q.put(req)
         resp = next(self._responses)
+        if resp.HasField("error"):
+            # A refused tick is answered in band (docs/STREAMING.md); the episode reports it.
+            e = resp.error
+            raise RuntimeError(f"PlanStream tick refused (gRPC code {e.code}): {e.message}")
         pts = resp.trajectory.points
         t = np.array([p.t for p in pts])
         xyyaw = np.array([[p.pose.x, p.pose.y, p.pose.yaw] for p in pts]).reshape(-1, 3)
