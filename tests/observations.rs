@@ -215,7 +215,7 @@ async fn bad_observations_are_refused_naming_the_field() {
         ),
         (
             "a huge coordinate",
-            "observations[3].lanes[0].left_line[1].x: expected a finite number with |value| <= 10000 m, got 1000000000000",
+            "observations[3].lanes[0].left_line[1].x: expected a finite number with |value| <= 1000000 m, got 1000000000000",
             Box::new(|r| r.observations[3].lanes[0].left_line[1] = Point2 { x: 1e12, y: 0.0 }),
         ),
         (

@@ -168,7 +168,10 @@ async fn two_thousand_idle_streams_from_one_client_are_capped_and_plan_keeps_ans
     let dir = TempDir::new("transport-streams");
     let s = common::start_configured(
         &dir,
-        &format!("[limits]\nmax_stream_sessions = {CAP}\nstream_idle_timeout_s = 120.0\n[transport]\nmax_concurrent_streams = 4096\n"),
+        &format!(
+            "[limits]\nmax_stream_sessions = {CAP}\nmax_stream_sessions_per_connection = {STREAMS}\n\
+             stream_idle_timeout_s = 120.0\n[transport]\nmax_concurrent_streams = 4096\n"
+        ),
     )
     .await;
     let pid = s.child.id();
@@ -181,7 +184,8 @@ async fn two_thousand_idle_streams_from_one_client_are_capped_and_plan_keeps_ans
     let base_p50 = base[2];
     let rss0 = rss_mib(pid);
 
-    // One client, one connection, 2,000 PlanStreams that never send a tick.
+    // One client, one connection, 2,000 PlanStreams that never send a tick (the per-connection
+    // cap, 64 by default, is lifted here so that the server-wide one is what refuses).
     let ch = s.channel().await;
     let mut held = Vec::new();
     let (mut ok, mut refused) = (0usize, 0usize);

@@ -132,7 +132,7 @@ async fn reload(
     cfg: &Config,
     finishing: &Finishing,
     metrics: &Arc<Metrics>,
-    sessions: &Arc<tokio::sync::Semaphore>,
+    sessions: &Arc<dap::service::session::Registry>,
 ) -> Result<PlannerService, (&'static str, String)> {
     let (c, f, m, s) = (cfg.clone(), finishing.clone(), metrics.clone(), sessions.clone());
     let svc = tokio::task::spawn_blocking(move || -> Result<PlannerService, String> {
@@ -187,7 +187,7 @@ async fn run(cfg: Config) -> Result<(), String> {
     };
     let reflection = reflect().build_v1().map_err(|e| format!("reflection: {e}"))?;
     let reflection_v1alpha = reflect().build_v1alpha().map_err(|e| format!("reflection v1alpha: {e}"))?;
-    let sessions = Arc::new(tokio::sync::Semaphore::new(cfg.limits.max_stream_sessions));
+    let sessions = Arc::new(dap::service::session::Registry::new(&cfg.limits, metrics.open_sessions.clone()));
     let svc = PlannerService {
         model: model.clone(),
         scheduler,

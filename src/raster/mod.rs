@@ -29,7 +29,7 @@ pub const MAX_LINE_POINTS: usize = 4096;
 /// Most points of one observation, all its lanes' polylines together.
 pub const MAX_FRAME_POINTS: usize = 65_536;
 /// Largest |x|, |y| of a point, an agent or the ego pose of a frame (m).
-pub const MAX_COORD: f64 = 10_000.0;
+pub const MAX_COORD: f64 = 1_000_000.0;
 /// Largest agent or ego length and width (m).
 pub const MAX_BOX_M: f64 = 100.0;
 /// Largest lane width (m).

@@ -115,7 +115,7 @@ fn errors_name_the_field() {
     assert!(e.starts_with("observations[0].lanes[0].width_m: expected a size > 0"), "{e}");
     let big = Agent { x: 1e12, length: 4.0, width: 2.0, ..Default::default() };
     let e = err(SceneObservation { agents: vec![big], lanes: vec![] });
-    assert!(e.starts_with("observations[0].agents[0].x: expected a finite number with |value| <= 10000 m"), "{e}");
+    assert!(e.starts_with("observations[0].agents[0].x: expected a finite number with |value| <= 1000000 m"), "{e}");
     let many = vec![Agent { length: 4.0, width: 2.0, ..Default::default() }; MAX_AGENTS + 1];
     let e = err(SceneObservation { agents: many, lanes: vec![] });
     assert_eq!(e, format!("observations[0].agents: expected at most {MAX_AGENTS} agents per frame, got 513"));

@@ -71,9 +71,11 @@ class PlannerServicer:
     def PlanStream(self, request_iterator, context):
         """A simulator session: one PlanRequest per tick in, one PlanResponse per tick out, in order.
 
-        The server keeps the history. The first message carries the full history (exactly H ego
-        states and H rasters, oldest first); every later message carries only the newest ego state
-        and raster (one of each), dt after the previous one, or again a full history to restart.
+        The server keeps the history. A message carries either the newest ego state and raster
+        (one of each), later than the previous one, or a full history (exactly H ego states and H
+        rasters, oldest first, dt apart), which restarts it. A session may start with a full
+        history, or from single ticks: until its frames cover (H-1)*dt its ticks are answered in
+        band with FAILED_PRECONDITION ("history not yet covered") and their frames kept.
         Within a stream, ego poses are in one fixed frame of the client's choice (e.g. the
         simulator's world or odometry frame), and `t` is the session clock; the server re-expresses
         the history in the ego frame of the newest state, exactly as a unary Plan expects. Each
