@@ -78,10 +78,20 @@ enum Cmd {
     /// plans against the ground truth (docs/SCORING.md): report.json, report.md, scenes.csv and
     /// predictions.jsonl in --out. Exits 1 when any scene or file failed (listed in the report).
     Score {
-        /// Server URL; repeat to balance over several (power of two choices, least pending). The
-        /// TLS and token options apply to every one.
+        /// Server URL; repeat to balance over several (power of two choices, least pending). A
+        /// host name stands for every address it resolves to (IPv4 and IPv6; e.g. each replica
+        /// behind a headless Kubernetes Service); TLS verifies the name, not the address. The TLS
+        /// and token options apply to every one.
         #[arg(long, required = true)]
         server: Vec<String>,
+        /// `/etc/hosts`-style file (lines `ADDRESS NAME...`, `#` comments) whose addresses stand
+        /// for a name before DNS is asked; read again at each re-resolution.
+        #[arg(long, env = "DAP_CLI_HOSTS_FILE", value_name = "FILE")]
+        hosts_file: Option<std::path::PathBuf>,
+        /// Resolve the server names again this often, in seconds, adding the new addresses and
+        /// removing the gone ones (0: resolve once, at the start).
+        #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
+        resolve_interval_s: f64,
         #[command(flatten)]
         conn: ConnectArgs,
         /// Scene shards (.dapscene); a path given twice is scored twice.
@@ -181,12 +191,14 @@ async fn run(cli: Cli) -> Result<bool, String> {
                 max_backoff: std::time::Duration::from_secs(1),
                 deadline: std::time::Duration::from_secs(30),
             };
-            let mut p = dap::client::score::balance::Planner::new(&[server], &conn, policy, 2)?;
+            let mut p = dap::client::score::balance::Planner::connect(&[server], &conn, policy, 2).await?;
             dap::client::render::render(&mut p, &s, &out).await?;
             println!("{}", out.display());
         }
         Cmd::Score {
             server,
+            hosts_file,
+            resolve_interval_s,
             scenes,
             concurrency,
             out,
@@ -201,8 +213,14 @@ async fn run(cli: Cli) -> Result<bool, String> {
             if !(deadline_s.is_finite() && deadline_s > 0.0) {
                 return Err(format!("--deadline-s: expected a positive number, got {deadline_s}"));
             }
+            if !(resolve_interval_s.is_finite() && resolve_interval_s >= 0.0) {
+                return Err(format!("--resolve-interval-s: expected 0 or a positive number, got {resolve_interval_s}"));
+            }
             let o = dap::client::score::Options {
                 servers: server,
+                hosts_file,
+                resolve_every: (resolve_interval_s > 0.0)
+                    .then(|| std::time::Duration::from_secs_f64(resolve_interval_s)),
                 conn,
                 scenes,
                 concurrency,

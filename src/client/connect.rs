@@ -3,6 +3,7 @@
 //! `ConnectArgs` is flattened into each of them; `Connector` reads the files once and builds
 //! every endpoint, channel and client with the same settings, and explains failures.
 use std::error::Error as StdError;
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -13,6 +14,7 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 use tonic::{Code, Request, Status};
 
+use crate::client::resolve::Target;
 use crate::proto::planner_client::PlannerClient;
 use crate::proto::GetModelInfoRequest;
 
@@ -198,11 +200,29 @@ impl Connector {
             _ => url.to_string(),
         };
         let e = Endpoint::from_shared(dial).map_err(|e| format!("{url}: not a server URL: {e}"))?;
+        Self::finish(url, e, tls.cloned())
+    }
+
+    fn finish(url: &str, e: Endpoint, tls: Option<ClientTlsConfig>) -> Result<Endpoint, String> {
         let e = e.connect_timeout(Duration::from_secs(5));
         match tls {
             None => Ok(e),
-            Some(t) => e.tls_config(t.clone()).map_err(|e| format!("{url}: TLS settings refused: {}", chain(&e))),
+            Some(t) => e.tls_config(t).map_err(|e| format!("{url}: TLS settings refused: {}", chain(&e))),
         }
+    }
+
+    /// The endpoint of `t` dialled at `addr` (one of its host's addresses): requests carry the
+    /// URL's `host:port` as their authority, and TLS verifies, and sends as SNI, the URL's host
+    /// name (or --tls-domain), not the address.
+    pub fn endpoint_at(&self, t: &Target, addr: SocketAddr) -> Result<Endpoint, String> {
+        let url = &t.url;
+        let tls = self.tls_for(url)?;
+        let scheme = if tls.is_some() { "https" } else { t.scheme.as_str() };
+        let e = Endpoint::from_shared(format!("{scheme}://{addr}")).map_err(|e| format!("{url}: {addr}: {e}"))?;
+        let origin =
+            format!("{scheme}://{}", t.authority).parse().map_err(|e| format!("{url}: not a server URL: {e}"))?;
+        let tls = tls.map(|c| if self.has_domain { c.clone() } else { c.clone().domain_name(t.host.clone()) });
+        Self::finish(url, e.origin(origin), tls)
     }
 
     /// A connected channel to `url`.
@@ -228,10 +248,14 @@ impl Connector {
     /// Connects to `url` and asks for the model's description (which needs the token), each
     /// within `timeout`.
     pub async fn probe(&self, url: &str, timeout: Duration) -> Probe {
-        let endpoint = match self.endpoint(url) {
-            Ok(e) => e,
-            Err(e) => return Probe::Refused(e),
-        };
+        match self.endpoint(url) {
+            Ok(e) => self.probe_endpoint(url, e, timeout).await,
+            Err(e) => Probe::Refused(e),
+        }
+    }
+
+    /// As `probe`, for a built endpoint; `url` names it in the messages.
+    pub async fn probe_endpoint(&self, url: &str, endpoint: Endpoint, timeout: Duration) -> Probe {
         let tls_failure = |e: &(dyn StdError + 'static)| self.tls.is_some() && is_tls_failure(e);
         let ch = match tokio::time::timeout(timeout, endpoint.connect()).await {
             Err(_) => return Probe::Down(format!("{url}: no connection in {timeout:?}")),

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod connect;
 pub mod render;
+pub mod resolve;
 pub mod score;
 
 use crate::proto::{ActionDecode, PlanRequest, SamplingOptions};

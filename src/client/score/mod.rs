@@ -6,16 +6,17 @@ pub mod geometry;
 pub mod metrics;
 pub mod report;
 
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use serde_json::json;
+use serde_json::{json, Value};
 use tokio::sync::{mpsc, Mutex};
 
 use crate::client::connect::{Connector, Probe};
+use crate::client::resolve::{Resolved, Resolver};
 use crate::proto::{ActionDecode, SamplingOptions};
 use crate::scene::{Scene, SceneReader};
 use balance::{Planner, RetryPolicy};
@@ -24,6 +25,10 @@ use report::{Report, Row};
 
 pub struct Options {
     pub servers: Vec<String>,
+    /// `/etc/hosts`-style names and addresses consulted before DNS, read at each resolution.
+    pub hosts_file: Option<PathBuf>,
+    /// How often the server names are resolved again (None: never).
+    pub resolve_every: Option<Duration>,
     /// TLS and the bearer token, for every server.
     pub conn: Connector,
     pub scenes: Vec<String>,
@@ -47,7 +52,7 @@ enum Item {
 
 /// What the workers hand the collector.
 enum Done {
-    Row { row: Row, pred: Vec<Pose> },
+    Row { row: Row, pred: Vec<Pose>, endpoint: Option<Arc<str>> },
     Failed { at: String, error: String },
 }
 
@@ -136,7 +141,8 @@ async fn work(
                         Ok(m) => {
                             let (scene_id, family, command) =
                                 (scene.scene_id.clone(), scene.family.clone(), scene.command);
-                            Done::Row { row: Row { key, scene_id, family, command, latency_s: a.latency_s, m }, pred }
+                            let row = Row { key, scene_id, family, command, latency_s: a.latency_s, m };
+                            Done::Row { row, pred, endpoint: a.endpoint }
                         }
                     }
                 }
@@ -181,16 +187,24 @@ pub fn peak_rss_kb() -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
-/// Asks every server for its model first, so that settings no server accepts (the TLS
-/// handshake, the token) fail at once rather than scene by scene: an error when a server refuses
-/// them or none answers; a warning for each server that is away while another answers.
-async fn check_servers(servers: &[String], conn: &Connector) -> Result<(), String> {
+/// Asks every address of every server for its model first, so that settings no server accepts
+/// (the TLS handshake, the token) fail at once rather than scene by scene: an error when a
+/// server refuses them or none answers; a warning for each server that is away while another
+/// answers.
+async fn check_servers(resolver: &Resolver, addrs: &[Resolved], conn: &Connector) -> Result<(), String> {
     let mut probes = tokio::task::JoinSet::new();
-    for url in servers {
-        let (url, conn) = (url.clone(), conn.clone());
-        probes.spawn(async move { conn.probe(&url, Duration::from_secs(5)).await });
-    }
     let (mut refused, mut down) = (Vec::new(), Vec::new());
+    for r in addrs {
+        let t = &resolver.targets[r.target];
+        let name = if t.ip.is_some() { t.url.clone() } else { format!("{} ({})", t.url, r.addr) };
+        match conn.endpoint_at(t, r.addr) {
+            Ok(e) => {
+                let conn = conn.clone();
+                probes.spawn(async move { conn.probe_endpoint(&name, e, Duration::from_secs(5)).await });
+            }
+            Err(e) => refused.push(format!("--server {e}")),
+        }
+    }
     while let Some(p) = probes.join_next().await {
         match p.map_err(|e| e.to_string())? {
             Probe::Ready => {}
@@ -198,7 +212,7 @@ async fn check_servers(servers: &[String], conn: &Connector) -> Result<(), Strin
             Probe::Refused(why) => refused.push(why),
         }
     }
-    if !refused.is_empty() || down.len() == servers.len() {
+    if !refused.is_empty() || down.len() == addrs.len() {
         return Err(refused.into_iter().chain(down).collect::<Vec<_>>().join("\n"));
     }
     for why in down {
@@ -207,9 +221,21 @@ async fn check_servers(servers: &[String], conn: &Connector) -> Result<(), Strin
     Ok(())
 }
 
+/// Plans served and failed attempts by endpoint, for report.json and stderr.
+fn endpoint_counts(served: &BTreeMap<String, u64>, failed: &BTreeMap<String, u64>) -> serde_json::Map<String, Value> {
+    let mut out = serde_json::Map::new();
+    for k in served.keys().chain(failed.keys()) {
+        let n = |m: &BTreeMap<String, u64>| m.get(k).copied().unwrap_or(0);
+        out.insert(k.clone(), json!({"plans": n(served), "failed_attempts": n(failed)}));
+    }
+    out
+}
+
 /// Scores every scene; Ok(true) when every scene was scored.
 pub async fn run(o: Options) -> Result<bool, String> {
-    check_servers(&o.servers, &o.conn).await?;
+    let resolver = Resolver::new(&o.servers, o.hosts_file.clone())?;
+    let initial = resolver.resolve().await?;
+    check_servers(&resolver, &initial, &o.conn).await?;
     std::fs::create_dir_all(&o.out).map_err(|e| io_err(&o.out, e))?;
     let (csv_path, pred_path) = (o.out.join("scenes.csv"), o.out.join("predictions.jsonl"));
     let mut report = Report { action_decode: o.action_decode.as_str_name().to_string(), ..Report::default() };
@@ -229,7 +255,7 @@ pub async fn run(o: Options) -> Result<bool, String> {
         deadline: o.deadline,
     };
     let workers = o.concurrency.max(1);
-    let mut planner = Planner::new(&o.servers, &o.conn, policy, workers * 2)?;
+    let mut planner = Planner::new(resolver, &initial, o.resolve_every, &o.conn, policy, workers * 2)?;
     let total = if o.progress { count(&o.scenes).saturating_sub(done.len() as u64) } else { 0 };
     let bar = if o.progress { indicatif::ProgressBar::new(total) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -246,9 +272,11 @@ pub async fn run(o: Options) -> Result<bool, String> {
     }
     drop(done_tx);
     let mut worst: Vec<(f64, String)> = Vec::new();
+    let mut served: BTreeMap<String, u64> = BTreeMap::new();
     while let Some(d) = done_rx.recv().await {
         match d {
-            Done::Row { row, pred } => {
+            Done::Row { row, pred, endpoint } => {
+                *served.entry(endpoint.as_deref().unwrap_or("?").to_string()).or_default() += 1;
                 writeln!(csv, "{}", row.csv()).map_err(|e| io_err(&csv_path, e))?;
                 let p = json!({"key": row.key, "scene_id": row.scene_id, "poses": pred});
                 writeln!(preds, "{p}").map_err(|e| io_err(&pred_path, e))?;
@@ -268,6 +296,7 @@ pub async fn run(o: Options) -> Result<bool, String> {
     if reader.join().is_err() {
         return Err("the scene reader panicked".into());
     }
+    report.endpoints = endpoint_counts(&served, &planner.failed_attempts());
     let j = report.json();
     let text = serde_json::to_string_pretty(&j).map_err(|e| e.to_string())?;
     let rj = o.out.join("report.json");
@@ -284,6 +313,15 @@ pub async fn run(o: Options) -> Result<bool, String> {
         o4["off_road_rate"],
         rj.display()
     );
+    let spread: Vec<String> = report
+        .endpoints
+        .iter()
+        .map(|(k, v)| match v["failed_attempts"].as_u64().unwrap_or(0) {
+            0 => format!("{k} {} plans", v["plans"]),
+            f => format!("{k} {} plans ({f} failed attempts)", v["plans"]),
+        })
+        .collect();
+    eprintln!("endpoints: {}", if spread.is_empty() { "none used".into() } else { spread.join(" · ") });
     if let Some(kb) = peak_rss_kb() {
         eprintln!("peak RSS (VmHWM): {kb} kB");
     }

@@ -164,6 +164,8 @@ pub struct Report {
     pub failures: Vec<Value>,
     /// The request's `sampling.action_decode` (ACTION_DECODE_MODEL_DEFAULT: the model's rule).
     pub action_decode: String,
+    /// Plans served and failed attempts of this run, by endpoint (`ip:port`).
+    pub endpoints: serde_json::Map<String, Value>,
 }
 
 pub fn command_name(c: i32) -> String {
@@ -210,6 +212,7 @@ impl Report {
             },
             "definitions": definitions(),
             "failures": self.failures,
+            "endpoints": self.endpoints,
             "scenes": self.keys,
         })
     }
@@ -258,6 +261,9 @@ impl Report {
         }
         let j = self.json();
         s += &format!("\nClient latency (ms): {}\n", j["latency_ms"]);
+        for (k, v) in &self.endpoints {
+            s += &format!("\n- endpoint {k}: {} plans, {} failed attempts", v["plans"], v["failed_attempts"]);
+        }
         for f in &self.failures {
             s += &format!("\n- FAILED {}: {}", f["where"].as_str().unwrap_or(""), f["error"].as_str().unwrap_or(""));
         }
