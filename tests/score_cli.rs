@@ -5,7 +5,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{model_dir, root, start, Server, TempDir};
+use common::pki::Pki;
+use common::{free_port, model_dir, root, start, wait_serving, Server, TempDir};
 
 fn shard() -> String {
     root().join("tests/fixtures/scenes/sample.dapscene").display().to_string()
@@ -22,10 +23,14 @@ fn plans_ok(s: &Server) -> f64 {
 }
 
 fn score_cmd(servers: &[&Server], scenes: &[String], concurrency: usize, out: &Path) -> Command {
+    score_urls(&servers.iter().map(|s| s.url()).collect::<Vec<_>>(), scenes, concurrency, out)
+}
+
+fn score_urls(urls: &[String], scenes: &[String], concurrency: usize, out: &Path) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_dap-cli"));
     c.arg("score");
-    for s in servers {
-        c.args(["--server", &s.url()]);
+    for u in urls {
+        c.args(["--server", u]);
     }
     c.arg("--scenes").args(scenes).args(["--concurrency", &concurrency.to_string(), "--quiet", "--out"]).arg(out);
     c.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::inherit());
@@ -157,4 +162,202 @@ async fn score_asks_for_the_action_rule_and_records_it() {
     }
     assert_eq!(runs[0], runs[1], "the model's rule is argmax");
     assert_ne!(runs[0], runs[2], "the expected rule plans differently on some scene");
+}
+
+// ---- One name, every replica behind it (a headless Service): servers on 127.0.0.2 and
+// 127.0.0.3 at one port (Linux routes all of 127.0.0.0/8 to loopback), the name mapped to
+// them by --hosts-file.
+
+/// The real server listening on `ip:port` (its /metrics on 127.0.0.1), not yet waited for.
+/// Every batch waits `delay_ms` for more requests, so that a run lasts long enough to change
+/// the set of servers midway.
+fn spawn_at(ip: &str, port: u16, delay_ms: u64, extra: &[&str]) -> Server {
+    let (addr, metrics_addr) = (format!("{ip}:{port}"), format!("127.0.0.1:{}", free_port()));
+    let child = Command::new(env!("CARGO_BIN_EXE_dap-server"))
+        .args(["--addr", &addr, "--metrics-addr", &metrics_addr, "--model-dir"])
+        .arg(model_dir())
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .env("DAP_SCHEDULER__MAX_QUEUE_DELAY_MS", delay_ms.to_string())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("spawn dap-server");
+    Server { child, addr, metrics_addr }
+}
+
+/// Plaintext servers on 127.0.0.2 and 127.0.0.3 at one port, SERVING.
+async fn replicas(delay_ms: u64) -> (u16, Server, Server) {
+    let port = free_port();
+    let a = wait_serving(spawn_at("127.0.0.2", port, delay_ms, &[])).await;
+    let b = wait_serving(spawn_at("127.0.0.3", port, delay_ms, &[])).await;
+    (port, a, b)
+}
+
+/// Writes the hosts file in one step (a rename), so that a re-resolution never reads half of it.
+fn write_hosts(path: &Path, name: &str, ips: &[&str]) {
+    let text: String = ips.iter().map(|ip| format!("{ip} {name}  # replica\n")).collect();
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, format!("# test replicas\n{text}")).expect("write hosts");
+    std::fs::rename(&tmp, path).expect("rename hosts");
+}
+
+/// `score` of `url` with `hosts` as the hosts file.
+fn score_name(url: &str, hosts: &Path, copies: usize, concurrency: usize, out: &Path) -> Command {
+    let mut c = score_urls(&[url.to_string()], &vec![shard(); copies], concurrency, out);
+    c.arg("--hosts-file").arg(hosts);
+    c
+}
+
+/// report.json's plan count of endpoint `addr`.
+fn served(r: &serde_json::Value, addr: &str) -> f64 {
+    r["endpoints"][addr]["plans"].as_f64().unwrap_or(0.0)
+}
+
+/// Waits (60 s at most) until `cond`, while `child` runs.
+async fn wait_for(child: &mut std::process::Child, what: &str, cond: impl Fn() -> bool) {
+    let t0 = Instant::now();
+    while !cond() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "{what}: not in 60 s");
+        assert!(child.try_wait().expect("wait").is_none(), "score ended before {what}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+/// Every key once in scenes.csv, and the set the run should have.
+fn assert_scored_once(out: &Path, copies: usize) {
+    let csv = std::fs::read_to_string(out.join("scenes.csv")).expect("scenes.csv");
+    let rows: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap_or("")).collect();
+    let unique: BTreeSet<String> = rows.iter().map(|k| k.to_string()).collect();
+    assert_eq!(rows.len(), unique.len(), "a scene was scored twice");
+    assert_eq!(unique, expected(&shard(), copies));
+    assert_eq!(keys(&report(out)), expected(&shard(), copies));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn score_spreads_over_every_address_of_a_name_and_survives_one_dying() {
+    let (port, a, mut b) = replicas(20).await;
+    let dir = TempDir::new("score-name");
+    let hosts = dir.path().join("hosts");
+    write_hosts(&hosts, "replicas.test", &["127.0.0.2", "127.0.0.3"]);
+    let url = format!("http://replicas.test:{port}");
+
+    // 1. Both replicas serve, and the report's per-endpoint counts are theirs.
+    let out = TempDir::new("score-name-out");
+    assert_eq!(score_name(&url, &hosts, 2, 4, out.path()).status().expect("run dap-cli").code(), Some(0));
+    let r = report(out.path());
+    assert_eq!(r["scored"], 16);
+    let (na, nb) = (plans_ok(&a), plans_ok(&b));
+    assert!(na > 0.0 && nb > 0.0, "every replica serves: {na} and {nb}");
+    assert_eq!((served(&r, &a.addr), served(&r, &b.addr)), (na, nb), "{}", r["endpoints"]);
+
+    // 2. One replica dies mid-run: every scene is scored once, by the other.
+    let copies = 6;
+    let out2 = TempDir::new("score-name-kill");
+    let mut child = score_name(&url, &hosts, copies, 2, out2.path()).spawn().expect("spawn");
+    let (a0, b0) = (plans_ok(&a), plans_ok(&b));
+    wait_for(&mut child, "both replicas serving", || plans_ok(&a) >= a0 + 2.0 && plans_ok(&b) >= b0 + 2.0).await;
+    b.child.kill().expect("kill replica b");
+    let _ = b.child.wait();
+    let st = child.wait().expect("wait dap-cli");
+    let r = report(out2.path());
+    assert_eq!(st.code(), Some(0), "failures: {}", r["failures"]);
+    assert_scored_once(out2.path(), copies);
+    assert_eq!(served(&r, &a.addr) + served(&r, &b.addr), 8.0 * copies as f64, "{}", r["endpoints"]);
+    assert!(served(&r, &b.addr) >= 1.0, "b served before it died: {}", r["endpoints"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn score_re_resolves_adding_and_removing_the_hosts_file_addresses() {
+    // 100 ms a batch, at most 2 in flight: 64 scenes last at least 3 s.
+    let (port, a, b) = replicas(100).await;
+    let dir = TempDir::new("score-resolve");
+    let hosts = dir.path().join("hosts");
+    write_hosts(&hosts, "replicas.test", &["127.0.0.2"]);
+    let (copies, out) = (8, TempDir::new("score-resolve-out"));
+    let mut c = score_name(&format!("http://replicas.test:{port}"), &hosts, copies, 2, out.path());
+    let mut child = c.args(["--resolve-interval-s", "0.2"]).spawn().expect("spawn");
+    wait_for(&mut child, "a serving", || plans_ok(&a) >= 3.0).await;
+    assert_eq!(plans_ok(&b), 0.0, "b is not listed yet");
+    write_hosts(&hosts, "replicas.test", &["127.0.0.2", "127.0.0.3"]);
+    wait_for(&mut child, "b added", || plans_ok(&b) >= 2.0).await;
+    write_hosts(&hosts, "replicas.test", &["127.0.0.3"]);
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let a_mark = plans_ok(&a);
+    assert!(child.try_wait().expect("wait").is_none(), "score ended before a was removed");
+    let st = child.wait().expect("wait dap-cli");
+    let r = report(out.path());
+    assert_eq!(st.code(), Some(0), "failures: {}", r["failures"]);
+    assert_scored_once(out.path(), copies);
+    assert_eq!(plans_ok(&a), a_mark, "nothing went to a once it left the hosts file");
+    assert!(plans_ok(&b) > 2.0, "b took over");
+    assert_eq!((served(&r, &a.addr), served(&r, &b.addr)), (plans_ok(&a), plans_ok(&b)), "{}", r["endpoints"]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn score_over_a_name_keeps_tls_sni_and_the_token_on_every_address() {
+    // The certificate names localhost and 127.0.0.1 only: 127.0.0.2 and 127.0.0.3 pass only if
+    // the client verifies (and sends as SNI) the URL's host name, not the address it dials.
+    let pki = Pki::new();
+    let config = pki.config(false, true).display().to_string();
+    let port = free_port();
+    let mut servers = Vec::new();
+    for ip in ["127.0.0.2", "127.0.0.3"] {
+        let mut s = spawn_at(ip, port, 2, &["--config", &config]);
+        let t0 = Instant::now();
+        loop {
+            assert!(s.child.try_wait().expect("wait").is_none(), "dap-server exited early");
+            if let Ok(ch) = pki.channel(&s.addr, false).await {
+                if matches!(common::pki::health(ch).await, Ok(1)) {
+                    break;
+                }
+            }
+            assert!(t0.elapsed() < Duration::from_secs(60), "no TLS server on {ip}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        servers.push(s);
+    }
+    let hosts = pki.path("hosts");
+    write_hosts(&hosts, "localhost", &["127.0.0.2", "127.0.0.3"]);
+    let out = TempDir::new("score-name-tls");
+    let mut c = score_name(&format!("https://localhost:{port}"), &hosts, 2, 4, out.path());
+    c.arg("--tls-ca").arg(pki.path("ca.pem")).arg("--token-file").arg(pki.path("token"));
+    let st = c.status().expect("run dap-cli");
+    let r = report(out.path());
+    assert_eq!(st.code(), Some(0), "failures: {}", r["failures"]);
+    assert_eq!(r["scored"], 16);
+    for s in &servers {
+        assert!(plans_ok(s) > 0.0, "{} served no plan", s.addr);
+    }
+}
+
+#[test]
+fn a_malformed_hosts_file_is_named_with_its_line() {
+    let dir = TempDir::new("score-bad-hosts");
+    let hosts = dir.path().join("hosts");
+    std::fs::write(&hosts, "# replicas\n127.0.0.2 replicas.test\nreplica-3 replicas.test\n").expect("write");
+    for via_env in [false, true] {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_dap-cli"));
+        c.args(["score", "--server", "http://replicas.test:1", "--scenes", &shard(), "--quiet", "--out"]);
+        c.arg(dir.path().join("out"));
+        if via_env {
+            c.env("DAP_CLI_HOSTS_FILE", &hosts);
+        } else {
+            c.arg("--hosts-file").arg(&hosts);
+        }
+        let o = c.stdin(Stdio::null()).output().expect("run dap-cli");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        let want = format!("{}: line 3", hosts.display());
+        assert!(err.contains(&want) && err.contains("replica-3") && err.contains("not an IP address"), "{err}");
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_dap-cli"))
+        .args(["score", "--server", "http://replicas.test:1", "--scenes", &shard(), "--resolve-interval-s=-1"])
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .output()
+        .expect("run dap-cli");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("--resolve-interval-s: expected 0 or a positive number, got -1"), "{err}");
 }
