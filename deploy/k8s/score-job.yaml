@@ -9,6 +9,12 @@
 # signed, take that CA's certificate instead (cert-manager's `ca.crt` key of the same Secret: set
 # the item's key to ca.crt). dap-cli dials dap-planner.<namespace>.svc, the name the certificate
 # must carry (docs/DEPLOYMENT.md).
+# The Service is headless, so that name resolves to every ready planner pod: `dap-cli score`
+# balances each pod's requests over all of them (power of two choices, least in flight), and
+# resolves the name again every 10 s (--resolve-interval-s), so a pod that starts during the Job
+# takes work and one that goes away is dropped; a scene whose call failed on a pod going away is
+# retried on another (docs/SCORING.md). TLS verifies the name, not the pod address, on each pod.
+# The per-pod counts are at the end of the log and in report.json `endpoints`.
 apiVersion: batch/v1
 kind: Job
 metadata:

@@ -2,7 +2,8 @@
 # Service, metrics-service.yaml.
 # Headless: gRPC keeps one HTTP/2 connection per client, which a ClusterIP would pin to one pod.
 # DNS returns every ready pod's address and clients balance across them (dns:/// resolvers with
-# round_robin, or a mesh). Being headless, it forwards nothing itself: clients reach the pods'
+# round_robin, or a mesh; `dap-cli score` resolves the name to every address itself and
+# re-resolves it periodically, see score-job.yaml). Being headless, it forwards nothing itself: clients reach the pods'
 # addresses, and networkpolicy.yaml decides which of them may connect to which port.
 apiVersion: v1
 kind: Service
