@@ -110,8 +110,9 @@ impl Resolver {
         self.targets.iter().any(|t| t.ip.is_none())
     }
 
-    /// Every address of every target, each once (the first target that lists it keeps it); the
-    /// hosts file, read afresh, before DNS.
+    /// Every address of every target, once per target (two targets may share one: the
+    /// balancer keeps one endpoint of it, the check before the run asks for each); the hosts
+    /// file, read afresh, before DNS.
     pub async fn resolve(&self) -> Result<Vec<Resolved>, String> {
         let hosts = match &self.hosts_file {
             Some(p) => Hosts::read(p)?,
@@ -131,7 +132,7 @@ impl Resolver {
                 return Err(format!("--server {}: {} resolves to no address", t.url, t.host));
             }
             for addr in addrs {
-                if !out.iter().any(|r| r.addr == addr) {
+                if !out.iter().any(|r| r.addr == addr && r.target == target) {
                     out.push(Resolved { addr, target });
                 }
             }
@@ -186,7 +187,7 @@ mod tests {
         let urls = ["http://localhost:9".to_string(), "http://127.0.0.2:9".to_string(), "http://[::1]:9".to_string()];
         let r = Resolver::new(&urls, Some(hosts.clone())).unwrap();
         let got: Vec<String> = r.resolve().await.unwrap().iter().map(|a| format!("{}@{}", a.addr, a.target)).collect();
-        assert_eq!(got, ["127.0.0.2:9@0", "127.0.0.3:9@0", "[::1]:9@2"]);
+        assert_eq!(got, ["127.0.0.2:9@0", "127.0.0.3:9@0", "127.0.0.2:9@1", "[::1]:9@2"]);
         std::fs::write(&hosts, "127.0.0.4 localhost\n").unwrap();
         let got: Vec<SocketAddr> = r.resolve().await.unwrap().iter().map(|a| a.addr).collect();
         assert_eq!(got[0], "127.0.0.4:9".parse().unwrap(), "read afresh");
