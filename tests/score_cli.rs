@@ -322,10 +322,9 @@ async fn score_over_a_name_keeps_tls_sni_and_the_token_on_every_address() {
     let out = TempDir::new("score-name-tls");
     let mut c = score_name(&format!("https://localhost:{port}"), &hosts, 2, 4, out.path());
     c.arg("--tls-ca").arg(pki.path("ca.pem")).arg("--token-file").arg(pki.path("token"));
-    let st = c.status().expect("run dap-cli");
+    assert_eq!(c.status().expect("run dap-cli").code(), Some(0), "the run's stderr is above");
     let r = report(out.path());
-    assert_eq!(st.code(), Some(0), "failures: {}", r["failures"]);
-    assert_eq!(r["scored"], 16);
+    assert_eq!((r["scored"].as_u64(), r["failed"].as_u64()), (Some(16), Some(0)), "{}", r["failures"]);
     for s in &servers {
         assert!(plans_ok(s) > 0.0, "{} served no plan", s.addr);
     }
