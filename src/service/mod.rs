@@ -6,6 +6,7 @@ pub mod status;
 pub mod tls;
 pub mod transport;
 pub mod validate;
+pub mod wire;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
