@@ -150,17 +150,6 @@ async fn connections_past_the_cap_are_closed_and_the_open_ones_served() {
     plan_ok(&s.url()).await;
 }
 
-/// VmRSS of `pid` in MiB.
-fn rss_mib(pid: u32) -> f64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map(|kb| kb / 1024.0)
-        .expect("VmRSS")
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_thousand_idle_streams_from_one_client_are_capped_and_plan_keeps_answering() {
     const STREAMS: usize = 2000;
@@ -182,7 +171,7 @@ async fn two_thousand_idle_streams_from_one_client_are_capped_and_plan_keeps_ans
     }
     base.sort_by(f64::total_cmp);
     let base_p50 = base[2];
-    let rss0 = rss_mib(pid);
+    let rss0 = common::proc_mib(pid, "VmRSS");
 
     // One client, one connection, 2,000 PlanStreams that never send a tick (the per-connection
     // cap, 64 by default, is lifted here so that the server-wide one is what refuses).
@@ -204,7 +193,7 @@ async fn two_thousand_idle_streams_from_one_client_are_capped_and_plan_keeps_ans
             }
         }
     }
-    let rss1 = rss_mib(pid);
+    let rss1 = common::proc_mib(pid, "VmRSS");
     let mut during = Vec::new();
     for _ in 0..5 {
         during.push(plan_ok(&s.url()).await);

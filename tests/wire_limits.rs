@@ -5,17 +5,6 @@ mod common;
 use dap::proto::planner_client::PlannerClient;
 use dap::proto::{EgoState, PlanRequest};
 
-/// VmHWM (peak resident set) of `pid`, MiB.
-fn peak_mib(pid: u32) -> f64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map(|kb| kb / 1024.0)
-        .expect("VmHWM")
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flood_of_empty_entries_is_refused_before_it_is_decoded() {
     let s = common::start(&common::model_dir(), &[]).await;
@@ -23,12 +12,12 @@ async fn a_flood_of_empty_entries_is_refused_before_it_is_decoded() {
     let mut c = PlannerClient::new(s.channel().await);
     let good = common::scene_request(&common::fixtures().scenes[0]);
     c.plan(good.clone()).await.expect("plan");
-    let before = peak_mib(pid);
+    let before = common::proc_mib(pid, "VmHWM");
     let flood = PlanRequest { ego_history: vec![EgoState::default(); 2_000_000], ..Default::default() };
     let e = c.plan(flood).await.expect_err("refused");
     assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     assert_eq!(e.message(), "ego_history: expected at most 256 entries, got 2000000");
-    let after = peak_mib(pid);
+    let after = common::proc_mib(pid, "VmHWM");
     println!("peak RSS {before:.1} -> {after:.1} MiB across a 4 MB message of 2,000,000 empty EgoStates");
     assert!(after - before < 48.0, "peak RSS grew by {:.1} MiB: the entries were built", after - before);
     c.plan(good).await.expect("the server still plans");

@@ -185,3 +185,14 @@ pub async fn wait_count(count: &std::sync::atomic::AtomicUsize, at_least: usize)
         tokio::time::sleep(Duration::from_millis(2)).await;
     }
 }
+
+/// A memory figure of `/proc/PID/status` (e.g. "VmRSS", "VmHWM"), in MiB.
+pub fn proc_mib(pid: u32, key: &str) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix(key).and_then(|v| v.strip_prefix(':')))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map(|kb| kb / 1024.0)
+        .unwrap_or_else(|| panic!("{key}: not in /proc/{pid}/status"))
+}
