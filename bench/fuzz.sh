@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 secs=${1:-60}
 shift || true
 targets=("$@")
-[ ${#targets[@]} -gt 0 ] || targets=(plan_request action_tokens post_tune scene_file)
+[ ${#targets[@]} -gt 0 ] || targets=(plan_request action_tokens post_tune scene_file stream_tick codec observations engine_input)
 out=bench/out-fuzz
 mkdir -p "$out"
 # Build every target once (address sanitizer, debug assertions on: overflow panics count).

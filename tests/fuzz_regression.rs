@@ -21,10 +21,13 @@ fn fuzz_regression_corpus_passes_every_target() {
         assert!(!files.is_empty(), "{}: no corpus files", dir.display());
         for f in &files {
             let bytes = std::fs::read(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-            if let Err(p) = catch_unwind(AssertUnwindSafe(|| entry(&bytes))) {
-                let msg =
-                    p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()));
-                failures.push(format!("{}: {}", f.display(), msg.unwrap_or_default()));
+            match catch_unwind(AssertUnwindSafe(|| entry(&bytes))) {
+                Ok(o) => eprintln!("OUT {}: {o:?}", f.display()),
+                Err(p) => {
+                    let msg =
+                        p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()));
+                    failures.push(format!("{}: {}", f.display(), msg.unwrap_or_default()));
+                }
             }
         }
         eprintln!("fuzz regression: {name}: {} inputs", files.len());

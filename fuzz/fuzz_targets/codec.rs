@@ -1,0 +1,7 @@
+//! Fuzz target: `harness::codec` (`fuzz/harness.rs`, where its invariants are documented).
+#![no_main]
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| {
+    harness::codec(data);
+});

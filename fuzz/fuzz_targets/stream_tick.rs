@@ -1,0 +1,7 @@
+//! Fuzz target: `harness::stream_tick` (`fuzz/harness.rs`, where its invariants are documented).
+#![no_main]
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| {
+    harness::stream_tick(data);
+});
