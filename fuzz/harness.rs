@@ -32,6 +32,29 @@ pub fn model() -> &'static Model {
     })
 }
 
+/// The committed seeds of a target (`fuzz/corpus-regression/<target>/`), sorted by name.
+pub fn corpus(target: &str) -> Vec<std::path::PathBuf> {
+    let here = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = [here.join("fuzz/corpus-regression"), here.join("corpus-regression")]
+        .into_iter()
+        .find(|d| d.is_dir())
+        .unwrap_or_else(|| here.join("fuzz/corpus-regression"))
+        .join(target);
+    let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file())
+        .collect();
+    files.sort();
+    assert!(!files.is_empty(), "{}: no corpus files", dir.display());
+    files
+}
+
+/// The message of a caught panic.
+pub fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default()
+}
+
 /// A valid request for the fixture model: a straight drive at 10 m/s over blank rasters.
 pub fn good_request() -> PlanRequest {
     use dap::proto::{BevRaster, EgoState, Pose2D};

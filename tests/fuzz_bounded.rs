@@ -2,7 +2,7 @@
 //! (`fuzz/harness.rs`) on a fixed number of inputs that a seeded PRNG (ChaCha8) makes from the
 //! committed seeds (`fuzz/corpus-regression/<target>/`) by byte flips, random bytes, truncations,
 //! insertions and splices of two seeds. Count-bounded (the same inputs every run), a few seconds
-//! per target in a release build. `DAP_FUZZ_ITERS` sets the count per target (default 3,000);
+//! per target in a release build. `DAP_FUZZ_ITERS` sets the count per target (default 5,000);
 //! `DAP_FUZZ_SEED` the PRNG seed. The long, coverage-guided runs are `bench/fuzz.sh`
 //! (libFuzzer, nightly).
 use std::collections::BTreeSet;
@@ -16,14 +16,8 @@ use rand_core::{RngCore, SeedableRng};
 mod harness;
 
 fn seeds(target: &str) -> Vec<Vec<u8>> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus-regression").join(target);
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_file())
-        .collect();
-    files.sort();
-    files.iter().map(|f| std::fs::read(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()))).collect()
+    let read = |f: &PathBuf| std::fs::read(f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+    harness::corpus(target).iter().map(read).collect()
 }
 
 fn below(rng: &mut ChaCha8Rng, n: usize) -> usize {
@@ -75,7 +69,7 @@ fn env_u64(name: &str, default: u64) -> u64 {
 
 #[test]
 fn bounded_fuzz_run_breaks_no_invariant() {
-    let iters = env_u64("DAP_FUZZ_ITERS", 3000);
+    let iters = env_u64("DAP_FUZZ_ITERS", 5000);
     let seed = env_u64("DAP_FUZZ_SEED", 0x0dab_f022);
     // Optional: write the first input that reaches each outcome not yet in the corpus here
     // (`<dir>/<target>/<n>`), to be named and committed as seeds.
@@ -105,11 +99,7 @@ fn bounded_fuzz_run_breaks_no_invariant() {
                     }
                 }
                 Err(p) => {
-                    let msg = p
-                        .downcast_ref::<String>()
-                        .cloned()
-                        .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-                        .unwrap_or_default();
+                    let msg = harness::panic_message(&*p);
                     let hex: String = input.iter().map(|b| format!("{b:02x}")).collect();
                     failures.push(format!("{name} input {i} ({hex}): {msg}"));
                 }
