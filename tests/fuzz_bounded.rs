@@ -2,7 +2,7 @@
 //! (`fuzz/harness.rs`) on a fixed number of inputs that a seeded PRNG (ChaCha8) makes from the
 //! committed seeds (`fuzz/corpus-regression/<target>/`) by byte flips, random bytes, truncations,
 //! insertions and splices of two seeds. Count-bounded (the same inputs every run), a few seconds
-//! per target in a release build. `DAP_FUZZ_ITERS` sets the count per target (default 5,000);
+//! per target in a release build. `DAP_FUZZ_ITERS` sets the count per target (default 20,000);
 //! `DAP_FUZZ_SEED` the PRNG seed. The long, coverage-guided runs are `bench/fuzz.sh`
 //! (libFuzzer, nightly).
 use std::collections::BTreeSet;
@@ -69,7 +69,7 @@ fn env_u64(name: &str, default: u64) -> u64 {
 
 #[test]
 fn bounded_fuzz_run_breaks_no_invariant() {
-    let iters = env_u64("DAP_FUZZ_ITERS", 5000);
+    let iters = env_u64("DAP_FUZZ_ITERS", 20_000);
     let seed = env_u64("DAP_FUZZ_SEED", 0x0dab_f022);
     // Optional: write the first input that reaches each outcome not yet in the corpus here
     // (`<dir>/<target>/<n>`), to be named and committed as seeds.
