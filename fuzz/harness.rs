@@ -641,8 +641,8 @@ pub fn stream_tick(data: &[u8]) -> Vec<String> {
 
 /// The gRPC request decoder (`dap::service::codec::DapCodec`) on arbitrary message bytes in one
 /// well-formed gRPC frame, through tonic's own `Streaming`: a PlanRequest, or INVALID_ARGUMENT
-/// (`request: ...`, the path prost reports), never a panic nor INTERNAL. Outcomes: `ok`, or
-/// `request` (refused).
+/// (`request: ...`, the path prost reports, or the field whose wire count is past its limit),
+/// never a panic nor INTERNAL. Outcomes: `ok`, `request` (refused by prost) or `wire_count`.
 pub fn codec(data: &[u8]) -> Vec<String> {
     use std::future::Future;
     use std::task::{Context, Poll, Waker};
@@ -663,8 +663,13 @@ pub fn codec(data: &[u8]) -> Vec<String> {
         Ok(None) => panic!("a frame decoded to no message"),
         Err(s) => {
             assert_eq!(s.code(), tonic::Code::InvalidArgument, "undecodable bytes must be INVALID_ARGUMENT: {s:?}");
-            assert!(s.message().starts_with("request: "), "the status must name the request: {s:?}");
-            vec!["request".into()]
+            if s.message().contains(": expected at most ") {
+                // Refused from the wire counts (dap::service::wire), before prost decoded it.
+                vec!["wire_count".into()]
+            } else {
+                assert!(s.message().starts_with("request: "), "the status must name the request: {s:?}");
+                vec!["request".into()]
+            }
         }
     }
 }

@@ -58,6 +58,7 @@ const EXPECTED: &[(&str, &str, &str)] = &[
     ("stream_tick", "validate-time", "validate: ego_history[0].t"),
     ("codec", "empty", "ok"),
     ("codec", "not-a-request", "request"),
+    ("codec", "too-many-ego-states", "wire_count"),
     ("observations", "agent-nan-yaw", "observations[0].agents[0].yaw"),
     ("observations", "drawn", "ok"),
     ("observations", "ego-size", "ego_size.length_m"),
