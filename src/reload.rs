@@ -1,18 +1,19 @@
 //! Hot model reload: the Planner served through a switchable generation (a model, its
 //! scheduler and lanes). A reload loads the model directory again and opens new lanes; new
-//! requests go to the new generation while requests already accepted, and open PlanStream
-//! sessions, finish on the one they started on. A generation's lanes stop (after serving what
-//! they hold) once no request refers to it any more.
+//! requests go to the new generation while requests already accepted finish on the one they
+//! started on; an open PlanStream session moves to the new generation at its next tick (its
+//! frames kept, its cached codes dropped). A generation's lanes stop (after serving what they
+//! hold) once no request or tick refers to it any more.
+//!
+//! The drain signal lives here too: [`Reloadable::drain`] ends every open PlanStream session
+//! with UNAVAILABLE once its current tick is answered (`service::DRAINING`).
 //!
 //! Before it switches, a reload checks the new model against the serving contract of the one
 //! serving ([`compatible`]: what clients build their requests from and read from the replies)
 //! and plans probe scenes on the new lanes ([`probe`]); a model that fails either is refused and
 //! the current one keeps serving.
-use std::pin::Pin;
 use std::sync::{Arc, RwLock};
-use std::task::{Context, Poll};
 
-use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
 use crate::config::Limits;
@@ -119,53 +120,61 @@ impl Drop for Generation {
     }
 }
 
-/// The Planner over the current generation; clones share it.
+impl AsRef<PlannerService> for Generation {
+    fn as_ref(&self) -> &PlannerService {
+        &self.0
+    }
+}
+
+/// The Planner over the current generation, and the drain signal of its streams; clones share
+/// both.
 #[derive(Clone)]
 pub struct Reloadable {
     current: Arc<RwLock<Arc<Generation>>>,
+    drain: Arc<tokio::sync::watch::Sender<bool>>,
 }
 
 impl Reloadable {
     pub fn new(svc: PlannerService) -> Self {
-        Self { current: Arc::new(RwLock::new(Arc::new(Generation(svc)))) }
+        let drain = Arc::new(tokio::sync::watch::channel(false).0);
+        Self { current: Arc::new(RwLock::new(Arc::new(Generation(svc)))), drain }
     }
 
     pub fn current(&self) -> Arc<Generation> {
         self.current.read().unwrap_or_else(|e| e.into_inner()).clone()
     }
 
-    /// Sends new requests to `svc`; the previous generation drains on its own.
+    /// Sends new requests, and the next tick of every open session, to `svc`; the previous
+    /// generation drains on its own.
     pub fn switch(&self, svc: PlannerService) {
         let new = Arc::new(Generation(svc));
         let old = std::mem::replace(&mut *self.current.write().unwrap_or_else(|e| e.into_inner()), new);
         drop(old);
     }
-}
 
-/// A reply stream that keeps its generation alive until the stream ends.
-pub struct Held<S> {
-    inner: S,
-    _generation: Arc<Generation>,
-}
+    /// Starts the drain of the streams: each open PlanStream session answers the tick it is
+    /// working on, then ends with UNAVAILABLE; so do sessions opened later.
+    pub fn drain(&self) {
+        self.drain.send_replace(true);
+    }
 
-impl<S: Stream + Unpin> Stream for Held<S> {
-    type Item = S::Item;
-    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
-        Pin::new(&mut self.inner).poll_next(cx)
+    /// Turns true when [`Self::drain`] is called (for other streams that must end then).
+    pub fn draining(&self) -> tokio::sync::watch::Receiver<bool> {
+        self.drain.subscribe()
     }
 }
 
 #[tonic::async_trait]
 impl Planner for Reloadable {
-    type PlanStreamStream = Held<<PlannerService as Planner>::PlanStreamStream>;
+    type PlanStreamStream = <PlannerService as Planner>::PlanStreamStream;
 
     async fn plan_stream(
         &self,
         request: Request<tonic::Streaming<PlanRequest>>,
     ) -> Result<Response<Self::PlanStreamStream>, Status> {
-        let g = self.current();
-        let r = g.0.plan_stream(request).await?;
-        Ok(r.map(|inner| Held { inner, _generation: g }))
+        let this = self.clone();
+        let current = Box::new(move || -> crate::service::Serving { this.current() });
+        self.current().0.open_stream(request, current, self.draining())
     }
 
     async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {

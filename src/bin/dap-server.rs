@@ -18,6 +18,9 @@ use dap::service::auth::BearerAuth;
 use dap::service::transport::{self, ConnectionLimits};
 use dap::service::PlannerService;
 use tonic::service::interceptor::InterceptedService;
+use tonic_health::pb::health_server::{Health, HealthServer};
+use tonic_health::pb::{HealthCheckRequest, HealthCheckResponse};
+use tonic_health::server::HealthService;
 
 #[derive(Parser, Debug)]
 #[command(name = "dap-server", version, about = "Serves the DAP planner over gRPC")]
@@ -122,6 +125,61 @@ async fn shutdown_signal() {
     let _ = ctrl_c.await;
 }
 
+/// grpc.health.v1.Health as tonic-health serves it, except that a Watch stream ends at the
+/// drain: it says NOT_SERVING (unless that was its last word), then ends with UNAVAILABLE
+/// (`DRAINING`), so that watchers do not hold the drain open. tonic-health's own Watch never
+/// ends.
+struct DrainingHealth {
+    inner: HealthService,
+    drain: tokio::sync::watch::Receiver<bool>,
+}
+
+#[tonic::async_trait]
+impl Health for DrainingHealth {
+    async fn check(
+        &self,
+        request: tonic::Request<HealthCheckRequest>,
+    ) -> Result<tonic::Response<HealthCheckResponse>, tonic::Status> {
+        self.inner.check(request).await
+    }
+
+    type WatchStream = tokio_stream::wrappers::ReceiverStream<Result<HealthCheckResponse, tonic::Status>>;
+
+    async fn watch(
+        &self,
+        request: tonic::Request<HealthCheckRequest>,
+    ) -> Result<tonic::Response<Self::WatchStream>, tonic::Status> {
+        use tokio_stream::StreamExt;
+        let mut inner = self.inner.watch(request).await?.into_inner();
+        let mut drain = self.drain.clone();
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
+        tokio::spawn(async move {
+            let not_serving = tonic_health::ServingStatus::NotServing as i32;
+            let mut last = None;
+            loop {
+                tokio::select! {
+                    biased;
+                    _ = dap::service::drained(&mut drain) => {
+                        if last != Some(not_serving) {
+                            let _ = tx.send(Ok(HealthCheckResponse { status: not_serving })).await;
+                        }
+                        let _ = tx.send(Err(tonic::Status::unavailable(dap::service::DRAINING))).await;
+                        break;
+                    }
+                    item = inner.next() => {
+                        let Some(item) = item else { break };
+                        last = item.as_ref().ok().map(|r| r.status);
+                        if tx.send(item).await.is_err() {
+                            break;
+                        }
+                    }
+                }
+            }
+        });
+        Ok(tonic::Response::new(tokio_stream::wrappers::ReceiverStream::new(rx)))
+    }
+}
+
 /// Seconds the probe plans of a reload may take, queue included.
 const PROBE_TIMEOUT: Duration = Duration::from_secs(60);
 
@@ -177,7 +235,7 @@ async fn run(cfg: Config) -> Result<(), String> {
         }
     });
 
-    let (reporter, health) = tonic_health::server::health_reporter();
+    let (reporter, _) = tonic_health::server::health_reporter();
     // Reflection in both versions: grpc.reflection.v1, and v1alpha for the clients that speak
     // only that (grpcio-reflection's Python client, several GUI tools).
     let reflect = || {
@@ -196,6 +254,10 @@ async fn run(cfg: Config) -> Result<(), String> {
         sessions: sessions.clone(),
     };
     let reloadable = Reloadable::new(svc);
+    let health = HealthServer::new(DrainingHealth {
+        inner: HealthService::from_health_reporter(reporter.clone()),
+        drain: reloadable.draining(),
+    });
     // SIGHUP: load cfg.model_dir again, check it against the serving contract, plan probe scenes
     // on its lanes, and only then switch new requests to it; accepted ones finish on the old
     // model. Whatever fails is logged and counted, and the current model kept.
@@ -280,12 +342,15 @@ async fn run(cfg: Config) -> Result<(), String> {
     tokio::pin!(server);
     // Drain: on SIGTERM the Planner reports NOT_SERVING, the listener closes and open connections
     // get GOAWAY (no new RPCs), and every accepted request, queued or decoding, runs to its reply;
+    // open PlanStream sessions answer the tick they are working on and end with UNAVAILABLE, and
+    // Health.Watch streams say NOT_SERVING and end (DRAINING), so that no stream holds the drain;
     // then the lanes stop. drain.timeout_s bounds the wait.
     tokio::select! {
         r = &mut server => r.map_err(|e| format!("server: {e}"))?,
         _ = shutdown_signal() => {
             tracing::info!(timeout_s = cfg.drain.timeout_s, "shutting down: draining accepted requests");
             reporter.set_not_serving::<PlannerServer<Reloadable>>().await;
+            reloadable.drain();
             let _ = stop.send(());
             match tokio::time::timeout(Duration::from_secs(cfg.drain.timeout_s), &mut server).await {
                 Ok(r) => {

@@ -37,6 +37,27 @@ pub struct PlannerService {
     pub sessions: Arc<session::Registry>,
 }
 
+impl AsRef<PlannerService> for PlannerService {
+    fn as_ref(&self) -> &PlannerService {
+        self
+    }
+}
+
+/// The service a PlanStream tick is planned by, kept alive while the tick runs (for a
+/// reloadable server, its model generation).
+pub type Serving = Arc<dyn AsRef<PlannerService> + Send + Sync>;
+
+/// The status message that ends open streams when the server drains (with UNAVAILABLE).
+pub const DRAINING: &str =
+    "the server is draining (shutting down): reconnect to another replica and open a new session";
+
+/// Resolves once `drain` says true; never when its sender is gone without saying so.
+pub async fn drained(drain: &mut tokio::sync::watch::Receiver<bool>) {
+    if drain.wait_for(|d| *d).await.is_err() {
+        std::future::pending::<()>().await;
+    }
+}
+
 /// Parses a `grpc-timeout` header value ("<digits><unit>", unit one of H M S m u n).
 pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
     if v.len() < 2 || v.len() > 9 {
@@ -197,6 +218,99 @@ impl PlannerService {
         self.scheduler.submit(input, deadline).await.map_err(own)
     }
 
+    /// Opens a PlanStream session (docs/STREAMING.md). Each tick is planned by the service
+    /// `current` gives at that tick, held only while the tick runs: after a reload the session's
+    /// next tick goes to the new model, its frames kept and their cached codes dropped (they
+    /// belong to the old encoder), and nothing of the stream keeps the old model loaded. Once
+    /// `drain` turns true the session finishes the tick it is working on (its reply is sent) and
+    /// ends with UNAVAILABLE [`DRAINING`]; a tick that arrives after that is not planned.
+    pub fn open_stream(
+        &self,
+        request: Request<tonic::Streaming<PlanRequest>>,
+        current: Box<dyn Fn() -> Serving + Send + Sync>,
+        mut drain: tokio::sync::watch::Receiver<bool>,
+    ) -> Result<Response<<Self as Planner>::PlanStreamStream>, Status> {
+        let permit = match self.sessions.open(request.remote_addr()) {
+            Ok(p) => p,
+            Err(e) => {
+                self.metrics.rejected.with_label_values(&["overloaded"]).inc();
+                return Err(self.refuse("PlanStream", Instant::now(), &e));
+            }
+        };
+        let mut inbound = request.into_inner();
+        let (tx, rx) = tokio::sync::mpsc::channel(2);
+        let m = &self.model.manifest;
+        let mut session = session::Session::new(m.history_steps, m.dt_s);
+        // The model whose codes the session caches (a Weak: it does not keep the model loaded).
+        let mut encoder = Arc::downgrade(&self.model);
+        let idle = Duration::from_secs_f64(self.limits.stream_idle_timeout_s);
+        tokio::spawn(async move {
+            // Held as long as the session: its history and codes count against the cap.
+            let _permit = permit;
+            // One tick at a time: replies stay in order and the session sees each tick once.
+            loop {
+                let next = tokio::select! {
+                    // `biased`: a drain wins over a tick that came with it.
+                    biased;
+                    _ = drained(&mut drain) => None,
+                    r = tokio::time::timeout(idle, inbound.message()) => Some(r),
+                };
+                let g = current();
+                let svc: &PlannerService = (*g).as_ref();
+                let msg = match next {
+                    None => {
+                        svc.count("PlanStream", Instant::now(), tonic::Code::Unavailable);
+                        let _ = tx.send(Err(Status::unavailable(DRAINING))).await;
+                        break;
+                    }
+                    Some(Ok(Ok(Some(msg)))) => msg,
+                    Some(Ok(Ok(None))) => break,
+                    Some(Ok(Err(e))) => {
+                        tracing::debug!(error = %e, "stream closed by the client");
+                        break;
+                    }
+                    Some(Err(_)) => {
+                        let e = PlanError::DeadlineExceeded(format!(
+                            "(no tick for {} s, limits.stream_idle_timeout_s): the session is closed, open a new one",
+                            idle.as_secs_f64()
+                        ));
+                        let _ = tx.send(Err(svc.refuse("PlanStream", Instant::now(), &e))).await;
+                        break;
+                    }
+                };
+                if encoder.as_ptr() != Arc::as_ptr(&svc.model) {
+                    // Moved to a reloaded model: the same serving contract (reload::compatible),
+                    // so the frames stay; the codes are the old encoder's.
+                    session.forget_codes();
+                    encoder = Arc::downgrade(&svc.model);
+                }
+                let start = Instant::now();
+                let span =
+                    tracing::info_span!("plan_stream_tick", scene_id = %validate::loggable_scene_id(&msg.scene_id));
+                let scene_id = validate::loggable_scene_id(&msg.scene_id).to_string();
+                let r = svc.stream_tick(&mut session, msg).instrument(span).await;
+                // A refused tick is answered in band and the session goes on; only the
+                // transport (the client's stream, the idle timeout) or a drain ends it.
+                let reply = match r {
+                    Ok(resp) => {
+                        svc.count("PlanStream", start, tonic::Code::Ok);
+                        resp
+                    }
+                    Err(e) => {
+                        svc.refuse("PlanStream", start, &e);
+                        PlanResponse { error: Some(status::tick_error(&e)), ..svc.bare_reply(scene_id) }
+                    }
+                };
+                // The generation is let go before the reply waits for the client.
+                drop(g);
+                if tx.send(Ok(reply)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
     /// One tick of a PlanStream session (docs/STREAMING.md). The tick's frame joins the history
     /// only if the tick is answered: planned, recorded (`skip_plan`), or not yet covered.
     async fn stream_tick(
@@ -253,63 +367,9 @@ impl Planner for PlannerService {
         &self,
         request: Request<tonic::Streaming<PlanRequest>>,
     ) -> Result<Response<Self::PlanStreamStream>, Status> {
-        let permit = match self.sessions.open(request.remote_addr()) {
-            Ok(p) => p,
-            Err(e) => {
-                self.metrics.rejected.with_label_values(&["overloaded"]).inc();
-                return Err(self.refuse("PlanStream", Instant::now(), &e));
-            }
-        };
-        let mut inbound = request.into_inner();
-        let (tx, rx) = tokio::sync::mpsc::channel(2);
-        let svc = self.clone();
-        let m = &self.model.manifest;
-        let mut session = session::Session::new(m.history_steps, m.dt_s);
-        let idle = Duration::from_secs_f64(self.limits.stream_idle_timeout_s);
-        tokio::spawn(async move {
-            // Held as long as the session: its history and codes count against the cap.
-            let _permit = permit;
-            // One tick at a time: replies stay in order and the session sees each tick once.
-            loop {
-                let msg = match tokio::time::timeout(idle, inbound.message()).await {
-                    Ok(Ok(Some(msg))) => msg,
-                    Ok(Ok(None)) => break,
-                    Ok(Err(e)) => {
-                        tracing::debug!(error = %e, "stream closed by the client");
-                        break;
-                    }
-                    Err(_) => {
-                        let e = PlanError::DeadlineExceeded(format!(
-                            "(no tick for {} s, limits.stream_idle_timeout_s): the session is closed, open a new one",
-                            idle.as_secs_f64()
-                        ));
-                        let _ = tx.send(Err(svc.refuse("PlanStream", Instant::now(), &e))).await;
-                        break;
-                    }
-                };
-                let start = Instant::now();
-                let span =
-                    tracing::info_span!("plan_stream_tick", scene_id = %validate::loggable_scene_id(&msg.scene_id));
-                let scene_id = validate::loggable_scene_id(&msg.scene_id).to_string();
-                let r = svc.stream_tick(&mut session, msg).instrument(span).await;
-                // A refused tick is answered in band and the session goes on; only the
-                // transport (the client's stream, the idle timeout) ends it.
-                let reply = match r {
-                    Ok(resp) => {
-                        svc.count("PlanStream", start, tonic::Code::Ok);
-                        resp
-                    }
-                    Err(e) => {
-                        svc.refuse("PlanStream", start, &e);
-                        PlanResponse { error: Some(status::tick_error(&e)), ..svc.bare_reply(scene_id) }
-                    }
-                };
-                if tx.send(Ok(reply)).await.is_err() {
-                    break;
-                }
-            }
-        });
-        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+        // Served by this service alone, and never drained (the sender is gone at once).
+        let svc: Serving = Arc::new(self.clone());
+        self.open_stream(request, Box::new(move || svc.clone()), tokio::sync::watch::channel(false).1)
     }
 
     async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {

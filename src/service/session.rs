@@ -231,6 +231,14 @@ impl Session {
         }
     }
 
+    /// Drops every frame's cached codes (after a move to another model's encoder); the frames
+    /// stay, and are encoded again when next used.
+    pub fn forget_codes(&mut self) {
+        for f in &mut self.frames {
+            f.codes.clear();
+        }
+    }
+
     /// Frames in the ring (for tests of the bounds).
     pub fn len(&self) -> usize {
         self.frames.len()
