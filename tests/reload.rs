@@ -1,12 +1,17 @@
 //! Hot model reload on SIGHUP: new requests go to the reloaded model, requests already accepted
-//! finish on the old one, none is lost; a model that fails to load, or that breaks the serving
-//! contract, leaves the current one serving.
+//! finish on the old one, none is lost; open PlanStream sessions move to the new model at their
+//! next tick, their history kept and their frames encoded again, and plan as a fresh session on
+//! the new model does; a model that fails to load, or that breaks the serving contract, leaves
+//! the current one serving.
 mod common;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use common::{fixtures, one_row_per_batch, scene_request, spawn_plans, wait_count, wait_serving, TempDir};
-use dap::proto::{planner_client::PlannerClient, GetModelInfoRequest};
+use dap::proto::{
+    planner_client::PlannerClient, BevRaster, EgoState, GetModelInfoRequest, PlanRequest, PlanResponse, Pose2D,
+};
+use tokio::sync::mpsc;
 
 fn set_version(dir: &std::path::Path, version: &str) {
     let p = dir.join("manifest.json");
@@ -19,15 +24,21 @@ async fn version(client: &mut PlannerClient<tonic::transport::Channel>) -> Strin
     client.get_model_info(GetModelInfoRequest::default()).await.unwrap().into_inner().version
 }
 
-#[tokio::test]
-async fn sighup_switches_models_without_losing_requests() {
-    let dir = TempDir::new("reload");
+/// A copy of the fixture model in `dir`, to be changed under the running server.
+fn model_copy(dir: &TempDir) -> std::path::PathBuf {
     let model = dir.path().join("model");
     std::fs::create_dir_all(&model).unwrap();
     for e in std::fs::read_dir(common::model_dir()).unwrap() {
         let e = e.unwrap();
         std::fs::copy(e.path(), model.join(e.file_name())).unwrap();
     }
+    model
+}
+
+#[tokio::test]
+async fn sighup_switches_models_without_losing_requests() {
+    let dir = TempDir::new("reload");
+    let model = model_copy(&dir);
     let (mut cmd, addr, metrics_addr) = common::server_command(&model, &[]);
     one_row_per_batch(&mut cmd);
     let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
@@ -103,4 +114,135 @@ async fn wait_reloads(metrics_addr: &str, outcome: &str, want: f64) {
         assert!(t0.elapsed() < Duration::from_secs(60), "no reload counted as {outcome}");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+}
+
+const H: usize = 4;
+const DT: f64 = 0.5;
+
+/// Tick k of a straight 10 m/s drive, one frame per model step (`first`: the full history of
+/// frames 0..H instead), over the fixture scenes' rasters in turn.
+fn drive_tick(k: usize, rs: &[BevRaster]) -> PlanRequest {
+    let frame = |j: usize| {
+        let t = j as f64 * DT;
+        (
+            EgoState { t, pose: Some(Pose2D { x: 10.0 * t, y: 0.0, yaw: 0.0 }), speed: 10.0, acceleration: 0.0 },
+            rs[j].clone(),
+        )
+    };
+    let js: Vec<usize> = if k == 0 { (0..H).collect() } else { vec![k + H - 1] };
+    let (ego_history, bev_history) = js.into_iter().map(frame).unzip();
+    PlanRequest { scene_id: "moved".into(), command: 2, ego_history, bev_history, ..Default::default() }
+}
+
+/// A session: ticks in through `tx`, replies out of `rx`.
+struct Session {
+    tx: mpsc::Sender<PlanRequest>,
+    rx: tonic::Streaming<PlanResponse>,
+}
+
+impl Session {
+    async fn open(ch: &tonic::transport::Channel) -> Self {
+        let (tx, rx) = mpsc::channel::<PlanRequest>(4);
+        let r = PlannerClient::new(ch.clone()).plan_stream(tokio_stream::wrappers::ReceiverStream::new(rx)).await;
+        Self { tx, rx: r.expect("open a session").into_inner() }
+    }
+
+    /// Tick k's planned reply.
+    async fn tick(&mut self, k: usize, rs: &[BevRaster]) -> PlanResponse {
+        self.tx.send(drive_tick(k, rs)).await.expect("send tick");
+        let r = self.rx.message().await.unwrap_or_else(|e| panic!("tick {k}: {e:?}")).expect("stream open");
+        assert!(r.error.is_none() && r.trajectory.is_some(), "tick {k}: {r:?}");
+        r
+    }
+}
+
+fn plan_of(r: &PlanResponse) -> (Vec<u32>, Vec<(f64, f64, f64)>) {
+    let t = r.trajectory.clone().unwrap_or_default();
+    (t.action_tokens, t.points.iter().filter_map(|p| p.pose.as_ref()).map(|q| (q.x, q.y, q.yaw)).collect())
+}
+
+fn encoded(r: &PlanResponse) -> u32 {
+    r.timing.as_ref().map_or(0, |t| t.frames_encoded)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sighup_under_load_moves_open_sessions_to_the_new_model() {
+    let dir = TempDir::new("reload-streams");
+    let model = model_copy(&dir);
+    let (mut cmd, addr, metrics_addr) = common::server_command(&model, &[]);
+    one_row_per_batch(&mut cmd);
+    let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
+    let server = wait_serving(common::Server { child, addr, metrics_addr }).await;
+    let fx = fixtures().scenes;
+    let rs: Vec<BevRaster> =
+        (0..H + 8).map(|j| scene_request(&fx[j % fx.len()]).bev_history[(j / fx.len()) % H].clone()).collect();
+
+    // Three connections, each with a session three ticks in on the old model.
+    const C: usize = 3;
+    const N: usize = 8;
+    const BEFORE: usize = 3;
+    const AFTER: usize = 4;
+    let mut conns = Vec::new();
+    for _ in 0..C {
+        let ch = server.channel().await;
+        let mut s = Session::open(&ch).await;
+        for k in 0..BEFORE {
+            let r = s.tick(k, &rs).await;
+            assert_eq!(r.model_version, "0.1.0", "tick {k} before the reload");
+            assert_eq!(encoded(&r), if k == 0 { H as u32 } else { 1 }, "tick {k}: the session's codes are reused");
+        }
+        conns.push((ch, s));
+    }
+    let old = version(&mut PlannerClient::new(conns[0].0.clone())).await;
+    assert_eq!(old, "0.1.0");
+    let unary: Vec<_> = conns.iter().map(|(ch, _)| spawn_plans(ch, N)).collect();
+    let done = || unary.iter().map(|(d, _)| d.load(Ordering::SeqCst)).sum::<usize>();
+    let t0 = Instant::now();
+    while done() < 2 {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no Plan reply in 60 s");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    set_version(&model, "reloaded");
+    assert_eq!(unsafe { libc::kill(server.child.id() as libc::pid_t, libc::SIGHUP) }, 0);
+    let mut info = PlannerClient::new(conns[0].0.clone());
+    while version(&mut info).await != "reloaded" {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the reloaded model never answered");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let pending_at_switch = C * N - done();
+
+    // Each session's next ticks: the new model, every frame encoded again by its encoder at the
+    // first of them, then one per tick; plans as a fresh session's on the new model.
+    let mut fresh = Session::open(&conns[0].0).await;
+    let mut want = Vec::new();
+    for k in 0..BEFORE + AFTER {
+        want.push(fresh.tick(k, &rs).await);
+    }
+    for (c, (_, s)) in conns.iter_mut().enumerate() {
+        for k in BEFORE..BEFORE + AFTER {
+            let r = s.tick(k, &rs).await;
+            assert_eq!(r.model_version, "reloaded", "session {c} tick {k}: served by the old model");
+            assert_eq!(encoded(&r), if k == BEFORE { H as u32 } else { 1 }, "session {c} tick {k}: frames encoded");
+            let (a, b) = (plan_of(&r), plan_of(&want[k]));
+            assert_eq!(a.0, b.0, "session {c} tick {k}: action tokens differ from a fresh session's");
+            assert_eq!(a.1.len(), b.1.len(), "session {c} tick {k}: points");
+            for (p, q) in a.1.iter().zip(&b.1) {
+                let close = (p.0 - q.0).abs() < 1e-9 && (p.1 - q.1).abs() < 1e-9 && (p.2 - q.2).abs() < 1e-9;
+                assert!(close, "session {c} tick {k}: poses differ from a fresh session's");
+            }
+        }
+    }
+    for (c, (_, tasks)) in unary.into_iter().enumerate() {
+        for (i, t) in tasks.into_iter().enumerate() {
+            let r = t.await.unwrap().unwrap_or_else(|e| panic!("connection {c} request {i} lost: {e:?}"));
+            assert!(r.into_inner().trajectory.is_some(), "connection {c} request {i}: no plan");
+        }
+    }
+    assert!(pending_at_switch > 0, "no Plan request was in flight at the switch: the test proves nothing");
+    assert_eq!(reloads(&server.metrics_addr, "ok"), 1.0);
+    eprintln!(
+        "reload under load: {C} connections, {pending_at_switch} of {} Plan requests pending at the switch, none lost; \
+         {C} sessions moved to the new model ({AFTER} ticks each equal to a fresh session's)",
+        C * N
+    );
 }
