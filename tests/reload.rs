@@ -35,14 +35,19 @@ fn model_copy(dir: &TempDir) -> std::path::PathBuf {
     model
 }
 
+/// The server on `model`, one row per batch (so that concurrent requests queue).
+async fn start_one_row(model: &std::path::Path) -> common::Server {
+    let (mut cmd, addr, metrics_addr) = common::server_command(model, &[]);
+    one_row_per_batch(&mut cmd);
+    let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
+    wait_serving(common::Server { child, addr, metrics_addr }).await
+}
+
 #[tokio::test]
 async fn sighup_switches_models_without_losing_requests() {
     let dir = TempDir::new("reload");
     let model = model_copy(&dir);
-    let (mut cmd, addr, metrics_addr) = common::server_command(&model, &[]);
-    one_row_per_batch(&mut cmd);
-    let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
-    let server = wait_serving(common::Server { child, addr, metrics_addr }).await;
+    let server = start_one_row(&model).await;
     let ch = server.channel().await;
     let mut info = PlannerClient::new(ch.clone());
     let before = version(&mut info).await;
@@ -169,10 +174,7 @@ fn encoded(r: &PlanResponse) -> u32 {
 async fn sighup_under_load_moves_open_sessions_to_the_new_model() {
     let dir = TempDir::new("reload-streams");
     let model = model_copy(&dir);
-    let (mut cmd, addr, metrics_addr) = common::server_command(&model, &[]);
-    one_row_per_batch(&mut cmd);
-    let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
-    let server = wait_serving(common::Server { child, addr, metrics_addr }).await;
+    let server = start_one_row(&model).await;
     let fx = fixtures().scenes;
     let rs: Vec<BevRaster> =
         (0..H + 8).map(|j| scene_request(&fx[j % fx.len()]).bev_history[(j / fx.len()) % H].clone()).collect();

@@ -259,8 +259,9 @@ async fn run(cfg: Config) -> Result<(), String> {
         drain: reloadable.draining(),
     });
     // SIGHUP: load cfg.model_dir again, check it against the serving contract, plan probe scenes
-    // on its lanes, and only then switch new requests to it; accepted ones finish on the old
-    // model. Whatever fails is logged and counted, and the current model kept.
+    // on its lanes, and only then switch new requests, and the next tick of each open session, to
+    // it; accepted ones finish on the old model. Whatever fails is logged and counted, and the
+    // current model kept.
     #[cfg(unix)]
     {
         let (planner, cfg, metrics) = (reloadable.clone(), cfg.clone(), metrics.clone());
