@@ -166,6 +166,12 @@ fn plan_of(r: &PlanResponse) -> (Vec<u32>, Vec<(f64, f64, f64)>) {
     (t.action_tokens, t.points.iter().filter_map(|p| p.pose.as_ref()).map(|q| (q.x, q.y, q.yaw)).collect())
 }
 
+/// The threads of process `pid` (Linux).
+fn threads(pid: u32) -> usize {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc/<pid>/status");
+    s.lines().find_map(|l| l.strip_prefix("Threads:")).and_then(|v| v.trim().parse().ok()).expect("Threads:")
+}
+
 fn encoded(r: &PlanResponse) -> u32 {
     r.timing.as_ref().map_or(0, |t| t.frames_encoded)
 }
@@ -197,6 +203,8 @@ async fn sighup_under_load_moves_open_sessions_to_the_new_model() {
     }
     let old = version(&mut PlannerClient::new(conns[0].0.clone())).await;
     assert_eq!(old, "0.1.0");
+    let pid = server.child.id();
+    let threads_before = threads(pid);
     let unary: Vec<_> = conns.iter().map(|(ch, _)| spawn_plans(ch, N)).collect();
     let done = || unary.iter().map(|(d, _)| d.load(Ordering::SeqCst)).sum::<usize>();
     let t0 = Instant::now();
@@ -242,9 +250,22 @@ async fn sighup_under_load_moves_open_sessions_to_the_new_model() {
     }
     assert!(pending_at_switch > 0, "no Plan request was in flight at the switch: the test proves nothing");
     assert_eq!(reloads(&server.metrics_addr, "ok"), 1.0);
+    // The old generation's lanes (threads) stop: the sessions, still open, do not hold it.
+    let t1 = Instant::now();
+    let mut now = threads(pid);
+    while now > threads_before {
+        assert!(
+            t1.elapsed() < Duration::from_secs(30),
+            "{now} threads 30 s after the switch, {threads_before} before it: the old model is still loaded"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        now = threads(pid);
+    }
     eprintln!(
         "reload under load: {C} connections, {pending_at_switch} of {} Plan requests pending at the switch, none lost; \
-         {C} sessions moved to the new model ({AFTER} ticks each equal to a fresh session's)",
-        C * N
+         {C} sessions moved to the new model ({AFTER} ticks each equal to a fresh session's); \
+         {threads_before} threads before the reload, {now} after {:.2} s",
+        C * N,
+        t1.elapsed().as_secs_f64()
     );
 }
