@@ -97,6 +97,9 @@ pub struct SchedulerConfig {
     /// batches needed and never gives it back (about 96 MiB more at idle, and the RSS stays
     /// high after a burst); the system allocator costs no measurable throughput here.
     pub cpu_mem_arena: bool,
+    /// Seconds one engine call (encode, a decode step, finish) may run before the lane watchdog
+    /// declares its lane hung, answers its requests UNAVAILABLE and replaces it.
+    pub call_timeout_s: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -214,6 +217,7 @@ impl Default for SchedulerConfig {
             intra_threads: 2,
             spinning: false,
             cpu_mem_arena: false,
+            call_timeout_s: 30.0,
         }
     }
 }
@@ -308,6 +312,10 @@ impl Config {
         }
         pos("scheduler.lanes", s.lanes)?;
         pos("scheduler.intra_threads", s.intra_threads)?;
+        let ct = s.call_timeout_s;
+        if !(ct.is_finite() && (0.1..=3600.0).contains(&ct)) {
+            return Err(format!("scheduler.call_timeout_s: expected seconds in [0.1, 3600], got {ct}"));
+        }
         if self.limits.max_num_samples == 0 {
             return Err("limits.max_num_samples: must be at least 1".into());
         }
@@ -494,6 +502,11 @@ mod tests {
         let mut c = Config::default();
         c.scheduler.max_batch_size = 0;
         assert!(c.validate().unwrap_err().starts_with("scheduler.max_batch_size"));
+        for bad in [0.0, 0.05, f64::NAN, 1e9] {
+            let mut c = Config::default();
+            c.scheduler.call_timeout_s = bad;
+            assert!(c.validate().unwrap_err().starts_with("scheduler.call_timeout_s: expected seconds"), "{bad}");
+        }
         let mut c = Config::default();
         c.addr = "nowhere".into();
         assert!(c.validate().unwrap_err().starts_with("addr"));

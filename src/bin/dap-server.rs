@@ -155,6 +155,34 @@ async fn reload(
     Ok(svc)
 }
 
+/// Keeps the Planner's health (and "") NOT_SERVING while no executor lane of the current model
+/// takes work (the lane watchdog replaces failed lanes), SERVING again once one does.
+async fn lane_health(planner: Reloadable, reporter: tonic_health::server::HealthReporter) {
+    let mut serving = true;
+    loop {
+        let mut ready = planner.current().0.scheduler.ready_lanes();
+        let up = *ready.borrow_and_update() > 0;
+        if up != serving {
+            serving = up;
+            if up {
+                tracing::info!("an executor lane is ready again: SERVING");
+                reporter.set_serving::<PlannerServer<Reloadable>>().await;
+                reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
+            } else {
+                tracing::error!("no executor lane is ready: NOT_SERVING");
+                reporter.set_not_serving::<PlannerServer<Reloadable>>().await;
+                reporter.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+            }
+        }
+        // Woken by a change, and now and then to follow a reload to its new lanes.
+        let (changed, _) = tokio::join!(
+            tokio::time::timeout(Duration::from_millis(500), ready.changed()),
+            tokio::time::sleep(Duration::from_millis(20))
+        );
+        drop(changed);
+    }
+}
+
 async fn run(cfg: Config) -> Result<(), String> {
     let model = Arc::new(Model::load_with(&cfg.model_dir, cfg.precision).map_err(|e| e.to_string())?);
     let m = &model.manifest;
@@ -237,6 +265,7 @@ async fn run(cfg: Config) -> Result<(), String> {
     let reflection_v1alpha = InterceptedService::new(reflection_v1alpha, auth.clone());
     reporter.set_serving::<PlannerServer<Reloadable>>().await;
     reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
+    let lane_health = tokio::spawn(lane_health(reloadable.clone(), reporter.clone()));
 
     let t = &cfg.transport;
     let secs = Duration::from_secs_f64;
@@ -285,6 +314,7 @@ async fn run(cfg: Config) -> Result<(), String> {
         r = &mut server => r.map_err(|e| format!("server: {e}"))?,
         _ = shutdown_signal() => {
             tracing::info!(timeout_s = cfg.drain.timeout_s, "shutting down: draining accepted requests");
+            lane_health.abort();
             reporter.set_not_serving::<PlannerServer<Reloadable>>().await;
             let _ = stop.send(());
             match tokio::time::timeout(Duration::from_secs(cfg.drain.timeout_s), &mut server).await {

@@ -15,13 +15,19 @@
 //! - `nan`: the call's output comes back corrupt (a NaN in the planner's logits or the decoder's
 //!   probabilities, a code outside the codebook from the encoder); the release path's output
 //!   guards must catch it;
-//! - `sleep-<ms>`: each call sleeps that long first.
+//! - `sleep-<ms>`: each call sleeps that long first (at most 60 s);
+//! - `hang` or `hang-<ms>`: each call blocks, as a hung ONNX Runtime call would: for
+//!   `<ms>` (at most 10 min; `hang` alone is 10 min), far past `scheduler.call_timeout_s`, so
+//!   the lane watchdog abandons the lane (src/scheduler/watchdog.rs);
+//! - `lane-exit`: the call succeeds, then its lane poisons the queue lock, so that the lane
+//!   thread ends once its batches are done, as after a panic under that lock
+//!   ([`take_lane_exit`]).
 //!
 //! The BEV decoder runs only for requests that need it (`num_samples` > 1, or `decode_bev`).
 #[cfg(feature = "fault-injection")]
-pub use injected::Fault;
+pub use injected::{take_lane_exit, Fault};
 #[cfg(not(feature = "fault-injection"))]
-pub use none::Fault;
+pub use none::{take_lane_exit, Fault};
 
 use super::error::EngineError;
 use super::graphs::Graph;
@@ -57,6 +63,11 @@ mod none {
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]
     pub enum Fault {}
 
+    /// No lane is ever asked to exit in this build.
+    pub fn take_lane_exit() -> bool {
+        false
+    }
+
     impl Fault {
         pub fn from_scene_id(_scene_id: &str) -> Option<Self> {
             None
@@ -78,6 +89,7 @@ mod none {
 
 #[cfg(feature = "fault-injection")]
 mod injected {
+    use std::sync::atomic::{AtomicBool, Ordering};
     use std::time::Duration;
 
     use super::{EngineError, Graph};
@@ -88,6 +100,23 @@ mod injected {
         Panic,
         Nan,
         Sleep(Duration),
+        Hang(Duration),
+        LaneExit,
+    }
+
+    /// The longest `hang`.
+    const MAX_HANG_MS: u64 = 600_000;
+
+    /// Set by a `lane-exit` call; the lane that made it takes it after the call.
+    static LANE_EXIT: AtomicBool = AtomicBool::new(false);
+
+    /// Whether a `lane-exit` fault struck since the last call (and clears it).
+    pub fn take_lane_exit() -> bool {
+        LANE_EXIT.swap(false, Ordering::Relaxed)
+    }
+
+    fn millis(s: &str, max: u64) -> Option<Duration> {
+        s.parse().ok().map(|ms: u64| Duration::from_millis(ms.min(max)))
     }
 
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -114,11 +143,12 @@ mod injected {
                 "ort-error" => Kind::OrtError,
                 "panic" => Kind::Panic,
                 "nan" => Kind::Nan,
-                _ => kind
-                    .strip_prefix("sleep-")?
-                    .parse()
-                    .ok()
-                    .map(|ms: u64| Kind::Sleep(Duration::from_millis(ms.min(60_000))))?,
+                "hang" => Kind::Hang(Duration::from_millis(MAX_HANG_MS)),
+                "lane-exit" => Kind::LaneExit,
+                _ => match kind.strip_prefix("hang-") {
+                    Some(ms) => Kind::Hang(millis(ms, MAX_HANG_MS)?),
+                    None => Kind::Sleep(millis(kind.strip_prefix("sleep-")?, 60_000)?),
+                },
             };
             Some(Self { graph, kind })
         }
@@ -132,8 +162,12 @@ mod injected {
             match self.kind {
                 Kind::OrtError => Err(EngineError::runtime(self.graph, "injected ONNX Runtime error")),
                 Kind::Panic => panic!("injected panic in the {} call", self.graph),
-                Kind::Sleep(d) => {
+                Kind::Sleep(d) | Kind::Hang(d) => {
                     std::thread::sleep(d);
+                    Ok(())
+                }
+                Kind::LaneExit => {
+                    LANE_EXIT.store(true, Ordering::Relaxed);
                     Ok(())
                 }
                 Kind::Nan => Ok(()),
@@ -163,6 +197,13 @@ mod injected {
             assert_eq!(Fault::from_scene_id("fault:planner:panic"), f(Graph::Planner, Kind::Panic));
             assert_eq!(Fault::from_scene_id("fault:other:panic"), None);
             assert_eq!(Fault::from_scene_id("fault:sleep-x"), None);
+            assert_eq!(
+                Fault::from_scene_id("fault:hang-1500"),
+                f(Graph::Planner, Kind::Hang(Duration::from_millis(1500)))
+            );
+            assert_eq!(Fault::from_scene_id("fault:hang"), f(Graph::Planner, Kind::Hang(Duration::from_secs(600))));
+            assert_eq!(Fault::from_scene_id("fault:hang-x"), None);
+            assert_eq!(Fault::from_scene_id("fault:lane-exit"), f(Graph::Planner, Kind::LaneExit));
             assert_eq!(Fault::from_scene_id("scene-1"), None);
         }
     }

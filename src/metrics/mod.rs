@@ -33,6 +33,9 @@ pub const REJECT_REASONS: [&str; 4] = ["overloaded", "deadline", "cancelled", "i
 pub const REFUSE_REASONS: [&str; 3] = ["limit", "handshake_timeout", "tls"];
 /// The `outcome` label values of `dap_model_reloads_total`.
 pub const RELOAD_OUTCOMES: [&str; 4] = ["ok", "load_failed", "incompatible", "probe_failed"];
+/// The `reason` label values of `dap_lane_restarts_total`: the lane thread ended while the
+/// scheduler was open, or one engine call ran past `scheduler.call_timeout_s`.
+pub const LANE_RESTART_REASONS: [&str; 2] = ["exited", "hung"];
 
 pub struct Metrics {
     pub registry: Registry,
@@ -55,6 +58,9 @@ pub struct Metrics {
     pub open_connections: IntGauge,
     pub connections_refused: IntCounterVec,
     pub reloads: IntCounterVec,
+    pub lane_restarts: IntCounterVec,
+    pub lanes_ready: IntGauge,
+    pub lanes_abandoned: IntGauge,
 }
 
 fn hist(name: &str, help: &str, buckets: &[f64]) -> HistogramOpts {
@@ -129,6 +135,18 @@ impl Metrics {
                 ),
                 &["outcome"],
             )?,
+            lane_restarts: IntCounterVec::new(
+                Opts::new(
+                    "dap_lane_restarts_total",
+                    "Executor lanes the watchdog replaced, by reason: exited, hung",
+                ),
+                &["reason"],
+            )?,
+            lanes_ready: IntGauge::new("dap_lanes_ready", "Executor lanes running and taking work")?,
+            lanes_abandoned: IntGauge::new(
+                "dap_lanes_abandoned",
+                "Hung executor lanes replaced whose thread has not returned yet",
+            )?,
         };
         let r = &m.registry;
         r.register(Box::new(m.request_duration.clone()))?;
@@ -150,6 +168,9 @@ impl Metrics {
         r.register(Box::new(m.open_connections.clone()))?;
         r.register(Box::new(m.connections_refused.clone()))?;
         r.register(Box::new(m.reloads.clone()))?;
+        r.register(Box::new(m.lane_restarts.clone()))?;
+        r.register(Box::new(m.lanes_ready.clone()))?;
+        r.register(Box::new(m.lanes_abandoned.clone()))?;
         // Counters that exist from the start read 0, not "no data", so rates and ratios over
         // them are defined before the first rejection.
         for reason in REJECT_REASONS {
@@ -160,6 +181,9 @@ impl Metrics {
         }
         for outcome in RELOAD_OUTCOMES {
             let _ = m.reloads.with_label_values(&[outcome]);
+        }
+        for reason in LANE_RESTART_REASONS {
+            let _ = m.lane_restarts.with_label_values(&[reason]);
         }
         let _ = m.requests.with_label_values(&["Plan", "OK"]);
         Ok(m)

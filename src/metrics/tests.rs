@@ -117,6 +117,9 @@ fn metrics_text_parses_and_follows_the_conventions() {
         ("dap_open_connections", "gauge", &[]),
         ("dap_connections_refused_total", "counter", &["reason"]),
         ("dap_model_reloads_total", "counter", &["outcome"]),
+        ("dap_lane_restarts_total", "counter", &["reason"]),
+        ("dap_lanes_ready", "gauge", &[]),
+        ("dap_lanes_abandoned", "gauge", &[]),
     ];
     for (name, ty, labels) in want {
         assert_eq!(types.get(name).map(String::as_str), Some(ty), "{name}: missing or of the wrong type");

@@ -9,19 +9,26 @@
 //! `max_inflight_rows`), and they join the very next call; in `wave` mode it admits only when
 //! idle. Requests whose deadline passed or whose caller went away are dropped from the queue
 //! and from the pool, freeing their rows.
+//!
+//! A watchdog thread (`watchdog`) replaces a lane whose thread ended or whose engine call hung
+//! past `scheduler.call_timeout_s`; `Scheduler::ready_lanes` tells how many lanes take work.
 mod queue;
+mod watchdog;
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;
 use std::time::Instant;
 
+use tokio::sync::watch;
+
 use crate::config::{BatchingMode, SchedulerConfig};
 use crate::engine::graphs::SessionOptions;
-use crate::engine::{CandidateConfig, EngineError, Executor, InFlight, Model, PlanInput, PlanOutput};
+use crate::engine::{fault, CandidateConfig, EngineError, Executor, InFlight, Model, PlanInput, PlanOutput};
 use crate::error::{ModelError, PlanError};
 use crate::metrics::Metrics;
 use crate::post_tune::PostTuneConfig;
 use queue::{Job, Shared};
+use watchdog::{Opener, Slot, Watched};
 
 /// What a lane hands back: the plan and the seconds it waited in the queue.
 pub type PlanReply = Result<(PlanOutput, f64), PlanError>;
@@ -39,30 +46,52 @@ pub struct Finishing {
 }
 
 impl Scheduler {
-    /// Opens one executor (its own sessions) per lane and starts the lane threads.
+    /// Opens one executor (its own sessions) per lane and starts the lane threads and their
+    /// watchdog.
     pub fn start(
         model: Arc<Model>,
-        env: &ort::environment::Environment,
+        env: &'static ort::environment::Environment,
         cfg: SchedulerConfig,
         finishing: Finishing,
         metrics: Arc<Metrics>,
     ) -> Result<Self, ModelError> {
-        let opt = SessionOptions::from(&cfg);
+        let opener = Opener { model: model.clone(), env, opt: SessionOptions::from(&cfg), finishing };
         let mut executors = Vec::with_capacity(cfg.lanes);
         for _ in 0..cfg.lanes {
-            let mut ex = Executor::open(&model, env, &opt)?;
+            let mut ex = Executor::open(&model, env, &opener.opt)?;
             ex.graphs.observer = Some(metrics.clone());
             executors.push(ex);
         }
         let shared = Arc::new(Shared::new(cfg, metrics));
+        let cannot = |e: std::io::Error| ModelError::file(&model.dir, format!("cannot start executor lane: {e}"));
+        let mut lanes = Vec::with_capacity(executors.len());
         for (i, ex) in executors.into_iter().enumerate() {
-            let (sh, m, f) = (shared.clone(), model.clone(), finishing.clone());
-            std::thread::Builder::new()
-                .name(format!("dap-lane-{i}"))
-                .spawn(move || Lane { sh, model: m, ex, finishing: f, active: Vec::new() }.run())
-                .map_err(|e| ModelError::file(&model.dir, format!("cannot start executor lane: {e}")))?;
+            let slot = Arc::new(Slot::new(i));
+            let t = spawn_lane(shared.clone(), model.clone(), ex, opener.finishing.clone(), slot.clone());
+            lanes.push(Watched::new(
+                slot,
+                t.map_err(|e| {
+                    shared.close();
+                    cannot(e)
+                })?,
+            ));
+            shared.metrics.lanes_ready.inc();
         }
+        shared.lanes_ready.send_replace(lanes.len());
+        let sh = shared.clone();
+        std::thread::Builder::new()
+            .name("dap-lane-watchdog".into())
+            .spawn(move || watchdog::run(sh, opener, lanes))
+            .map_err(|e| {
+                shared.close();
+                cannot(e)
+            })?;
         Ok(Self { shared })
+    }
+
+    /// How many lanes take work now, and every change of it (the watchdog publishes it).
+    pub fn ready_lanes(&self) -> watch::Receiver<usize> {
+        self.shared.lanes_ready.subscribe()
     }
 
     /// Queues one scene and waits for its plan.
@@ -85,6 +114,19 @@ impl Scheduler {
     }
 }
 
+/// Starts a lane thread over `ex`.
+fn spawn_lane(
+    sh: Arc<Shared>,
+    model: Arc<Model>,
+    ex: Executor,
+    finishing: Finishing,
+    slot: Arc<Slot>,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name(format!("dap-lane-{}", slot.index))
+        .spawn(move || Lane { sh, model, ex, finishing, active: Vec::new(), slot }.run())
+}
+
 /// A batch decoding in the lane's pool and the callers of its scenes (None once a caller is
 /// gone).
 struct Running {
@@ -100,6 +142,7 @@ struct Lane {
     ex: Executor,
     finishing: Finishing,
     active: Vec<Running>,
+    slot: Arc<Slot>,
 }
 
 /// The message of a caught panic.
@@ -126,10 +169,13 @@ fn contain<T>(what: &str, f: impl FnOnce() -> Result<T, EngineError>) -> Result<
 impl Lane {
     /// Serves until the queue is closed and drained. A panic outside the contained engine
     /// calls fails the batches in flight and restarts the loop; the queued requests stay queued.
+    /// An abandoned lane (hung past `scheduler.call_timeout_s`) leaves as soon as its call
+    /// returns.
     fn run(mut self) {
         loop {
             match catch_unwind(AssertUnwindSafe(|| self.serve())) {
                 Ok(()) => return,
+                Err(_) if self.slot.is_abandoned() => return,
                 Err(p) => {
                     let e = PlanError::Internal(format!("executor lane panicked: {}", panic_message(&*p)));
                     tracing::error!(error = %e, "executor lane restarted");
@@ -144,6 +190,9 @@ impl Lane {
 
     fn serve(&mut self) {
         loop {
+            if self.slot.is_abandoned() {
+                return;
+            }
             let in_flight = self.ex.rows_in_flight();
             let cfg = &self.sh.cfg;
             let may_admit = match cfg.batching {
@@ -164,6 +213,10 @@ impl Lane {
             }
             self.prune();
             self.step();
+            if fault::take_lane_exit() {
+                #[cfg(feature = "fault-injection")]
+                self.sh.poison();
+            }
         }
     }
 
@@ -174,8 +227,13 @@ impl Lane {
         }
         let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
         let batch_id = self.sh.next_batch_id();
+        self.slot.hold(&jobs);
         let (ex, model) = (&mut self.ex, &self.model);
-        match contain("engine (encode)", || ex.prepare(model, batch_id, inputs)) {
+        let prepared = self.slot.busy(|| contain("engine (encode)", || ex.prepare(model, batch_id, inputs)));
+        if self.slot.is_abandoned() {
+            return;
+        }
+        match prepared {
             Ok(mut batch) => {
                 self.sh.metrics.batch_size.observe(batch.rows as f64);
                 self.ex.admit(batch_id, &mut batch);
@@ -206,7 +264,11 @@ impl Lane {
     /// One planner call for every row in the pool; the batches it finished reply and leave.
     fn step(&mut self) {
         let (ex, model) = (&mut self.ex, &self.model);
-        let res = match catch_unwind(AssertUnwindSafe(|| ex.step(model))) {
+        let res = self.slot.busy(|| catch_unwind(AssertUnwindSafe(|| ex.step(model))));
+        if self.slot.is_abandoned() {
+            return;
+        }
+        let res = match res {
             Ok(r) => r,
             Err(p) => {
                 // The pool's state is unknown after a panic: every batch in it fails.
@@ -249,7 +311,13 @@ impl Lane {
         let started = r.admitted;
         let (batch_id, jobs) = (r.batch_id, r.jobs);
         let (ex, model, f) = (&mut self.ex, &self.model, &self.finishing);
-        match contain("engine (finish)", || ex.finish(model, batch_id, r.batch, &f.post_tune, &f.candidates)) {
+        let finished = self
+            .slot
+            .busy(|| contain("engine (finish)", || ex.finish(model, batch_id, r.batch, &f.post_tune, &f.candidates)));
+        if self.slot.is_abandoned() {
+            return;
+        }
+        match finished {
             Ok(outs) => {
                 let per_row = ((self.model.layout.m + 1) * self.model.layout.t) as u64;
                 tracing::debug!(batch_id, scenes = jobs.len(), seconds = started.elapsed().as_secs_f64(), "batch done");

@@ -1,10 +1,10 @@
 //! The bounded request queue shared by the lanes.
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
-use tokio::sync::oneshot;
+use tokio::sync::{oneshot, watch};
 
 use super::PlanReply;
 use crate::config::SchedulerConfig;
@@ -16,7 +16,38 @@ pub(super) struct Job {
     pub input: PlanInput,
     pub enqueued: Instant,
     pub deadline: Option<Instant>,
-    pub reply: oneshot::Sender<PlanReply>,
+    pub reply: Reply,
+}
+
+/// A job's reply channel, shared by its lane and the lane's watchdog slot: whichever answers
+/// first answers, so a hung lane's requests can be answered while its thread is stuck, and
+/// whatever that thread sends when (if) it returns goes nowhere.
+#[derive(Clone)]
+pub(super) struct Reply(Arc<Mutex<Option<oneshot::Sender<PlanReply>>>>);
+
+impl Reply {
+    fn new(tx: oneshot::Sender<PlanReply>) -> Self {
+        Self(Arc::new(Mutex::new(Some(tx))))
+    }
+
+    fn take(&self) -> Option<oneshot::Sender<PlanReply>> {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner).take()
+    }
+
+    /// Answers, unless it was answered already; true when a caller got it.
+    pub fn send(&self, r: PlanReply) -> bool {
+        self.take().is_some_and(|tx| tx.send(r).is_ok())
+    }
+
+    /// The caller went away (a reply already answered is not "gone": nobody is counted twice).
+    pub fn is_closed(&self) -> bool {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner).as_ref().is_some_and(|tx| tx.is_closed())
+    }
+
+    /// Not answered yet.
+    pub fn pending(&self) -> bool {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner).is_some()
+    }
 }
 
 impl Job {
@@ -39,6 +70,11 @@ pub(super) struct Shared {
     /// Lanes waiting in `next_batch`, i.e. with nothing in flight; the heap is trimmed only
     /// when every lane is, so that no lane's running batch meets the trim.
     idle_lanes: AtomicUsize,
+    /// Lanes running and taking work, published by the watchdog (src/scheduler/watchdog.rs).
+    pub lanes_ready: watch::Sender<usize>,
+    /// Set while no lane runs and none will be started (too many hung lanes abandoned): new
+    /// requests are refused UNAVAILABLE rather than queued for nobody.
+    pub no_lanes: AtomicBool,
     pub cfg: SchedulerConfig,
     pub metrics: Arc<Metrics>,
 }
@@ -75,6 +111,8 @@ impl Shared {
             batch_ids: AtomicU64::new(1),
             trim_pending: AtomicBool::new(false),
             idle_lanes: AtomicUsize::new(0),
+            lanes_ready: watch::channel(0).0,
+            no_lanes: AtomicBool::new(false),
             cfg,
             metrics,
         }
@@ -87,13 +125,23 @@ impl Shared {
     pub fn push(&self, input: PlanInput, deadline: Option<Instant>) -> Result<oneshot::Receiver<PlanReply>, PlanError> {
         let (tx, rx) = oneshot::channel();
         {
-            let mut q = self.queue.lock().map_err(|_| PlanError::Internal("scheduler lock poisoned".into()))?;
+            // Poisoned: a lane panicked under the lock and ended; the watchdog heals the lock and
+            // replaces the lane.
+            let mut q = self
+                .queue
+                .lock()
+                .map_err(|_| PlanError::Unavailable("an executor lane failed and is being restarted; retry".into()))?;
             if q.closed {
                 return Err(PlanError::Unavailable("server is shutting down".into()));
             }
+            if self.no_lanes.load(Ordering::Relaxed) {
+                return Err(PlanError::Unavailable(
+                    "no executor lane is running (hung lanes were abandoned and none can be started); retry later or on another server".into(),
+                ));
+            }
             // Admission weighs a request by its rows (num_samples), which is what a lane and its
             // memory pay for, as well as counting requests.
-            let job = Job { input, enqueued: Instant::now(), deadline, reply: tx };
+            let job = Job { input, enqueued: Instant::now(), deadline, reply: Reply::new(tx) };
             let queued_rows: usize = q.jobs.iter().map(Job::rows).sum();
             let cfg = &self.cfg;
             if q.jobs.len() >= cfg.max_queue_size || queued_rows + job.rows() > cfg.max_queue_rows {
@@ -114,10 +162,36 @@ impl Shared {
     }
 
     pub fn close(&self) {
-        if let Ok(mut q) = self.queue.lock() {
-            q.closed = true;
-        }
+        self.queue.lock().unwrap_or_else(PoisonError::into_inner).closed = true;
         self.ready.notify_all();
+    }
+
+    pub fn is_closed(&self) -> bool {
+        self.queue.lock().unwrap_or_else(PoisonError::into_inner).closed
+    }
+
+    /// Clears a poisoned queue lock (a lane panicked while holding it): the queue itself is a
+    /// list and a flag, whole at every point where a panic can strike.
+    pub fn heal(&self) {
+        self.queue.clear_poison();
+    }
+
+    /// Answers every queued request with `e` (nothing will serve them).
+    pub fn fail_queued(&self, e: &PlanError) {
+        let jobs = std::mem::take(&mut self.queue.lock().unwrap_or_else(PoisonError::into_inner).jobs);
+        self.metrics.queue_depth.set(0);
+        for j in jobs {
+            let _ = j.reply.send(Err(e.clone()));
+        }
+    }
+
+    /// Poisons the queue lock, as a panic under it would (the `lane-exit` fault).
+    #[cfg(feature = "fault-injection")]
+    pub fn poison(&self) {
+        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            let _q = self.queue.lock();
+            panic!("injected panic under the queue lock");
+        }));
     }
 
     fn drop_dead(&self, jobs: &mut VecDeque<Job>) {
