@@ -341,6 +341,13 @@ async fn a_lane_that_keeps_exiting_is_restarted_with_backoff() {
     }
     // Served one per lane, the lanes 0.5 + 1 + 2 s apart at least.
     assert!(last >= Duration::from_millis(3300), "four lanes in {last:?}: no backoff");
+    // The fourth lane ends too (until then its poisoned lock answers UNAVAILABLE), and a fifth
+    // starts 4 s later.
+    let t1 = Instant::now();
+    while metric(&server, "dap_lane_restarts_total{reason=\"exited\"}") < 4.0 {
+        assert!(t1.elapsed() < Duration::from_secs(5), "the fourth lane did not end");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     wait_health(&server, 1, Duration::from_secs(10)).await;
     PlannerClient::new(ch).plan(g).await.expect("a plan on the lane started last");
     assert_eq!(metric(&server, "dap_lane_restarts_total{reason=\"exited\"}"), 4.0);

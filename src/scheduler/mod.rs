@@ -56,35 +56,27 @@ impl Scheduler {
         metrics: Arc<Metrics>,
     ) -> Result<Self, ModelError> {
         let opener = Opener { model: model.clone(), env, opt: SessionOptions::from(&cfg), finishing };
-        let mut executors = Vec::with_capacity(cfg.lanes);
-        for _ in 0..cfg.lanes {
-            let mut ex = Executor::open(&model, env, &opener.opt)?;
-            ex.graphs.observer = Some(metrics.clone());
-            executors.push(ex);
-        }
+        let lanes = cfg.lanes;
         let shared = Arc::new(Shared::new(cfg, metrics));
-        let cannot = |e: std::io::Error| ModelError::file(&model.dir, format!("cannot start executor lane: {e}"));
-        let mut lanes = Vec::with_capacity(executors.len());
-        for (i, ex) in executors.into_iter().enumerate() {
-            let slot = Arc::new(Slot::new(i));
-            let t = spawn_lane(shared.clone(), model.clone(), ex, opener.finishing.clone(), slot.clone());
-            lanes.push(Watched::new(
-                slot,
-                t.map_err(|e| {
-                    shared.close();
-                    cannot(e)
-                })?,
-            ));
-            shared.metrics.lanes_ready.inc();
+        // On a failure the lanes already started find the queue closed and leave.
+        let fail = |e: ModelError| {
+            shared.close();
+            e
+        };
+        let mut watched = Vec::with_capacity(lanes);
+        for i in 0..lanes {
+            let (slot, t) = opener.open(&shared, i).map_err(fail)?;
+            watched.push(Watched::new(slot, t));
         }
-        shared.lanes_ready.send_replace(lanes.len());
+        shared.metrics.lanes_ready.add(lanes as i64);
+        shared.lanes_ready.send_replace(lanes);
         let sh = shared.clone();
         std::thread::Builder::new()
             .name("dap-lane-watchdog".into())
-            .spawn(move || watchdog::run(sh, opener, lanes))
+            .spawn(move || watchdog::run(sh, opener, watched))
             .map_err(|e| {
-                shared.close();
-                cannot(e)
+                shared.metrics.lanes_ready.sub(lanes as i64);
+                fail(ModelError::file(&model.dir, format!("cannot start the lane watchdog: {e}")))
             })?;
         Ok(Self { shared })
     }
