@@ -177,7 +177,7 @@ async fn a_slow_call_does_not_break_the_deadlines_of_queued_requests() {
 async fn the_release_binary_ignores_fault_scene_ids() {
     let server = start(&model_dir(), &[]).await;
     let mut c = PlannerClient::new(server.channel().await);
-    for kind in ["ort-error", "panic", "nan", "sleep-5000"] {
+    for kind in ["ort-error", "panic", "nan", "sleep-5000", "hang", "lane-exit"] {
         let t0 = Instant::now();
         let r = c.plan(with_fault(&good(), kind)).await.unwrap_or_else(|e| panic!("{kind}: {e}"));
         assert_eq!(r.into_inner().scene_id, format!("fault:{kind}"));
