@@ -21,13 +21,13 @@
 //!   the lane watchdog abandons the lane (src/scheduler/watchdog.rs);
 //! - `lane-exit`: the call succeeds, then its lane poisons the queue lock, so that the lane
 //!   thread ends once its batches are done, as after a panic under that lock
-//!   ([`take_lane_exit`]).
+//!   ([`on_lane_exit`]).
 //!
 //! The BEV decoder runs only for requests that need it (`num_samples` > 1, or `decode_bev`).
 #[cfg(feature = "fault-injection")]
-pub use injected::{take_lane_exit, Fault};
+pub use injected::{on_lane_exit, Fault};
 #[cfg(not(feature = "fault-injection"))]
-pub use none::{take_lane_exit, Fault};
+pub use none::{on_lane_exit, Fault};
 
 use super::error::EngineError;
 use super::graphs::Graph;
@@ -63,10 +63,8 @@ mod none {
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]
     pub enum Fault {}
 
-    /// No lane is ever asked to exit in this build.
-    pub fn take_lane_exit() -> bool {
-        false
-    }
+    /// No lane is ever asked to exit in this build: `poison` is never called.
+    pub fn on_lane_exit(_poison: impl FnOnce()) {}
 
     impl Fault {
         pub fn from_scene_id(_scene_id: &str) -> Option<Self> {
@@ -110,9 +108,12 @@ mod injected {
     /// Set by a `lane-exit` call; the lane that made it takes it after the call.
     static LANE_EXIT: AtomicBool = AtomicBool::new(false);
 
-    /// Whether a `lane-exit` fault struck since the last call (and clears it).
-    pub fn take_lane_exit() -> bool {
-        LANE_EXIT.swap(false, Ordering::Relaxed)
+    /// Called by a lane after each step: if a `lane-exit` fault struck since, clears it and
+    /// calls `poison` (which poisons the queue lock).
+    pub fn on_lane_exit(poison: impl FnOnce()) {
+        if LANE_EXIT.swap(false, Ordering::Relaxed) {
+            poison();
+        }
     }
 
     fn millis(s: &str, max: u64) -> Option<Duration> {

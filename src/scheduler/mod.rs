@@ -205,10 +205,7 @@ impl Lane {
             }
             self.prune();
             self.step();
-            if fault::take_lane_exit() {
-                #[cfg(feature = "fault-injection")]
-                self.sh.poison();
-            }
+            fault::on_lane_exit(|| self.sh.poison());
         }
     }
 

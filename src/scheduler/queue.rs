@@ -185,8 +185,8 @@ impl Shared {
         }
     }
 
-    /// Poisons the queue lock, as a panic under it would (the `lane-exit` fault).
-    #[cfg(feature = "fault-injection")]
+    /// Poisons the queue lock, as a panic under it would: only the `lane-exit` fault calls it
+    /// (`engine::fault::on_lane_exit`, which never calls it without the fault feature).
     pub fn poison(&self) {
         let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             let _q = self.queue.lock();
