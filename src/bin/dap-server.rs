@@ -204,13 +204,48 @@ async fn reload(
     .map_err(|e| e.to_string())
     .and_then(|r| r)
     .map_err(|e| ("load_failed", e))?;
-    // Dropping `svc` on a refusal closes its lanes.
-    dap::reload::compatible(&current.current().0.model.manifest, &svc.model.manifest)
-        .map_err(|e| ("incompatible", e))?;
-    dap::reload::probe(&svc.model, &svc.scheduler, &cfg.limits, PROBE_TIMEOUT)
-        .await
-        .map_err(|e| ("probe_failed", e))?;
-    Ok(svc)
+    let checked = match dap::reload::compatible(&current.current().0.model.manifest, &svc.model.manifest) {
+        Err(e) => Err(("incompatible", e)),
+        Ok(()) => dap::reload::probe(&svc.model, &svc.scheduler, &cfg.limits, PROBE_TIMEOUT)
+            .await
+            .map_err(|e| ("probe_failed", e)),
+    };
+    match checked {
+        Ok(()) => Ok(svc),
+        Err(e) => {
+            // A refused model's lanes stop (they serve nothing but the probes).
+            svc.scheduler.close();
+            Err(e)
+        }
+    }
+}
+
+/// Keeps the Planner's health (and "") NOT_SERVING while no executor lane of the current model
+/// takes work (the lane watchdog replaces failed lanes), SERVING again once one does.
+async fn lane_health(planner: Reloadable, reporter: tonic_health::server::HealthReporter) {
+    let mut serving = true;
+    loop {
+        let mut ready = planner.current().0.scheduler.ready_lanes();
+        let up = *ready.borrow_and_update() > 0;
+        if up != serving {
+            serving = up;
+            if up {
+                tracing::info!("an executor lane is ready again: SERVING");
+                reporter.set_serving::<PlannerServer<Reloadable>>().await;
+                reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
+            } else {
+                tracing::error!("no executor lane is ready: NOT_SERVING");
+                reporter.set_not_serving::<PlannerServer<Reloadable>>().await;
+                reporter.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+            }
+        }
+        // Woken by a change, and now and then to follow a reload to its new lanes.
+        let (changed, _) = tokio::join!(
+            tokio::time::timeout(Duration::from_millis(500), ready.changed()),
+            tokio::time::sleep(Duration::from_millis(20))
+        );
+        drop(changed);
+    }
 }
 
 async fn run(cfg: Config) -> Result<(), String> {
@@ -300,6 +335,7 @@ async fn run(cfg: Config) -> Result<(), String> {
     let reflection_v1alpha = InterceptedService::new(reflection_v1alpha, auth.clone());
     reporter.set_serving::<PlannerServer<Reloadable>>().await;
     reporter.set_service_status("", tonic_health::ServingStatus::Serving).await;
+    let lane_health = tokio::spawn(lane_health(reloadable.clone(), reporter.clone()));
 
     let t = &cfg.transport;
     let secs = Duration::from_secs_f64;
@@ -350,6 +386,7 @@ async fn run(cfg: Config) -> Result<(), String> {
         r = &mut server => r.map_err(|e| format!("server: {e}"))?,
         _ = shutdown_signal() => {
             tracing::info!(timeout_s = cfg.drain.timeout_s, "shutting down: draining accepted requests");
+            lane_health.abort();
             reporter.set_not_serving::<PlannerServer<Reloadable>>().await;
             reloadable.drain();
             let _ = stop.send(());
