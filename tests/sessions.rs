@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use common::*;
 use dap::proto::planner_client::PlannerClient;
-use dap::proto::{Agent, BevRaster, EgoState, PlanRequest, PlanResponse, Pose2D, SamplingOptions, SceneObservation};
+use dap::proto::{Agent, BevRaster, PlanRequest, PlanResponse, Pose2D, SamplingOptions, SceneObservation};
 use tokio::sync::mpsc;
 
 const H: usize = 4;
@@ -20,18 +20,12 @@ const DT: f64 = 0.5;
 const SUB: usize = 5;
 const TICK: f64 = DT / SUB as f64;
 
-/// Frame k (t = k·TICK) of a drive along an arc, in an odometry frame that is not the ego frame.
+/// Frame k (t = k·TICK) of the drive (`common::odom_pose_at`).
 fn odom_pose(k: usize) -> Pose2D {
-    let (r, v) = (120.0, 12.0);
-    let th = v * k as f64 * TICK / r;
-    let (x, y) = (r * th.sin(), r * (1.0 - th.cos()));
-    let (c, s) = (0.7f64.cos(), 0.7f64.sin());
-    Pose2D { x: 100.0 + c * x - s * y, y: -50.0 + s * x + c * y, yaw: 0.7 + th }
+    common::odom_pose_at(k as f64 * TICK)
 }
 
-fn ego(t: f64, pose: Pose2D) -> EgoState {
-    EgoState { pose: Some(pose), t, speed: 12.0, acceleration: 0.0 }
-}
+use common::drive_state as ego;
 
 /// The drive's rasters: the fixture scenes' frames in turn, a different one for each tick.
 fn rasters(n: usize) -> Vec<BevRaster> {

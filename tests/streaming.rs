@@ -4,23 +4,17 @@ mod common;
 
 use common::*;
 use dap::proto::planner_client::PlannerClient;
-use dap::proto::{EgoState, PlanRequest, PlanResponse, Pose2D, SamplingOptions};
+use dap::proto::{PlanRequest, PlanResponse, Pose2D, SamplingOptions};
 
 const H: usize = 4;
 const DT: f64 = 0.5;
 
-/// Frame k of a drive along an arc, in an odometry frame that is not the ego frame.
+/// Frame k of the drive (`common::odom_pose_at`).
 fn odom_pose(k: usize) -> Pose2D {
-    let (r, v) = (120.0, 12.0);
-    let th = v * k as f64 * DT / r;
-    let (x, y) = (r * th.sin(), r * (1.0 - th.cos()));
-    let (c, s) = (0.7f64.cos(), 0.7f64.sin());
-    Pose2D { x: 100.0 + c * x - s * y, y: -50.0 + s * x + c * y, yaw: 0.7 + th }
+    common::odom_pose_at(k as f64 * DT)
 }
 
-fn ego(t: f64, pose: Pose2D) -> EgoState {
-    EgoState { pose: Some(pose), t, speed: 12.0, acceleration: 0.0 }
-}
+use common::drive_state as ego;
 
 fn key(r: &PlanResponse) -> (Vec<u32>, Vec<Vec<u32>>, Vec<(f64, f64, f64)>) {
     let t = r.trajectory.clone().unwrap_or_default();

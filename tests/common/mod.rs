@@ -196,3 +196,18 @@ pub fn proc_mib(pid: u32, key: &str) -> f64 {
         .map(|kb| kb / 1024.0)
         .unwrap_or_else(|| panic!("{key}: not in /proc/{pid}/status"))
 }
+
+/// The pose at time `t` (s) of a drive along an arc (radius 120 m at 12 m/s), in an odometry
+/// frame that is not the ego frame: what a simulator's PlanStream session sends.
+pub fn odom_pose_at(t: f64) -> dap::proto::Pose2D {
+    let (r, v) = (120.0, 12.0);
+    let th = v * t / r;
+    let (x, y) = (r * th.sin(), r * (1.0 - th.cos()));
+    let (c, s) = (0.7f64.cos(), 0.7f64.sin());
+    dap::proto::Pose2D { x: 100.0 + c * x - s * y, y: -50.0 + s * x + c * y, yaw: 0.7 + th }
+}
+
+/// An ego state of that drive: `pose` at time `t`, at its 12 m/s.
+pub fn drive_state(t: f64, pose: dap::proto::Pose2D) -> dap::proto::EgoState {
+    dap::proto::EgoState { pose: Some(pose), t, speed: 12.0, acceleration: 0.0 }
+}
