@@ -267,6 +267,72 @@ def test_generate_command_writes_a_split(tmp_path):
     assert not list(tmp_path.glob("*.part"))
 
 
+def test_an_interrupted_generation_resumes_to_the_same_bytes(tmp_path, monkeypatch):
+    """A run stopped after its first shard, resumed, writes the shards an uninterrupted run writes;
+    a resume with other settings starts over."""
+    from dap_train.data import generate as G
+
+    args = dict(split="val", samples=9, workers=1, shard_size=4, families=("u_turn", "racetrack"), progress=False,
+                profile="v2")
+    whole = tmp_path / "whole"
+    G.generate(whole, **args)
+    real = G.SceneWriter
+
+    class Stop(Exception):
+        pass
+
+    class StopAfterOneShard(real):
+        made = 0
+
+        def __init__(self, path):
+            StopAfterOneShard.made += 1
+            if StopAfterOneShard.made == 2:
+                raise Stop  # the second shard never starts
+            super().__init__(path)
+
+    cut = tmp_path / "cut"
+    monkeypatch.setattr(G, "SceneWriter", StopAfterOneShard)
+    with pytest.raises(Stop):
+        G.generate(cut, **args)
+    monkeypatch.setattr(G, "SceneWriter", real)
+    prog = json.loads((cut / "val.progress.json").read_text())
+    assert prog["shards"] == ["val-00000.dapscene"] and prog["written"] == 4
+    (cut / "val-00001.dapscene").write_bytes(b"partial")  # what a killed run leaves
+    G.generate(cut, **args, resume=True)
+    names = sorted(p.name for p in whole.glob("val-*.dapscene"))
+    assert names == sorted(p.name for p in cut.glob("val-*.dapscene")) and len(names) == 3
+    for n in names:
+        assert (whole / n).read_bytes() == (cut / n).read_bytes(), n
+    # Other settings: the old shards are not kept.
+    G.generate(cut, **{**args, "samples": 5}, resume=True)
+    assert sorted(p.name for p in cut.glob("val-*.dapscene")) == ["val-00000.dapscene", "val-00001.dapscene"]
+
+
+@pytest.mark.parametrize("family", ["racetrack", "u_turn", "exit"])
+def test_v2_families_drive_their_route(family):
+    """The v2 layouts give scenes on the road, with the episode's drawn traffic temperament; the v1
+    profile refuses them."""
+    from dap_train.data.episode import generate_episode
+    from dap_train.data.scenarios import DRIVERS, make_episode
+
+    got = generate_episode(CFG, family, 3, "val", profile="v2")
+    assert len(got) >= 5
+    assert all(s.family == family and s.source["drivers"] in DRIVERS for s in got)
+    moved = max(float(np.hypot(*(s.future[-1, :2]))) for s in got)
+    assert moved > 5.0
+    with pytest.raises(ValueError, match="v2 traffic profile"):
+        make_episode(family, 3)
+
+
+def test_v1_profile_is_unchanged_by_the_v2_draws():
+    """The v2 draws use their own random stream: v1 episodes are those dap-small was trained on."""
+    from dap_train.data.episode import generate_episode
+
+    v1 = generate_episode(CFG, "highway", 11, "val")
+    v2 = generate_episode(CFG, "highway", 11, "val", profile="v2")
+    assert "drivers" not in v1[0].source and "drivers" in v2[0].source
+
+
 def test_samples_feed_the_training_batch(samples):
     from dap_train.model.vqvae import VQVAE
     from dap_train.train.bc import SequenceBatch

@@ -43,8 +43,8 @@ class LoggedEpisode:
     info: dict
 
 
-def run_episode(cfg: ModelConfig, family: str, seed: int) -> LoggedEpisode:
-    ep = make_episode(family, seed)
+def run_episode(cfg: ModelConfig, family: str, seed: int, profile: str = "v1") -> LoggedEpisode:
+    ep = make_episode(family, seed, profile)
     road, ego = ep.env.road, ep.ego
     lanes = extract_lanes(road.network)
     layers = MapLayers([ln.centre for ln in lanes], [ln.width for ln in lanes], painted_lines(lanes))
@@ -133,5 +133,6 @@ def samples_from_episode(cfg: ModelConfig, ep: LoggedEpisode, split: str, stride
     return out
 
 
-def generate_episode(cfg: ModelConfig, family: str, seed: int, split: str, stride: int | None = None) -> list[SceneSample]:
-    return samples_from_episode(cfg, run_episode(cfg, family, seed), split, stride)
+def generate_episode(cfg: ModelConfig, family: str, seed: int, split: str, stride: int | None = None,
+                     profile: str = "v1") -> list[SceneSample]:
+    return samples_from_episode(cfg, run_episode(cfg, family, seed, profile), split, stride)
