@@ -7,6 +7,26 @@ from dataclasses import asdict, dataclass, field
 
 ACTION_DECODE_RULES = ("expected", "argmax")
 
+# Ego-state features the planner can be given at its command position (the manifest's
+# `ego_state`, fed by the server from the request's newest EgoState): name → (offset, scale) of
+# the value fed, (raw − offset) × scale.
+EGO_FEATURES = {"speed": (0.0, 0.1)}
+
+
+def ego_state_manifest(features: tuple[str, ...]) -> dict | None:
+    """The manifest's `ego_state` section for these features (None for a model without them)."""
+    if not features:
+        return None
+    return {"input": "ego_state",
+            "features": [{"name": f, "offset": EGO_FEATURES[f][0], "scale": EGO_FEATURES[f][1]} for f in features]}
+
+
+def ego_state_values(features: tuple[str, ...], speed: float) -> list[float]:
+    """The values fed for one row: each feature's (raw − offset) × scale, raw from the newest ego
+    state (t = 0)."""
+    raw = {"speed": float(speed)}
+    return [(raw[f] - EGO_FEATURES[f][0]) * EGO_FEATURES[f][1] for f in features]
+
 
 def other_action_rule(rule: str) -> str:
     """The action rule that is not `rule` (of ACTION_DECODE_RULES)."""
@@ -138,6 +158,14 @@ class ModelConfig:
     codebook_size: int = 256  # K
     code_dim: int = 32
     vq_channels: tuple[int, ...] = (32, 64, 64)  # one stride-2 stage each
+    # Per-stage (row, column) strides, 1 or 2 each; empty: (2, 2) at every stage. (2, 1) keeps the
+    # column resolution at that stage, e.g. ((2, 2), (2, 2), (1, 2)) gives a 16 × 4 latent grid on a
+    # 64 × 32 raster (M = 64 tokens of 4 × 8 pixels).
+    vq_strides: tuple[tuple[int, int], ...] = ()
+    # Extra weight of the vehicles channel's reconstruction loss (multiplies its positive-class
+    # weight), and the weight of a soft Dice term on it: small boxes must survive the tokens.
+    vq_vehicle_weight: float = 1.0
+    vq_vehicle_dice: float = 0.0
     vq_commitment: float = 0.25
     vq_ema_decay: float = 0.99
     # Planner transformer
@@ -153,11 +181,20 @@ class ModelConfig:
     # or "argmax", its most likely token. The mean is the L2-optimal point estimate of the step;
     # the most likely token of a spread-out distribution is often far from it.
     action_decode: str = "expected"
+    # The ego's own state at the command position (EGO_FEATURES names; empty: none, the models
+    # before it). Its MLP output is added to the command position's embedding.
+    ego_features: tuple[str, ...] = ()
+
+    def stage_strides(self) -> list[tuple[int, int]]:
+        """The (row, column) stride of each VQ-VAE encoder stage."""
+        return list(self.vq_strides) if self.vq_strides else [(2, 2)] * len(self.vq_channels)
 
     @property
     def latent_hw(self) -> tuple[int, int]:
-        f = 2 ** len(self.vq_channels)
-        return self.raster.height // f, self.raster.width // f
+        fh = fw = 1
+        for sh, sw in self.stage_strides():
+            fh, fw = fh * sh, fw * sw
+        return self.raster.height // fh, self.raster.width // fw
 
     @property
     def bev_tokens(self) -> int:  # M
@@ -169,13 +206,21 @@ class ModelConfig:
         return self.d_model // self.n_heads
 
     def validate(self) -> None:
-        f = 2 ** len(self.vq_channels)
-        if self.raster.height % f or self.raster.width % f:
-            raise ValueError(f"raster {self.raster.height}x{self.raster.width} not divisible by {f}")
+        st = self.stage_strides()
+        if len(st) != len(self.vq_channels) or any(s not in (1, 2) for p in st for s in p):
+            raise ValueError(f"vq_strides {self.vq_strides}: one (row, column) pair of 1 or 2 per stage of {self.vq_channels}")
+        fh = fw = 1
+        for sh, sw in st:
+            fh, fw = fh * sh, fw * sw
+        if self.raster.height % fh or self.raster.width % fw:
+            raise ValueError(f"raster {self.raster.height}x{self.raster.width} not divisible by {fh}x{fw}")
         if self.d_model % self.n_heads:
             raise ValueError("d_model must divide by n_heads")
         if not 1 <= self.expert_top_k <= self.n_experts:
             raise ValueError("expert_top_k must be in 1..n_experts")
+        unknown = [f for f in self.ego_features if f not in EGO_FEATURES]
+        if unknown:
+            raise ValueError(f"ego_features {unknown} unknown, expected some of {sorted(EGO_FEATURES)}")
         if self.action_decode not in ACTION_DECODE_RULES:
             raise ValueError(f"action_decode must be one of {ACTION_DECODE_RULES}, got {self.action_decode!r}")
         if not math.isclose(self.actions.accel_bins * self.actions.accel_step,
@@ -202,7 +247,8 @@ def planner_parameter_count(cfg: ModelConfig) -> int:
     attn = (3 * d * d + 3 * d) + (d * d + d)
     moe = d * E + E * ((d * dh + dh) + (dh * d + d))
     block = 2 * (2 * d) + attn + moe  # two LayerNorms
-    return emb + L * block + 2 * d + vocab * d  # final LayerNorm, bias-free shared head
+    ego = (len(cfg.ego_features) * d + d + d * d + d) if cfg.ego_features else 0  # two-layer MLP
+    return emb + ego + L * block + 2 * d + vocab * d  # final LayerNorm, bias-free shared head
 
 
 
@@ -212,7 +258,17 @@ def config_from_manifest(m: dict) -> ModelConfig:
     count is, through M, and the widths are left 0)."""
     r, d = m["raster"], m["model"]
     h, w, n_tok = r["height"], r["width"], m["bev_tokens_per_step"]
-    stages = next((n for n in range(8) if (h >> n) * (w >> n) == n_tok and h % (1 << n) == 0 and w % (1 << n) == 0), None)
+    grid = m.get("bev_grid")  # [rows, columns] of the latent grid; absent: square strides
+    strides: tuple = ()
+    if grid is not None:
+        fh, fw = h // int(grid[0]), w // int(grid[1])
+        if int(grid[0]) * int(grid[1]) != n_tok or fh * int(grid[0]) != h or fw * int(grid[1]) != w:
+            raise ValueError(f"manifest: bev_grid {grid} does not tile a {h}x{w} raster into {n_tok} tokens")
+        nh, nw = fh.bit_length() - 1, fw.bit_length() - 1
+        stages = max(nh, nw)
+        strides = tuple((2 if i < nh else 1, 2 if i < nw else 1) for i in range(stages))
+    else:
+        stages = next((n for n in range(8) if (h >> n) * (w >> n) == n_tok and h % (1 << n) == 0 and w % (1 << n) == 0), None)
     if stages is None:
         raise ValueError(f"manifest: no encoder depth gives {n_tok} tokens for a {h}x{w} raster")
     rule = manifest_action_rule(m)
@@ -224,4 +280,5 @@ def config_from_manifest(m: dict) -> ModelConfig:
                        actions=ActionSpec.from_manifest(m["actions"]), codebook_size=m["codebook_size"],
                        n_layers=d["n_layers"], n_heads=d["n_heads"], d_model=d["d_model"], n_experts=d["n_experts"],
                        expert_top_k=d["expert_top_k"], d_expert=d["d_expert"], n_commands=m["vocab"]["command"][1],
-                       action_decode=rule, vq_channels=(0,) * stages)
+                       action_decode=rule, vq_channels=(0,) * stages, vq_strides=strides,
+                       ego_features=tuple(f["name"] for f in m.get("ego_state", {}).get("features", [])))

@@ -237,3 +237,43 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     with pytest.raises(SystemExit, match="no Stage-I weights for \\['traj_only'\\]"):
         main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny",
               "--variants", "traj_only,bc,sac_bc", "--stage1-from", str(first)])
+
+
+def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
+    """The tiny preset with the v2 settings (ego speed, an anisotropic latent grid, chained
+    scheduled-sampling passes, learning curves): the manifest declares them, and a second run with
+    the same stage cache trains nothing again and records the same scores and curves."""
+    from dataclasses import replace
+
+    from dap_train.train import pipeline as P
+    from dap_train.train.sac_bc import SACBCConfig
+
+    data = tmp_path / "data"
+    data.mkdir()
+    _write_split(data, "train", 0, 3)
+    _write_split(data, "val", 10_000_000, 1)
+    _write_split(data, "test", 20_000_000, 1)
+    tiny = P.PRESETS["tiny"]
+    v2 = replace(tiny, model={**tiny.model, "vq_strides": ((2, 2), (2, 2), (2, 1)), "ego_features": ("speed",),
+                              "vq_vehicle_weight": 3.0, "vq_vehicle_dice": 1.0},
+                 ss_passes=2, curve_every=4)
+    monkeypatch.setitem(P.PRESETS, "tiny", v2)
+    out = tmp_path / "models" / "dap-tiny"
+    cache = P.run_cache(data, out, "tiny", 0, ("bc",), {}, SACBCConfig())
+    assert cache != P.run_cache(data, out, "tiny", 1, ("bc",), {}, SACBCConfig())
+    cache = tmp_path / "cache"
+    lines: list[str] = []
+    first = P.run(data, out, "tiny", variants=("bc",), cache=cache, log=lines.append)
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["ego_state"]["features"] == [{"name": "speed", "offset": 0.0, "scale": 0.1}]
+    assert man["graphs"]["planner"]["inputs"][-1] == "ego_state"
+    assert man["bev_grid"] == [8, 8] and man["bev_tokens_per_step"] == 64
+    assert [p["step"] for p in first["curves"]["bc"]] == [4, 8, 12]
+    assert all("val" in p for p in first["curves"]["bc"])
+    assert "val_vehicles_found" in first["vqvae"]
+    assert {p.name for p in cache.iterdir()} >= {"vqvae.pt", "stage1_bc.pt", "scores_bc.pt"}
+    lines.clear()
+    second = P.run(data, out, "tiny", variants=("bc",), cache=cache, log=lines.append)
+    assert any("VQ-VAE from" in m for m in lines) and any("resumed at step 12/12" in m for m in lines)
+    assert any("scores from" in m for m in lines)
+    assert second["open_loop"] == first["open_loop"] and second["curves"] == first["curves"]

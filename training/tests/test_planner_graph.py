@@ -21,10 +21,13 @@ MODEL_DIRS = ["models/dap-fixture", "models/dap-small", "models/dap-small/ablati
               "models/dap-small/ablations/traj_only"]
 
 
-@pytest.fixture
-def tiny_planner(tiny_cfg):
+@pytest.fixture(params=[(), ("speed",)], ids=["plain", "ego_state"])
+def tiny_planner(tiny_cfg, request):
+    """The tiny planner without and with the ego-state input."""
+    import dataclasses
+
     torch.manual_seed(3)
-    pl = Planner(tiny_cfg).eval()
+    pl = Planner(dataclasses.replace(tiny_cfg, ego_features=request.param)).eval()
     with torch.no_grad():  # larger weights than the initialisation, so that routing and attention vary
         for p in pl.parameters():
             p.add_(torch.randn_like(p) * 0.05)
@@ -95,13 +98,14 @@ def _producers(g: onnx.GraphProto) -> dict[str, onnx.NodeProto]:
 
 def check_form2_structure(model: onnx.ModelProto, n_layers: int, n_experts: int, capacity: int) -> None:
     g = model.graph
+    ego = bool(g.input) and g.input[-1].name == "ego_state"
     ops = collections.Counter(n.op_type for n in g.node)
     assert all(op.domain in ("", "ai.onnx") and op.version == 24 for op in model.opset_import)
     assert all(n.domain in ("", "ai.onnx") for n in g.node), "standard operators only"
     assert ops["Concat"] == 0, "no Concat anywhere, so none on the cache path"
     assert ops["Attention"] == n_layers, "one fused Attention per layer"
     assert ops["TensorScatter"] == 2 * n_layers
-    assert [i.name for i in g.input] == planner_inputs(n_layers)
+    assert [i.name for i in g.input] == planner_inputs(n_layers, ego)
     assert [o.name for o in g.output] == planner_outputs(n_layers)
     assert not g.initializer or all(not i.HasField("data_location") or i.data_location == 0 for i in g.initializer)
     dims = lambda v: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
@@ -124,7 +128,7 @@ def check_form2_structure(model: onnx.ModelProto, n_layers: int, n_experts: int,
     # Sparse MoE: each expert runs on the rows NonZero picked (a Gather), and adds into the output.
     assert ops["NonZero"] == ops["ScatterND"] == n_layers * n_experts
     assert all({a.name: a for a in n.attribute}["reduction"].s == b"add" for n in g.node if n.op_type == "ScatterND")
-    gelus = [n for n in g.node if n.op_type == "Gelu"]
+    gelus = [n for n in g.node if n.op_type == "Gelu" and not n.output[0].startswith("ego")]
     assert len(gelus) == n_layers * n_experts
     for gelu in gelus:
         assert {a.name: a for a in gelu.attribute}["approximate"].s == b"none"
@@ -172,6 +176,12 @@ def _mixed_batch(lay: Layout, rng: np.random.Generator):
     return (arr("ids"), arr("steps"), arr("slots"), arr("types"), mask, write), [p for _, _, p in rows]
 
 
+def _ego(lay: Layout, batch: int, rng) -> np.ndarray | None:
+    """Per-row ego-state inputs (different speeds), or None for a planner without them."""
+    f = len(lay.cfg.ego_features)
+    return rng.uniform(0.0, 3.0, (batch, f)).astype(np.float32) if f else None
+
+
 def _random_cache(backend, batch: int, rng):
     keys, values = backend.new_cache(batch)
     for a in (*keys, *values):
@@ -195,9 +205,10 @@ def test_ort_equals_the_torch_reference_with_rows_at_different_write_positions(t
     assert ort_b.capacity == ref_b.capacity == lay.kv_capacity()
     cache = _random_cache(ort_b, 4, rng)
     li = _flat(positions, lay.width)
-    ref_logits, ref_cache = ref_b.run(*inputs, li, _copy(cache))
+    ego = _ego(lay, 4, rng)
+    ref_logits, ref_cache = ref_b.run(*inputs, li, _copy(cache), ego_state=ego)
     mine = _copy(cache)
-    logits, out = ort_b.run(*inputs, li, mine)
+    logits, out = ort_b.run(*inputs, li, mine, ego_state=ego)
     assert out[0][0] is mine[0][0], "the present outputs are bound to the past buffers"
     assert logits.shape == (len(li), tiny_planner.vocab.size)
     np.testing.assert_allclose(logits, ref_logits, atol=1e-4, rtol=0)
@@ -209,8 +220,32 @@ def test_ort_equals_the_torch_reference_with_rows_at_different_write_positions(t
             np.testing.assert_array_equal(a[r][:, keep], c[r][:, keep])
             assert not np.array_equal(a[r][:, ~keep], c[r][:, ~keep])
     # No logit positions at all (a prefill-only call) is a valid call.
-    logits, _ = ort_b.run(*[x[:2] for x in inputs], np.zeros(0, np.int64), _copy(_random_cache(ort_b, 2, rng)))
+    logits, _ = ort_b.run(*[x[:2] for x in inputs], np.zeros(0, np.int64), _copy(_random_cache(ort_b, 2, rng)),
+                          ego_state=None if ego is None else ego[:2])
     assert logits.shape == (0, tiny_planner.vocab.size)
+    if ego is not None:
+        # The ego state reaches the rows with a command position (prefill chunk 0, row 0) and
+        # only those.
+        other = ego + 1.0
+        logits2, out2 = ort_b.run(*inputs, li, _copy(cache), ego_state=other)
+        changed = [not np.array_equal(out[0][0][r], out2[0][0][r]) for r in range(4)]
+        assert changed == [True, False, False, False]
+
+
+def test_the_ego_state_is_required_and_listed(tiny_cfg, tmp_path):
+    import dataclasses
+
+    cfg = dataclasses.replace(tiny_cfg, ego_features=("speed",))
+    pl = Planner(cfg).eval()
+    path = tmp_path / "planner.onnx"
+    save_planner_graph(pl, path)
+    g = onnx.load(str(path)).graph
+    assert [i.name for i in g.input] == planner_inputs(cfg.n_layers, ego_state=True)
+    assert g.input[-1].name == "ego_state"
+    assert [d.dim_param or d.dim_value for d in g.input[-1].type.tensor_type.shape.dim] == ["batch", 1]
+    with pytest.raises(ValueError, match="ego_state"):
+        pl.embed(torch.zeros(1, 2, dtype=torch.long), torch.zeros(1, 2, dtype=torch.long),
+                 torch.zeros(1, 2, dtype=torch.long), torch.zeros(1, 2, dtype=torch.long))
 
 
 # ---- batch invariance: a row alone and in a batch, bitwise ------------------------------------
@@ -229,11 +264,13 @@ def check_bitwise_batch_invariance(graph_path, lay: Layout, threads: int, seed: 
     for r in range(len(order)):  # duplicated rows differ in their cached past
         for a in (*cache[0], *cache[1]):
             a[r] += np.float32(r)
-    batch_logits, batch_cache = backend.run(*inputs, _flat(positions, lay.width), _copy(cache))
+    ego = _ego(lay, len(order), rng)
+    batch_logits, batch_cache = backend.run(*inputs, _flat(positions, lay.width), _copy(cache), ego_state=ego)
     offset = 0
     for r, pos in enumerate(positions):
         alone_cache = ([a[r:r + 1].copy() for a in cache[0]], [a[r:r + 1].copy() for a in cache[1]])
-        logits, alone_cache = backend.run(*[x[r:r + 1] for x in inputs], np.array(pos, np.int64), alone_cache)
+        logits, alone_cache = backend.run(*[x[r:r + 1] for x in inputs], np.array(pos, np.int64), alone_cache,
+                                          ego_state=None if ego is None else ego[r:r + 1])
         got = batch_logits[offset:offset + len(pos)]
         offset += len(pos)
         if not np.array_equal(logits, got):

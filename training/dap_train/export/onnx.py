@@ -12,6 +12,7 @@ import onnx
 import torch
 
 from dap_train.config import ModelConfig
+from dap_train.config import ego_state_manifest
 from dap_train.export.planner_graph import planner_inputs, planner_outputs, save_planner_graph
 from dap_train.model.layout import Layout
 from dap_train.model.planner import Planner, count_parameters
@@ -78,7 +79,8 @@ def write_planner(planner: Planner, out: Path) -> dict:
     save_planner_graph(planner, path)
     check_loads(path)
     L = planner.cfg.n_layers
-    return {"file": "planner.onnx", "sha256": _sha256(path), "inputs": planner_inputs(L), "outputs": planner_outputs(L)}
+    return {"file": "planner.onnx", "sha256": _sha256(path), "inputs": planner_inputs(L, bool(planner.cfg.ego_features)),
+            "outputs": planner_outputs(L)}
 
 
 def manifest_v2(manifest: dict, planner: Planner, planner_entry: dict) -> dict:
@@ -157,6 +159,9 @@ def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra
         "horizon_steps": cfg.horizon_steps,
         "dt_s": cfg.dt_s,
         "bev_tokens_per_step": cfg.bev_tokens,
+        # The latent grid [rows, columns] the M tokens tile, row-major (for training tools; the
+        # server reads M only).
+        **({"bev_grid": list(cfg.latent_hw)} if cfg.vq_strides else {}),
         "codebook_size": cfg.codebook_size,
         "kv_capacity": planner.kv_capacity(),
         "raster": {"channels": list(r.channels), "height": r.height, "width": r.width,
@@ -170,6 +175,7 @@ def export_model(cfg: ModelConfig, vq: VQVAE, planner: Planner, out: Path, extra
                     "accel_step": a.accel_step, "eps_speed": a.eps_speed},
         # How a greedy plan picks its action tokens (config.ModelConfig.action_decode).
         "decoding": {"action": cfg.action_decode},
+        **({"ego_state": ego_state_manifest(cfg.ego_features)} if cfg.ego_features else {}),
         "model": {"n_layers": cfg.n_layers, "n_heads": cfg.n_heads, "d_model": cfg.d_model,
                   "head_dim": cfg.head_dim, "n_experts": cfg.n_experts, "expert_top_k": cfg.expert_top_k,
                   "d_expert": cfg.d_expert, "parameters": params,

@@ -27,10 +27,13 @@ BATCH, SEQ, N_LOGITS = "batch", "seq", "n_logits"
 TOKEN_INPUTS = ["input_ids", "step_ids", "slot_ids", "type_ids"]
 
 
-def planner_inputs(n_layers: int) -> list[str]:
-    """The graph's input names, in order."""
+EGO_INPUT = "ego_state"
+
+
+def planner_inputs(n_layers: int, ego_state: bool = False) -> list[str]:
+    """The graph's input names, in order; a model with ego features takes `ego_state` last."""
     cache = [f"past_{kv}_{i}" for i in range(n_layers) for kv in ("key", "value")]
-    return [*TOKEN_INPUTS, "attention_mask", "write_index", "logit_index", *cache]
+    return [*TOKEN_INPUTS, "attention_mask", "write_index", "logit_index", *cache] + ([EGO_INPUT] if ego_state else [])
 
 
 def planner_outputs(n_layers: int) -> list[str]:
@@ -156,6 +159,15 @@ def build_planner_graph(planner: Planner, capacity: int | None = None, dense_moe
         for ids, emb in zip(TOKEN_INPUTS, (planner.tok_emb, planner.step_emb, planner.slot_emb, planner.type_emb)):
             e = g.op("Gather", [g.weight(f"{ids.removesuffix('_ids')}_emb.weight", emb.weight), ids], f"{ids}.emb", axis=0)
             x = e if x is None else g.op("Add", [x, e], f"{ids}.sum")
+        if planner.ego_mlp is not None:
+            # x += [type == command] · fc2(gelu(fc1(ego_state))), per row.
+            fc1, fc2 = planner.ego_mlp[0], planner.ego_mlp[2]
+            e = g.op("Gelu", [_linear(g, EGO_INPUT, fc1, "ego_mlp.0")], "ego_mlp.gelu", approximate="none")
+            e = g.op("Unsqueeze", [_linear(g, e, fc2, "ego_mlp.2"), g.const([1])], "ego_mlp.b1d")  # [B,1,D]
+            at_cmd = g.op("Cast", [g.op("Equal", ["type_ids", g.const([0])], "ego.is_cmd")], "ego.is_cmd_f",
+                          to=TensorProto.FLOAT)
+            at_cmd = g.op("Unsqueeze", [at_cmd, g.const([2])], "ego.is_cmd_bs1")  # [B,S,1]
+            x = g.op("Add", [x, g.op("Mul", [at_cmd, e], "ego.at_cmd")], "ego.sum")
         mask = g.op("Unsqueeze", ["attention_mask", g.const([1])], "attention_mask_4d")  # [B,1,S,CAP]
         heads = g.const([0, 0, nh, hd])
         for i, blk in enumerate(planner.blocks):
@@ -184,6 +196,8 @@ def build_planner_graph(planner: Planner, capacity: int | None = None, dense_moe
         helper.make_tensor_value_info("write_index", TensorProto.INT64, [BATCH]),
         helper.make_tensor_value_info("logit_index", TensorProto.INT64, [N_LOGITS]),
     ] + [cache(n) for n in planner_inputs(L)[7:]]
+    if planner.ego_mlp is not None:
+        inputs.append(helper.make_tensor_value_info(EGO_INPUT, TensorProto.FLOAT, [BATCH, len(cfg.ego_features)]))
     outputs = [helper.make_tensor_value_info("logits", TensorProto.FLOAT, [N_LOGITS, V])] + \
         [cache(n) for n in planner_outputs(L)[1:]]
     graph = helper.make_graph(g.nodes, "dap_planner_form2", inputs, outputs, initializer=g.inits)

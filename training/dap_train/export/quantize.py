@@ -66,7 +66,10 @@ _KINDS = [(re.compile(r"^blocks\.(\d+)\.attn\.qkv\.matmul$"), "attn.qkv"),
           (re.compile(r"^blocks\.(\d+)\.moe\.router$"), "moe.router"),
           (re.compile(r"^blocks\.(\d+)\.moe\.experts\.\d+\.fc1\.matmul$"), "moe.fc1"),
           (re.compile(r"^blocks\.(\d+)\.moe\.experts\.\d+\.fc2\.matmul$"), "moe.fc2"),
-          (re.compile(r"^(logits)$"), "head")]
+          (re.compile(r"^(logits)$"), "head"),
+          # The ego-state MLP at the command position: one row per call, always kept fp32.
+          (re.compile(r"^(ego)_mlp\.\d\.matmul$"), "ego")]
+ALWAYS_FP32 = ("ego",)
 
 
 def weight_matmuls(model: onnx.ModelProto) -> list[dict]:
@@ -80,7 +83,7 @@ def weight_matmuls(model: onnx.ModelProto) -> list[dict]:
         for pat, kind in _KINDS:
             m = pat.match(n.output[0])
             if m:
-                layer = None if kind == "head" else int(m.group(1))
+                layer = None if kind in ("head", "ego") else int(m.group(1))
                 out.append({"node": n.name, "kind": kind, "layer": layer,
                             "weights": int(np.prod(inits[n.input[1]].dims))})
                 break
@@ -154,18 +157,20 @@ class Recorder:
     the call) before running it."""
 
     def __init__(self, backend: OrtBackend, n_layers: int):
-        self.backend, self.names, self.feeds = backend, planner_inputs(n_layers), []
+        self.backend, self.names, self.feeds = backend, planner_inputs(n_layers, backend.ego_state), []
 
     def __getattr__(self, name):
         return getattr(self.backend, name)
 
-    def run(self, ids, steps, slots, types, mask, write_index, logit_index, cache):
+    def run(self, ids, steps, slots, types, mask, write_index, logit_index, cache, ego_state=None):
         keys, values = cache
         arrays = [ids, steps, slots, types, mask, write_index, logit_index]
         for k, v in zip(keys, values):
             arrays += [k, v]
+        if self.backend.ego_state:
+            arrays.append(ego_state)
         self.feeds.append({n: np.array(a, copy=True) for n, a in zip(self.names, arrays)})
-        return self.backend.run(ids, steps, slots, types, mask, write_index, logit_index, cache)
+        return self.backend.run(ids, steps, slots, types, mask, write_index, logit_index, cache, ego_state=ego_state)
 
 
 class ModelScenes:
@@ -290,7 +295,7 @@ def quantize_static_planner(src: Path, dst: Path, feeds: list[dict], exclude: li
 
     src, dst = Path(src).resolve(), Path(dst).resolve()  # the calibrator runs in a temporary directory
     model = experts_3d(onnx.load(str(src)))
-    nodes = [m["node"] for m in weight_matmuls(model) if m["node"] not in set(exclude)]
+    nodes = [m["node"] for m in weight_matmuls(model) if m["node"] not in set(exclude) and m["kind"] not in ALWAYS_FP32]
     with tempfile.TemporaryDirectory(prefix="dap-quant-") as tmp:
         # The calibrator writes its augmented graph into the working directory; its session
         # takes the caches as plain inputs, so TensorScatter warns that it copies them.
@@ -322,7 +327,7 @@ def quantize_dynamic_planner(src: Path, dst: Path) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     model = experts_3d(onnx.load(str(src)))
-    nodes = [m["node"] for m in weight_matmuls(model)]
+    nodes = [m["node"] for m in weight_matmuls(model) if m["kind"] not in ALWAYS_FP32]
     quantize_dynamic(model, str(dst), op_types_to_quantize=["MatMul"], nodes_to_quantize=nodes, per_channel=True,
                      weight_type=QuantType.QInt8, extra_options={"MatMulConstBOnly": True})
     _restamp(dst, src)
@@ -491,11 +496,11 @@ def _sha256(p: Path) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
-def int8_entry(model_dir: Path, n_layers: int) -> dict:
+def int8_entry(model_dir: Path, n_layers: int, ego_state: bool = False) -> dict:
     """`graphs.planner_int8` for MODEL_DIR/planner.int8.onnx: the same inputs and outputs as
     `graphs.planner`."""
     path = Path(model_dir) / INT8_FILE
-    return {"file": INT8_FILE, "sha256": _sha256(path), "inputs": planner_inputs(n_layers),
+    return {"file": INT8_FILE, "sha256": _sha256(path), "inputs": planner_inputs(n_layers, ego_state),
             "outputs": planner_outputs(n_layers)}
 
 
@@ -529,7 +534,7 @@ def write_int8(ms: ModelScenes, exclusion: str, feeds: list[dict], weights: str 
     ref = ms.decode_each(OrtBackend(str(ms.fp32), threads=1))
     agree = ms.compare(path, ref)
     planner = ms.manifest["graphs"]["planner"]
-    entry = int8_entry(ms.dir, ms.n_layers)
+    entry = int8_entry(ms.dir, ms.n_layers, "ego_state" in ms.manifest)
     if (entry["inputs"], entry["outputs"]) != (planner["inputs"], planner["outputs"]):
         raise SystemExit(f"{ms.dir}: graphs.planner's inputs or outputs are not the form-2 names")
     q = onnx.load(str(path))

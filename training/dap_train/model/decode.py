@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dap_train.config import ACTION_DECODE_RULES
+from dap_train.config import ACTION_DECODE_RULES, ego_state_values
 from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.layout import Layout, Tokens
 from dap_train.export.planner_graph import planner_inputs
@@ -48,12 +48,13 @@ class TorchBackend:
         return new_cache(c.n_layers, batch, c.n_heads, self.capacity, c.head_dim)
 
     @torch.no_grad()
-    def run(self, ids, steps, slots, types, mask, write_index, logit_index, cache: Cache):
+    def run(self, ids, steps, slots, types, mask, write_index, logit_index, cache: Cache, ego_state=None):
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a))
         keys, values = cache
         logits, k, v = self.planner.forward_capacity(
             t(ids), t(steps), t(slots), t(types), t(mask), t(write_index),
-            [t(a) for a in keys], [t(a) for a in values], t(logit_index))
+            [t(a) for a in keys], [t(a) for a in values], t(logit_index),
+            ego_state=None if ego_state is None else t(ego_state))
         return logits.numpy(), ([a.numpy() for a in k], [a.numpy() for a in v])
 
 
@@ -74,8 +75,9 @@ class OrtBackend:
         except Exception as e:  # noqa: BLE001 - ONNX Runtime raises its own exception types
             raise ValueError(f"{path}: ONNX Runtime cannot load the planner graph: {e}") from e
         names = [i.name for i in self.sess.get_inputs()]
-        self.n_layers = (len(names) - 7) // 2
-        if self.n_layers < 1 or names != planner_inputs(self.n_layers):
+        self.ego_state = bool(names) and names[-1] == "ego_state"
+        self.n_layers = (len(names) - 7 - self.ego_state) // 2
+        if self.n_layers < 1 or names != planner_inputs(self.n_layers, self.ego_state):
             raise ValueError(f"{path}: not a form-2 planner graph (inputs {names})")
         shape = self.sess.get_inputs()[7].shape  # [batch, h, CAP, d]
         self.heads, self.capacity, self.head_dim = (int(v) for v in shape[1:])
@@ -84,12 +86,16 @@ class OrtBackend:
     def new_cache(self, batch: int) -> Cache:
         return new_cache(self.n_layers, batch, self.heads, self.capacity, self.head_dim)
 
-    def run(self, ids, steps, slots, types, mask, write_index, logit_index, cache: Cache):
+    def run(self, ids, steps, slots, types, mask, write_index, logit_index, cache: Cache, ego_state=None):
         keys, values = cache
         io = self.sess.io_binding()
         for name, a in zip(("input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "write_index",
                             "logit_index"), (ids, steps, slots, types, mask, write_index, logit_index)):
             io.bind_cpu_input(name, np.ascontiguousarray(a))
+        if self.ego_state:
+            if ego_state is None:
+                raise ValueError(f"{self.path}: this planner graph takes ego_state")
+            io.bind_cpu_input("ego_state", np.ascontiguousarray(ego_state, np.float32))
         io.bind_output("logits")  # first: the outputs come back in the order they are bound
         for i in range(self.n_layers):
             for kind, arr in (("key", keys[i]), ("value", values[i])):
@@ -152,6 +158,8 @@ def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], c
     margin = np.full(B, np.inf)
     rows_b = np.arange(B, dtype=np.int64)
     pad_id = voc.pad_id
+    ego = (np.array([ego_state_values(cfg.ego_features, float(s.speeds[-1])) for s in scenes], np.float32)
+           if cfg.ego_features else None)
 
     def call(rows: list[Tokens], w: int, logit_pos: list[int]) -> np.ndarray:
         """One call with every row at write index w; logits [B, len(logit_pos), V]."""
@@ -163,7 +171,8 @@ def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], c
         arr = lambda f: np.array([getattr(r, f) for r in rows], np.int64)
         li = (rows_b[:, None] * S + np.asarray(logit_pos, np.int64)[None, :]).reshape(-1)
         logits, cache = backend.run(arr("ids"), arr("steps"), arr("slots"), arr("types"),
-                                    np.broadcast_to(mask, (B, S, cap)).copy(), np.full(B, w, np.int64), li, cache)
+                                    np.broadcast_to(mask, (B, S, cap)).copy(), np.full(B, w, np.int64), li, cache,
+                                    ego_state=ego)
         return logits.reshape(B, len(logit_pos), voc.size)
 
     # Every row has the same layout, so the calls' write indices and masks are shared.

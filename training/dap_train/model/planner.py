@@ -14,7 +14,7 @@ import torch.nn.functional as F
 
 from dap_train.config import ModelConfig
 from dap_train.model.moe import SparseMoE
-from dap_train.model.vocab import NUM_TYPES, TYPE_BEV, TYPE_QUERY, Vocab
+from dap_train.model.vocab import NUM_TYPES, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY, Vocab
 
 NEG = -1.0e30
 
@@ -151,6 +151,9 @@ class Planner(nn.Module):
         self.step_emb = nn.Embedding(cfg.history_steps + cfg.horizon_steps, d)
         self.slot_emb = nn.Embedding(cfg.bev_tokens, d)
         self.type_emb = nn.Embedding(NUM_TYPES, d)
+        # The ego's state (cfg.ego_features) through a two-layer MLP, added at the command position.
+        self.ego_mlp = (nn.Sequential(nn.Linear(len(cfg.ego_features), d), nn.GELU(), nn.Linear(d, d))
+                        if cfg.ego_features else None)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, self.vocab.size, bias=False)
@@ -168,10 +171,21 @@ class Planner(nn.Module):
         z = torch.zeros(c.n_layers, batch, c.n_heads, 0, c.head_dim)
         return z, z.clone()
 
-    def forward(self, input_ids, step_ids, slot_ids, type_ids, attention_mask, past_key, past_value,
-                logit_index=None):
-        """Returns (logits at logit_index or everywhere, present_key, present_value, aux_loss)."""
+    def embed(self, input_ids, step_ids, slot_ids, type_ids, ego_state=None):
+        """x = token + step + slot + type embeddings, plus MLP(ego_state) at the command position
+        of each row ([B,F] float; required when the configuration has ego features)."""
         x = self.tok_emb(input_ids) + self.step_emb(step_ids) + self.slot_emb(slot_ids) + self.type_emb(type_ids)
+        if self.ego_mlp is not None:
+            if ego_state is None:
+                raise ValueError(f"this planner takes ego_state {list(self.cfg.ego_features)}")
+            at_cmd = (type_ids == TYPE_COMMAND).unsqueeze(-1).to(x.dtype)
+            x = x + at_cmd * self.ego_mlp(ego_state.to(x.dtype)).unsqueeze(1)
+        return x
+
+    def forward(self, input_ids, step_ids, slot_ids, type_ids, attention_mask, past_key, past_value,
+                logit_index=None, ego_state=None):
+        """Returns (logits at logit_index or everywhere, present_key, present_value, aux_loss)."""
+        x = self.embed(input_ids, step_ids, slot_ids, type_ids, ego_state)
         keys, values = [], []
         for i, blk in enumerate(self.blocks):
             x, k, v = blk(x, attention_mask, past_key[i], past_value[i])
@@ -198,13 +212,13 @@ class Planner(nn.Module):
         return [torch.zeros(shape) for _ in range(c.n_layers)], [torch.zeros(shape) for _ in range(c.n_layers)]
 
     def forward_capacity(self, input_ids, step_ids, slot_ids, type_ids, attention_mask, write_index,
-                         past_keys, past_values, logit_index=None):
+                         past_keys, past_values, logit_index=None, ego_state=None):
         """The PyTorch reference of the exported graph (docs/ONNX_CONTRACT.md, planner.onnx):
         S new positions per row written at cache positions write_index[b] … of the per-layer
         caches `past_keys`/`past_values` ([B,h,CAP,d] each, not modified), `attention_mask`
         bool[B,S,CAP]. Returns (logits, present_keys, present_values): logits [N,V] at the flat
         indices `logit_index` (b·S + s) into the B·S new positions, or [B,S,V] without it."""
-        x = self.tok_emb(input_ids) + self.step_emb(step_ids) + self.slot_emb(slot_ids) + self.type_emb(type_ids)
+        x = self.embed(input_ids, step_ids, slot_ids, type_ids, ego_state)
         keys, values = [], []
         for i, blk in enumerate(self.blocks):
             x, k, v = blk.forward_capacity(x, attention_mask, write_index, past_keys[i], past_values[i])

@@ -9,13 +9,18 @@ import torch.nn.functional as F
 from dap_train.config import ModelConfig
 
 
+def _kernel(stride: tuple[int, int]) -> tuple[int, int]:
+    return tuple(4 if s == 2 else 3 for s in stride)
+
+
 class Encoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         layers: list[nn.Module] = []
         c_in = cfg.raster.num_channels
-        for c in cfg.vq_channels:
-            layers += [nn.Conv2d(c_in, c, 4, stride=2, padding=1), nn.GELU(),
+        for c, st in zip(cfg.vq_channels, cfg.stage_strides()):
+            # Kernel 4 where the stage halves the axis, 3 where it keeps it (padding 1 either way).
+            layers += [nn.Conv2d(c_in, c, _kernel(st), stride=st, padding=1), nn.GELU(),
                        nn.Conv2d(c, c, 3, padding=1), nn.GELU()]
             c_in = c
         layers.append(nn.Conv2d(c_in, cfg.code_dim, 1))
@@ -29,10 +34,11 @@ class Decoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         chans = list(reversed(cfg.vq_channels))
+        strides = list(reversed(cfg.stage_strides()))
         layers: list[nn.Module] = [nn.Conv2d(cfg.code_dim, chans[0], 3, padding=1), nn.GELU()]
         for i, c in enumerate(chans):
             c_out = chans[i + 1] if i + 1 < len(chans) else chans[-1]
-            layers += [nn.ConvTranspose2d(c, c_out, 4, stride=2, padding=1), nn.GELU(),
+            layers += [nn.ConvTranspose2d(c, c_out, _kernel(strides[i]), stride=strides[i], padding=1), nn.GELU(),
                        nn.Conv2d(c_out, c_out, 3, padding=1), nn.GELU()]
         layers.append(nn.Conv2d(chans[-1], cfg.raster.num_channels, 1))
         self.net = nn.Sequential(*layers)

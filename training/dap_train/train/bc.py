@@ -3,13 +3,14 @@ cross-entropy (λ_traj > λ_bev), the MoE balance loss and scheduled sampling (E
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dap_train.config import ModelConfig
+from dap_train.config import ModelConfig, ego_state_values
 from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.decode import Scene, full_sequence
 from dap_train.model.layout import Layout
@@ -42,6 +43,46 @@ def reconstruction_iou(vq: VQVAE, bev: torch.Tensor) -> list[float]:
     return [float(i / u) if u > 0 else 1.0 for i, u in zip(inter, union)]
 
 
+def vehicles_found(vq: VQVAE, bev: torch.Tensor, radius_m: float = 40.0, cover: float = 0.5) -> dict:
+    """Of the other vehicles within `radius_m` of the ego (connected components of the vehicles
+    channel whose centroid is that close to the ego pixel), the share the reconstruction finds:
+    at least `cover` of the component's pixels set in the thresholded reconstruction."""
+    from scipy import ndimage
+
+    cfg = vq.cfg
+    ch = list(cfg.raster.channels).index("vehicles")
+    with torch.no_grad():
+        rec = (vq.decode(vq.encode(bev)) > 0.5)[:, ch].numpy()
+    tgt = (bev[:, ch] > 0.5).numpy()
+    r = cfg.raster
+    found = total = pred = pred_true = 0
+    for b in range(tgt.shape[0]):
+        # Precision: reconstructed blobs near the ego that lie mostly on a true vehicle.
+        plab, pn = ndimage.label(rec[b])
+        if pn:
+            pidx = np.arange(1, pn + 1)
+            py, px = (np.asarray(v) for v in zip(*ndimage.center_of_mass(rec[b], plab, pidx)))
+            pnear = np.hypot(py - r.ego_row, px - r.ego_col) * r.meters_per_pixel <= radius_m
+            on_true = ndimage.sum(tgt[b], plab, pidx) >= cover * ndimage.sum(np.ones_like(plab), plab, pidx)
+            pred += int(pnear.sum())
+            pred_true += int((pnear & on_true).sum())
+        lab, n = ndimage.label(tgt[b])
+        if n == 0:
+            continue
+        idx = np.arange(1, n + 1)
+        cy, cx = (np.asarray(v) for v in zip(*ndimage.center_of_mass(tgt[b], lab, idx)))
+        near = np.hypot(cy - r.ego_row, cx - r.ego_col) * r.meters_per_pixel <= radius_m
+        size = ndimage.sum(np.ones_like(lab), lab, idx)
+        hit = ndimage.sum(rec[b], lab, idx)
+        ok = hit >= cover * size
+        found += int((ok & near).sum())
+        total += int(near.sum())
+    return {"vehicles_within_m": radius_m, "vehicles": total, "found": found,
+            "share_found": round(found / total, 4) if total else None,
+            "reconstructed": pred, "reconstructed_on_a_vehicle": pred_true,
+            "precision": round(pred_true / pred, 4) if pred else None}
+
+
 def _as_unit(x: torch.Tensor) -> torch.Tensor:
     """Rasters as f32 in 0..1: uint8 0/255 frames are converted, float frames pass through."""
     return x.float() / 255.0 if x.dtype == torch.uint8 else x
@@ -56,7 +97,12 @@ def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, b
     # Rare channels (centre lines, boxes) would otherwise be drowned by the empty background.
     probe = _as_unit(frames[torch.randint(0, frames.shape[0], (min(4096, frames.shape[0]),), generator=g)])
     pos = probe.mean(dim=(0, 2, 3)).clamp(1e-3, 0.5)
-    pos_weight = ((1 - pos) / pos).sqrt().view(1, -1, 1, 1)
+    pos_weight = ((1 - pos) / pos).sqrt()
+    chans = list(cfg.raster.channels)
+    veh = chans.index("vehicles") if "vehicles" in chans else None
+    if veh is not None:
+        pos_weight[veh] *= cfg.vq_vehicle_weight
+    pos_weight = pos_weight.view(1, -1, 1, 1)
     for it in range(steps):
         idx = torch.randint(0, frames.shape[0], (batch,), generator=g)
         x = _as_unit(frames[idx])
@@ -70,6 +116,10 @@ def train_vqvae(cfg: ModelConfig, vq: VQVAE, frames: torch.Tensor, steps: int, b
         logits, commit, codes = vq(x)
         rec = F.binary_cross_entropy_with_logits(logits, x, pos_weight=pos_weight)
         loss = rec + commit
+        if veh is not None and cfg.vq_vehicle_dice > 0:
+            p, t = torch.sigmoid(logits[:, veh]), x[:, veh]
+            dice = 1.0 - (2.0 * (p * t).sum() + 1.0) / (p.sum() + t.sum() + 1.0)
+            loss = loss + cfg.vq_vehicle_dice * dice
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(vq.parameters(), 1.0)
@@ -147,6 +197,9 @@ class SequenceBatch:
             seq = full_sequence(lay, prefix, fut_codes, np.array(fut_actions))
             ids.append(seq.ids)
         self.ids = torch.tensor(ids)
+        # The ego-state inputs of each sequence ([N,F]; None for a planner without ego features).
+        self.ego = (torch.tensor([ego_state_values(cfg.ego_features, float(s.speeds[-1])) for s in scenes],
+                                 dtype=torch.float32) if cfg.ego_features else None)
         self.steps = torch.tensor(seq.steps).expand_as(self.ids)
         self.slots = torch.tensor(seq.slots).expand_as(self.ids)
         self.types = torch.tensor(seq.types).expand_as(self.ids)
@@ -192,6 +245,10 @@ class SequenceBatch:
     def __len__(self) -> int:
         return self.ids.shape[0]
 
+    def ego_at(self, idx: torch.Tensor) -> torch.Tensor | None:
+        """The ego-state inputs of rows `idx` (None without ego features)."""
+        return None if self.ego is None else self.ego[idx]
+
     @classmethod
     def concat(cls, parts: list["SequenceBatch"]) -> "SequenceBatch":
         """One batch from several built on the same configuration (e.g. one per shard)."""
@@ -204,7 +261,7 @@ class SequenceBatch:
         out.slots = parts[0].slots[:1].expand_as(out.ids)
         out.types = parts[0].types[:1].expand_as(out.ids)
         out.actions = torch.cat([p.actions for p in parts])
-        for name in ("future_codes", "rewards", "cf_actions", "cf_delta"):
+        for name in ("future_codes", "rewards", "cf_actions", "cf_delta", "ego"):
             vals = [getattr(p, name) for p in parts]
             setattr(out, name, None if any(v is None for v in vals) else torch.cat(vals))
         return out
@@ -218,33 +275,45 @@ def _bev_and_action_logits(planner: Planner, sb: SequenceBatch, idx: torch.Tenso
     nq = sb.q_pos.numel()
     at = torch.cat([sb.q_pos, sb.a_pred_pos]).unsqueeze(0).expand(b, -1)
     logits, _, _, aux = planner(ids, sb.steps[idx], sb.slots[idx], sb.types[idx],
-                                sb.mask.unsqueeze(0).expand(b, -1, -1), *planner.empty_cache(b), at)
+                                sb.mask.unsqueeze(0).expand(b, -1, -1), *planner.empty_cache(b), at,
+                                ego_state=sb.ego_at(idx))
     return (logits[:, :nq, voc.bev_start:voc.bev_start + voc.n_codes],
             logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions], aux)
 
 
 @torch.no_grad()
 def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev: float, p_action: float,
-                   g: torch.Generator) -> torch.Tensor:
-    """Scheduled sampling (Eq. 6): the input ids of rows `idx`, where a gradient-free
-    teacher-forced pass predicts every future BEV token and action token, and each logged one is
-    replaced by its greedy prediction with probability p_bev (BEV) or p_action (actions)."""
+                   g: torch.Generator, passes: int = 1) -> torch.Tensor:
+    """Scheduled sampling (Eq. 6): the input ids of rows `idx`, where a gradient-free pass predicts
+    every future BEV token and action token, and each logged one is replaced by its greedy
+    prediction with probability p_bev (BEV) or p_action (actions).
+
+    With `passes` k > 1 the passes are repeated, each on the inputs the previous one left (the
+    positions drawn for replacement stay the same). A step's BEV block depends on the steps
+    before it and its action on the block too, so each pass makes one more of V_1, A_1, V_2, …
+    what a free-running rollout from the logged history gives: k = 2T is the planner's own
+    multi-step rollout at p = 1; k = 1 is the one-pass approximation from teacher-forced
+    predictions."""
     ids = sb.ids[idx].clone()
     if p_bev <= 0 and p_action <= 0:
         return ids
-    bev_logits, act_logits, _ = _bev_and_action_logits(planner, sb, idx, ids)
-    pv = bev_logits.argmax(-1) + sb.vocab.bev_start
-    pa = act_logits.argmax(-1) + sb.vocab.action_start
-    rv = torch.rand(pv.shape, generator=g) < p_bev
-    ra = torch.rand(pa.shape, generator=g) < p_action
-    ids[:, sb.v_target_pos] = torch.where(rv, pv, ids[:, sb.v_target_pos])
-    ids[:, sb.a_target_pos] = torch.where(ra, pa, ids[:, sb.a_target_pos])
+    rv = ra = None
+    logged_v, logged_a = ids[:, sb.v_target_pos].clone(), ids[:, sb.a_target_pos].clone()
+    for _ in range(max(1, passes)):
+        bev_logits, act_logits, _ = _bev_and_action_logits(planner, sb, idx, ids)
+        pv = bev_logits.argmax(-1) + sb.vocab.bev_start
+        pa = act_logits.argmax(-1) + sb.vocab.action_start
+        if rv is None:
+            rv = torch.rand(pv.shape, generator=g) < p_bev
+            ra = torch.rand(pa.shape, generator=g) < p_action
+        ids[:, sb.v_target_pos] = torch.where(rv, pv, logged_v)
+        ids[:, sb.a_target_pos] = torch.where(ra, pa, logged_a)
     return ids
 
 
 def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights, p_sample: float,
-            g: torch.Generator) -> tuple[torch.Tensor, dict]:
-    ids = sampled_inputs(planner, sb, idx, p_sample, p_sample, g)
+            g: torch.Generator, passes: int = 1) -> tuple[torch.Tensor, dict]:
+    ids = sampled_inputs(planner, sb, idx, p_sample, p_sample, g, passes)
     bev_logits, act_logits, aux = _bev_and_action_logits(planner, sb, idx, ids)
     voc = sb.vocab
     tgt = sb.ids[idx]
@@ -262,9 +331,33 @@ def bf16_supported() -> bool:
         return False
 
 
+@torch.no_grad()
+def eval_losses(planner: Planner, sb: SequenceBatch, rows: int = 256, batch: int = 64) -> dict:
+    """Teacher-forced losses (action and BEV cross-entropy) over the first `rows` sequences of `sb`,
+    in eval mode: the validation points of a learning curve."""
+    was = planner.training
+    planner.eval()
+    n = min(rows, len(sb))
+    tot = {"traj": 0.0, "bev": 0.0}
+    voc = sb.vocab
+    for i in range(0, n, batch):
+        idx = torch.arange(i, min(i + batch, n))
+        bev_logits, act_logits, _ = _bev_and_action_logits(planner, sb, idx, sb.ids[idx])
+        tgt = sb.ids[idx]
+        k = len(idx)
+        tot["bev"] += k * float(F.cross_entropy(bev_logits.reshape(-1, voc.n_codes),
+                                                (tgt[:, sb.v_target_pos] - voc.bev_start).reshape(-1)))
+        tot["traj"] += k * float(F.cross_entropy(act_logits.reshape(-1, voc.n_actions),
+                                                 (tgt[:, sb.a_target_pos] - voc.action_start).reshape(-1)))
+    planner.train(was)
+    return {k: round(v / n, 5) for k, v in tot.items()}
+
+
 def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 16, lr: float = 1e-3,
                   w: BCWeights = BCWeights(), seed: int = 0, ss_warmup: float = 0.0, ss_full: float = 1.0,
-                  bf16: bool = False, p_fixed: float | None = None, lr_constant: bool = False, log=print) -> dict:
+                  bf16: bool = False, p_fixed: float | None = None, lr_constant: bool = False, log=print,
+                  val: SequenceBatch | None = None, curve: list | None = None, curve_every: int = 0,
+                  resume_path: Path | None = None, save_every: int = 200, ss_passes: int = 1) -> dict:
     """Stage I: `steps` AdamW updates (cosine decay from `lr`) with scheduled sampling whose p is 0
     for the first `ss_warmup` fraction of the steps, then rises linearly to 1, which it reaches once
     the `ss_full` fraction is done and keeps to the end (so that the planner trains on its own
@@ -276,28 +369,69 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
 
     With `bf16` the forward passes run under bfloat16 autocast (mixed precision: the weights, the
     optimiser state and the losses stay float32), where the CPU supports it natively; about a
-    quarter less time per step on AVX-512-BF16. Export and evaluation stay float32."""
+    quarter less time per step on AVX-512-BF16. Export and evaluation stay float32.
+
+    `ss_passes` k: the scheduled-sampling predictions come from k chained passes
+    (`sampled_inputs`), a multi-step free-running rollout for k = 2T.
+
+    Learning curve: with `curve` (a list) and `curve_every` N, every N steps and at the end it gets
+    {step, p, lr, train: the mean losses since the last point, val: `eval_losses` on `val`}.
+
+    Resumable: with `resume_path`, the weights, the optimiser, the random generator, the step and
+    the curve are saved there every `save_every` steps, and a run that finds the file continues
+    from it (the same updates as an uninterrupted run)."""
     if bf16 and not bf16_supported():
         log("bfloat16 is not native on this CPU: training in float32")
         bf16 = False
     check_schedule(ss_warmup, ss_full)
     g = torch.Generator().manual_seed(seed)
     opt = torch.optim.AdamW(planner.parameters(), lr=lr, weight_decay=1e-4)
+    start, stats_resumed = 0, {}
+    if resume_path is not None and Path(resume_path).exists():
+        ck = torch.load(resume_path, weights_only=False)
+        planner.load_state_dict(ck["planner"])
+        opt.load_state_dict(ck["opt"])
+        g.set_state(ck["generator"])
+        start = int(ck["step"])
+        stats_resumed = ck.get("stats", {})
+        if curve is not None:
+            curve[:] = ck.get("curve", [])
+        log(f"planner: resumed at step {start}/{steps} from {resume_path}")
     planner.train()
-    stats: dict = {}
-    for it in range(steps):
+    stats: dict = stats_resumed if start else {}
+    acc: dict = {}
+
+    def save(step: int) -> None:
+        tmp = Path(str(resume_path) + ".tmp")
+        torch.save({"planner": planner.state_dict(), "opt": opt.state_dict(), "generator": g.get_state(),
+                    "step": step, "curve": list(curve or []), "stats": stats}, tmp)
+        tmp.replace(resume_path)
+
+    for it in range(start, steps):
         p = p_fixed if p_fixed is not None else scheduled_sampling_p(it, steps, warmup=ss_warmup, full=ss_full)
         idx = torch.randint(0, len(sb), (batch,), generator=g)
         lr_t = lr if lr_constant else lr * 0.5 * (1 + math.cos(math.pi * it / steps))
         for group in opt.param_groups:
             group["lr"] = lr_t
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss, stats = bc_loss(planner, sb, idx, w, p, g)
+            loss, stats = bc_loss(planner, sb, idx, w, p, g, ss_passes)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(planner.parameters(), 1.0)
         opt.step()
+        for k in ("traj", "bev"):
+            acc.setdefault(k, []).append(stats[k])
         if it % max(1, steps // 5) == 0 or it == steps - 1:
             log(f"planner {it}/{steps} p={p:.2f} lr={lr_t:.2e} loss {loss.item():.3f} {stats}")
+        if curve is not None and curve_every > 0 and ((it + 1) % curve_every == 0 or it == steps - 1):
+            point = {"step": it + 1, "p": round(p, 4), "lr": lr_t,
+                     "train": {k: round(float(np.mean(v)), 5) for k, v in acc.items()}}
+            if val is not None:
+                point["val"] = eval_losses(planner, val)
+            curve.append(point)
+            acc = {}
+            log(f"planner curve {point}")
+        if resume_path is not None and ((it + 1) % save_every == 0 or it == steps - 1):
+            save(it + 1)
     planner.eval()
     return stats

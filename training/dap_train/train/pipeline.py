@@ -32,7 +32,8 @@ from dap_train.eval.open_loop.scoring import earlier_scores, record_scores, resc
 from dap_train.model.decode import TorchBackend
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
-from dap_train.train.bc import BCWeights, SequenceBatch, check_schedule, train_planner, train_vqvae
+from dap_train.train.bc import (BCWeights, SequenceBatch, check_schedule, reconstruction_iou, train_planner,
+                                train_vqvae)
 from dap_train.train.counterfactual import CounterfactualSpec
 from dap_train.train.rewards import RewardConfig
 from dap_train.train.run_files import check_parity, count_split, export_all, iter_split, load_stage1, read_split, run_checkpoint
@@ -57,6 +58,8 @@ class Preset:
     parity_scenes: int = 4
     vq_frames: int = 60_000  # raster frames sampled from the train split for the VQ-VAE
     vq_batch: int = 64
+    ss_passes: int = 1  # chained scheduled-sampling passes (train.bc.sampled_inputs; 2T: a full rollout)
+    curve_every: int = 0  # a learning-curve point (train and val losses) every N Stage-I steps
 
 
 PAPER_KEYS = ("codebook_size", "code_dim", "vq_channels", "n_layers", "n_heads", "d_model", "n_experts",
@@ -76,6 +79,15 @@ PRESETS = {
     # collision rates a point apart: dap_train.eval.open_loop.metrics.paired_difference).
     "small": Preset(model={}, vq_steps=1200, bc_steps=800, sac_steps=300, batch=32, eval_scenes=5000,
                     parity_scenes=8, ss_warmup=0.25),
+    # v2: the ego's speed at the command position, a 16 × 4 latent grid (M = 64 tokens of 8 × 16 m)
+    # with a 1,024-code codebook and a vehicles-weighted reconstruction loss (chosen on the val
+    # split by dap_train.train.vq_sweep), multi-step scheduled sampling (4 chained passes: the
+    # first two steps free-running), learning curves every 100 steps; on the v2 data (docs/DATA.md).
+    "v2": Preset(model=dict(version="0.2.0", codebook_size=1024,
+                            vq_strides=((2, 2), (2, 2), (2, 1)), vq_vehicle_weight=3.0, vq_vehicle_dice=1.0,
+                            ego_features=("speed",)),
+                 vq_steps=1200, bc_steps=1200, sac_steps=300, batch=32, eval_scenes=3000, parity_scenes=8,
+                 ss_warmup=0.2, ss_full=0.5, ss_passes=4, curve_every=100),
     # The paper's scale (config.paper_scale, ~120 M parameters), for a GPU: the same command and
     # code; the paper's learning rate. Not trained here.
     "paper": Preset(model={k: getattr(paper_scale(), k) for k in PAPER_KEYS}, vq_steps=20_000, bc_steps=100_000,
@@ -159,7 +171,7 @@ def default_ship(variants: list[str]) -> str:
 
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
         steps: dict | None = None, log=print, stage1_from: Path | None = None,
-        sac: SACBCConfig | None = None, ship: str | None = None) -> dict:
+        sac: SACBCConfig | None = None, ship: str | None = None, cache: Path | None = None) -> dict:
     """Trains `variants` on the same data and step budget, evaluates each (and constant velocity)
     on the test split, and exports the last Stage-I/II variant (sac_bc when trained) to `out`;
     the others go to out/ablations/<variant>/ (graphs and manifest).
@@ -167,7 +179,13 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     With `stage1_from` (an earlier run's output folder) the VQ-VAE and the Stage-I planners are
     that run's (its checkpoint's `stage1` weights) instead of being trained again: only the
     sequences, Stage II, the evaluation and the export run. The record keeps the earlier run's
-    VQ-VAE statistics, Stage-I losses and wall times, and names the folder."""
+    VQ-VAE statistics, Stage-I losses and wall times, and names the folder.
+
+    With `cache` (a folder outside the repository, keyed by the run's settings: `run_cache`), the
+    run is resumable stage by stage: the VQ-VAE is kept there once trained, each Stage-I variant
+    saves its weights, optimiser and curve there every 200 steps and continues from them, and each
+    variant's scores are kept once measured; a stopped run given the same cache continues where it
+    stopped."""
     preset = replace(PRESETS[preset_name], **(steps or {}))
     sac = sac or SACBCConfig()
     unknown = set(variants) - set(VARIANTS)
@@ -223,16 +241,39 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         f"T={cfg.horizon_steps}, H={cfg.history_steps}; variants {list(variants)}")
 
     t = time.time()
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        log(f"stage cache {cache}")
     if earlier is None:
         vq = VQVAE(cfg)
-        frames = torch.from_numpy(vq_frames(data, n_train, preset.vq_frames, seed, preset.max_train))
-        vq_stats = train_vqvae(cfg, vq, frames, preset.vq_steps, batch=min(preset.vq_batch, len(frames)),
-                               seed=seed, log=log)
-        del frames
-        t = lap("vqvae", t)
+        vq_path = None if cache is None else cache / "vqvae.pt"
+        if vq_path is not None and vq_path.exists():
+            ck = torch.load(vq_path, weights_only=False)
+            vq.load_state_dict(ck["vqvae"])
+            vq.eval()
+            vq_stats, wall["vqvae"] = ck["stats"], ck["wall_s"]
+            log(f"VQ-VAE from {vq_path}")
+        else:
+            frames = torch.from_numpy(vq_frames(data, n_train, preset.vq_frames, seed, preset.max_train))
+            vq_stats = train_vqvae(cfg, vq, frames, preset.vq_steps, batch=min(preset.vq_batch, len(frames)),
+                                   seed=seed, log=log)
+            del frames
+            if count_split(data, "val", 1):
+                from dap_train.train.bc import vehicles_found
+
+                vf = torch.from_numpy(np.stack([s.bev[-1] for s in read_split(data, "val", 2000)])).float() / 255.0
+                vq_stats["val_iou"] = dict(zip(cfg.raster.channels, reconstruction_iou(vq, vf)))
+                vq_stats["val_vehicles_found"] = vehicles_found(vq, vf)
+            t = lap("vqvae", t)
+            if vq_path is not None:
+                torch.save({"vqvae": vq.state_dict(), "stats": vq_stats, "wall_s": wall["vqvae"]}, vq_path)
     sb = sequence_batch(cfg, vq, data, preset.max_train, counterfactual=counterfactual_spec(sac, variants, seed))
+    val_sb = None
+    if preset.curve_every and count_split(data, "val", 1):
+        val_sb = SequenceBatch.from_samples(cfg, vq, read_split(data, "val", 512), RewardConfig())
     t = lap("sequences", t)
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
+    curves: dict[str, list] = {}
 
     metrics, outcomes = {}, {}
     metrics["constant_velocity"], outcomes["constant_velocity"] = evaluate_baseline(test, outcomes=True)
@@ -251,10 +292,18 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         if v not in planners:
             torch.manual_seed(seed)  # the same initial weights for every Stage-I variant
             pl = Planner(cfg)
+            curves[v] = []
+            t_path = None if cache is None else cache / f"stage1_{v}.walltime"
             losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w,
                                       seed=seed, ss_warmup=preset.ss_warmup, ss_full=preset.ss_full, bf16=preset.bf16,
-                                      log=lambda m, v=v: log(f"[{v}] {m}"))
+                                      log=lambda m, v=v: log(f"[{v}] {m}"), val=val_sb, curve=curves[v],
+                                      curve_every=preset.curve_every, ss_passes=preset.ss_passes,
+                                      resume_path=None if cache is None else cache / f"stage1_{v}.pt")
             t = lap(f"train_{v}", t)
+            if t_path is not None:
+                # A resumed stage's wall time is the sum over its runs.
+                wall[f"train_{v}"] += float(t_path.read_text()) if t_path.exists() else 0.0
+                t_path.write_text(str(wall[f"train_{v}"]))
             planners[v] = pl
         if preset.bc_tail_steps:
             losses[v] = train_planner(planners[v], sb, preset.bc_tail_steps, batch=preset.batch, lr=preset.bc_tail_lr,
@@ -272,7 +321,14 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             log(f"[{v}] the scores of {stage1_from} on the same weights and scenes"
                 + (", decoded again under its rule for the paired comparison" if v in outcomes else ""))
         else:
-            metrics[v], other_metrics[v], outcomes[v] = score_planner(cfg, vq, pl, test)
+            scored = None if cache is None else cache / f"scores_{v}.pt"
+            if scored is not None and scored.exists():
+                metrics[v], other_metrics[v], outcomes[v] = torch.load(scored, weights_only=False)
+                log(f"[{v}] scores from {scored}")
+            else:
+                metrics[v], other_metrics[v], outcomes[v] = score_planner(cfg, vq, pl, test)
+                if scored is not None:
+                    torch.save((metrics[v], other_metrics[v], outcomes[v]), scored)
         t = lap(f"eval_{v}", t)
     if "sac_bc" in variants:
         pl = Planner(cfg)
@@ -298,6 +354,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup,
             "ss_full": preset.ss_full, "bc_tail_steps": preset.bc_tail_steps, "bc_tail_lr": preset.bc_tail_lr,
             "bf16": preset.bf16,
+            "ss_passes": preset.ss_passes, "curve_every": preset.curve_every, "curves": curves,
             "critic_warmup": sac.critic_warmup, "sac_bc_config": asdict(sac), "vqvae": vq_stats,
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
@@ -328,6 +385,20 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     return card
 
 
+def run_cache(data: Path, out: Path, preset_name: str, seed: int, variants, over: dict, sac: SACBCConfig) -> Path:
+    """~/.cache/dap/runs/<out name>-<hash>: the stage cache of a run, keyed by everything that
+    decides what it trains (preset, overrides, seed, variants, Stage-II settings) and by the data
+    (each split's summary, which names its shards, counts and seeds)."""
+    import hashlib
+    import os
+
+    summaries = {sp: (data / f"{sp}.json").read_text() for sp in ("train", "val", "test") if (data / f"{sp}.json").exists()}
+    key = json.dumps({"preset": asdict(replace(PRESETS[preset_name], **over)), "seed": seed, "variants": list(variants),
+                      "sac": asdict(sac), "data": summaries}, sort_keys=True, default=str)
+    root = Path(os.environ.get("DAP_CACHE", Path.home() / ".cache" / "dap")) / "runs"
+    return root / f"{out.name}-{hashlib.sha256(key.encode()).hexdigest()[:12]}"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, required=True)
@@ -336,7 +407,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--variants", default="bc,sac_bc",
                     help=f"comma-separated, of {','.join(VARIANTS)} (traj_only for the ablation table)")
-    for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train", "eval_scenes"):
+    for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train", "eval_scenes", "ss_passes",
+              "curve_every"):
         ap.add_argument("--" + k.replace("_", "-"), type=int, default=None, help="override the preset's value")
     for k in ("ss_warmup", "ss_full"):
         ap.add_argument("--" + k.replace("_", "-"), type=float, default=None,
@@ -353,6 +425,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ship", choices=VARIANTS, default=None,
                     help="the variant exported as the model (default: sac_bc when trained); the others go to "
                          "OUT/ablations/. With --rescore: make another variant of the finished run the model")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep each finished stage in a cache outside the repository (~/.cache/dap/runs/, keyed by "
+                         "the settings and the data) and continue a stopped run from it")
     ap.add_argument("--rescore", action="store_true",
                     help="score the finished run in --out again (both action rules, the same weights) and "
                          "update its record and manifests, without training; on the first --eval-scenes N "
@@ -364,11 +439,14 @@ def main(argv: list[str] | None = None) -> None:
         rescore(a.data, a.out, ship=a.ship, eval_scenes=a.eval_scenes)
         return
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
-                                       "eval_scenes", "ss_warmup", "ss_full", "bc_tail_lr") if getattr(a, k) is not None}
+                                       "eval_scenes", "ss_warmup", "ss_full", "bc_tail_lr", "ss_passes", "curve_every")
+            if getattr(a, k) is not None}
     if a.bf16 is not None:
         over["bf16"] = a.bf16
-    run(a.data, a.out, a.preset, a.seed, tuple(v for v in a.variants.split(",") if v), over, stage1_from=a.stage1_from,
-        sac=sac_config(a.sac), ship=a.ship)
+    variants = tuple(v for v in a.variants.split(",") if v)
+    sac = sac_config(a.sac)
+    cache = run_cache(a.data, a.out, a.preset, a.seed, variants, over, sac) if a.resume else None
+    run(a.data, a.out, a.preset, a.seed, variants, over, stage1_from=a.stage1_from, sac=sac, ship=a.ship, cache=cache)
 
 
 if __name__ == "__main__":

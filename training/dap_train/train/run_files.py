@@ -30,7 +30,9 @@ def config_from_dict(d: dict) -> ModelConfig:
     a = dict(d.pop("actions"))
     a.setdefault("centred", False)
     a = ActionSpec(**a)
-    return ModelConfig(**{**d, "raster": RasterSpec(**r), "actions": a, "vq_channels": tuple(d["vq_channels"])})
+    return ModelConfig(**{**d, "raster": RasterSpec(**r), "actions": a, "vq_channels": tuple(d["vq_channels"]),
+                          "vq_strides": tuple(tuple(p) for p in d.get("vq_strides", ())),
+                          "ego_features": tuple(d.get("ego_features", ()))})
 
 
 def read_checkpoint(model_dir: Path) -> tuple[dict, ModelConfig, VQVAE]:

@@ -378,7 +378,7 @@ class SACBCTrainer:
             na = sb.a_pred_pos.numel()
             at = torch.cat([sb.a_pred_pos, sb.q_pos]).unsqueeze(0).expand(b, -1)
             logits, _, _, aux = self.planner(ids, sb.steps[idx], sb.slots[idx], sb.types[idx], mask,
-                                             *self.planner.empty_cache(b), at)
+                                             *self.planner.empty_cache(b), at, ego_state=sb.ego_at(idx))
         finally:
             hook.remove()
         voc = sb.vocab

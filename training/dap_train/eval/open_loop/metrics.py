@@ -19,6 +19,8 @@ of step t against the logged future:
                (the union of the scene's lanes: within half a lane width of a centre-line segment
                or interior vertex, data.geometry.point_on_lanes, the raster's drivable layer);
                scenes whose logged future is off-road are excluded likewise;
+  bev_token_acc_copy_last  the same for the last history frame's codes copied to every future
+                 step (the baseline a BEV forecast must beat)
   bev_token_acc  fraction of predicted future BEV tokens equal to the VQ-VAE codes of the logged
                future rasters (planners that predict BEV tokens only).
 
@@ -224,7 +226,17 @@ def evaluate_planner(cfg, vq, backend, samples, outcomes: bool = False):
     """The metrics of the greedy decode; with `outcomes`, (metrics, scene_outcomes)."""
     poses, bev = planner_predictions(cfg, vq, backend, samples)
     steps = step_outcomes(poses, samples)
-    m = _with_families(poses, samples, bev, future_codes(vq, samples), steps)
+    gt = future_codes(vq, samples)
+    m = _with_families(poses, samples, bev, gt, steps)
+    # The baseline of BEV token accuracy: the last history frame's codes, copied to every step.
+    from dap_train.train.bc import _encode_frames
+
+    last = _encode_frames(vq, np.stack([s.bev[-1:] for s in samples]))  # [B,1,M]
+    copy = np.repeat(last, gt.shape[1], 1)
+    m["bev_token_acc_copy_last"] = bev_token_accuracy(copy, gt)
+    for f, fm in m.get("by_family", {}).items():
+        idx = [i for i, s in enumerate(samples) if s.family == f]
+        fm["bev_token_acc_copy_last"] = bev_token_accuracy(copy[idx], gt[idx])
     return (m, scene_outcomes(poses, samples, steps)) if outcomes else m
 
 
