@@ -43,6 +43,18 @@ class LoggedEpisode:
     info: dict
 
 
+def log_frame(cfg: ModelConfig, road, ego, layers: MapLayers, centres, widths, counter: list[int], t: float) -> Frame:
+    """The logged frame of the ego's state at sim time t: pose, speed, acceleration, every other
+    road user, the route command, whether it is on the lanes, and its raster."""
+    x, y, yaw = pose_of(ego)
+    agents = snapshot(road, ego, counter)
+    cmd, lat, turn = route_command(ego)
+    ok = not ego.crashed and point_on_lanes(np.array([x, y]), centres, widths)
+    bev = render_layers(cfg.raster, (x, y, yaw), layers, agents[:, 2:7], (float(ego.LENGTH), float(ego.WIDTH)))
+    acc = float(ego.action.get("acceleration", 0.0)) if isinstance(ego.action, dict) else 0.0
+    return Frame(t, np.array([x, y, yaw, max(float(ego.speed), 0.0), acc]), agents, cmd, lat, turn, ok, bev)
+
+
 def run_episode(cfg: ModelConfig, family: str, seed: int, profile: str = "v1") -> LoggedEpisode:
     ep = make_episode(family, seed, profile)
     road, ego = ep.env.road, ep.ego
@@ -59,15 +71,8 @@ def run_episode(cfg: ModelConfig, family: str, seed: int, profile: str = "v1") -
     for k in range(total + 1):
         t = k * dt
         if k >= warm and (k - warm) % per_log == 0:
-            x, y, yaw = pose_of(ego)
-            agents = snapshot(road, ego, counter)
-            cmd, lat, turn = route_command(ego)
-            ok = not ego.crashed and point_on_lanes(np.array([x, y]), centres, widths)
-            boxes = agents[:, 2:7]
-            bev = render_layers(cfg.raster, (x, y, yaw), layers, boxes, ego_box)
-            frames.append(Frame(t, np.array([x, y, yaw, max(float(ego.speed), 0.0), float(ego.action["acceleration"])]),
-                                agents, cmd, lat, turn, ok, bev))
-            if not ok or ep.finished():
+            frames.append(log_frame(cfg, road, ego, layers, centres, widths, counter, t))
+            if not frames[-1].ok or ep.finished():
                 break
         if k % per_log == 0:
             ep.hook(t)

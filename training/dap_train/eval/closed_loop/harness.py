@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from dap_train.config import RasterSpec
-from dap_train.data.scenarios import FAMILIES
+from dap_train.data.scenarios import ALL_FAMILIES, FAMILIES, PROFILES
 from dap_train.eval.closed_loop import metrics as M
 from dap_train.eval.closed_loop.planners import PLANNERS, add_connect_args
 
@@ -69,10 +69,11 @@ def _run(job: tuple[str, int]) -> dict:
     ref = a["reference"].get(key)
     try:
         if ref is None and not _W["planner"].native:
-            r = run_episode(_W["expert"], fam, seed, _W["raster"], a["history_steps"], a["max_seconds"])
+            r = run_episode(_W["expert"], fam, seed, _W["raster"], a["history_steps"], a["max_seconds"],
+                            profile=a["profile"])
             ref = r["progress_m"]
         rec = run_episode(_W["planner"], fam, seed, _W["raster"], a["history_steps"], a["max_seconds"],
-                          reference_progress_m=ref)
+                          reference_progress_m=ref, profile=a["profile"])
     except Exception as e:  # noqa: BLE001 — an episode that fails is reported, not fatal
         rec = {"planner": _W["planner"].label, "family": fam, "seed": seed, "end": "error",
                "error": f"{type(e).__name__}: {e}"}
@@ -99,7 +100,7 @@ def load_reference(path: Path | None, max_seconds: float) -> dict:
 def summarise(records: list[dict]) -> dict:
     ok = [r for r in records if r.get("end") != "error"]
     out = {"overall": M.aggregate(ok), "errors": len(records) - len(ok), "families": {}}
-    for f in FAMILIES:
+    for f in ALL_FAMILIES:
         fr = [r for r in ok if r["family"] == f]
         if fr:
             out["families"][f] = M.aggregate(fr)
@@ -113,7 +114,7 @@ def summarise(records: list[dict]) -> dict:
 
 
 RUN_KEYS = ("label", "planner", "model", "skip_post_tuning", "sampling", "seed_base", "max_seconds", "families",
-            "history_steps", "model_info")
+            "history_steps", "model_info", "profile")
 
 
 def row_label(args) -> str:
@@ -173,11 +174,13 @@ def _run_all(args, connect: dict | None = None) -> dict:
     wargs = {"planner": args.planner, "server": args.server, "label": label, "model": args.model or "",
              "skip_post_tuning": args.skip_post_tuning, "raster": raster, "history_steps": history,
              "max_seconds": args.max_seconds, "reference": reference, "sampling": sampling,
-             "connect": connect}
+             "connect": connect, "profile": args.profile}
     # What makes two runs the same run: a resumed run must match the killed one.
     this_run = {"label": label, "planner": args.planner, "model": args.model or "", "skip_post_tuning": args.skip_post_tuning,
                 "sampling": sampling or None, "seed_base": args.seed_base, "max_seconds": args.max_seconds,
                 "families": fams, "history_steps": history,
+                # Runs before profiles existed were v1 (a record without the key reads as v1).
+                "profile": None if args.profile == "v1" else args.profile,
                 "model_info": {k: v for k, v in (info or {}).items() if k != "parameters"} or None}
     ep_path, run_path = out_dir / "episodes.jsonl", out_dir / "run.json"
     records = []
@@ -240,7 +243,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--top-k", type=int, default=0)
     p.add_argument("--top-p", type=float, default=0.0)
     p.add_argument("--episodes", type=int, default=8, help="episodes per family")
-    p.add_argument("--families", help="comma-separated subset of " + ",".join(FAMILIES))
+    p.add_argument("--families", help="comma-separated subset of " + ",".join(ALL_FAMILIES)
+                   + f" (default {','.join(FAMILIES)}; racetrack, u_turn and exit need --profile v2)")
+    p.add_argument("--profile", choices=PROFILES, default="v1",
+                   help="the scenarios' traffic profile (data.scenarios): v1, or v2 with driver temperaments and "
+                        "the racetrack, u_turn and exit (held-out) families")
     p.add_argument("--split", choices=list(SEED_BASES), default="test",
                    help="the seeds: val (31 000 000..) for choosing recipes, test (30 000 000..) for the card")
     p.add_argument("--seed-base", type=int, help="overrides --split")

@@ -270,10 +270,15 @@ def _other_of_collision(road, ego, dt: float):
 
 def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, history_steps: int = 4,
                 max_seconds: float | None = None, record_frames: bool = False,
-                reference_progress_m: float | None = None) -> dict:
-    """Runs one episode; returns its per-episode record (metrics and what they came from)."""
+                reference_progress_m: float | None = None, profile: str = "v1", on_log=None) -> dict:
+    """Runs one episode; returns its per-episode record (metrics and what they came from).
+
+    `profile` is the scenario's traffic profile (data.scenarios). `on_log(t, world, counter,
+    driving)`, when given, is called at every 2 Hz log tick before the planner plans (`driving`:
+    the planner has taken over), with the episode's agent-id counter (data.world.snapshot), e.g.
+    to record the visited states and ask the expert what it would do there (train.dagger)."""
     wall0 = time.perf_counter()
-    ep = make_episode(family, seed)
+    ep = make_episode(family, seed, profile)
     road, ego = ep.env.road, ep.ego
     lanes = extract_lanes(road.network)
     layers = MapLayers([ln.centre for ln in lanes], [ln.width for ln in lanes], painted_lines(lanes))
@@ -322,6 +327,8 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
                     boxes = snapshot(road, ego, counter)[:, 2:7]
                     rasters.append(render_layers(raster, (x, y, yaw), layers, boxes, ego_box))
                     rasters = rasters[-history_steps:]
+                if on_log is not None:
+                    on_log(t, world, counter, k >= takeover)
             if k >= takeover:
                 if k == takeover:
                     route = route_polyline(road.network, list(ego.route or [ego.lane_index]), ego.lane_index[2])

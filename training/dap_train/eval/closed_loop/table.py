@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dap_train.data.scenarios import FAMILIES
+from dap_train.data.scenarios import ALL_FAMILIES as FAMILIES
 from dap_train.eval.closed_loop import stats
 
 SCORES = [("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("EP", "ep"), ("C", "c")]

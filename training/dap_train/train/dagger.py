@@ -1,0 +1,210 @@
+"""DAgger in highway-env: roll the current planner out in closed loop, label the states it visits
+with the IDM/MOBIL expert, and write them as scenes to train on with the logged data.
+
+    python -m dap_train.train.dagger --model MODEL_DIR --out DIR --split train --episodes N \
+        [--profile v2] [--families ...] [--every 2] [--round K]
+
+At every `every`-th replan of an episode (the planner drives, `eval.closed_loop.sim`), the world
+is copied (the other road users, their states, the road) and the ego in the copy is handed back
+to highway-env's IDM/MOBIL expert with its route for the horizon (T steps of dt): the sample's
+history is the H frames the planner drove through, its future the expert's continuation from
+there, rendered as the data generator renders it (data.episode). A continuation in which the
+expert crashes or leaves the lanes is dropped, as the generator drops such samples. Episodes
+are seeded from the split's seed range at an offset per round, so rounds do not revisit each
+other's episodes or the logged data's.
+
+The planner is the model directory's PyTorch weights (checkpoint.pt), decoded greedily under
+its action rule by the reference decoder, and tracked by the closed-loop harness's controller.
+Writes DIR/{split}-00000.dapscene … and DIR/{split}.json, the format of data.generate, so that
+the pipeline reads them as another split directory.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dap_train.config import ModelConfig
+from dap_train.data.episode import LoggedEpisode, log_frame, samples_from_episode
+from dap_train.data.generate import SPLIT_SEEDS
+from dap_train.data.scenarios import LOG_HZ, SIM_HZ, V2_TRAIN_FAMILIES
+from dap_train.data.scene_format import SceneWriter
+from dap_train.data.world import extract_lanes
+from dap_train.eval.closed_loop.sim import Observation, Plan, Planner, run_episode
+
+# Episode offsets inside a split's seed range: round k uses seeds from base + ROUND_OFFSET·(k+1).
+ROUND_OFFSET = 1_000_000
+
+
+class TorchPlanner(Planner):
+    """The model's greedy plan from PyTorch (decode.decode on TorchBackend), as the closed-loop
+    harness's planners give it: T poses in the ego frame at the tick."""
+
+    native = False
+    needs_raster = True
+
+    def __init__(self, cfg: ModelConfig, vq, planner, label: str = "dap-torch"):
+        from dap_train.model.action_tokens import ActionTokenizer
+        from dap_train.model.decode import TorchBackend
+        from dap_train.model.layout import Layout
+
+        self.cfg, self.vq, self.label = cfg, vq, label
+        self.backend = TorchBackend(planner)
+        self.layout, self.tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+
+    def plan(self, obs: Observation) -> Plan:
+        from dap_train.data.geometry import poses_to_frame
+        from dap_train.model.decode import Scene, decode, encode_scene_codes
+
+        hist = obs.ego_history
+        pose0 = hist[-1, :3]
+        poses = poses_to_frame(hist[:, :3], pose0)
+        scene = Scene(command=int(obs.command), poses=poses, speeds=hist[:, 3].astype(np.float64),
+                      bev=np.stack(obs.bev_history))
+        d = decode(self.backend, self.layout, self.tok, [scene], encode_scene_codes(self.vq, [scene]))[0]
+        det = self.tok.detokenize(d.action_tokens.tolist(), float(hist[-1, 3]))
+        T = len(det)
+        return Plan(t=(np.arange(T) + 1) * self.cfg.dt_s,
+                    xyyaw=np.array([[p["x"], p["y"], p["yaw"]] for p in det]),
+                    speed=np.array([p["speed"] for p in det]))
+
+
+class Relabeler:
+    """The `on_log` of sim.run_episode: keeps the frames the planner drove through and, at every
+    `every`-th replan, the sample whose future is the expert's continuation from that state."""
+
+    def __init__(self, cfg: ModelConfig, family: str, seed: int, split: str, every: int = 2):
+        self.cfg, self.family, self.seed, self.split, self.every = cfg, family, seed, split, every
+        self.frames: list = []
+        self.samples: list = []
+        self.ticks = 0
+        self.dropped = 0
+        self._lanes = None
+
+    def _map(self, world):
+        if self._lanes is None:
+            lanes = extract_lanes(world.road.network)
+            self._lanes = lanes, [ln.centre for ln in lanes], [ln.width for ln in lanes]
+        return self._lanes
+
+    def __call__(self, t: float, world, counter: list[int], driving: bool) -> None:
+        lanes, centres, widths = self._map(world)
+        self.frames.append(log_frame(self.cfg, world.road, world.ego, world.layers, centres, widths, counter, t))
+        H = self.cfg.history_steps
+        if not driving:
+            return
+        self.ticks += 1
+        if (self.ticks - 1) % self.every or len(self.frames) < H:
+            return
+        future = self.expert_future(world, counter, t, centres, widths)
+        if future is None:
+            self.dropped += 1
+            return
+        ep = LoggedEpisode(self.family, self.seed, lanes, self.frames[-H:] + future,
+                           float(world.ego.LENGTH), float(world.ego.WIDTH), {"dagger": True})
+        got = samples_from_episode(self.cfg, ep, self.split, stride=H + self.cfg.horizon_steps)
+        if got:
+            s = got[0]
+            s.scene_id = f"{self.family}-{self.split}-dagger-s{self.seed}-t{int(round(t * 10)):04d}"
+            self.samples.append(s)
+        else:
+            self.dropped += 1
+
+    def expert_future(self, world, counter: list[int], t: float, centres, widths) -> list | None:
+        """The T frames of the expert's continuation from the current state, on a copy of the
+        world; None if the copy cannot be made or the expert leaves the lanes or crashes."""
+        env = world.episode.env
+        i = world.road.vehicles.index(world.ego)
+        env2 = copy.deepcopy(env)
+        road2 = env2.road
+        ego2 = road2.vehicles[i]
+        ego2.__dict__.pop("act", None)  # the planner's controller → highway-env's IDM/MOBIL again
+        per_log = SIM_HZ // LOG_HZ
+        dt = 1.0 / SIM_HZ
+        out = []
+        for k in range(1, self.cfg.horizon_steps * per_log + 1):
+            road2.act()
+            road2.step(dt)
+            if k % per_log == 0:
+                f = log_frame(self.cfg, road2, ego2, world.layers, centres, widths, counter, t + k * dt)
+                if not f.ok:
+                    return None
+                out.append(f)
+        env2.close()
+        return out
+
+
+def collect(cfg: ModelConfig, planner: Planner, jobs: list[tuple[str, int]], split: str, every: int = 2,
+            profile: str = "v2", log=print, max_seconds: float | None = None) -> tuple[list, dict]:
+    """Runs `jobs` (family, seed) with `planner` driving; returns the relabelled samples and
+    per-episode statistics."""
+    samples, stats = [], []
+    for fam, seed in jobs:
+        rl = Relabeler(cfg, fam, seed, split, every)
+        rec = run_episode(planner, fam, seed, cfg.raster, cfg.history_steps, max_seconds=max_seconds, profile=profile,
+                          on_log=rl)
+        samples += rl.samples
+        stats.append({"family": fam, "seed": seed, "end": rec["end"], "samples": len(rl.samples),
+                      "dropped": rl.dropped, "pdms": rec["pdms"], "wall_s": rec["wall_s"]})
+        log(f"dagger {fam} {seed}: {rec['end']}, {len(rl.samples)} samples ({rl.dropped} dropped), "
+            f"PDMS {rec['pdms']:.3f}")
+    return samples, {"episodes": stats}
+
+
+def round_jobs(split: str, families, episodes: int, round_index: int) -> list[tuple[str, int]]:
+    base = SPLIT_SEEDS[split] + ROUND_OFFSET * (round_index + 1)
+    return [(families[e % len(families)], base + e) for e in range(episodes)]
+
+
+def write_split(out: Path, split: str, samples: list, summary: dict, shard_size: int = 2000) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob(f"{split}-*.dapscene"):
+        old.unlink()
+    shards = []
+    for i in range(0, max(len(samples), 1), shard_size):
+        path = out / f"{split}-{len(shards):05d}.dapscene"
+        with SceneWriter(path) as w:
+            for s in samples[i:i + shard_size]:
+                w.write(s)
+        shards.append(path.name)
+    (out / f"{split}.json").write_text(json.dumps({**summary, "split": split, "samples": len(samples),
+                                                   "shards": shards}, indent=1) + "\n")
+
+
+def main(argv: list[str] | None = None) -> None:
+    from dap_train.train.run_files import load_model
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", type=Path, required=True, help="a pipeline output folder (checkpoint.pt)")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--split", default="train", choices=sorted(SPLIT_SEEDS))
+    ap.add_argument("--episodes", type=int, default=60)
+    ap.add_argument("--families", default=",".join(V2_TRAIN_FAMILIES))
+    ap.add_argument("--profile", default="v2")
+    ap.add_argument("--every", type=int, default=2, help="relabel every N-th replan (2 Hz ticks)")
+    ap.add_argument("--round", type=int, default=0, help="the DAgger round (its seeds)")
+    ap.add_argument("--threads", type=int, default=None)
+    a = ap.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    cfg, vq, pl = load_model(a.model)
+    fams = [f for f in a.families.split(",") if f]
+    t0 = time.time()
+    samples, stats = collect(cfg, TorchPlanner(cfg, vq, pl), round_jobs(a.split, fams, a.episodes, a.round), a.split,
+                             a.every, a.profile)
+    pdms = [e["pdms"] for e in stats["episodes"] if np.isfinite(e["pdms"])]
+    summary = {"dagger_round": a.round, "model": str(a.model), "profile": a.profile, "families_requested": fams,
+               "every": a.every, "elapsed_s": round(time.time() - t0, 1),
+               "mean_pdms": round(float(np.mean(pdms)), 4) if pdms else None, **stats}
+    write_split(a.out, a.split, samples, summary)
+    print(f"{len(samples)} relabelled {a.split} scenes from {a.episodes} episodes in {summary['elapsed_s']} s "
+          f"(mean PDMS of the rollouts {summary['mean_pdms']}) → {a.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,54 @@
+"""DAgger: the planner drives, the expert labels the states it visits."""
+import numpy as np
+import torch
+
+from dap_train.config import ModelConfig
+from dap_train.model.planner import Planner
+from dap_train.model.vqvae import VQVAE
+from dap_train.train.dagger import Relabeler, TorchPlanner, collect, round_jobs
+
+
+def _tiny():
+    # The data's layout (H 4, T 8, the 64 × 32 raster) on a tiny network.
+    return ModelConfig(name="tiny", codebook_size=32, code_dim=8, vq_channels=(8, 8, 8), n_layers=1, n_heads=2,
+                       d_model=32, n_experts=2, expert_top_k=1, d_expert=32, ego_features=("speed",))
+
+
+def test_the_states_the_planner_visits_are_labelled_by_the_expert(monkeypatch):
+    torch.manual_seed(0)
+    cfg = _tiny()
+    planner = TorchPlanner(cfg, VQVAE(cfg).eval(), Planner(cfg).eval())
+    kept = []
+    real = Relabeler.__init__
+
+    def spy(self, *a, **k):
+        real(self, *a, **k)
+        kept.append(self)
+
+    monkeypatch.setattr(Relabeler, "__init__", spy)
+    samples, stats = collect(cfg, planner, [("highway", 42)], "train", every=1, profile="v2", log=lambda m: None,
+                               max_seconds=5.0)
+    assert stats["episodes"][0]["samples"] == len(samples) >= 2
+    rl = kept[0]
+    H, T = cfg.history_steps, cfg.horizon_steps
+    by_t = {round(f.t, 3): f for f in rl.frames}
+    differs = 0
+    for s in samples:
+        assert s.split == "train" and "dagger" in s.scene_id and s.family == "highway"
+        assert s.history.shape == (H, 5) and s.future.shape == (T, 5) and s.bev_future.shape[0] == T
+        # The history is what the planner drove: the frames logged along the rollout.
+        t0 = s.t0_s
+        assert round(t0, 3) in by_t
+        assert np.allclose(s.history[-1, 3], by_t[round(t0, 3)].ego[3], atol=1e-4)
+        # The future is the expert's from there, not what the untrained planner did next.
+        nxt = [by_t.get(round(t0 + (k + 1) * cfg.dt_s, 3)) for k in range(T)]
+        if all(f is not None for f in nxt):
+            driven = np.array([f.ego[3] for f in nxt])
+            differs += not np.allclose(driven, s.future[:, 3], atol=0.05)
+    assert differs >= 1
+
+
+def test_rounds_use_disjoint_seeds_outside_the_logged_data():
+    a, b = round_jobs("train", ["highway", "merge"], 4, 0), round_jobs("train", ["highway", "merge"], 4, 1)
+    assert not {s for _, s in a} & {s for _, s in b}
+    assert min(s for _, s in a) >= 1_000_000 and [f for f, _ in a] == ["highway", "merge", "highway", "merge"]
