@@ -72,3 +72,24 @@ def test_oriented_boxes_and_batching():
     trajs = torch.tensor(np.stack([fut[:, :3], fut[:, :3] + [0, 1, 0]]))
     r = batch_rewards(trajs, ss)
     assert r.shape == (2, 4) and (r[0] > r[1]).all()
+
+
+def test_progress_and_collision_terms():
+    """w_prog rewards keeping the expert's pace, w_col penalises every step in contact; both are
+    off in the paper's reward."""
+    cfg = RewardConfig(w_prog=1.0, w_col=5.0)
+    fut = straight_future(10.0)
+    s = make_sample(fut)
+    pace = step_rewards(fut[:, :3], s, cfg)
+    slow = step_rewards(straight_future(5.0)[:, :3], s, cfg)
+    np.testing.assert_allclose(pace["r_prog"], 1.0, atol=1e-6)
+    np.testing.assert_allclose(slow["r_prog"][1:], 0.5, atol=1e-6)
+    assert (pace["reward"] > slow["reward"]).all()
+    paper = step_rewards(straight_future(5.0)[:, :3], s)
+    np.testing.assert_allclose(paper["reward"], slow["reward"] - slow["r_prog"], atol=1e-9)
+    hit = np.zeros((len(fut), 1, 6), np.float32)
+    hit[:, 0] = [0.0, 0.5, 0, 5.0, 2.0, 0]
+    hit[:, 0, 0] = fut[:, 0]
+    rh = step_rewards(fut[:, :3], make_sample(fut, agents=hit), cfg)
+    np.testing.assert_allclose(rh["r_col"], -1.0)
+    np.testing.assert_allclose(rh["reward"], pace["reward"] - 1.0 - 5.0, atol=1e-6)  # r_clr 1 → 0, and −5

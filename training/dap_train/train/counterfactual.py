@@ -29,7 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dap_train.model.action_tokens import ActionTokenizer
-from dap_train.train.rewards import RewardConfig, clearance_at, combine, distance_to_polylines, history_rates, kinematics, wrap
+from dap_train.train.rewards import (RewardConfig, clearance_at, combine, distance_to_polylines, history_rates,
+                                     kinematics, reference_speed, wrap)
 
 
 @dataclass(frozen=True)
@@ -122,5 +123,6 @@ def _window_rewards(trajs: np.ndarray, window: np.ndarray, sample, cfg: RewardCo
     d_ctr = distance_to_polylines(pts[:, :2], [ln.centre for ln in sample.lanes])
     d_clr = clearance_at(pts, np.nonzero(window)[-1], sample, cfg.sigma_clr if cfg.clr_saturate else None)
     k = kinematics(trajs, sample.dt_s, *history_rates(sample))
-    r[window] = combine(d_ctr, d_clr, {n: k[n][window] for n in ("v", "da", "alpha")}, cfg)["reward"]
+    v_ref = np.broadcast_to(reference_speed(sample), window.shape)[window]
+    r[window] = combine(d_ctr, d_clr, {n: k[n][window] for n in ("v", "da", "alpha")}, cfg, v_ref)["reward"]
     return r

@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +36,8 @@ from dap_train.train.bc import (BCWeights, SequenceBatch, check_schedule, recons
                                 train_vqvae)
 from dap_train.train.counterfactual import CounterfactualSpec
 from dap_train.train.rewards import RewardConfig
-from dap_train.train.run_files import check_parity, count_split, export_all, iter_split, load_stage1, read_split, run_checkpoint
+from dap_train.train.run_files import (check_parity, count_split, export_all, iter_split, load_stage1, read_split,
+                                       run_checkpoint)
 from dap_train.train.sac_bc import CriticHeads, SACBCConfig, train_sac_bc
 
 
@@ -58,6 +59,7 @@ class Preset:
     parity_scenes: int = 4
     vq_frames: int = 60_000  # raster frames sampled from the train split for the VQ-VAE
     vq_batch: int = 64
+    reward: dict = field(default_factory=dict)  # RewardConfig overrides (train.rewards): Stage II's reward
     ss_passes: int = 1  # chained scheduled-sampling passes (train.bc.sampled_inputs; 2T: a full rollout)
     curve_every: int = 0  # a learning-curve point (train and val losses) every N Stage-I steps
 
@@ -87,7 +89,9 @@ PRESETS = {
                             vq_strides=((2, 2), (2, 2), (2, 1)), vq_vehicle_weight=3.0, vq_vehicle_dice=1.0,
                             ego_features=("speed",)),
                  vq_steps=1200, bc_steps=1200, sac_steps=300, batch=32, eval_scenes=3000, parity_scenes=8,
-                 ss_warmup=0.2, ss_full=0.5, ss_passes=4, curve_every=100),
+                 ss_warmup=0.2, ss_full=0.5, ss_passes=4, curve_every=100,
+                 # Stage II's reward with the two terms PDMS rewards: progress and collisions.
+                 reward=dict(w_prog=1.0, w_col=5.0)),
     # The paper's scale (config.paper_scale, ~120 M parameters), for a GPU: the same command and
     # code; the paper's learning rate. Not trained here.
     "paper": Preset(model={k: getattr(paper_scale(), k) for k in PAPER_KEYS}, vq_steps=20_000, bc_steps=100_000,
@@ -112,18 +116,22 @@ def vq_frames(data: Path, n_train: int, max_frames: int, seed: int, limit: int |
 
 
 def sequence_batch(cfg: ModelConfig, vq: VQVAE, data: Path, limit: int | None, chunk: int = 1000,
-                   counterfactual: CounterfactualSpec | None = None) -> SequenceBatch:
+                   counterfactual: CounterfactualSpec | None = None, reward: RewardConfig | None = None,
+                   extra: tuple[Path, ...] = ()) -> SequenceBatch:
     """The train split as one SequenceBatch, built a chunk of scenes at a time so that only the
     token ids, the BEV codes and the rewards (and the counterfactual targets, with `counterfactual`)
-    stay in memory (not the rasters)."""
+    stay in memory (not the rasters). `extra`: more directories whose whole train split is added
+    (DAgger's relabelled states, train.dagger)."""
+    rc = reward or RewardConfig()
     parts, buf = [], []
-    for s in iter_split(data, "train", limit):
+    scenes = (s for d, lim in [(data, limit)] + [(e, None) for e in extra] for s in iter_split(d, "train", lim))
+    for s in scenes:
         buf.append(s)
         if len(buf) == chunk:
-            parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig(), counterfactual))
+            parts.append(SequenceBatch.from_samples(cfg, vq, buf, rc, counterfactual))
             buf = []
     if buf:
-        parts.append(SequenceBatch.from_samples(cfg, vq, buf, RewardConfig(), counterfactual))
+        parts.append(SequenceBatch.from_samples(cfg, vq, buf, rc, counterfactual))
     return SequenceBatch.concat(parts)
 
 
@@ -171,7 +179,8 @@ def default_ship(variants: list[str]) -> str:
 
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
         steps: dict | None = None, log=print, stage1_from: Path | None = None,
-        sac: SACBCConfig | None = None, ship: str | None = None, cache: Path | None = None) -> dict:
+        sac: SACBCConfig | None = None, ship: str | None = None, cache: Path | None = None,
+        extra_data: tuple[Path, ...] = (), init_from: Path | None = None) -> dict:
     """Trains `variants` on the same data and step budget, evaluates each (and constant velocity)
     on the test split, and exports the last Stage-I/II variant (sac_bc when trained) to `out`;
     the others go to out/ablations/<variant>/ (graphs and manifest).
@@ -237,6 +246,17 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     else:
         cfg = config_for_data(preset, next(iter_split(data, "train", 1)), out.name)
         planners = {}
+    init_weights: dict = {}
+    if init_from is not None:
+        # A DAgger round: the earlier run's VQ-VAE as it is, its Stage-I planners as the starting
+        # weights of this Stage I (train.dagger's relabelled states added with --extra-data).
+        cfg0, vq0, init_planners, before = load_stage1(init_from, variants)
+        if earlier is not None:
+            raise SystemExit("--init-from and --stage1-from exclude each other")
+        cfg = replace(cfg0, name=out.name)
+        init_weights = {v: p.state_dict() for v, p in init_planners.items()}
+        earlier_vq = (vq0, before["vqvae"])
+        log(f"Stage I starts from {init_from}: {sorted(init_weights)}")
     log(f"{n_train} train scenes, {len(test)} {eval_split} scenes; {cfg.name}: M={cfg.bev_tokens}, "
         f"T={cfg.horizon_steps}, H={cfg.history_steps}; variants {list(variants)}")
 
@@ -244,7 +264,9 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         log(f"stage cache {cache}")
-    if earlier is None:
+    if earlier is None and init_from is not None:
+        vq, vq_stats = earlier_vq
+    elif earlier is None:
         vq = VQVAE(cfg)
         vq_path = None if cache is None else cache / "vqvae.pt"
         if vq_path is not None and vq_path.exists():
@@ -267,10 +289,12 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             t = lap("vqvae", t)
             if vq_path is not None:
                 torch.save({"vqvae": vq.state_dict(), "stats": vq_stats, "wall_s": wall["vqvae"]}, vq_path)
-    sb = sequence_batch(cfg, vq, data, preset.max_train, counterfactual=counterfactual_spec(sac, variants, seed))
+    reward = RewardConfig(**preset.reward)
+    sb = sequence_batch(cfg, vq, data, preset.max_train, counterfactual=counterfactual_spec(sac, variants, seed),
+                        reward=reward, extra=tuple(extra_data))
     val_sb = None
     if preset.curve_every and count_split(data, "val", 1):
-        val_sb = SequenceBatch.from_samples(cfg, vq, read_split(data, "val", 512), RewardConfig())
+        val_sb = SequenceBatch.from_samples(cfg, vq, read_split(data, "val", 512), reward)
     t = lap("sequences", t)
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
     curves: dict[str, list] = {}
@@ -292,6 +316,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         if v not in planners:
             torch.manual_seed(seed)  # the same initial weights for every Stage-I variant
             pl = Planner(cfg)
+            if v in init_weights:
+                pl.load_state_dict(init_weights[v])
             curves[v] = []
             t_path = None if cache is None else cache / f"stage1_{v}.walltime"
             losses[v] = train_planner(pl, sb, preset.bc_steps, batch=preset.batch, lr=preset.bc_lr, w=w,
@@ -355,6 +381,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "ss_full": preset.ss_full, "bc_tail_steps": preset.bc_tail_steps, "bc_tail_lr": preset.bc_tail_lr,
             "bf16": preset.bf16,
             "ss_passes": preset.ss_passes, "curve_every": preset.curve_every, "curves": curves,
+            "reward": asdict(reward), "extra_data": [str(e) for e in extra_data],
+            "init_from": None if init_from is None else str(init_from),
             "critic_warmup": sac.critic_warmup, "sac_bc_config": asdict(sac), "vqvae": vq_stats,
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
@@ -385,7 +413,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     return card
 
 
-def run_cache(data: Path, out: Path, preset_name: str, seed: int, variants, over: dict, sac: SACBCConfig) -> Path:
+def run_cache(data: Path, out: Path, preset_name: str, seed: int, variants, over: dict, sac: SACBCConfig,
+              extra: tuple[Path, ...] = (), init_from: Path | None = None) -> Path:
     """~/.cache/dap/runs/<out name>-<hash>: the stage cache of a run, keyed by everything that
     decides what it trains (preset, overrides, seed, variants, Stage-II settings) and by the data
     (each split's summary, which names its shards, counts and seeds)."""
@@ -393,6 +422,10 @@ def run_cache(data: Path, out: Path, preset_name: str, seed: int, variants, over
     import os
 
     summaries = {sp: (data / f"{sp}.json").read_text() for sp in ("train", "val", "test") if (data / f"{sp}.json").exists()}
+    summaries["extra"] = [(Path(e) / "train.json").read_text() for e in extra if (Path(e) / "train.json").exists()]
+    if init_from is not None:
+        ck = Path(init_from) / "checkpoint.pt"
+        summaries["init_from"] = hashlib.sha256(ck.read_bytes()).hexdigest() if ck.exists() else str(init_from)
     key = json.dumps({"preset": asdict(replace(PRESETS[preset_name], **over)), "seed": seed, "variants": list(variants),
                       "sac": asdict(sac), "data": summaries}, sort_keys=True, default=str)
     root = Path(os.environ.get("DAP_CACHE", Path.home() / ".cache" / "dap")) / "runs"
@@ -425,6 +458,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ship", choices=VARIANTS, default=None,
                     help="the variant exported as the model (default: sac_bc when trained); the others go to "
                          "OUT/ablations/. With --rescore: make another variant of the finished run the model")
+    ap.add_argument("--extra-data", type=Path, action="append", default=[],
+                    help="another directory whose train split is added to the training sequences (repeatable; "
+                         "DAgger's relabelled states from dap_train.train.dagger)")
+    ap.add_argument("--init-from", type=Path, default=None,
+                    help="an earlier run's output folder: its VQ-VAE, and its Stage-I planners as the starting "
+                         "weights (a DAgger round)")
     ap.add_argument("--resume", action="store_true",
                     help="keep each finished stage in a cache outside the repository (~/.cache/dap/runs/, keyed by "
                          "the settings and the data) and continue a stopped run from it")
@@ -445,8 +484,10 @@ def main(argv: list[str] | None = None) -> None:
         over["bf16"] = a.bf16
     variants = tuple(v for v in a.variants.split(",") if v)
     sac = sac_config(a.sac)
-    cache = run_cache(a.data, a.out, a.preset, a.seed, variants, over, sac) if a.resume else None
-    run(a.data, a.out, a.preset, a.seed, variants, over, stage1_from=a.stage1_from, sac=sac, ship=a.ship, cache=cache)
+    cache = (run_cache(a.data, a.out, a.preset, a.seed, variants, over, sac, tuple(a.extra_data), a.init_from)
+             if a.resume else None)
+    run(a.data, a.out, a.preset, a.seed, variants, over, stage1_from=a.stage1_from, sac=sac, ship=a.ship, cache=cache,
+        extra_data=tuple(a.extra_data), init_from=a.init_from)
 
 
 if __name__ == "__main__":

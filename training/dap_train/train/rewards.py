@@ -6,7 +6,16 @@ dt apart), with the ego at the origin at t = 0:
     r_ctr(t)  = [1 − d_ctr(t)/σ_ctr]_+                      (Eq. "bounded, scaled geometry rewards")
     r_clr(t)  = [d_clr(t)/σ_clr]_+, saturated at 1           (same equation; see below)
     r_comf(t) = −(λ_Δa·|Δa_t| + λ_α·|α_t|)·1{|v_t| > ε_spd}  (comfort equation)
-    r_t       = w_ctr·r_ctr(t) + w_clr·r_clr(t) + w_comf·r_comf(t)   (per-step reward used by SAC)
+    r_prog(t) = min(v_t / max(v_ref(t), ε_spd), 1)            (progress against the expert)
+    r_col(t)  = −1{d_clr(t) = 0}                             (a collision at step t)
+    r_t       = w_ctr·r_ctr(t) + w_clr·r_clr(t) + w_comf·r_comf(t) + w_prog·r_prog(t) + w_col·r_col(t)
+                                                             (per-step reward used by SAC)
+
+The paper's reward is the first three terms (w_prog = w_col = 0, the defaults). PDMS also rewards
+progress (EP, against the expert's) and zeroes an episode with a collision (NC); r_prog and r_col
+are those two: v_ref(t) is the logged (expert's) speed at step t, so that matching the expert's
+pace earns the full term and stopping earns none, and r_col is −1 at every step where the ego box
+overlaps another agent's.
 
 d_ctr(t): distance (m) of pose t to the nearest lane centre line of the scene (`SceneSample.lanes`).
 d_clr(t): distance (m) between the ego box at pose t and the nearest other agent's oriented box
@@ -36,6 +45,8 @@ class RewardConfig:
     w_ctr: float = 1.0
     w_clr: float = 1.0
     w_comf: float = 1.0
+    w_prog: float = 0.0  # progress against the expert's speed (0: the paper's reward)
+    w_col: float = 0.0  # the collision penalty (0: the paper's reward)
 
 
 def wrap(a):
@@ -174,20 +185,34 @@ def step_rewards(traj: np.ndarray, sample, cfg: RewardConfig = RewardConfig()) -
     trajectory [T, ≥3] or many), with its parts."""
     traj = np.asarray(traj, np.float64)
     v0, a0, w0 = history_rates(sample)
+    v_ref = np.broadcast_to(reference_speed(sample), traj.shape[:-1])
     return combine(lane_distance(traj, sample), clearance(traj, sample, cfg.sigma_clr if cfg.clr_saturate else None),
-                   kinematics(traj, sample.dt_s, v0, a0, w0), cfg)
+                   kinematics(traj, sample.dt_s, v0, a0, w0), cfg, v_ref)
 
 
-def combine(d_ctr: np.ndarray, d_clr: np.ndarray, k: dict, cfg: RewardConfig) -> dict:
-    """r_t and its parts from the distances and the kinematics ("v", "da", "alpha"), elementwise."""
+def reference_speed(sample) -> np.ndarray:
+    """v_ref(t) [T]: the logged (expert's) speed at each future step."""
+    return np.asarray(sample.future, np.float64)[:, 3]
+
+
+def combine(d_ctr: np.ndarray, d_clr: np.ndarray, k: dict, cfg: RewardConfig, v_ref: np.ndarray | None = None) -> dict:
+    """r_t and its parts from the distances and the kinematics ("v", "da", "alpha"), elementwise;
+    `v_ref` (the same shape) is needed when the progress term is on."""
     r_ctr = np.maximum(1.0 - d_ctr / cfg.sigma_ctr, 0.0)
     r_clr = np.maximum(d_clr / cfg.sigma_clr, 0.0)
     r_clr = np.minimum(r_clr, 1.0) if cfg.clr_saturate else np.where(np.isfinite(r_clr), r_clr, 1.0)
     moving = np.abs(k["v"]) > cfg.eps_speed  # 1{|v_t| > ε_spd}
     r_comf = -(cfg.lambda_da * np.abs(k["da"]) + cfg.lambda_alpha * np.abs(k["alpha"])) * moving
     r = cfg.w_ctr * r_ctr + cfg.w_clr * r_clr + cfg.w_comf * r_comf
-    return {"reward": r, "r_ctr": r_ctr, "r_clr": r_clr, "r_comf": r_comf, "d_ctr": d_ctr, "d_clr": d_clr,
-            "moving": moving}
+    r_col = -(np.asarray(d_clr) <= 0.0).astype(np.float64)
+    r_prog = np.zeros_like(r, dtype=np.float64)
+    if cfg.w_prog:
+        if v_ref is None:
+            raise ValueError("the progress reward needs the reference speeds v_ref")
+        r_prog = np.minimum(np.asarray(k["v"]) / np.maximum(v_ref, cfg.eps_speed), 1.0)
+    r = r + cfg.w_prog * r_prog + cfg.w_col * r_col
+    return {"reward": r, "r_ctr": r_ctr, "r_clr": r_clr, "r_comf": r_comf, "r_prog": r_prog, "r_col": r_col,
+            "d_ctr": d_ctr, "d_clr": d_clr, "moving": moving}
 
 
 def batch_rewards(trajs, samples, cfg: RewardConfig = RewardConfig()) -> np.ndarray:
