@@ -40,8 +40,10 @@ FIXTURE_SEED_BASE = 1_000_000  # fixture scenes are held out from the training s
 
 def fixture_config() -> ModelConfig:
     # The fixture model keeps the argmax rule, so that the server's parity is checked under both
-    # rules: argmax here, "expected" on dap-small.
-    return ModelConfig(name="dap-fixture", version="0.1.0", actions=ActionSpec.legacy(), action_decode="argmax")
+    # rules: argmax here, "expected" on dap-small. It takes the ego's speed (the manifest's
+    # ego_state), dap-small does not, so that the server is tested with and without it.
+    return ModelConfig(name="dap-fixture", version="0.2.0", actions=ActionSpec.legacy(), action_decode="argmax",
+                       ego_features=("speed",))
 
 
 def scene_to_json(scene, scene_id: str, cfg: ModelConfig) -> dict:
