@@ -277,3 +277,8 @@ def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
     assert any("VQ-VAE from" in m for m in lines) and any("resumed at step 12/12" in m for m in lines)
     assert any("scores from" in m for m in lines)
     assert second["open_loop"] == first["open_loop"] and second["curves"] == first["curves"]
+    from dap_train.export.model_card import render
+
+    text = render(out)
+    assert "### Learning curves" in text and (out / "learning_curves.png").stat().st_size > 1000
+    assert "--ss-passes 2 --curve-every 4" in text and "copy-last" in text

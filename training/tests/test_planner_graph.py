@@ -308,7 +308,7 @@ def test_committed_models_are_form_2(model_dir):
     assert man["schema_version"] == 2
     assert man["kv_capacity"] == (man["history_steps"] + man["horizon_steps"]) * W + 1
     p = man["graphs"]["planner"]
-    assert p["inputs"] == planner_inputs(L) and p["outputs"] == planner_outputs(L)
+    assert p["inputs"] == planner_inputs(L, "ego_state" in man) and p["outputs"] == planner_outputs(L)
     for g in man["graphs"].values():
         assert hashlib.sha256((d / g["file"]).read_bytes()).hexdigest() == g["sha256"], g["file"]
     model = onnx.load(str(d / "planner.onnx"))

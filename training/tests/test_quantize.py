@@ -99,7 +99,7 @@ def test_committed_int8_graph_is_static_qdq_and_runs_integer_matmuls(model_dir, 
     for n in model.graph.node:
         if n.op_type in ("QuantizeLinear", "DequantizeLinear"):
             assert n.input[1] in inits and n.input[2] in inits, n.name
-    assert [i.name for i in model.graph.input] == planner_inputs(man["model"]["n_layers"])
+    assert [i.name for i in model.graph.input] == planner_inputs(man["model"]["n_layers"], "ego_state" in man)
     assert [o.name for o in model.graph.output] == planner_outputs(man["model"]["n_layers"])
     # ONNX Runtime runs each quantized MatMul as an integer MatMul.
     run = _optimized_ops(d / "planner.int8.onnx", tmp_path)

@@ -58,8 +58,10 @@ def metrics_table(ol: dict, order: list[str]) -> str:
         if m is None:
             continue
         cells = [LABELS.get(name, name)] + [_f(m.get(k)) for k, _ in COLUMNS]
-        cells += [_f(m.get("collision_rate"), True), _f(m.get("offroad_rate"), True),
-                  _f(m.get("bev_token_acc"), True)]
+        bev = _f(m.get("bev_token_acc"), True)
+        if m.get("bev_token_acc_copy_last") is not None:
+            bev += f" (copy-last {_f(m['bev_token_acc_copy_last'], True)})"
+        cells += [_f(m.get("collision_rate"), True), _f(m.get("offroad_rate"), True), bev]
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
@@ -178,6 +180,47 @@ def _warmup_text(critic_warmup) -> str:
     return f" (its first {100 * critic_warmup:.0f}% train the critics and the BC term with the actor term off)"
 
 
+def curves_section(card: dict, out: Path) -> list[str]:
+    """The learning curves of the record (train and val losses every N Stage-I steps): a plot,
+    out/learning_curves.png, and the table of its points."""
+    curves = {v: c for v, c in (card.get("curves") or {}).items() if c}
+    if not curves:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for v, pts in curves.items():
+        steps = [p["step"] for p in pts]
+        for ax, key in zip(axes, ("traj", "bev")):
+            ax.plot(steps, [p["train"][key] for p in pts], label=f"{v} train")
+            if all("val" in p for p in pts):
+                ax.plot(steps, [p["val"][key] for p in pts], "--", label=f"{v} val (teacher-forced)")
+    for ax, name in zip(axes, ("action cross-entropy", "BEV cross-entropy")):
+        ax.set_xlabel("Stage-I step")
+        ax.set_ylabel(name)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "learning_curves.png", dpi=110)
+    plt.close(fig)
+    lines = ["### Learning curves", "",
+             f"Every {card.get('curve_every')} Stage-I steps: the mean training losses since the last point (under "
+             "that point's scheduled sampling) and the teacher-forced losses on 512 val scenes "
+             "(`train.bc.eval_losses`). The plot is `learning_curves.png`.", "",
+             "![Learning curves](learning_curves.png)", "",
+             "| variant | step | p | train action CE | train BEV CE | val action CE | val BEV CE |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for v, pts in curves.items():
+        for p in pts:
+            val = p.get("val", {})
+            lines.append(f"| {v} | {p['step']} | {p['p']:.2f} | {p['train']['traj']:.3f} | {p['train']['bev']:.3f} | "
+                         f"{_f(val.get('traj'))} | {_f(val.get('bev'))} |")
+    return lines + [""]
+
+
 def render(out: Path, latency: Path | None = None, data_info: Path | None = None, notes: Path | None = None,
            served: Path | None = None) -> str:
     card = json.loads((out / "training.json").read_text())
@@ -220,6 +263,10 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
            + (f" --bc-tail-steps {card['bc_tail_steps']} --bc-tail-lr {card['bc_tail_lr']}"
               if card.get("bc_tail_steps") else "")
            + (" --bf16" if card.get("bf16") else " --no-bf16")
+           + (f" --ss-passes {card['ss_passes']}" if card.get("ss_passes", 1) != 1 else "")
+           + (f" --curve-every {card['curve_every']}" if card.get("curve_every") else "")
+           + "".join(f" --extra-data {e}" for e in card.get("extra_data", []))
+           + (f" --init-from {card['init_from']}" if card.get("init_from") else "")
            + "".join(f" --sac {k}={v}" for k, v in _sac_overrides(card).items())
            + (f" --ship {shipped}" if shipped != default_ship(variants) else "")
            + f" --threads {card.get('threads', 2)}")
@@ -251,6 +298,14 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
     lines += [f"VQ-VAE on {vq.get('frames', '?'):,} frames: perplexity {vq['perplexity']:.1f}, "
               f"{vq['dead_codes']} dead codes of {man['codebook_size']}; reconstruction IoU "
               + ", ".join(f"{k} {v:.2f}" for k, v in vq["iou"].items()) + ".", ""]
+    if vq.get("val_iou"):
+        vf = vq.get("val_vehicles_found") or {}
+        lines += [f"On 2,000 val frames: reconstruction IoU " + ", ".join(f"{k} {v:.2f}" for k, v in vq["val_iou"].items())
+                  + f"; of the {vf.get('vehicles', 0):,} other vehicles within {vf.get('vehicles_within_m', 40):.0f} m "
+                  f"of the ego, the reconstruction finds {_f(vf.get('share_found'), True)} (at least half of each "
+                  f"vehicle's pixels), and {_f(vf.get('precision'), True)} of the vehicles it draws there lie on one "
+                  "(`train.bc.vehicles_found`).", ""]
+    lines += curves_section(card, out)
     lines += ["## Open-loop metrics", ""]
     lines += [f"`{card['eval_split']}` split, {card['eval_scenes']:,} scenes; metres for L2/ADE/FDE (`L2@h` at the "
               "step, `avg@h` the ST-P3 mean up to h); the definitions are in `dap_train/eval/open_loop/metrics.py`. "

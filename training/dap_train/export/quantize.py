@@ -112,9 +112,10 @@ def _part(name: str, n_layers: int):
 
 
 def excluded_nodes(model: onnx.ModelProto, name: str, n_layers: int) -> list[str]:
-    """The weight MatMuls the exclusion set `name` keeps fp32 ("none", or parts joined by "+")."""
+    """The weight MatMuls the exclusion set `name` keeps fp32 ("none", or parts joined by "+"),
+    and those always kept (ALWAYS_FP32: the ego-state MLP)."""
     preds = [] if name == "none" else [_part(p, n_layers) for p in name.split("+")]
-    return [m["node"] for m in weight_matmuls(model) if any(p(m) for p in preds)]
+    return [m["node"] for m in weight_matmuls(model) if m["kind"] in ALWAYS_FP32 or any(p(m) for p in preds)]
 
 
 # ---- scenes and the calls of their plans --------------------------------------------------------

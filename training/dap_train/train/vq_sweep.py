@@ -29,6 +29,7 @@ from dap_train.train.run_files import count_split, iter_split
 # name → ModelConfig overrides. "v1" is dap-small's tokenizer.
 CANDIDATES = {
     "v1": dict(codebook_size=256),
+    "grid8x4_k1024_veh": dict(codebook_size=1024, vq_vehicle_weight=3.0, vq_vehicle_dice=1.0),
     "grid16x4_k1024": dict(codebook_size=1024, vq_strides=((2, 2), (2, 2), (2, 1))),
     "grid16x4_k1024_veh": dict(codebook_size=1024, vq_strides=((2, 2), (2, 2), (2, 1)), vq_vehicle_weight=3.0,
                                vq_vehicle_dice=1.0),
