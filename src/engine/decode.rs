@@ -61,6 +61,9 @@ pub struct Row {
     pub sampler: Sampler,
     pub forced: Option<Forced>,
     pub record_logits: bool,
+    /// The scene's ego state as the planner's `ego_state` input takes it (F values; empty for a
+    /// planner without it). Fed on every call of the row.
+    pub ego: Vec<f32>,
     pub out: RowOut,
     /// Next future step to decode (1 … T).
     step: usize,
@@ -90,6 +93,7 @@ impl Row {
             sampler,
             forced,
             record_logits,
+            ego: Vec::new(),
             out: RowOut::default(),
             step: 1,
             phase: Phase::Prefill(0),
@@ -97,6 +101,12 @@ impl Row {
             pending: Tokens::default(),
             followers: Vec::new(),
         }
+    }
+
+    /// The row with the scene's `ego_state` values.
+    pub fn with_ego(mut self, ego: Vec<f32>) -> Self {
+        self.ego = ego;
+        self
     }
 
     /// The step and phase, for telling calls of mixed steps apart.
@@ -292,6 +302,7 @@ impl Pool {
             mask: Vec::with_capacity(b * w * cap),
             write_index: Vec::with_capacity(b),
             logit_index: Vec::new(),
+            ego_state: Vec::with_capacity(b * graphs.ego_features),
         };
         // Per row: where its logits start in the output.
         let mut logit_at = Vec::with_capacity(b);
@@ -310,6 +321,8 @@ impl Pool {
             inp.type_ids.extend_from_slice(&new.types);
             push_row_mask(&mut inp.mask, row.pos, &new, pad, cap);
             inp.write_index.push(row.pos as i64);
+            // Every call, every phase: the graph reads it at the command position only.
+            inp.ego_state.extend_from_slice(&row.ego);
             logit_at.push(inp.logit_index.len());
             let base = (i * w) as i64;
             match row.phase {

@@ -5,14 +5,14 @@ use std::time::Instant;
 use ort::memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType};
 use ort::session::builder::GraphOptimizationLevel;
 use ort::session::{IoBinding, Session};
-use ort::value::{Shape, Tensor, TensorRefMut, ValueType};
+use ort::value::{Shape, Tensor, TensorElementType, TensorRefMut, ValueType};
 use ort::AsPointer;
 
 use std::sync::Arc;
 
 use super::error::EngineError;
 use super::fault::{Corrupt, Fault};
-use super::manifest::{read_graph, GraphSpec, Manifest, Precision};
+use super::manifest::{read_graph, GraphSpec, Manifest, Precision, EGO_STATE_INPUT};
 use crate::error::ModelError;
 
 /// Settings of the sessions of one executor lane.
@@ -61,6 +61,8 @@ pub struct Graphs {
     pub bev_encoder: Session,
     pub bev_decoder: Session,
     pub planner: Session,
+    /// F, the features of the planner's `ego_state` input f32[B, F]; 0 when it has none.
+    pub ego_features: usize,
     /// Told each call's duration.
     pub observer: Option<Arc<dyn CallObserver>>,
     /// The fault to inject into the next calls of its graph (`fault`: fault-injection builds only).
@@ -87,8 +89,18 @@ fn open(
     let ins: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
     let outs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
     if ins != g.inputs || outs != g.outputs {
+        let declared = g.inputs.iter().any(|i| i == EGO_STATE_INPUT);
+        let hint = match (declared, ins.contains(&EGO_STATE_INPUT)) {
+            (true, false) => format!(
+                " (the manifest's ego_state section declares an {EGO_STATE_INPUT:?} input, the graph has none)"
+            ),
+            (false, true) => format!(
+                " (the graph takes an {EGO_STATE_INPUT:?} input that the manifest does not declare: no ego_state section)"
+            ),
+            _ => String::new(),
+        };
         return Err(err(format!(
-            "graph has inputs {ins:?} and outputs {outs:?}, the manifest says {:?} and {:?}",
+            "graph has inputs {ins:?} and outputs {outs:?}, the manifest says {:?} and {:?}{hint}",
             g.inputs, g.outputs
         )));
     }
@@ -101,6 +113,22 @@ fn dims(s: &Session, input: bool, name: &str) -> Option<Vec<i64>> {
     match o.dtype() {
         ValueType::Tensor { shape, .. } => Some(shape.iter().copied().collect()),
         _ => None,
+    }
+}
+
+/// The planner's `ego_state` input against the manifest's F features: float32, [B, F] with
+/// F fixed or dynamic. Err says what the graph has.
+fn check_ego_state(ty: TensorElementType, shape: &[i64], features: usize) -> Result<(), String> {
+    let what = format!("input {EGO_STATE_INPUT}");
+    if ty != TensorElementType::Float32 {
+        return Err(format!("{what}: dtype {ty}, expected float32 (f32)"));
+    }
+    match shape {
+        [_, f] if *f < 0 || *f as usize == features => Ok(()),
+        [_, f] => Err(format!(
+            "{what}: shape {shape:?}, its second axis {f} is not the {features} features of the manifest's ego_state"
+        )),
+        _ => Err(format!("{what}: shape {shape:?}, expected [batch, {features}] (the manifest's ego_state features)")),
     }
 }
 
@@ -154,7 +182,17 @@ impl Graphs {
         let mask = [-1, -1, m.kv_capacity as i64];
         check_dims(&p, "input attention_mask", dims(&planner, true, "attention_mask"), &mask)?;
         check_dims(&p, "output logits", dims(&planner, false, "logits"), &[-1, m.vocab.size as i64])?;
-        Ok(Self { bev_encoder, bev_decoder, planner, observer: None, armed: None })
+        let ego = m.ego_state_input().map_err(|e| ModelError::file(&dir.join("manifest.json"), e))?;
+        let ego_features = ego.map_or(0, |e| e.len());
+        if ego_features > 0 {
+            let input = planner.inputs().iter().find(|i| i.name() == EGO_STATE_INPUT).map(|i| i.dtype());
+            let checked = match input {
+                Some(ValueType::Tensor { ty, shape, .. }) => check_ego_state(*ty, shape, ego_features),
+                _ => Err(format!("input {EGO_STATE_INPUT}: missing or not a tensor")),
+            };
+            checked.map_err(|e| ModelError::file(&p, e))?;
+        }
+        Ok(Self { bev_encoder, bev_decoder, planner, ego_features, observer: None, armed: None })
     }
 }
 
@@ -172,6 +210,8 @@ pub struct PlannerInputs {
     pub write_index: Vec<i64>,
     /// i64[N]: flat indices b·S + s of the positions whose logits are returned.
     pub logit_index: Vec<i64>,
+    /// f32[B, F]: each row's ego state, for a planner with an `ego_state` input (empty otherwise).
+    pub ego_state: Vec<f32>,
 }
 
 /// The planner's per-row KV cache, owned by the lane: one buffer per layer for keys and one for
@@ -345,6 +385,13 @@ impl Graphs {
         if b == 0 || cache.rows() < b || cache.bufs.is_empty() {
             return Err(EngineError::Input(format!("planner call of {b} rows on a cache of {} rows", cache.rows())));
         }
+        let f = self.ego_features;
+        if inp.ego_state.len() != b * f {
+            return Err(EngineError::Input(format!(
+                "planner call of {b} rows with {} ego_state values, the graph takes {f} per row",
+                inp.ego_state.len()
+            )));
+        }
         let (logits, seconds) = self.run_graph(g, |sess| {
             let e = ort_err(g, "input");
             let mut bind = sess.create_binding().map_err(ort_err(g, "io binding"))?;
@@ -359,6 +406,10 @@ impl Graphs {
                 .map_err(&e)?;
             let n = inp.logit_index.len() as i64;
             bind.bind_input("logit_index", &Tensor::from_array((vec![n], inp.logit_index)).map_err(&e)?).map_err(&e)?;
+            if f > 0 {
+                let es = vec![b as i64, f as i64];
+                bind.bind_input(EGO_STATE_INPUT, &Tensor::from_array((es, inp.ego_state)).map_err(&e)?).map_err(&e)?;
+            }
             let mem = MemoryInfo::new(AllocationDevice::CPU, 0, AllocatorType::Device, MemoryType::Default)
                 .map_err(ort_err(g, "memory info"))?;
             let shape = [b, cache.heads, cap, cache.head_dim];
@@ -400,4 +451,27 @@ impl Graphs {
 
 fn ort_err(graph: Graph, what: &'static str) -> impl Fn(ort::Error) -> EngineError {
     move |e| EngineError::runtime(graph, format!("{what}: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ego_state_input_must_be_float32_with_the_manifests_feature_count() {
+        // float32 [batch, F], F fixed at the feature count or dynamic.
+        assert_eq!(check_ego_state(TensorElementType::Float32, &[-1, 1], 1), Ok(()));
+        assert_eq!(check_ego_state(TensorElementType::Float32, &[-1, -1], 3), Ok(()));
+        assert_eq!(check_ego_state(TensorElementType::Float32, &[-1, 2], 2), Ok(()));
+        let err = check_ego_state(TensorElementType::Float64, &[-1, 1], 1).expect_err("f64");
+        assert!(err.contains("ego_state") && err.contains("f64") && err.contains("float32"), "{err}");
+        let err = check_ego_state(TensorElementType::Int64, &[-1, 1], 1).expect_err("i64");
+        assert!(err.contains("i64") && err.contains("float32"), "{err}");
+        let err = check_ego_state(TensorElementType::Float32, &[-1, 1], 2).expect_err("axis");
+        assert!(err.contains("ego_state") && err.contains("[-1, 1]") && err.contains("2 features"), "{err}");
+        let err = check_ego_state(TensorElementType::Float32, &[-1], 1).expect_err("rank");
+        assert!(err.contains("[batch, 1]"), "{err}");
+        let err = check_ego_state(TensorElementType::Float32, &[-1, 1, 1], 1).expect_err("rank");
+        assert!(err.contains("[batch, 1]"), "{err}");
+    }
 }

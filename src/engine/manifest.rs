@@ -17,12 +17,19 @@ pub const SCHEMA_VERSION: u32 = 2;
 pub const PLANNER_INPUTS: [&str; 7] =
     ["input_ids", "step_ids", "slot_ids", "type_ids", "attention_mask", "write_index", "logit_index"];
 
-/// The planner graph's input names for `layers` layers, in order.
-pub fn planner_inputs(layers: usize) -> Vec<String> {
+/// The planner's optional input of the ego's own state, f32[B, F], after the per-layer caches.
+pub const EGO_STATE_INPUT: &str = "ego_state";
+
+/// The planner graph's input names for `layers` layers, in order; `ego_state` last when the
+/// model takes the ego's state (the manifest's `ego_state` section).
+pub fn planner_inputs(layers: usize, ego_state: bool) -> Vec<String> {
     let mut v: Vec<String> = PLANNER_INPUTS.iter().map(|s| s.to_string()).collect();
     for l in 0..layers {
         v.push(format!("past_key_{l}"));
         v.push(format!("past_value_{l}"));
+    }
+    if ego_state {
+        v.push(EGO_STATE_INPUT.to_string());
     }
     v
 }
@@ -44,6 +51,116 @@ pub struct DecodingSpec {
     /// "argmax" or "expected" (`sample::ActionRule`).
     #[serde(default)]
     pub action: ActionRule,
+}
+
+/// A quantity of the ego's own state that the planner can be given (`ego_state.features`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EgoFeature {
+    /// `EgoState.speed` (m/s) of the ego state at t = 0: the request's last `ego_history`
+    /// entry, or a stream tick's newest state.
+    Speed,
+}
+
+impl EgoFeature {
+    /// Every known feature, as the manifest names them.
+    pub const ALL: [Self; 1] = [Self::Speed];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Speed => "speed",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.name() == name)
+    }
+
+    /// The feature's raw value for the ego at t = 0, whose speed is `speed` (m/s).
+    pub fn raw(self, speed: f64) -> f64 {
+        match self {
+            Self::Speed => speed,
+        }
+    }
+}
+
+/// One entry of `ego_state.features`: the value fed is (raw − offset) × scale.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EgoFeatureSpec {
+    pub name: String,
+    pub offset: f64,
+    pub scale: f64,
+}
+
+/// `ego_state`: the planner takes the ego's own state as its last input, f32[B, F].
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EgoStateSpec {
+    /// The graph input's name: exactly `ego_state`.
+    pub input: String,
+    /// F features, in the order of the input's second axis.
+    pub features: Vec<EgoFeatureSpec>,
+}
+
+/// The checked `ego_state` section: what the server feeds the planner for each row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EgoStateInput {
+    /// (feature, offset, scale), in the input's order.
+    pub features: Vec<(EgoFeature, f64, f64)>,
+}
+
+impl EgoStateInput {
+    /// F, the input's second axis.
+    pub fn len(&self) -> usize {
+        self.features.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.features.is_empty()
+    }
+
+    /// The feature names, in order.
+    pub fn names(&self) -> Vec<&'static str> {
+        self.features.iter().map(|(f, _, _)| f.name()).collect()
+    }
+
+    /// One row's F values, (raw − offset) × scale as f32, for the ego at t = 0 at `speed`.
+    pub fn values(&self, speed: f64) -> Vec<f32> {
+        self.features.iter().map(|&(f, offset, scale)| ((f.raw(speed) - offset) * scale) as f32).collect()
+    }
+}
+
+impl EgoStateSpec {
+    /// Checks the section; Err names the field and the problem.
+    pub fn resolve(&self) -> Result<EgoStateInput, String> {
+        if self.input != EGO_STATE_INPUT {
+            return Err(format!(
+                "ego_state.input: {:?}, expected {EGO_STATE_INPUT:?} (the planner graph's input name)",
+                self.input
+            ));
+        }
+        if self.features.is_empty() {
+            return Err("ego_state.features: empty, expected at least one feature".into());
+        }
+        let known: Vec<&str> = EgoFeature::ALL.iter().map(|f| f.name()).collect();
+        let mut features = Vec::with_capacity(self.features.len());
+        for (i, f) in self.features.iter().enumerate() {
+            let feature = EgoFeature::from_name(&f.name).ok_or_else(|| {
+                format!("ego_state.features[{i}].name: unknown feature {:?}, the known features are {known:?}", f.name)
+            })?;
+            if !f.offset.is_finite() {
+                return Err(format!("ego_state.features[{i}].offset: expected a finite number, got {}", f.offset));
+            }
+            if !f.scale.is_finite() || f.scale == 0.0 {
+                return Err(format!(
+                    "ego_state.features[{i}].scale: expected a finite number other than 0, got {}",
+                    f.scale
+                ));
+            }
+            features.push((feature, f.offset, f.scale));
+        }
+        Ok(EgoStateInput { features })
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -120,6 +237,9 @@ pub struct Manifest {
     /// Absent in manifests written before it existed: argmax.
     #[serde(default)]
     pub decoding: DecodingSpec,
+    /// The ego's own state fed to the planner; absent: the planner does not take it.
+    #[serde(default)]
+    pub ego_state: Option<EgoStateSpec>,
     pub model: ModelDims,
     pub graphs: Graphs,
 }
@@ -187,12 +307,27 @@ impl Manifest {
         };
         io(&self.graphs.bev_encoder, "bev_encoder", &["bev"], &["tokens"])?;
         io(&self.graphs.bev_decoder, "bev_decoder", &["tokens"], &["bev"])?;
-        let (pi, po) = (planner_inputs(d.n_layers), planner_outputs(d.n_layers));
+        let ego = self.ego_state_input()?.is_some();
+        let (pi, po) = (planner_inputs(d.n_layers, ego), planner_outputs(d.n_layers));
         let (pi, po): (Vec<&str>, Vec<&str>) =
             (pi.iter().map(|s| s.as_str()).collect(), po.iter().map(|s| s.as_str()).collect());
-        io(&self.graphs.planner, "planner", &pi, &po)?;
+        let planner_io = |g: &GraphSpec, name: &str| {
+            io(g, name, &pi, &po).map_err(|e| {
+                let lists = g.inputs.iter().any(|i| i == EGO_STATE_INPUT);
+                match (ego, lists) {
+                    (true, _) => format!(
+                        "{e} (the manifest has an ego_state section: the planner's inputs end with \"{EGO_STATE_INPUT}\")"
+                    ),
+                    (false, true) => format!(
+                        "{e} (\"{EGO_STATE_INPUT}\" is listed, but the manifest has no ego_state section declaring it)"
+                    ),
+                    (false, false) => e,
+                }
+            })
+        };
+        planner_io(&self.graphs.planner, "planner")?;
         if let Some(q) = &self.graphs.planner_int8 {
-            io(q, "planner_int8", &pi, &po)?;
+            planner_io(q, "planner_int8")?;
         }
         let want = (self.history_steps + self.horizon_steps) * (self.bev_tokens_per_step + 1) + 1;
         if self.kv_capacity != want {
@@ -202,6 +337,11 @@ impl Manifest {
             ));
         }
         Ok(())
+    }
+
+    /// The checked `ego_state` section; None when the planner does not take the ego's state.
+    pub fn ego_state_input(&self) -> Result<Option<EgoStateInput>, String> {
+        self.ego_state.as_ref().map(EgoStateSpec::resolve).transpose()
     }
 
     /// The precisions this model ships, fp32 first.
@@ -273,5 +413,126 @@ mod tests {
         m["decoding"] = serde_json::json!({"action": "argmax", "beam_width": 4});
         let err = serde_json::from_value::<Manifest>(m).expect_err("unknown field").to_string();
         assert!(err.contains("beam_width"), "{err}");
+    }
+
+    /// The fixture manifest with `ego_state` set to `section` (None: removed), and the planner
+    /// input lists (fp32 and int8) as the contract wants them for it.
+    fn with_ego_state(section: Option<serde_json::Value>) -> serde_json::Value {
+        let mut m = fixture_manifest();
+        let layers = m["model"]["n_layers"].as_u64().expect("n_layers") as usize;
+        let ins = serde_json::json!(planner_inputs(layers, section.is_some()));
+        for g in ["planner", "planner_int8"] {
+            if m["graphs"].get(g).is_some() {
+                m["graphs"][g]["inputs"] = ins.clone();
+            }
+        }
+        match section {
+            Some(s) => m["ego_state"] = s,
+            None => {
+                m.as_object_mut().map(|o| o.remove("ego_state"));
+            }
+        }
+        m
+    }
+
+    fn speed_section() -> serde_json::Value {
+        serde_json::json!({"input": "ego_state", "features": [{"name": "speed", "offset": 0.0, "scale": 0.1}]})
+    }
+
+    /// `Manifest::load` of `m` written to a scratch directory: the checked manifest or the error.
+    fn load(m: &serde_json::Value) -> Result<Manifest, String> {
+        static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir = std::env::temp_dir().join(format!("dap-manifest-unit-{}-{n}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("mkdir");
+        std::fs::write(dir.join("manifest.json"), serde_json::to_string(m).expect("ser")).expect("write");
+        let got = Manifest::load(&dir).map(|(m, _)| m).map_err(|e| e.to_string());
+        let _ = std::fs::remove_dir_all(&dir);
+        got
+    }
+
+    fn refused(m: &serde_json::Value) -> String {
+        let err = load(m).err().unwrap_or_else(|| panic!("accepted: {}", m["ego_state"]));
+        assert!(err.contains("manifest.json"), "the error does not name the manifest: {err}");
+        err
+    }
+
+    #[test]
+    fn ego_state_is_read_and_fed_as_offset_and_scale() {
+        let m = load(&with_ego_state(Some(speed_section()))).expect("manifest with ego_state");
+        let e = m.ego_state_input().expect("checked").expect("ego_state");
+        assert_eq!(e.names(), vec!["speed"]);
+        assert_eq!(e.values(25.0), vec![2.5f32]);
+        assert_eq!(m.graphs.planner.inputs.last().map(String::as_str), Some(EGO_STATE_INPUT));
+        // (raw − offset) × scale, in the manifest's order; repeated features are F columns.
+        let two = serde_json::json!({"input": "ego_state", "features": [
+            {"name": "speed", "offset": 10.0, "scale": 0.5}, {"name": "speed", "offset": 0.0, "scale": -2.0}]});
+        let m = load(&with_ego_state(Some(two))).expect("two features");
+        let e = m.ego_state_input().expect("checked").expect("ego_state");
+        assert_eq!(e.len(), 2);
+        assert_eq!(e.values(4.0), vec![-3.0f32, -8.0]);
+        // Without the section: today's inputs, nothing fed.
+        let m = load(&with_ego_state(None)).expect("manifest without ego_state");
+        assert_eq!(m.ego_state_input(), Ok(None));
+        assert_eq!(m.graphs.planner.inputs, planner_inputs(m.model.n_layers, false));
+    }
+
+    #[test]
+    fn ego_state_refusals_name_the_manifest_and_the_problem() {
+        let section = |features: serde_json::Value| serde_json::json!({"input": "ego_state", "features": features});
+        let err = refused(&with_ego_state(Some(section(serde_json::json!([
+            {"name": "yaw_rate", "offset": 0.0, "scale": 1.0}])))));
+        assert!(err.contains("ego_state.features[0].name") && err.contains("\"yaw_rate\""), "{err}");
+        assert!(err.contains("[\"speed\"]"), "the known features are not listed: {err}");
+        let mut m = with_ego_state(Some(speed_section()));
+        m["ego_state"]["input"] = serde_json::json!("ego");
+        let err = refused(&m);
+        assert!(err.contains("ego_state.input") && err.contains("\"ego\"") && err.contains("\"ego_state\""), "{err}");
+        let err = refused(&with_ego_state(Some(section(serde_json::json!([])))));
+        assert!(err.contains("ego_state.features") && err.contains("empty"), "{err}");
+        let err = refused(&with_ego_state(Some(section(serde_json::json!([
+            {"name": "speed", "offset": 0.0, "scale": 0.0}])))));
+        assert!(err.contains("ego_state.features[0].scale") && err.contains("other than 0"), "{err}");
+        // Not a number at all: a parse error naming the field.
+        let err = refused(&with_ego_state(Some(section(serde_json::json!([{"name": "speed", "offset": 0.0}])))));
+        assert!(err.contains("scale"), "{err}");
+        let err = refused(&with_ego_state(Some(section(serde_json::json!([
+            {"name": "speed", "offset": 0.0, "scale": 0.1, "clip": 3.0}])))));
+        assert!(err.contains("clip"), "{err}");
+        // Non-finite values cannot be written in JSON; the check refuses them all the same.
+        for (field, v) in [("offset", f64::NAN), ("offset", f64::INFINITY), ("scale", f64::NEG_INFINITY)] {
+            let mut spec: EgoStateSpec = serde_json::from_value(speed_section()).expect("section");
+            if field == "offset" {
+                spec.features[0].offset = v;
+            } else {
+                spec.features[0].scale = v;
+            }
+            let err = spec.resolve().expect_err("non-finite");
+            assert!(err.contains(&format!("ego_state.features[0].{field}")) && err.contains("finite"), "{err}");
+        }
+        // The section without `ego_state` in the planner's inputs, and the reverse.
+        let mut m = with_ego_state(Some(speed_section()));
+        let layers = m["model"]["n_layers"].as_u64().expect("n_layers") as usize;
+        m["graphs"]["planner"]["inputs"] = serde_json::json!(planner_inputs(layers, false));
+        let err = refused(&m);
+        assert!(err.contains("graphs.planner:") && err.contains("ego_state section"), "{err}");
+        let mut m = with_ego_state(None);
+        m["graphs"]["planner"]["inputs"] = serde_json::json!(planner_inputs(layers, true));
+        let err = refused(&m);
+        assert!(err.contains("graphs.planner:") && err.contains("no ego_state section"), "{err}");
+        // `ego_state` must be the last input, after the caches.
+        let mut m = with_ego_state(Some(speed_section()));
+        let mut ins = planner_inputs(layers, false);
+        ins.insert(PLANNER_INPUTS.len(), EGO_STATE_INPUT.to_string());
+        m["graphs"]["planner"]["inputs"] = serde_json::json!(ins);
+        let err = refused(&m);
+        assert!(err.contains("graphs.planner:"), "{err}");
+        // The int8 planner's list follows the same rule.
+        let mut m = with_ego_state(Some(speed_section()));
+        if m["graphs"].get("planner_int8").is_some() {
+            m["graphs"]["planner_int8"]["inputs"] = serde_json::json!(planner_inputs(layers, false));
+            let err = refused(&m);
+            assert!(err.contains("graphs.planner_int8:") && err.contains("ego_state section"), "{err}");
+        }
     }
 }

@@ -25,7 +25,7 @@ use fault::Fault;
 use graphs::{Graph, Graphs, SessionOptions};
 use layout::Layout;
 use manifest::Manifest;
-pub use manifest::Precision;
+pub use manifest::{EgoFeature, EgoStateInput, Precision};
 use sample::{ActionRule, Sampler, SamplingParams};
 
 /// A loaded, checked model directory (immutable, shared by every lane).
@@ -37,6 +37,8 @@ pub struct Model {
     pub vocab: Vocab,
     pub tokenizer: ActionTokenizer,
     pub layout: Layout,
+    /// What the planner's `ego_state` input takes; None when the model has no `ego_state`.
+    pub ego_state: Option<EgoStateInput>,
 }
 
 impl Model {
@@ -49,10 +51,19 @@ impl Model {
     pub fn load_with(dir: &Path, precision: Precision) -> Result<Self, ModelError> {
         let (manifest, path) = Manifest::load(dir)?;
         manifest.planner_graph(precision).map_err(|e| ModelError::file(&path, e))?;
+        let ego_state = manifest.ego_state_input().map_err(|e| ModelError::file(&path, e))?;
         let vocab = manifest.vocab();
         let layout =
             Layout { vocab, h: manifest.history_steps, t: manifest.horizon_steps, m: manifest.bev_tokens_per_step };
-        Ok(Self { tokenizer: manifest.action_tokenizer(), vocab, layout, dir: dir.to_path_buf(), manifest, precision })
+        Ok(Self {
+            tokenizer: manifest.action_tokenizer(),
+            vocab,
+            layout,
+            dir: dir.to_path_buf(),
+            manifest,
+            precision,
+            ego_state,
+        })
     }
 
     pub fn kv_dims(&self) -> KvDims {
@@ -73,7 +84,8 @@ pub struct PlanInput {
     pub command: usize,
     /// H history poses (x, y, yaw), oldest first, in the ego frame at t = 0.
     pub poses: Vec<[f64; 3]>,
-    /// Current speed (m/s), the start of the detokenizer's integration.
+    /// Current speed (m/s), the start of the detokenizer's integration, and the `speed` of the
+    /// planner's `ego_state` input where the model takes it.
     pub speed: f64,
     /// H uint8 C×H×W rasters, concatenated.
     pub bev: Vec<u8>,
@@ -221,10 +233,12 @@ impl Executor {
         for (i, inp) in inputs.iter().enumerate() {
             let hist_actions = model.tokenizer.tokenize(&inp.poses);
             prefixes.push(lay.prefix(inp.command, &history.codes[i * per_scene..(i + 1) * per_scene], &hist_actions));
+            let ego = model.ego_state.as_ref().map_or_else(Vec::new, |e| e.values(inp.speed));
             let cands: Vec<Row> = (0..inp.num_samples.max(1))
                 .map(|k| {
                     let params = SamplingParams { seed: candidate_seed(inp.sampling.seed, k), ..inp.sampling };
                     Row::new(group, i, k, Sampler::new(params), inp.forced.clone(), inp.record_logits)
+                        .with_ego(ego.clone())
                 })
                 .collect();
             n += cands.len();

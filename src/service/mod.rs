@@ -437,6 +437,11 @@ impl Planner for PlannerService {
             precision: self.model.precision.name().to_string(),
             precisions: m.precisions().iter().map(|p| p.name().to_string()).collect(),
             ego_size: Some(VehicleSize { length_m: r.ego_length_m, width_m: r.ego_width_m }),
+            ego_state_features: self
+                .model
+                .ego_state
+                .as_ref()
+                .map_or_else(Vec::new, |e| e.names().iter().map(|n| n.to_string()).collect()),
         };
         self.finish("GetModelInfo", start, Ok(info))
     }
