@@ -14,9 +14,9 @@ use dap::proto::planner_client::PlannerClient;
 use dap::proto::{GetModelInfoRequest, PlanRequest, PlanResponse, SamplingOptions};
 use tonic::transport::Channel;
 
-/// The model with an `ego_state` section (feature `speed`).
+/// The model with an `ego_state` section (feature `speed`): dap-fixture.
 fn ego_model() -> PathBuf {
-    std::env::var_os("DAP_TEST_EGO_MODEL").map(PathBuf::from).unwrap_or_else(model_dir)
+    model_dir()
 }
 
 /// A model without one.
