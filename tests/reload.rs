@@ -20,6 +20,13 @@ fn set_version(dir: &std::path::Path, version: &str) {
     std::fs::write(&p, serde_json::to_string_pretty(&m).unwrap()).unwrap();
 }
 
+/// The `version` of the manifest in `dir`.
+fn manifest_version(dir: &std::path::Path) -> String {
+    let p = dir.join("manifest.json");
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    m["version"].as_str().unwrap_or_default().to_string()
+}
+
 async fn version(client: &mut PlannerClient<tonic::transport::Channel>) -> String {
     client.get_model_info(GetModelInfoRequest::default()).await.unwrap().into_inner().version
 }
@@ -180,6 +187,7 @@ fn encoded(r: &PlanResponse) -> u32 {
 async fn sighup_under_load_moves_open_sessions_to_the_new_model() {
     let dir = TempDir::new("reload-streams");
     let model = model_copy(&dir);
+    let initial = manifest_version(&model);
     let server = start_one_row(&model).await;
     let fx = fixtures().scenes;
     let rs: Vec<BevRaster> =
@@ -196,13 +204,13 @@ async fn sighup_under_load_moves_open_sessions_to_the_new_model() {
         let mut s = Session::open(&ch).await;
         for k in 0..BEFORE {
             let r = s.tick(k, &rs).await;
-            assert_eq!(r.model_version, "0.1.0", "tick {k} before the reload");
+            assert_eq!(r.model_version, initial, "tick {k} before the reload");
             assert_eq!(encoded(&r), if k == 0 { H as u32 } else { 1 }, "tick {k}: the session's codes are reused");
         }
         conns.push((ch, s));
     }
     let old = version(&mut PlannerClient::new(conns[0].0.clone())).await;
-    assert_eq!(old, "0.1.0");
+    assert_eq!(old, initial);
     let pid = server.child.id();
     let threads_before = threads(pid);
     let unary: Vec<_> = conns.iter().map(|(ch, _)| spawn_plans(ch, N)).collect();
