@@ -13,7 +13,10 @@ use dap::client::render::{
 use dap::proto::{BevForecast, PlanResponse};
 use dap::scene::{Scene, SceneReader};
 
-const INDEX: usize = 6;
+// A merge scene: dap-fixture is trained on procedural straight and curved roads, and its BEV
+// forecast of the sample's roundabout scenes decodes to an empty raster (every probability under
+// the drawing threshold), which would leave the forecast panels blank whatever the renderer does.
+const INDEX: usize = 2;
 
 fn fixture() -> std::path::PathBuf {
     root().join("tests/fixtures/scenes/sample.dapscene")
