@@ -3,7 +3,6 @@ mod common;
 
 use std::path::Path;
 use std::process::Stdio;
-use std::time::{Duration, Instant};
 
 use common::*;
 
@@ -12,24 +11,6 @@ fn copy_model(dst: &Path) {
     for e in std::fs::read_dir(model_dir()).expect("model dir") {
         let e = e.expect("entry");
         std::fs::copy(e.path(), dst.join(e.file_name())).expect("copy");
-    }
-}
-
-/// Runs the server on `dir` and returns (exit success, stderr).
-fn run_expecting_exit(dir: &Path) -> (bool, String) {
-    let (mut cmd, _, _) = server_command(dir, &[]);
-    let mut child = cmd.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("spawn");
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().expect("wait") {
-            let out = child.wait_with_output().expect("output");
-            return (status.success(), String::from_utf8_lossy(&out.stderr).into_owned());
-        }
-        if t0.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            panic!("dap-server kept running on a broken model in {}", dir.display());
-        }
-        std::thread::sleep(Duration::from_millis(50));
     }
 }
 
@@ -44,7 +25,7 @@ fn missing_graph_file_is_named() {
     let d = tmp.path();
     copy_model(d);
     std::fs::remove_file(d.join("planner.onnx")).expect("rm");
-    let (ok, err) = run_expecting_exit(d);
+    let (ok, err) = run_until_exit(d);
     assert!(!ok);
     assert!(err.contains("planner.onnx"), "{err}");
 }
@@ -59,7 +40,7 @@ fn corrupt_graph_file_is_named() {
     let n = bytes.len();
     bytes[n / 2] ^= 0xff;
     std::fs::write(&p, bytes).expect("write");
-    let (ok, err) = run_expecting_exit(d);
+    let (ok, err) = run_until_exit(d);
     assert!(!ok);
     assert!(err.contains("bev_encoder.onnx") && err.contains("sha256"), "{err}");
 }
@@ -70,7 +51,7 @@ fn corrupt_manifest_is_named() {
     let d = tmp.path();
     copy_model(d);
     std::fs::write(d.join("manifest.json"), "{ not json").expect("write");
-    let (ok, err) = run_expecting_exit(d);
+    let (ok, err) = run_until_exit(d);
     assert!(!ok);
     assert!(err.contains("manifest.json"), "{err}");
 }
@@ -85,7 +66,7 @@ fn mismatched_manifest_is_refused() {
     // A raster the encoder graph was not exported for.
     m["raster"]["height"] = serde_json::json!(128);
     std::fs::write(&p, serde_json::to_string(&m).expect("ser")).expect("write");
-    let (ok, err) = run_expecting_exit(d);
+    let (ok, err) = run_until_exit(d);
     assert!(!ok);
     assert!(err.contains("bev_encoder.onnx") && err.contains("shape"), "{err}");
 }
@@ -94,7 +75,7 @@ fn mismatched_manifest_is_refused() {
 fn missing_model_dir_is_named() {
     let tmp = scratch("nothing");
     let d = tmp.path().join("no-such-model");
-    let (ok, err) = run_expecting_exit(&d);
+    let (ok, err) = run_until_exit(&d);
     assert!(!ok);
     assert!(err.contains("manifest.json"), "{err}");
 }
@@ -108,7 +89,7 @@ fn unknown_action_rule_is_named() {
     let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("read")).expect("json");
     m["decoding"] = serde_json::json!({"action": "beam"});
     std::fs::write(&p, serde_json::to_string(&m).expect("ser")).expect("write");
-    let (ok, err) = run_expecting_exit(d);
+    let (ok, err) = run_until_exit(d);
     assert!(!ok);
     assert!(err.contains("manifest.json") && err.contains("beam") && err.contains("expected"), "{err}");
 }

@@ -6,8 +6,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use common::*;
 use dap::proto::planner_client::PlannerClient;
@@ -188,22 +187,9 @@ fn set_planner_inputs(m: &mut serde_json::Value, ego_state: bool) {
 
 /// Runs the server on `dir`; it must exit non-zero before serving. Returns its stderr.
 fn refused_at_start(dir: &Path) -> String {
-    let (mut cmd, _, _) = server_command(dir, &[]);
-    let mut child = cmd.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("spawn");
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().expect("wait") {
-            let out = child.wait_with_output().expect("output");
-            let err = String::from_utf8_lossy(&out.stderr).into_owned();
-            assert!(!status.success(), "dap-server exited 0 on {}: {err}", dir.display());
-            return err;
-        }
-        if t0.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            panic!("dap-server kept running on {}", dir.display());
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let (ok, err) = run_until_exit(dir);
+    assert!(!ok, "dap-server exited 0 on {}: {err}", dir.display());
+    err
 }
 
 #[test]

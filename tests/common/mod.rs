@@ -69,6 +69,25 @@ impl Server {
     }
 }
 
+/// Runs the server on `dir` until it exits (at most 60 s: a server still running then is a test
+/// failure) and returns (exit success, stderr): for models and configs the server must refuse.
+pub fn run_until_exit(dir: &Path) -> (bool, String) {
+    let (mut cmd, _, _) = server_command(dir, &[]);
+    let mut child = cmd.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("spawn");
+    let t0 = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            let out = child.wait_with_output().expect("output");
+            return (status.success(), String::from_utf8_lossy(&out.stderr).into_owned());
+        }
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            panic!("dap-server kept running on {}", dir.display());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 pub fn server_command(model: &Path, extra: &[&str]) -> (Command, String, String) {
     server_command_with(Path::new(env!("CARGO_BIN_EXE_dap-server")), model, extra)
 }
