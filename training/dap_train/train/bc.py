@@ -281,6 +281,15 @@ def _bev_and_action_logits(planner: Planner, sb: SequenceBatch, idx: torch.Tenso
             logits[:, nq:, voc.action_start:voc.action_start + voc.n_actions], aux)
 
 
+def token_losses(sb: SequenceBatch, idx: torch.Tensor, bev_logits: torch.Tensor,
+                 act_logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(BEV cross-entropy, action cross-entropy) of rows `idx` against their logged tokens."""
+    voc, tgt = sb.vocab, sb.ids[idx]
+    l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (tgt[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
+    l_traj = F.cross_entropy(act_logits.reshape(-1, voc.n_actions), (tgt[:, sb.a_target_pos] - voc.action_start).reshape(-1))
+    return l_bev, l_traj
+
+
 @torch.no_grad()
 def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev: float, p_action: float,
                    g: torch.Generator, passes: int = 1) -> torch.Tensor:
@@ -315,10 +324,7 @@ def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights
             g: torch.Generator, passes: int = 1) -> tuple[torch.Tensor, dict]:
     ids = sampled_inputs(planner, sb, idx, p_sample, p_sample, g, passes)
     bev_logits, act_logits, aux = _bev_and_action_logits(planner, sb, idx, ids)
-    voc = sb.vocab
-    tgt = sb.ids[idx]
-    l_bev = F.cross_entropy(bev_logits.reshape(-1, voc.n_codes), (tgt[:, sb.v_target_pos] - voc.bev_start).reshape(-1))
-    l_traj = F.cross_entropy(act_logits.reshape(-1, voc.n_actions), (tgt[:, sb.a_target_pos] - voc.action_start).reshape(-1))
+    l_bev, l_traj = token_losses(sb, idx, bev_logits, act_logits)
     loss = w.traj * l_traj + w.bev * l_bev + w.balance * aux
     return loss, {"traj": l_traj.item(), "bev": l_bev.item(), "balance": float(aux.detach())}
 
@@ -339,16 +345,11 @@ def eval_losses(planner: Planner, sb: SequenceBatch, rows: int = 256, batch: int
     planner.eval()
     n = min(rows, len(sb))
     tot = {"traj": 0.0, "bev": 0.0}
-    voc = sb.vocab
     for i in range(0, n, batch):
         idx = torch.arange(i, min(i + batch, n))
-        bev_logits, act_logits, _ = _bev_and_action_logits(planner, sb, idx, sb.ids[idx])
-        tgt = sb.ids[idx]
-        k = len(idx)
-        tot["bev"] += k * float(F.cross_entropy(bev_logits.reshape(-1, voc.n_codes),
-                                                (tgt[:, sb.v_target_pos] - voc.bev_start).reshape(-1)))
-        tot["traj"] += k * float(F.cross_entropy(act_logits.reshape(-1, voc.n_actions),
-                                                 (tgt[:, sb.a_target_pos] - voc.action_start).reshape(-1)))
+        l_bev, l_traj = token_losses(sb, idx, *_bev_and_action_logits(planner, sb, idx, sb.ids[idx])[:2])
+        tot["bev"] += len(idx) * float(l_bev)
+        tot["traj"] += len(idx) * float(l_traj)
     planner.train(was)
     return {k: round(v / n, 5) for k, v in tot.items()}
 
