@@ -263,7 +263,7 @@ def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
     assert cache != P.run_cache(data, out, "tiny", 1, ("bc",), {}, SACBCConfig())
     cache = tmp_path / "cache"
     lines: list[str] = []
-    first = P.run(data, out, "tiny", variants=("bc",), cache=cache, log=lines.append)
+    first = P.run(data, out, "tiny", variants=("bc", "sac_bc"), cache=cache, log=lines.append)
     man = json.loads((out / "manifest.json").read_text())
     assert man["ego_state"]["features"] == [{"name": "speed", "offset": 0.0, "scale": 0.1}]
     assert man["graphs"]["planner"]["inputs"][-1] == "ego_state"
@@ -271,12 +271,15 @@ def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
     assert [p["step"] for p in first["curves"]["bc"]] == [4, 8, 12]
     assert all("val" in p for p in first["curves"]["bc"])
     assert "val_vehicles_found" in first["vqvae"]
-    assert {p.name for p in cache.iterdir()} >= {"vqvae.pt", "stage1_bc.pt", "scores_bc.pt"}
+    assert {p.name for p in cache.iterdir()} == {"vqvae.pt", "sequences.pt", "stage1_bc.pt", "stage1_bc.walltime",
+                                                 "scores_bc.pt", "stage2_sac_bc.pt", "scores_sac_bc.pt"}
     lines.clear()
-    second = P.run(data, out, "tiny", variants=("bc",), cache=cache, log=lines.append)
-    assert any("VQ-VAE from" in m for m in lines) and any("resumed at step 12/12" in m for m in lines)
-    assert any("scores from" in m for m in lines)
+    second = P.run(data, out, "tiny", variants=("bc", "sac_bc"), cache=cache, log=lines.append)
+    for said in ("VQ-VAE from", "training sequences from", "resumed at step 12/12", "[bc] scores from",
+                 "[sac_bc] Stage II from", "[sac_bc] scores from"):
+        assert any(said in m for m in lines), said
     assert second["open_loop"] == first["open_loop"] and second["curves"] == first["curves"]
+    assert second["sac_bc_final_losses"] == first["sac_bc_final_losses"]
     from dap_train.export.model_card import render
 
     text = render(out)

@@ -115,6 +115,13 @@ def vq_frames(data: Path, n_train: int, max_frames: int, seed: int, limit: int |
     return np.concatenate(out)
 
 
+def save_atomic(obj, path: Path) -> None:
+    """torch.save through a temporary file, so that a run stopped mid-write leaves no torn cache entry."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)
+
+
 def sequence_batch(cfg: ModelConfig, vq: VQVAE, data: Path, limit: int | None, chunk: int = 1000,
                    counterfactual: CounterfactualSpec | None = None, reward: RewardConfig | None = None,
                    extra: tuple[Path, ...] = ()) -> SequenceBatch:
@@ -288,14 +295,24 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                 vq_stats["val_vehicles_found"] = vehicles_found(vq, vf)
             t = lap("vqvae", t)
             if vq_path is not None:
-                torch.save({"vqvae": vq.state_dict(), "stats": vq_stats, "wall_s": wall["vqvae"]}, vq_path)
+                save_atomic({"vqvae": vq.state_dict(), "stats": vq_stats, "wall_s": wall["vqvae"]}, vq_path)
     reward = RewardConfig(**preset.reward)
-    sb = sequence_batch(cfg, vq, data, preset.max_train, counterfactual=counterfactual_spec(sac, variants, seed),
-                        reward=reward, extra=tuple(extra_data))
-    val_sb = None
-    if preset.curve_every and count_split(data, "val", 1):
-        val_sb = SequenceBatch.from_samples(cfg, vq, read_split(data, "val", 512), reward)
-    t = lap("sequences", t)
+    # The training sequences are the tokenizer's codes of every train scene: as costly as a stage on
+    # the larger data sets, so they are kept in the stage cache too (they follow from its key and
+    # the VQ-VAE kept beside them).
+    seq_path = None if cache is None else cache / "sequences.pt"
+    if seq_path is not None and seq_path.exists():
+        sb, val_sb, wall["sequences"] = torch.load(seq_path, weights_only=False)
+        log(f"training sequences from {seq_path}")
+    else:
+        sb = sequence_batch(cfg, vq, data, preset.max_train, counterfactual=counterfactual_spec(sac, variants, seed),
+                            reward=reward, extra=tuple(extra_data))
+        val_sb = None
+        if preset.curve_every and count_split(data, "val", 1):
+            val_sb = SequenceBatch.from_samples(cfg, vq, read_split(data, "val", 512), reward)
+        t = lap("sequences", t)
+        if seq_path is not None:
+            save_atomic((sb, val_sb, wall["sequences"]), seq_path)
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
     curves: dict[str, list] = {}
 
@@ -354,17 +371,35 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             else:
                 metrics[v], other_metrics[v], outcomes[v] = score_planner(cfg, vq, pl, test)
                 if scored is not None:
-                    torch.save((metrics[v], other_metrics[v], outcomes[v]), scored)
+                    save_atomic((metrics[v], other_metrics[v], outcomes[v]), scored)
         t = lap(f"eval_{v}", t)
     if "sac_bc" in variants:
         pl = Planner(cfg)
-        pl.load_state_dict(planners["bc"].state_dict())
-        critics, losses["sac_bc"] = train_sac_bc(pl, sb, preset.sac_steps, batch=preset.batch, cfg=sac,
-                                                 critics=CriticHeads.for_planner(pl), seed=seed,
-                                                 log=lambda m: log(f"[sac_bc] {m}"))
-        t = lap("train_sac_bc", t)
+        critics = CriticHeads.for_planner(pl)
+        sac_path = None if cache is None else cache / "stage2_sac_bc.pt"
+        if sac_path is not None and sac_path.exists():
+            ck2 = torch.load(sac_path, weights_only=False)
+            pl.load_state_dict(ck2["planner"])
+            critics.load_state_dict(ck2["critics"])
+            losses["sac_bc"], wall["train_sac_bc"] = ck2["losses"], ck2["wall_s"]
+            log(f"[sac_bc] Stage II from {sac_path}")
+        else:
+            pl.load_state_dict(planners["bc"].state_dict())
+            critics, losses["sac_bc"] = train_sac_bc(pl, sb, preset.sac_steps, batch=preset.batch, cfg=sac,
+                                                     critics=critics, seed=seed, log=lambda m: log(f"[sac_bc] {m}"))
+            t = lap("train_sac_bc", t)
+            if sac_path is not None:
+                save_atomic({"planner": pl.state_dict(), "critics": critics.state_dict(), "losses": losses["sac_bc"],
+                             "wall_s": wall["train_sac_bc"]}, sac_path)
         planners["sac_bc"] = pl
-        metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = score_planner(cfg, vq, pl, test)
+        scored = None if cache is None else cache / "scores_sac_bc.pt"
+        if scored is not None and scored.exists():
+            metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = torch.load(scored, weights_only=False)
+            log(f"[sac_bc] scores from {scored}")
+        else:
+            metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = score_planner(cfg, vq, pl, test)
+            if scored is not None:
+                save_atomic((metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"]), scored)
         t = lap("eval_sac_bc", t)
     shipped = ship or default_ship(list(planners))
     planner = planners[shipped]
