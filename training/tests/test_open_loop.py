@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from dap_train.eval.open_loop.metrics import (bev_token_accuracy, collision_steps, constant_velocity, displacement_metrics,
-                                      evaluate, evaluate_baseline, offroad_steps, paired_difference, scene_outcomes)
+                                      evaluate, evaluate_baseline, lane_constant_velocity, offroad_steps, paired_difference, scene_outcomes)
+from dap_train.data.sample import Lane
 from scene_builders import make_sample, straight_future
 
 
@@ -64,6 +65,31 @@ def test_constant_velocity_baseline_and_bev_accuracy():
     r = evaluate_baseline([s])
     assert r["ade"] == pytest.approx(0.0, abs=1e-6) and r["collision_rate"] == 0.0
     assert bev_token_accuracy(np.array([[1, 2], [3, 4]]), np.array([[1, 2], [0, 4]])) == 0.75
+
+
+def _lane(centre: np.ndarray, width: float = 4.0) -> Lane:
+    c = np.asarray(centre, np.float32)
+    return Lane(id="l", width=width, left_type="none", right_type="none", centre=c, left=c, right=c)
+
+
+def test_the_lane_baseline_follows_the_ego_lane_at_the_current_speed():
+    s = make_sample(straight_future(8.0, T=4))
+    # The ego 1 m right of a straight lane's centre: projected onto it, 4 m per step along it.
+    s.lanes = [_lane([[-20.0, 1.0], [100.0, 1.0]])]
+    np.testing.assert_allclose(lane_constant_velocity(s), [[4, 1, 0], [8, 1, 0], [12, 1, 0], [16, 1, 0]], atol=1e-5)
+    # A lane turning left by 90° after 6 m (a quarter turn on two segments): the arc length is
+    # held, and the yaw is the segment's; past the lane's end the ego goes straight on.
+    s.lanes = [_lane([[-10.0, 0.0], [6.0, 0.0], [6.0, 8.0]])]
+    out = lane_constant_velocity(s)
+    np.testing.assert_allclose(out[:, :2], [[4, 0], [6, 2], [6, 6], [6, 10]], atol=1e-5)
+    np.testing.assert_allclose(out[:, 2], [0, np.pi / 2, np.pi / 2, np.pi / 2], atol=1e-6)
+    # The lane of the other direction, even nearer, is not the ego's; with no lane of its
+    # direction the baseline is constant velocity.
+    s.lanes = [_lane([[100.0, 0.0], [-20.0, 0.0]]), _lane([[-20.0, 3.0], [100.0, 3.0]])]
+    np.testing.assert_allclose(lane_constant_velocity(s)[:, 1], [3, 3, 3, 3], atol=1e-5)
+    s.lanes = [_lane([[100.0, 0.0], [-20.0, 0.0]])]
+    np.testing.assert_allclose(lane_constant_velocity(s), constant_velocity(s))
+    assert evaluate_baseline([s], baseline="lane_constant_velocity")["ade"] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_scene_outcomes_agree_with_the_aggregates():

@@ -44,7 +44,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
         abl = json.loads((out / "ablations" / v / "manifest.json").read_text())
         assert abl["training"]["variant"] == v and abl["name"].startswith("dap-tiny-")
     assert set(card["wall_s"]) >= {"vqvae", "train_traj_only", "train_bc", "train_sac_bc", "export"}
-    for name in ("constant_velocity", "traj_only", "bc", "sac_bc"):
+    for name in ("constant_velocity", "lane_constant_velocity", "traj_only", "bc", "sac_bc"):
         assert np.isfinite(ol[name]["ade"]) and "l2_avg" in ol[name] and "collision_rate" in ol[name]
     assert 0.0 <= ol["sac_bc"]["bev_token_acc"] <= 1.0
     # The action rule: the manifest names it, and every planner is scored under both rules.
@@ -55,7 +55,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     for k in ("critic", "actor", "bc", "cql"):
         assert np.isfinite(card["sac_bc_final_losses"][k])
     # The paired comparisons: on the same scenes, b − a agrees with the two rows' rates.
-    assert set(card["paired"]) == {"bc-constant_velocity", "sac_bc-bc", "traj_only-bc"}
+    assert set(card["paired"]) == {"bc-constant_velocity", "bc-lane_constant_velocity", "sac_bc-bc", "traj_only-bc"}
     pc = card["paired"]["sac_bc-bc"]
     assert pc["l2_4s"]["diff"] == pytest.approx(ol["sac_bc"]["l2_4s"] - ol["bc"]["l2_4s"])
     if ol["bc"]["collision_rate"] is not None:
@@ -80,7 +80,7 @@ def test_tiny_pipeline_end_to_end(tmp_path, capsys):
     open_loop_metrics.main(["--data", str(data), "--model", str(out), "--limit", "3"])
     res = json.loads(capsys.readouterr().out)
     assert res["planner"]["scenes"] == 3 and np.isfinite(res["planner"]["ade"])
-    assert set(res) == {"constant_velocity", "planner"}
+    assert set(res) == {"constant_velocity", "lane_constant_velocity", "planner"}
     # --rescore: the same weights scored again give the same record, and the manifests get
     # their rule back (here removed, as in a manifest written before the rule existed).
     saved = json.loads((out / "training.json").read_text())
@@ -188,7 +188,7 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     assert card["scores_reused"] == {"from": str(first), "variants": ["bc"], "decoded_again": ["bc"]}
     assert card["open_loop_other_rule"]["metrics"]["bc"] == first_card["open_loop_other_rule"]["metrics"]["bc"]
     assert card["open_loop"]["bc"] == first_card["open_loop"]["bc"]
-    assert set(card["paired"]) == {"bc-constant_velocity", "sac_bc-bc"}
+    assert set(card["paired"]) == {"bc-constant_velocity", "bc-lane_constant_velocity", "sac_bc-bc"}
     assert "DAP BC (Stage I) rows are those of the earlier record" in text
     for bad, why in (("sampled=1", "KEY one of"), ("n_step=0.5", "n_step takes a value of type int"), ("alpha", "KEY=VALUE")):
         with pytest.raises(SystemExit, match=why):

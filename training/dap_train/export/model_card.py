@@ -18,7 +18,8 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-LABELS = {"constant_velocity": "constant velocity", "traj_only": "DAP traj-only (no BEV loss)",
+LABELS = {"constant_velocity": "constant velocity", "lane_constant_velocity": "constant speed along the lane",
+          "traj_only": "DAP traj-only (no BEV loss)",
           "bc": "DAP BC (Stage I)", "sac_bc": "DAP SAC-BC (Stage II)",
           "served": "the model as served (`dap-server`, post-tuned)"}
 RULE_TEXT = {"expected": "the `expected` rule, each action token the token of the mean (κ, a) under its step's "
@@ -66,7 +67,7 @@ def metrics_table(ol: dict, order: list[str]) -> str:
     return "\n".join(rows)
 
 
-SHORT = {"constant_velocity": "constant velocity", "traj_only": "traj-only", "bc": "BC", "sac_bc": "SAC-BC"}
+SHORT = {"constant_velocity": "constant velocity", "lane_constant_velocity": "lane constant speed", "traj_only": "traj-only", "bc": "BC", "sac_bc": "SAC-BC"}
 
 
 def _interval(d: dict, scale: float) -> str:
@@ -227,7 +228,8 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
     man = json.loads((out / "manifest.json").read_text())
     m = man["model"]
     ol = card["open_loop"]
-    order = ["constant_velocity"] + [v for v in ("traj_only", "bc", "sac_bc") if v in ol]
+    # Records written before the lane baseline existed have constant velocity only.
+    order = [v for v in ("constant_velocity", "lane_constant_velocity", "traj_only", "bc", "sac_bc") if v in ol]
     shipped = card.get("shipped", "sac_bc")
     # A record without the key predates the rule: its rows are argmax decodes.
     rule = card.get("action_decode", "argmax")
@@ -348,7 +350,7 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
         lines += ["Per scenario family:", "", ft, ""]
     other = card.get("open_loop_other_rule")
     if other and other.get("metrics"):
-        om = {"constant_velocity": ol["constant_velocity"], **other["metrics"]}
+        om = {**{b: ol[b] for b in ("constant_velocity", "lane_constant_velocity") if b in ol}, **other["metrics"]}
         lines += [f"The same planners under {RULE_TEXT[other['action_decode']]}; a request asks for it with "
                   f"`sampling.action_decode` (`dap-cli score --action-decode {other['action_decode']}`):", "",
                   metrics_table(om, order), ""]
@@ -378,7 +380,7 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
     lines += ["## Parity", "", f"Greedy tokens of the exported planner in ONNX Runtime against PyTorch on "
               f"{par['scenes']} scenes: {par['equal']} equal, {par['near_ties']} near ties; max |Δ action logit| "
               f"{par['max_action_logit_diff']:.1e}. The Rust server's parity test on this model is "
-              "`tests/e2e_server.rs` (fixtures in `tests/fixtures/dap-small/`).", ""]
+              f"`tests/e2e_server.rs` (fixtures in `tests/fixtures/{man['name']}/`).", ""]
     if notes:
         lines += [notes.read_text().strip(), ""]
     given = zip(INPUTS, (latency, data_info, notes, served))

@@ -27,8 +27,8 @@ import numpy as np
 import torch
 
 from dap_train.config import ModelConfig, paper_scale
-from dap_train.eval.open_loop.metrics import evaluate_baseline, evaluate_planner
-from dap_train.eval.open_loop.scoring import earlier_scores, record_scores, rescore, score_planner
+from dap_train.eval.open_loop.metrics import BASELINES, evaluate_planner
+from dap_train.eval.open_loop.scoring import baseline_scores, earlier_scores, record_scores, rescore, score_planner
 from dap_train.model.decode import TorchBackend
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
@@ -316,8 +316,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
     curves: dict[str, list] = {}
 
-    metrics, outcomes = {}, {}
-    metrics["constant_velocity"], outcomes["constant_velocity"] = evaluate_baseline(test, outcomes=True)
+    metrics, outcomes = baseline_scores(test)
     other_metrics: dict[str, dict] = {}
     # Stage-I planners reused unchanged keep the earlier record's scores where they still hold; only
     # BC is decoded again under the model's rule, for its per-scene outcomes against SAC-BC.
@@ -436,7 +435,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     if reused:
         # The paired comparisons of reused planners that were not decoded again.
         for key, pair in reuse.get("paired", {}).items():
-            if key not in card["paired"] and {pair["a"], pair["b"]} <= set(reused) | {"constant_velocity"}:
+            if key not in card["paired"] and {pair["a"], pair["b"]} <= set(reused) | set(BASELINES):
                 card["paired"][key] = pair
         card["scores_reused"] = {"from": str(stage1_from), "variants": reused,
                                  "decoded_again": [v for v in reused if v in outcomes]}

@@ -31,6 +31,7 @@ current speed held along the current heading.
 from __future__ import annotations
 
 import argparse
+import math
 import json
 from pathlib import Path
 
@@ -149,6 +150,52 @@ def constant_velocity(sample) -> np.ndarray:
     return np.stack([v0 * t, np.zeros(T), np.zeros(T)], 1)
 
 
+def lane_constant_velocity(sample, max_heading_rad: float = math.pi / 3) -> np.ndarray:
+    """[T,3] the lane baseline: speed v_0 held along the centre line of the lane the ego is on.
+
+    That lane is the lane piece whose centre line passes nearest the ego (the origin) among those
+    whose direction there is within `max_heading_rad` of the ego's heading; the ego is projected on
+    it and moves v_0 · t of arc length along it, straight on along its last segment past its end (the
+    scene's lane pieces say nothing of which lane follows). With no such lane, constant velocity."""
+    T = len(sample.future)
+    v0 = float(sample.history[-1, 3])
+    reach = v0 * (np.arange(T) + 1) * sample.dt_s
+    best = None
+    for ln in sample.lanes:
+        q = np.asarray(ln.centre, np.float64)
+        if len(q) < 2:
+            continue
+        a, v = q[:-1], q[1:] - q[:-1]
+        ll = (v * v).sum(1)
+        ok = ll > 1e-12
+        if not ok.any():
+            continue
+        t = np.clip((-a * v).sum(1) / np.maximum(ll, 1e-12), 0.0, 1.0)
+        foot = a + t[:, None] * v
+        dist = np.where(ok, np.hypot(*foot.T), np.inf)
+        heading = np.arctan2(v[:, 1], v[:, 0])
+        dist = np.where(np.abs(np.angle(np.exp(1j * heading))) <= max_heading_rad, dist, np.inf)
+        i = int(np.argmin(dist))
+        if np.isfinite(dist[i]) and (best is None or dist[i] < best[0]):
+            best = (float(dist[i]), q, i, float(t[i]))
+    if best is None:
+        return constant_velocity(sample)
+    _, q, i, t = best
+    seg = np.hypot(*np.diff(q, axis=0).T)
+    # Arc length of the projection, then the stations of the poses along the line.
+    s_of_vertex = np.concatenate([[0.0], np.cumsum(seg)])
+    s0 = s_of_vertex[i] + t * seg[i]
+    out = np.zeros((T, 3))
+    for k, d in enumerate(s0 + reach):
+        j = int(np.clip(np.searchsorted(s_of_vertex, d, side="right") - 1, 0, len(seg) - 1))
+        while seg[j] <= 1e-9 and j > 0:
+            j -= 1
+        u = (q[j + 1] - q[j]) / max(seg[j], 1e-9)
+        out[k, :2] = q[j] + (d - s_of_vertex[j]) * u
+        out[k, 2] = math.atan2(u[1], u[0])
+    return out
+
+
 def bev_token_accuracy(pred: np.ndarray, gt: np.ndarray) -> float:
     return float((np.asarray(pred) == np.asarray(gt)).mean())
 
@@ -240,9 +287,13 @@ def evaluate_planner(cfg, vq, backend, samples, outcomes: bool = False):
     return (m, scene_outcomes(poses, samples, steps)) if outcomes else m
 
 
-def evaluate_baseline(samples, outcomes: bool = False):
-    """The metrics of constant velocity; with `outcomes`, (metrics, scene_outcomes)."""
-    poses = np.stack([constant_velocity(s) for s in samples])
+BASELINES = {"constant_velocity": constant_velocity, "lane_constant_velocity": lane_constant_velocity}
+
+
+def evaluate_baseline(samples, outcomes: bool = False, baseline: str = "constant_velocity"):
+    """The metrics of a baseline of BASELINES (constant velocity by default); with `outcomes`,
+    (metrics, scene_outcomes)."""
+    poses = np.stack([BASELINES[baseline](s) for s in samples])
     steps = step_outcomes(poses, samples)
     m = _with_families(poses, samples, steps=steps)
     return (m, scene_outcomes(poses, samples, steps)) if outcomes else m
@@ -261,7 +312,7 @@ def main(argv: list[str] | None = None) -> None:
     samples = [s for p in shard_paths(a.data, a.split) for s in read_scenes(p)][: a.limit]
     if not samples:
         ap.error(f"no {a.split} scenes under {a.data}")
-    res = {"constant_velocity": evaluate_baseline(samples)}
+    res = {b: evaluate_baseline(samples, baseline=b) for b in BASELINES}
     if a.model:
         from dap_train.model.decode import TorchBackend
         from dap_train.train.run_files import load_model

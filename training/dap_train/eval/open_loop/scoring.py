@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from dap_train.config import ModelConfig, other_action_rule
-from dap_train.eval.open_loop.metrics import evaluate_baseline, evaluate_planner, paired_difference
+from dap_train.eval.open_loop.metrics import BASELINES, evaluate_baseline, evaluate_planner, paired_difference
 from dap_train.model.decode import TorchBackend
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
@@ -27,9 +27,17 @@ def score_planner(cfg: ModelConfig, vq: VQVAE, planner: Planner, test: list) -> 
     return metrics, evaluate_planner(other, vq, backend, test), outcomes
 
 
-# The paired comparisons of a run record, (a, b) for b − a: the L2 target's, SAC-BC's collision
-# target's, and the BEV loss's ablation.
-PAIRS = (("constant_velocity", "bc"), ("bc", "sac_bc"), ("bc", "traj_only"))
+def baseline_scores(test: list) -> tuple[dict, dict]:
+    """The open-loop metrics and per-scene outcomes of every baseline of metrics.BASELINES on `test`."""
+    metrics, outcomes = {}, {}
+    for b in BASELINES:
+        metrics[b], outcomes[b] = evaluate_baseline(test, outcomes=True, baseline=b)
+    return metrics, outcomes
+
+
+# The paired comparisons of a run record, (a, b) for b − a: the L2 target's against both
+# baselines, SAC-BC's collision target's, and the BEV loss's ablation.
+PAIRS = (("constant_velocity", "bc"), ("lane_constant_velocity", "bc"), ("bc", "sac_bc"), ("bc", "traj_only"))
 PAIRED_METRICS = ("l2_4s", "collision", "offroad")
 
 
@@ -110,8 +118,8 @@ def rescore(data: Path, out: Path, log=print, ship: str | None = None, eval_scen
     if ship is not None and ship not in card["variants"]:
         raise SystemExit(f"--ship {ship}: not one of the run's variants ({','.join(card['variants'])})")
     planners = {v: planner_from(cfg, weights[v]) for v in card["variants"]}
-    metrics, other, outcomes = {}, {}, {}
-    metrics["constant_velocity"], outcomes["constant_velocity"] = evaluate_baseline(test, outcomes=True)
+    other = {}
+    metrics, outcomes = baseline_scores(test)
     for v in card["variants"]:
         metrics[v], other[v], outcomes[v] = score_planner(cfg, vq, planners[v], test)
         log(f"[{v}] L2@4s {metrics[v]['l2_4s']:.2f} m ({cfg.action_decode}), "
