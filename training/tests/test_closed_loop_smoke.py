@@ -145,3 +145,19 @@ def test_render_writes_a_strip(server, tmp_path):
     assert img.shape[1] > 300 and img.shape[0] > 200
     green = (img[..., 1] > 200) & (img[..., 0] < 120) & (img[..., 2] < 160)
     assert green.sum() > 20
+
+
+def test_compare_runs_its_rows_on_the_profile_and_families_it_is_given(tmp_path, capsys):
+    """compare passes --profile and --families to every row and records both in runs.json."""
+    from dap_train.eval.closed_loop import compare
+
+    rec = tmp_path / "records"
+    compare.main(["--only", "constant-velocity", "--episodes", "1", "--families", "exit", "--profile", "v2",
+                  "--max-seconds", "2", "--workers", "1", "--out", str(tmp_path / "out"), "--records", str(rec)])
+    runs = json.loads((rec / "runs.json").read_text())
+    assert set(runs) == {"constant-velocity"}
+    assert runs["constant-velocity"]["profile"] == "v2" and runs["constant-velocity"]["families"] == "exit"
+    eps = [json.loads(x) for x in (rec / "constant-velocity.jsonl").read_text().splitlines()]
+    assert [e["family"] for e in eps] == ["exit"]
+    assert json.loads((tmp_path / "out" / "constant-velocity" / "run.json").read_text())["profile"] == "v2"
+    assert "constant-velocity" in capsys.readouterr().out

@@ -60,6 +60,8 @@ def main(argv=None) -> None:
     p.add_argument("--max-seconds", type=float, default=harness.DEFAULT_MAX_SECONDS)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--families")
+    p.add_argument("--profile", choices=harness.PROFILES, default="v1",
+                   help="the scenarios' traffic profile of every row (harness --profile)")
     p.add_argument("--num-samples", type=int, default=0, help="also a sampled row per model with K candidates")
     p.add_argument("--temperature", type=float, default=1.0, help="temperature of the sampled rows")
     p.add_argument("--no-ablation", action="store_true", help="skip the no-post-tuning rows")
@@ -80,7 +82,8 @@ def main(argv=None) -> None:
             raise SystemExit(f"--model {m!r}: {d}/manifest.json does not exist")
         models.append((label, d))
     common = ["--episodes", str(a.episodes), "--split", a.split, "--max-seconds", str(a.max_seconds),
-              "--workers", str(a.workers), "--out", a.out, "--quiet"] + (["--families", a.families] if a.families else [])
+              "--workers", str(a.workers), "--out", a.out, "--quiet", "--profile", a.profile]
+    common += ["--families", a.families] if a.families else []
     common += ["--server-bin", a.server_bin] if a.server_bin else []
     common += ["--resume"] if a.resume else []
     only = set(a.only.split(",")) if a.only else None
@@ -105,6 +108,7 @@ def main(argv=None) -> None:
             runs_log[s["label"]] = {
                 "args": r, "planner": args.planner, "model_dir": args.model_dir, "skip_post_tuning": args.skip_post_tuning,
                 "model_info": s["model_info"], "episodes_per_family": a.episodes, "split": a.split,
+                "profile": a.profile, "families": args.families,
                 "seed_base": args.seed_base, "max_seconds": a.max_seconds, "workers": a.workers,
                 # A resumed row adds the wall time of its earlier part.
                 "wall_s": round(s["wall_s"] + (prev.get("wall_s", 0.0) if a.resume else 0.0), 1),
