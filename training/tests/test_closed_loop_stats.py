@@ -81,16 +81,17 @@ def test_tables_mark_only_the_resolved_differences():
     assert len(table.common_episodes(runs)) == len(keys) - 1
 
 
-def test_model_card_section_is_what_the_committed_records_give(tmp_path):
-    model = ROOT / "models" / "dap-small"
+@pytest.mark.parametrize("name", ["dap-small", "dap-v2"])
+def test_model_card_section_is_what_the_committed_records_give(tmp_path, name):
+    model = ROOT / "models" / name
     text = (model / "MODEL_CARD.md").read_text()
     sec = card.section(model)
-    assert sec in text, "run `python -m dap_train.eval.closed_loop.card ../models/dap-small`"
+    assert sec in text, f"run `python -m dap_train.eval.closed_loop.card ../models/{name}`"
     assert card.main([str(model), "--check"]) == 0
     spec = json.loads((model / "closed_loop" / "card.json").read_text())
     assert len(table.common_episodes({lb: table.load(model / "closed_loop" / f"{lb}.jsonl") for lb in spec["rows"]})) >= 100
     # One episode's score changed in a copy of the records: the check fails.
-    copy = tmp_path / "dap-small"
+    copy = tmp_path / name
     copy.mkdir()
     shutil.copytree(model / "closed_loop", copy / "closed_loop")
     shutil.copyfile(model / "MODEL_CARD.md", copy / "MODEL_CARD.md")

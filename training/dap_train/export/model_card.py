@@ -254,12 +254,15 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
             d += " Train scenes per family: " + ", ".join(f"{k} {v:,}" for k, v in fam.items()) + "."
     lines += [d + " The generator, the scenario families and the splits are described in `docs/DATA.md`.", ""]
     lines += ["## Training", ""]
-    from dap_train.train.pipeline import default_ship
+    from dap_train.train.pipeline import PRESETS, default_ship
 
     variants = card.get("variants", ["bc", "sac_bc"])
     cmd = (f"$DAP_VENV/bin/python -m dap_train.train.pipeline --data {card['data']} --out ../models/{man['name']} "
            f"--preset {card['preset']} --variants {','.join(variants)}"
-           + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch"))
+           + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch")
+                     if k != "sac_steps" or "sac_bc" in variants)
+           + (f" --eval-scenes {card['eval_scenes']}"
+              if card['preset'] in PRESETS and card["eval_scenes"] != PRESETS[card["preset"]].eval_scenes else "")
            # A record without the key predates the option: that run trained in float32.
            + f" --ss-warmup {card.get('ss_warmup', 0.0)} --ss-full {card.get('ss_full', 1.0)}"
            + (f" --bc-tail-steps {card['bc_tail_steps']} --bc-tail-lr {card['bc_tail_lr']}"
@@ -288,14 +291,18 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
               f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0), card.get('ss_full', 1.0))}, MoE balance loss"
               + (f"; then {card['bc_tail_steps']} more steps at p = 1 with a constant lr {card['bc_tail_lr']}"
                  if card.get("bc_tail_steps") else "")
-              + f"{', bfloat16 autocast' if card.get('bf16') else ''}); SAC-BC "
-              f"{card['sac_steps']} steps on the BC planner{_pretrain_text(card)}{_warmup_text(card.get('critic_warmup'))}"
-              f"{_sac_text(card)}. The future "
+              + f"{', bfloat16 autocast' if card.get('bf16') else ''})"
+              + (f"; SAC-BC {card['sac_steps']} steps on the BC planner{_pretrain_text(card)}"
+                 f"{_warmup_text(card.get('critic_warmup'))}{_sac_text(card)}" if "sac_bc" in variants else
+                 "; no Stage II")
+              + ". The future "
               f"action targets are fitted in closed loop to the logged poses (`docs/DATA.md`, \"Action tokens of a "
               f"sample\"). Seed {card['seed']}, {card.get('threads', '?')} torch threads (CPU).", ""]
     if wall:
         lines += ["Wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items())
-                  + f"; total {card['elapsed_s'] / 60:.1f} min.", ""]
+                  + f"; total {card['elapsed_s'] / 60:.1f} min"
+                  + (f" (the stages' sum, over the runs that continued from the stage cache with `--resume`; the "
+                     f"last run took {card['last_run_s'] / 60:.1f} min)" if "last_run_s" in card else "") + ".", ""]
     vq = card["vqvae"]
     lines += [f"VQ-VAE on {vq.get('frames', '?'):,} frames: perplexity {vq['perplexity']:.1f}, "
               f"{vq['dead_codes']} dead codes of {man['codebook_size']}; reconstruction IoU "
@@ -371,7 +378,13 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
     if (out / "closed_loop" / "card.json").exists():
         from dap_train.eval.closed_loop import card as closed_loop_card
 
-        lines += ["## Closed-loop", "", CLOSED_LOOP_INTRO, "", closed_loop_card.section(out).strip(), ""]
+        spec = json.loads((out / "closed_loop" / "card.json").read_text())
+        intro = CLOSED_LOOP_INTRO
+        if spec.get("command"):
+            # A model whose rows were not run by bench/closed_loop.sh: the section names its command.
+            intro = intro.replace("Reproduce with `bench/closed_loop.sh` (", "Reproduce with the command at the "
+                                  "end of the section (")
+        lines += ["## Closed-loop", "", intro, "", closed_loop_card.section(out).strip(), ""]
         if (out / "closed_loop" / "collision.png").exists():
             lines += ["One of the shipped model's at-fault collisions, tick by tick (`bench/closed_loop.sh` draws the "
                       "first one among its records with `python -m dap_train.eval.closed_loop.render --pick collision`):",

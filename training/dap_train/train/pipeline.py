@@ -115,6 +115,15 @@ def vq_frames(data: Path, n_train: int, max_frames: int, seed: int, limit: int |
     return np.concatenate(out)
 
 
+def cached_scores(path: Path, wall: dict, key: str) -> tuple[dict, dict, dict]:
+    """A scores entry of the stage cache: (metrics, other rule's metrics, outcomes); its wall
+    seconds go to wall[key] (entries written before the wall time was kept have none)."""
+    entry = torch.load(path, weights_only=False)
+    if len(entry) == 4:
+        wall[key] = entry[3]
+    return tuple(entry[:3])
+
+
 def save_atomic(obj, path: Path) -> None:
     """torch.save through a temporary file, so that a run stopped mid-write leaves no torn cache entry."""
     tmp = path.with_name(path.name + ".tmp")
@@ -362,16 +371,18 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             reused.append(v)
             log(f"[{v}] the scores of {stage1_from} on the same weights and scenes"
                 + (", decoded again under its rule for the paired comparison" if v in outcomes else ""))
+            t = lap(f"eval_{v}", t)
         else:
             scored = None if cache is None else cache / f"scores_{v}.pt"
             if scored is not None and scored.exists():
-                metrics[v], other_metrics[v], outcomes[v] = torch.load(scored, weights_only=False)
+                metrics[v], other_metrics[v], outcomes[v] = cached_scores(scored, wall, f"eval_{v}")
                 log(f"[{v}] scores from {scored}")
             else:
                 metrics[v], other_metrics[v], outcomes[v] = score_planner(cfg, vq, pl, test)
+                t = lap(f"eval_{v}", t)
                 if scored is not None:
-                    save_atomic((metrics[v], other_metrics[v], outcomes[v]), scored)
-        t = lap(f"eval_{v}", t)
+                    save_atomic((metrics[v], other_metrics[v], outcomes[v], wall[f"eval_{v}"]), scored)
+        t = time.time()
     if "sac_bc" in variants:
         pl = Planner(cfg)
         critics = CriticHeads.for_planner(pl)
@@ -393,13 +404,14 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         planners["sac_bc"] = pl
         scored = None if cache is None else cache / "scores_sac_bc.pt"
         if scored is not None and scored.exists():
-            metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = torch.load(scored, weights_only=False)
+            metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = cached_scores(scored, wall, "eval_sac_bc")
             log(f"[sac_bc] scores from {scored}")
         else:
             metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = score_planner(cfg, vq, pl, test)
+            t = lap("eval_sac_bc", t)
             if scored is not None:
-                save_atomic((metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"]), scored)
-        t = lap("eval_sac_bc", t)
+                save_atomic((metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"], wall["eval_sac_bc"]), scored)
+        t = time.time()
     shipped = ship or default_ship(list(planners))
     planner = planners[shipped]
 
@@ -442,6 +454,11 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     lap("parity", t)
     card["wall_s"] = wall
     card["elapsed_s"] = round(time.time() - t0, 1)
+    if cache is not None:
+        # A run continued from its stage cache: the stages' own times, summed over the runs that
+        # made them, and this last run's time apart.
+        card["last_run_s"] = card["elapsed_s"]
+        card["elapsed_s"] = round(sum(wall.values()), 1)
     (out / "training.json").write_text(json.dumps(card, indent=1) + "\n")
     log(f"done in {card['elapsed_s']} s → {out}; parity {card['parity']}")
     return card

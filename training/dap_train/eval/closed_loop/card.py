@@ -100,6 +100,7 @@ def section(model_dir: Path) -> str:
         f"![PDMS per family and planner, 95% intervals](closed_loop/{FIGURE})",
         "",
         _runs_note(runs_info, list(runs), spec.get("timing_note", "")),
+        *([f"The rows were run with `cd training && {spec['command']}`.", ""] if spec.get("command") else []),
         END,
     ]
     return "\n".join(parts) + "\n"
