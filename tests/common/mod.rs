@@ -33,11 +33,12 @@ pub fn fixtures_in(dir: &Path) -> SceneListJson {
 }
 
 /// Every model whose parity with the PyTorch reference is checked, with its fixture folder:
-/// the small fixture model and the shipped default model (trained on simulator scenes).
+/// the small fixture model, the shipped default model and dap-v2 (both trained on simulator scenes).
 pub fn parity_sets() -> Vec<(PathBuf, PathBuf)> {
     vec![
         (model_dir(), root().join("tests/fixtures")),
         (root().join("models/dap-small"), root().join("tests/fixtures/dap-small")),
+        (root().join("models/dap-v2"), root().join("tests/fixtures/dap-v2")),
     ]
 }
 
