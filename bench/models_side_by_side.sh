@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Batch-1 Plan latency of two model directories, side by side in one run: one dap-server per
+# model (both up for the whole run), then ROUNDS interleaved rounds of `dap-cli bench --requests
+# 100 --concurrency 1` on the same scene list, A then B. Prints each round's client p50, the
+# medians over rounds, their ratio B / A, and the CPU's flags; the JSON goes to OUT_DIR.
+#   bench/models_side_by_side.sh [MODEL_A] [MODEL_B] [OUT_DIR]
+#   (defaults models/dap-small models/dap-v2 bench/out-models; ROUNDS=5, SCENES=tests/fixtures/dap-v2/parity.json)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+a=${1:-models/dap-small}
+b=${2:-models/dap-v2}
+out=${3:-bench/out-models}
+rounds=${ROUNDS:-5}
+scenes=${SCENES:-tests/fixtures/dap-v2/parity.json}
+mkdir -p "$out"
+eval "$(scripts/bootstrap.sh all)"
+cargo build --release --locked --bins >&2
+cli=target/release/dap-cli
+port=$((20000 + RANDOM % 20000))
+pids=()
+trap 'kill "${pids[@]}" 2>/dev/null || true' EXIT
+i=0
+for m in "$a" "$b"; do
+  target/release/dap-server --addr "127.0.0.1:$((port + 2 * i))" --metrics-addr "127.0.0.1:$((port + 2 * i + 1))" \
+    --model-dir "$m" > "$out/server-$i.log" 2>&1 &
+  pids+=($!)
+  ok=0
+  for _ in $(seq 150); do "$cli" health --server "http://127.0.0.1:$((port + 2 * i))" >/dev/null 2>&1 && { ok=1; break; }; sleep 0.2; done
+  [ "$ok" = 1 ] || { echo "$m: server did not start (log $out/server-$i.log)" >&2; exit 1; }
+  i=$((i + 1))
+done
+for r in $(seq "$rounds"); do
+  for i in 0 1; do
+    "$cli" bench --server "http://127.0.0.1:$((port + 2 * i))" --scenes "$scenes" --requests 100 --concurrency 1 \
+      --warmup 10 --json "$out/round$r-$i.json" > /dev/null
+  done
+done
+"$DAP_VENV/bin/python" - "$a" "$b" "$out" "$rounds" "$scenes" <<'PY'
+import json, re, statistics, sys
+a, b, out, rounds, scenes = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]
+info = open("/proc/cpuinfo").read()
+flags = set(info.split("flags")[1].split("\n")[0].replace(":", " ").split())
+model = re.search(r"model name\s*:\s*(.*)", info)
+p50 = {i: [json.load(open(f"{out}/round{r}-{i}.json"))["latency_ms"]["p50"] for r in range(1, rounds + 1)] for i in (0, 1)}
+med = {i: statistics.median(v) for i, v in p50.items()}
+res = {"cpu": model.group(1) if model else "", "flags": sorted(flags & {"avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_tile"}),
+       "scenes": scenes, "rounds": rounds, "models": [a, b], "p50_ms_by_round": [p50[0], p50[1]],
+       "median_p50_ms": [med[0], med[1]], "ratio_b_over_a": med[1] / med[0]}
+json.dump(res, open(f"{out}/summary.json", "w"), indent=1)
+print(json.dumps(res, indent=1))
+PY
