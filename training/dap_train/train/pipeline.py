@@ -115,13 +115,24 @@ def vq_frames(data: Path, n_train: int, max_frames: int, seed: int, limit: int |
     return np.concatenate(out)
 
 
-def cached_scores(path: Path, wall: dict, key: str) -> tuple[dict, dict, dict]:
-    """A scores entry of the stage cache: (metrics, other rule's metrics, outcomes); its wall
-    seconds go to wall[key] (entries written before the wall time was kept have none)."""
-    entry = torch.load(path, weights_only=False)
-    if len(entry) == 4:
-        wall[key] = entry[3]
-    return tuple(entry[:3])
+def scores_of(v: str, cfg: ModelConfig, vq: VQVAE, pl: Planner, test: list, cache: Path | None, wall: dict,
+              log=print) -> tuple[dict, dict, dict]:
+    """score_planner's (metrics, other rule's metrics, outcomes) of variant `v`, from the stage
+    cache's scores_<v>.pt when it holds them, else scored and kept there; the wall seconds go to
+    wall["eval_<v>"] (cache entries written before the wall time was kept have none)."""
+    path = None if cache is None else cache / f"scores_{v}.pt"
+    if path is not None and path.exists():
+        entry = torch.load(path, weights_only=False)
+        if len(entry) == 4:
+            wall[f"eval_{v}"] = entry[3]
+        log(f"[{v}] scores from {path}")
+        return tuple(entry[:3])
+    t = time.time()
+    scored = score_planner(cfg, vq, pl, test)
+    wall[f"eval_{v}"] = round(time.time() - t, 1)
+    if path is not None:
+        save_atomic((*scored, wall[f"eval_{v}"]), path)
+    return scored
 
 
 def save_atomic(obj, path: Path) -> None:
@@ -373,15 +384,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                 + (", decoded again under its rule for the paired comparison" if v in outcomes else ""))
             t = lap(f"eval_{v}", t)
         else:
-            scored = None if cache is None else cache / f"scores_{v}.pt"
-            if scored is not None and scored.exists():
-                metrics[v], other_metrics[v], outcomes[v] = cached_scores(scored, wall, f"eval_{v}")
-                log(f"[{v}] scores from {scored}")
-            else:
-                metrics[v], other_metrics[v], outcomes[v] = score_planner(cfg, vq, pl, test)
-                t = lap(f"eval_{v}", t)
-                if scored is not None:
-                    save_atomic((metrics[v], other_metrics[v], outcomes[v], wall[f"eval_{v}"]), scored)
+            metrics[v], other_metrics[v], outcomes[v] = scores_of(v, cfg, vq, pl, test, cache, wall, log)
         t = time.time()
     if "sac_bc" in variants:
         pl = Planner(cfg)
@@ -402,15 +405,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                 save_atomic({"planner": pl.state_dict(), "critics": critics.state_dict(), "losses": losses["sac_bc"],
                              "wall_s": wall["train_sac_bc"]}, sac_path)
         planners["sac_bc"] = pl
-        scored = None if cache is None else cache / "scores_sac_bc.pt"
-        if scored is not None and scored.exists():
-            metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = cached_scores(scored, wall, "eval_sac_bc")
-            log(f"[sac_bc] scores from {scored}")
-        else:
-            metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = score_planner(cfg, vq, pl, test)
-            t = lap("eval_sac_bc", t)
-            if scored is not None:
-                save_atomic((metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"], wall["eval_sac_bc"]), scored)
+        metrics["sac_bc"], other_metrics["sac_bc"], outcomes["sac_bc"] = scores_of("sac_bc", cfg, vq, pl, test, cache,
+                                                                                    wall, log)
         t = time.time()
     shipped = ship or default_ship(list(planners))
     planner = planners[shipped]
