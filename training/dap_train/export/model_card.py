@@ -30,7 +30,7 @@ COLUMNS = [("l2_1s", "L2@1s"), ("l2_2s", "L2@2s"), ("l2_3s", "L2@3s"), ("l2_4s",
            ("ade", "ADE"), ("fde", "FDE")]
 
 
-CLOSED_LOOP_INTRO = ("Reproduce with `bench/closed_loop.sh` (highway-env at 10 Hz, a replan every 0.5 s over "
+CLOSED_LOOP_INTRO = ("Reproduce with {how} (highway-env at 10 Hz, a replan every 0.5 s over "
                      "`PlanStream`, pure pursuit plus a speed controller between replans, every row on the same "
                      "seeds; definitions, and where they depart from NAVSIM's, in `docs/CLOSED_LOOP.md`). Every "
                      "DAP row decodes with its manifest's action rule. The section below is made from the "
@@ -224,12 +224,14 @@ def curves_section(card: dict, out: Path) -> list[str]:
 
 def render(out: Path, latency: Path | None = None, data_info: Path | None = None, notes: Path | None = None,
            served: Path | None = None) -> str:
+    from dap_train.eval.open_loop.metrics import BASELINES
+
     card = json.loads((out / "training.json").read_text())
     man = json.loads((out / "manifest.json").read_text())
     m = man["model"]
     ol = card["open_loop"]
     # Records written before the lane baseline existed have constant velocity only.
-    order = [v for v in ("constant_velocity", "lane_constant_velocity", "traj_only", "bc", "sac_bc") if v in ol]
+    order = [v for v in (*BASELINES, "traj_only", "bc", "sac_bc") if v in ol]
     shipped = card.get("shipped", "sac_bc")
     # A record without the key predates the rule: its rows are argmax decodes.
     rule = card.get("action_decode", "argmax")
@@ -357,7 +359,7 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
         lines += ["Per scenario family:", "", ft, ""]
     other = card.get("open_loop_other_rule")
     if other and other.get("metrics"):
-        om = {**{b: ol[b] for b in ("constant_velocity", "lane_constant_velocity") if b in ol}, **other["metrics"]}
+        om = {**{b: ol[b] for b in BASELINES if b in ol}, **other["metrics"]}
         lines += [f"The same planners under {RULE_TEXT[other['action_decode']]}; a request asks for it with "
                   f"`sampling.action_decode` (`dap-cli score --action-decode {other['action_decode']}`):", "",
                   metrics_table(om, order), ""]
@@ -378,12 +380,10 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
     if (out / "closed_loop" / "card.json").exists():
         from dap_train.eval.closed_loop import card as closed_loop_card
 
-        spec = json.loads((out / "closed_loop" / "card.json").read_text())
-        intro = CLOSED_LOOP_INTRO
-        if spec.get("command"):
-            # A model whose rows were not run by bench/closed_loop.sh: the section names its command.
-            intro = intro.replace("Reproduce with `bench/closed_loop.sh` (", "Reproduce with the command at the "
-                                  "end of the section (")
+        # A model whose rows were not run by bench/closed_loop.sh: its section names its command.
+        named = json.loads((out / "closed_loop" / "card.json").read_text()).get("command")
+        intro = CLOSED_LOOP_INTRO.format(how="the command at the end of the section" if named
+                                         else "`bench/closed_loop.sh`")
         lines += ["## Closed-loop", "", intro, "", closed_loop_card.section(out).strip(), ""]
         if (out / "closed_loop" / "collision.png").exists():
             lines += ["One of the shipped model's at-fault collisions, tick by tick (`bench/closed_loop.sh` draws the "

@@ -354,6 +354,13 @@ def eval_losses(planner: Planner, sb: SequenceBatch, rows: int = 256, batch: int
     return {k: round(v / n, 5) for k, v in tot.items()}
 
 
+def save_atomic(obj, path: Path) -> None:
+    """torch.save through a temporary file, so that a run stopped mid-write leaves no torn cache entry."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)
+
+
 def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 16, lr: float = 1e-3,
                   w: BCWeights = BCWeights(), seed: int = 0, ss_warmup: float = 0.0, ss_full: float = 1.0,
                   bf16: bool = False, p_fixed: float | None = None, lr_constant: bool = False, log=print,
@@ -403,10 +410,8 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
     acc: dict = {}
 
     def save(step: int) -> None:
-        tmp = Path(str(resume_path) + ".tmp")
-        torch.save({"planner": planner.state_dict(), "opt": opt.state_dict(), "generator": g.get_state(),
-                    "step": step, "curve": list(curve or []), "stats": stats}, tmp)
-        tmp.replace(resume_path)
+        save_atomic({"planner": planner.state_dict(), "opt": opt.state_dict(), "generator": g.get_state(),
+                     "step": step, "curve": list(curve or []), "stats": stats}, Path(resume_path))
 
     for it in range(start, steps):
         p = p_fixed if p_fixed is not None else scheduled_sampling_p(it, steps, warmup=ss_warmup, full=ss_full)

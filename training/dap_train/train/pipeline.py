@@ -32,7 +32,7 @@ from dap_train.eval.open_loop.scoring import baseline_scores, earlier_scores, re
 from dap_train.model.decode import TorchBackend
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
-from dap_train.train.bc import (BCWeights, SequenceBatch, check_schedule, reconstruction_iou, train_planner,
+from dap_train.train.bc import (BCWeights, SequenceBatch, check_schedule, reconstruction_iou, save_atomic, train_planner,
                                 train_vqvae)
 from dap_train.train.counterfactual import CounterfactualSpec
 from dap_train.train.rewards import RewardConfig
@@ -133,13 +133,6 @@ def scores_of(v: str, cfg: ModelConfig, vq: VQVAE, pl: Planner, test: list, cach
     if path is not None:
         save_atomic((*scored, wall[f"eval_{v}"]), path)
     return scored
-
-
-def save_atomic(obj, path: Path) -> None:
-    """torch.save through a temporary file, so that a run stopped mid-write leaves no torn cache entry."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    tmp.replace(path)
 
 
 def sequence_batch(cfg: ModelConfig, vq: VQVAE, data: Path, limit: int | None, chunk: int = 1000,
