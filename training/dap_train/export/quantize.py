@@ -36,7 +36,6 @@ import hashlib
 import json
 import logging
 import os
-import re
 import sys
 import tempfile
 import time
@@ -47,6 +46,8 @@ import onnx
 
 from dap_train.config import config_from_manifest, manifest_action_rule
 from dap_train.export.planner_graph import planner_inputs, planner_outputs
+from dap_train.export.quant_graph import (ALWAYS_FP32, EXCLUSIONS, PARTS, excluded_nodes, experts_3d,
+                                         quantized_matmuls, weight_matmuls)
 from dap_train.model.action_tokens import ActionTokenizer
 from dap_train.model.decode import OrtBackend, Scene, decode
 from dap_train.model.layout import Layout
@@ -58,65 +59,6 @@ MIN_ACTION_AGREEMENT = 0.95
 WEIGHT_TYPES = ("uint8", "int8")
 WEIGHTS = "uint8"
 CACHE_PREFIXES = ("past_key_", "past_value_")
-
-# The weight-bearing MatMuls of a form-2 planner graph, by the value each one writes
-# (dap_train.export.planner_graph): kind and layer (None: the output head).
-_KINDS = [(re.compile(r"^blocks\.(\d+)\.attn\.qkv\.matmul$"), "attn.qkv"),
-          (re.compile(r"^blocks\.(\d+)\.attn\.proj\.matmul$"), "attn.proj"),
-          (re.compile(r"^blocks\.(\d+)\.moe\.router$"), "moe.router"),
-          (re.compile(r"^blocks\.(\d+)\.moe\.experts\.\d+\.fc1\.matmul$"), "moe.fc1"),
-          (re.compile(r"^blocks\.(\d+)\.moe\.experts\.\d+\.fc2\.matmul$"), "moe.fc2"),
-          (re.compile(r"^(logits)$"), "head"),
-          # The ego-state MLP at the command position: one row per call, always kept fp32.
-          (re.compile(r"^(ego)_mlp\.\d\.matmul$"), "ego")]
-ALWAYS_FP32 = ("ego",)
-
-
-def weight_matmuls(model: onnx.ModelProto) -> list[dict]:
-    """Every MatMul of the graph whose second input is a weight, with its kind, layer and weight
-    size. A MatMul the builder did not write (unknown output name) is an error."""
-    inits = {i.name: i for i in model.graph.initializer}
-    out = []
-    for n in model.graph.node:
-        if n.op_type != "MatMul" or n.input[1] not in inits:
-            continue
-        for pat, kind in _KINDS:
-            m = pat.match(n.output[0])
-            if m:
-                layer = None if kind in ("head", "ego") else int(m.group(1))
-                out.append({"node": n.name, "kind": kind, "layer": layer,
-                            "weights": int(np.prod(inits[n.input[1]].dims))})
-                break
-        else:
-            raise ValueError(f"MatMul {n.name} ({n.output[0]}) is not one of the planner's weight MatMuls")
-    return out
-
-
-# Exclusion sets are names of parts joined by "+": the union of the parts' MatMuls is kept fp32.
-_PARTS = {"router": ("moe.router",), "qkv": ("attn.qkv",), "proj": ("attn.proj",), "attention": ("attn.qkv", "attn.proj"),
-          "experts": ("moe.fc1", "moe.fc2"), "head": ("head",)}
-# The candidates measured, roughly from the fewest fp32 weights up.
-EXCLUSIONS = ["none", "router", "proj", "head", "router+proj", "router+head", "router+proj+head", "attention",
-              "router+attention", "layer0", "router+attention+head", "router+layer0", "router+layer0+head"]
-
-
-def _part(name: str, n_layers: int):
-    if name in _PARTS:
-        kinds = _PARTS[name]
-        return lambda m: m["kind"] in kinds
-    if name.startswith("layer") and name[5:].isdigit() and int(name[5:]) < n_layers:
-        i = int(name[5:])
-        return lambda m: m["layer"] == i
-    raise ValueError(f"unknown part {name!r} of an exclusion set: one of {', '.join(_PARTS)}, "
-                     f"layer0 … layer{n_layers - 1}, or none")
-
-
-def excluded_nodes(model: onnx.ModelProto, name: str, n_layers: int) -> list[str]:
-    """The weight MatMuls the exclusion set `name` keeps fp32 ("none", or parts joined by "+"),
-    and those always kept (ALWAYS_FP32: the ego-state MLP)."""
-    preds = [] if name == "none" else [_part(p, n_layers) for p in name.split("+")]
-    return [m["node"] for m in weight_matmuls(model) if m["kind"] in ALWAYS_FP32 or any(p(m) for p in preds)]
-
 
 # ---- scenes and the calls of their plans --------------------------------------------------------
 
@@ -235,47 +177,6 @@ class FeedReader:
         return next(self._it, None)
 
 
-def experts_3d(model: onnx.ModelProto) -> onnx.ModelProto:
-    """A copy of the graph with each expert's fc1 and fc2 on [1, n, D] instead of [n, D]
-    (Unsqueeze before the MatMul, Squeeze after its bias Add): the same function. On 2-D inputs
-    ONNX Runtime first fuses MatMul + Add into a float Gemm, which leaves the weights' and rows'
-    DequantizeLinear in front of it (the weights dequantized at every call); on 3-D inputs the
-    QDQ MatMul becomes an integer MatMul (MatMulIntegerToFloat) like every other one."""
-    m = onnx.ModelProto()
-    m.CopyFrom(model)
-    g = m.graph
-    consumers: dict[str, list] = {}
-    for n in g.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
-    experts = {x["node"] for x in weight_matmuls(m) if x["kind"] in ("moe.fc1", "moe.fc2")}
-    axes = "experts_3d_axes"
-    g.initializer.append(onnx.numpy_helper.from_array(np.array([0], np.int64), axes))
-    nodes = []
-    biases = {}
-    for n in g.node:
-        if n.name in experts:
-            (add,) = consumers[n.output[0]]
-            if add.op_type != "Add":
-                raise ValueError(f"{n.name}: expected its bias Add, found {add.op_type}")
-            x = n.input[0]
-            nodes.append(onnx.helper.make_node("Unsqueeze", [x, axes], [f"{x}.3d"], name=f"{n.name}.unsqueeze"))
-            n.input[0] = f"{x}.3d"
-            biases[add.name] = add.output[0]
-            add.output[0] = f"{add.output[0]}.3d"
-            nodes.append(n)
-        elif n.name in biases:
-            nodes.append(n)
-            nodes.append(onnx.helper.make_node("Squeeze", [n.output[0], axes], [biases[n.name]], name=f"{n.name}.squeeze"))
-        else:
-            nodes.append(n)
-    if len(biases) != len(experts):
-        raise ValueError("an expert MatMul's bias Add does not follow it")
-    del g.node[:]
-    g.node.extend(nodes)
-    return m
-
-
 def quantize_static_planner(src: Path, dst: Path, feeds: list[dict], exclude: list[str],
                             weights: str = WEIGHTS) -> None:
     """`src` (fp32, form 2) → `dst`: QDQ with uint8 activations at the fixed scales calibrated
@@ -346,13 +247,6 @@ def _restamp(dst: Path, src: Path) -> None:
     onnx.helper.set_model_props(q, props)
     q.producer_name, q.producer_version = "dap_train.export.quantize", "1"
     onnx.save_model(q, str(dst))
-
-
-def op_counts(model: onnx.ModelProto) -> dict[str, int]:
-    c: dict[str, int] = {}
-    for n in model.graph.node:
-        c[n.op_type] = c.get(n.op_type, 0) + 1
-    return dict(sorted(c.items()))
 
 
 # ---- measuring ----------------------------------------------------------------------------------
@@ -505,13 +399,6 @@ def int8_entry(model_dir: Path, n_layers: int, ego_state: bool = False) -> dict:
             "outputs": planner_outputs(n_layers)}
 
 
-def quantized_matmuls(model: onnx.ModelProto) -> int:
-    """MatMuls whose weight comes through a DequantizeLinear (the QDQ form of an int8 MatMul)."""
-    prod = {o: n for n in model.graph.node for o in n.output}
-    return sum(1 for n in model.graph.node if n.op_type == "MatMul" and n.input[1] in prod
-               and prod[n.input[1]].op_type == "DequantizeLinear")
-
-
 def write_int8(ms: ModelScenes, exclusion: str, feeds: list[dict], weights: str = WEIGHTS) -> dict:
     """MODEL_DIR/planner.int8.onnx with `exclusion` kept fp32, loaded by ONNX Runtime as the
     server loads it; the manifest gets `graphs.planner_int8` and `quantization` (replacing
@@ -603,7 +490,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="parity.json files whose scenes calibrate and are measured on "
                          f"(default: {' '.join(DEFAULT_SCENES)})")
     ap.add_argument("--exclude", default=None, help="the MatMuls kept fp32: none, or parts joined by '+' "
-                    f"({', '.join(_PARTS)}, layerN); default: chosen by measurement among {', '.join(EXCLUSIONS)}")
+                    f"({', '.join(PARTS)}, layerN); default: chosen by measurement among {', '.join(EXCLUSIONS)}")
     ap.add_argument("--weights", choices=WEIGHT_TYPES, default=WEIGHTS)
     ap.add_argument("--json", type=Path, default=None, help="also write the record (and measurement table) here")
     ap.add_argument("--no-dynamic", action="store_true", help="do not measure dynamic quantization for comparison")
