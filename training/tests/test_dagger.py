@@ -1,10 +1,14 @@
 """DAgger: the planner drives, the expert labels the states it visits."""
+import json
+
 import numpy as np
+import pytest
 import torch
 
 from dap_train.config import ModelConfig
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
+from dap_train.train import dagger
 from dap_train.train.dagger import Relabeler, TorchPlanner, collect, round_jobs
 
 
@@ -52,3 +56,32 @@ def test_rounds_use_disjoint_seeds_outside_the_logged_data():
     a, b = round_jobs("train", ["highway", "merge"], 4, 0), round_jobs("train", ["highway", "merge"], 4, 1)
     assert not {s for _, s in a} & {s for _, s in b}
     assert min(s for _, s in a) >= 1_000_000 and [f for f, _ in a] == ["highway", "merge", "highway", "merge"]
+
+
+def test_a_stopped_collection_continues_from_its_finished_episodes(tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    cfg = _tiny()
+    planner = TorchPlanner(cfg, VQVAE(cfg).eval(), Planner(cfg).eval())
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    jobs = [("highway", 42)]
+    first, st1 = collect(cfg, planner, jobs, "train", every=1, log=lambda m: None, max_seconds=4.0, parts=parts)
+    assert len(first) >= 1 and (parts / "highway-42.json").exists()
+
+    def no_driving(*a, **k):
+        raise AssertionError("a finished episode was driven again")
+
+    monkeypatch.setattr(dagger, "run_episode", no_driving)
+    again, st2 = collect(cfg, planner, jobs, "train", every=1, log=lambda m: None, max_seconds=4.0, parts=parts)
+    # Compared as JSON: an episode's PDMS may be NaN, which equals nothing.
+    assert json.dumps(st2) == json.dumps(st1) and [s.scene_id for s in again] == [s.scene_id for s in first]
+    assert all(np.array_equal(a.future, b.future) and np.array_equal(a.bev, b.bev) for a, b in zip(first, again))
+    # The folder is keyed by the model and the settings: another model's episodes are refused.
+    model = tmp_path / "m"
+    model.mkdir()
+    (model / "checkpoint.pt").write_bytes(b"one")
+    dagger.parts_folder(tmp_path / "out", model, "train", "v2", 2)
+    dagger.parts_folder(tmp_path / "out", model, "train", "v2", 2)
+    (model / "checkpoint.pt").write_bytes(b"two")
+    with pytest.raises(SystemExit, match="another model or other settings"):
+        dagger.parts_folder(tmp_path / "out", model, "train", "v2", 2)

@@ -261,9 +261,9 @@ def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
     out = tmp_path / "models" / "dap-tiny"
     cache = P.run_cache(data, out, "tiny", 0, ("bc",), {}, SACBCConfig())
     assert cache != P.run_cache(data, out, "tiny", 1, ("bc",), {}, SACBCConfig())
-    cache = tmp_path / "cache"
+    cache, seqs = tmp_path / "cache", tmp_path / "sequences"
     lines: list[str] = []
-    first = P.run(data, out, "tiny", variants=("bc", "sac_bc"), cache=cache, log=lines.append)
+    first = P.run(data, out, "tiny", variants=("bc", "sac_bc"), cache=cache, seq_cache=seqs, log=lines.append)
     man = json.loads((out / "manifest.json").read_text())
     assert man["ego_state"]["features"] == [{"name": "speed", "offset": 0.0, "scale": 0.1}]
     assert man["graphs"]["planner"]["inputs"][-1] == "ego_state"
@@ -271,15 +271,38 @@ def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
     assert [p["step"] for p in first["curves"]["bc"]] == [4, 8, 12]
     assert all("val" in p for p in first["curves"]["bc"])
     assert "val_vehicles_found" in first["vqvae"]
-    assert {p.name for p in cache.iterdir()} == {"vqvae.pt", "sequences.pt", "stage1_bc.pt", "stage1_bc.walltime",
+    assert {p.name for p in cache.iterdir()} == {"vqvae.pt", "stage1_bc.pt", "stage1_bc.walltime",
                                                  "scores_bc.pt", "stage2_sac_bc.pt", "scores_sac_bc.pt"}
+    assert len(list(seqs.glob("*.pt"))) == 1
     lines.clear()
-    second = P.run(data, out, "tiny", variants=("bc", "sac_bc"), cache=cache, log=lines.append)
-    for said in ("VQ-VAE from", "training sequences from", "resumed at step 12/12", "[bc] scores from",
+    second = P.run(data, out, "tiny", variants=("bc", "sac_bc"), cache=cache, seq_cache=seqs, log=lines.append)
+    for said in ("VQ-VAE from", f"training sequences of {data} from", "resumed at step 12/12", "[bc] scores from",
                  "[sac_bc] Stage II from", "[sac_bc] scores from"):
         assert any(said in m for m in lines), said
     assert second["open_loop"] == first["open_loop"] and second["curves"] == first["curves"]
     assert second["sac_bc_final_losses"] == first["sac_bc_final_losses"]
+    # A DAgger round on the same VQ-VAE (--init-from, --extra-data): its own stage cache, but the
+    # logged scenes' sequences are read from the shared cache; only the relabelled states are new.
+    extra = tmp_path / "dagger"
+    extra.mkdir()
+    n_extra = _write_split(extra, "train", 30_000_000, 1)
+    lines.clear()
+    rnd = P.run(data, tmp_path / "models" / "dap-tiny-r1", "tiny", variants=("bc",), cache=tmp_path / "cache-r1",
+                seq_cache=seqs, extra_data=(extra,), init_from=out, log=lines.append)
+    assert any(f"training sequences of {data} from" in m for m in lines)
+    assert not any(f"training sequences of {extra} from" in m for m in lines)
+    assert rnd["train_sequences"] == first["train_sequences"] + n_extra and len(list(seqs.glob("*.pt"))) == 2
+    assert rnd["init_from"] == str(out) and rnd["extra_data"] == [str(extra)]
+    # Another VQ-VAE tokenizes the same scenes to other codes: another key.
+    from dap_train.model.vqvae import VQVAE
+    from dap_train.train.rewards import RewardConfig
+    from dap_train.train.run_files import load_model
+    from dap_train.train.sequences import source_key, weights_digest
+
+    cfg, vq, _ = load_model(out)
+    torch.manual_seed(1)
+    keys = {source_key(cfg, weights_digest(m), data, None, RewardConfig(), None, True) for m in (vq, VQVAE(cfg))}
+    assert len(keys) == 2
     from dap_train.export.model_card import render
 
     text = render(out)

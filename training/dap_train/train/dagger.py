@@ -16,7 +16,9 @@ other's episodes or the logged data's.
 The planner is the model directory's PyTorch weights (checkpoint.pt), decoded greedily under
 its action rule by the reference decoder, and tracked by the closed-loop harness's controller.
 Writes DIR/{split}-00000.dapscene … and DIR/{split}.json, the format of data.generate, so that
-the pipeline reads them as another split directory.
+the pipeline reads them as another split directory. Each finished episode is kept in DIR/parts
+first, so that a stopped collection, run again with the same arguments, drives only the episodes
+it had not finished.
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from dap_train.config import ModelConfig
 from dap_train.data.episode import LoggedEpisode, log_frame, samples_from_episode
 from dap_train.data.generate import SPLIT_SEEDS
 from dap_train.data.scenarios import LOG_HZ, SIM_HZ, V2_TRAIN_FAMILIES
-from dap_train.data.scene_format import SceneWriter
+from dap_train.data.scene_format import SceneWriter, read_scenes
 from dap_train.data.world import extract_lanes
 from dap_train.eval.closed_loop.sim import Observation, Plan, Planner, run_episode
 
@@ -140,20 +142,61 @@ class Relabeler:
 
 
 def collect(cfg: ModelConfig, planner: Planner, jobs: list[tuple[str, int]], split: str, every: int = 2,
-            profile: str = "v2", log=print, max_seconds: float | None = None) -> tuple[list, dict]:
+            profile: str = "v2", log=print, max_seconds: float | None = None,
+            parts: Path | None = None) -> tuple[list, dict]:
     """Runs `jobs` (family, seed) with `planner` driving; returns the relabelled samples and
-    per-episode statistics."""
+    per-episode statistics. With `parts` (a folder), each finished episode's samples and
+    statistics are kept there (`<family>-<seed>.dapscene`, then `.json`), and an episode found
+    there is read back instead of driven again: a stopped collection continues where it stopped."""
     samples, stats = [], []
     for fam, seed in jobs:
+        name = f"{fam}-{seed}"
+        done = None if parts is None else parts / f"{name}.json"
+        if done is not None and done.exists():
+            st = json.loads(done.read_text())
+            got = list(read_scenes(parts / f"{name}.dapscene")) if st["samples"] else []
+            if len(got) != st["samples"]:
+                raise SystemExit(f"{parts / (name + '.dapscene')}: {len(got)} scenes, its {done.name} says {st['samples']}")
+            samples += got
+            stats.append(st)
+            log(f"dagger {fam} {seed}: {len(got)} samples from {parts}")
+            continue
         rl = Relabeler(cfg, fam, seed, split, every)
         rec = run_episode(planner, fam, seed, cfg.raster, cfg.history_steps, max_seconds=max_seconds, profile=profile,
                           on_log=rl)
         samples += rl.samples
-        stats.append({"family": fam, "seed": seed, "end": rec["end"], "samples": len(rl.samples),
-                      "dropped": rl.dropped, "pdms": rec["pdms"], "wall_s": rec["wall_s"]})
+        st = {"family": fam, "seed": seed, "end": rec["end"], "samples": len(rl.samples),
+              "dropped": rl.dropped, "pdms": rec["pdms"], "wall_s": rec["wall_s"]}
+        stats.append(st)
+        if done is not None:
+            if rl.samples:
+                tmp = parts / f"{name}.dapscene.tmp"
+                with SceneWriter(tmp) as w:
+                    for s in rl.samples:
+                        w.write(s)
+                tmp.replace(parts / f"{name}.dapscene")
+            done.with_suffix(".json.tmp").write_text(json.dumps(st) + "\n")
+            done.with_suffix(".json.tmp").replace(done)
         log(f"dagger {fam} {seed}: {rec['end']}, {len(rl.samples)} samples ({rl.dropped} dropped), "
             f"PDMS {rec['pdms']:.3f}")
     return samples, {"episodes": stats}
+
+
+def parts_folder(out: Path, model: Path, split: str, profile: str, every: int) -> Path:
+    """OUT/parts, the episodes of one collection: refused when it holds another model's or
+    other settings' episodes (its key.json: the checkpoint's sha256, split, profile, every)."""
+    import hashlib
+
+    key = {"checkpoint_sha256": hashlib.sha256((model / "checkpoint.pt").read_bytes()).hexdigest(), "split": split,
+           "profile": profile, "every": every}
+    parts = out / "parts"
+    kf = parts / "key.json"
+    if kf.exists() and json.loads(kf.read_text()) != key:
+        raise SystemExit(f"{parts}: holds the episodes of another model or other settings ({kf}); "
+                         f"choose another --out or remove {parts}")
+    parts.mkdir(parents=True, exist_ok=True)
+    kf.write_text(json.dumps(key, indent=1) + "\n")
+    return parts
 
 
 def round_jobs(split: str, families, episodes: int, round_index: int) -> list[tuple[str, int]]:
@@ -196,10 +239,11 @@ def main(argv: list[str] | None = None) -> None:
     fams = [f for f in a.families.split(",") if f]
     t0 = time.time()
     samples, stats = collect(cfg, TorchPlanner(cfg, vq, pl), round_jobs(a.split, fams, a.episodes, a.round), a.split,
-                             a.every, a.profile)
+                             a.every, a.profile, parts=parts_folder(a.out, a.model, a.split, a.profile, a.every))
     pdms = [e["pdms"] for e in stats["episodes"] if np.isfinite(e["pdms"])]
     summary = {"dagger_round": a.round, "model": str(a.model), "profile": a.profile, "families_requested": fams,
                "every": a.every, "elapsed_s": round(time.time() - t0, 1),
+               "episodes_wall_s": round(sum(e["wall_s"] for e in stats["episodes"]), 1),
                "mean_pdms": round(float(np.mean(pdms)), 4) if pdms else None, **stats}
     write_split(a.out, a.split, samples, summary)
     print(f"{len(samples)} relabelled {a.split} scenes from {a.episodes} episodes in {summary['elapsed_s']} s "

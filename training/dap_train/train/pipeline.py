@@ -32,13 +32,14 @@ from dap_train.eval.open_loop.scoring import baseline_scores, earlier_scores, re
 from dap_train.model.decode import TorchBackend
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
-from dap_train.train.bc import (BCWeights, SequenceBatch, check_schedule, reconstruction_iou, save_atomic, train_planner,
+from dap_train.train.bc import (BCWeights, check_schedule, reconstruction_iou, save_atomic, train_planner,
                                 train_vqvae)
 from dap_train.train.counterfactual import CounterfactualSpec
 from dap_train.train.rewards import RewardConfig
 from dap_train.train.run_files import (check_parity, count_split, export_all, iter_split, load_stage1, read_split,
                                        run_checkpoint)
 from dap_train.train.sac_bc import CriticHeads, SACBCConfig, train_sac_bc
+from dap_train.train.sequences import sequence_cache_root, training_sequences
 
 
 @dataclass(frozen=True)
@@ -135,26 +136,6 @@ def scores_of(v: str, cfg: ModelConfig, vq: VQVAE, pl: Planner, test: list, cach
     return scored
 
 
-def sequence_batch(cfg: ModelConfig, vq: VQVAE, data: Path, limit: int | None, chunk: int = 1000,
-                   counterfactual: CounterfactualSpec | None = None, reward: RewardConfig | None = None,
-                   extra: tuple[Path, ...] = ()) -> SequenceBatch:
-    """The train split as one SequenceBatch, built a chunk of scenes at a time so that only the
-    token ids, the BEV codes and the rewards (and the counterfactual targets, with `counterfactual`)
-    stay in memory (not the rasters). `extra`: more directories whose whole train split is added
-    (DAgger's relabelled states, train.dagger)."""
-    rc = reward or RewardConfig()
-    parts, buf = [], []
-    scenes = (s for d, lim in [(data, limit)] + [(e, None) for e in extra] for s in iter_split(d, "train", lim))
-    for s in scenes:
-        buf.append(s)
-        if len(buf) == chunk:
-            parts.append(SequenceBatch.from_samples(cfg, vq, buf, rc, counterfactual))
-            buf = []
-    if buf:
-        parts.append(SequenceBatch.from_samples(cfg, vq, buf, rc, counterfactual))
-    return SequenceBatch.concat(parts)
-
-
 def counterfactual_spec(sac: SACBCConfig, variants, seed: int) -> CounterfactualSpec | None:
     """What the Stage-II configuration asks for: K candidates per state with its γ and n_step."""
     if "sac_bc" not in variants or sac.counterfactual_actions <= 0:
@@ -200,7 +181,8 @@ def default_ship(variants: list[str]) -> str:
 def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[str, ...] = ("bc", "sac_bc"),
         steps: dict | None = None, log=print, stage1_from: Path | None = None,
         sac: SACBCConfig | None = None, ship: str | None = None, cache: Path | None = None,
-        extra_data: tuple[Path, ...] = (), init_from: Path | None = None) -> dict:
+        extra_data: tuple[Path, ...] = (), init_from: Path | None = None,
+        seq_cache: Path | None = None) -> dict:
     """Trains `variants` on the same data and step budget, evaluates each (and constant velocity)
     on the test split, and exports the last Stage-I/II variant (sac_bc when trained) to `out`;
     the others go to out/ablations/<variant>/ (graphs and manifest).
@@ -214,7 +196,9 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     run is resumable stage by stage: the VQ-VAE is kept there once trained, each Stage-I variant
     saves its weights, optimiser and curve there every 200 steps and continues from them, and each
     variant's scores are kept once measured; a stopped run given the same cache continues where it
-    stopped."""
+    stopped. The training sequences are then kept per source in `seq_cache` (default
+    ~/.cache/dap/sequences: train.sequences), shared with every run that tokenizes the same
+    scenes with the same VQ-VAE."""
     preset = replace(PRESETS[preset_name], **(steps or {}))
     sac = sac or SACBCConfig()
     unknown = set(variants) - set(VARIANTS)
@@ -310,22 +294,13 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             if vq_path is not None:
                 save_atomic({"vqvae": vq.state_dict(), "stats": vq_stats, "wall_s": wall["vqvae"]}, vq_path)
     reward = RewardConfig(**preset.reward)
-    # The training sequences are the tokenizer's codes of every train scene: as costly as a stage on
-    # the larger data sets, so they are kept in the stage cache too (they follow from its key and
-    # the VQ-VAE kept beside them).
-    seq_path = None if cache is None else cache / "sequences.pt"
-    if seq_path is not None and seq_path.exists():
-        sb, val_sb, wall["sequences"] = torch.load(seq_path, weights_only=False)
-        log(f"training sequences from {seq_path}")
-    else:
-        sb = sequence_batch(cfg, vq, data, preset.max_train, counterfactual=counterfactual_spec(sac, variants, seed),
-                            reward=reward, extra=tuple(extra_data))
-        val_sb = None
-        if preset.curve_every and count_split(data, "val", 1):
-            val_sb = SequenceBatch.from_samples(cfg, vq, read_split(data, "val", 512), reward)
-        t = lap("sequences", t)
-        if seq_path is not None:
-            save_atomic((sb, val_sb, wall["sequences"]), seq_path)
+    # The training sequences are the tokenizer's codes of every train scene, as costly as a stage on
+    # the larger data sets: with the stage cache, each source is kept in the shared sequence cache
+    # (train.sequences), which a DAgger round on the same VQ-VAE reads again for the logged scenes.
+    sb, val_sb, wall["sequences"] = training_sequences(
+        cfg, vq, data, preset.max_train, reward, counterfactual_spec(sac, variants, seed), tuple(extra_data),
+        val=bool(preset.curve_every), cache=(seq_cache or sequence_cache_root()) if cache is not None else None, log=log)
+    t = time.time()
     log(f"{len(sb)} training sequences of {sb.ids.shape[1]} tokens")
     curves: dict[str, list] = {}
 
@@ -409,7 +384,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     if critics is not None:
         ck["critics"] = critics.state_dict()
     torch.save(ck, out / "checkpoint.pt")
-    card = {"preset": preset_name, "seed": seed, "data": str(data), "train_scenes": n_train,
+    card = {"preset": preset_name, "seed": seed, "data": str(data), "train_scenes": n_train, "train_sequences": len(sb),
             "eval_split": eval_split, "eval_scenes": len(test), "variants": list(variants), "shipped": shipped,
             "vq_steps": preset.vq_steps, "bc_steps": preset.bc_steps, "sac_steps": preset.sac_steps,
             "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup,
