@@ -3,7 +3,9 @@
 #   bench/run.sh [OUT_DIR]      (default bench/out; takes a few minutes)
 # It measures the fp32 GEMM peak (2048³ MatMul in ONNX Runtime, 2 threads), PyTorch eager
 # generate at batch 1, then the Rust server: 1 and 32 closed-loop clients, and Poisson arrivals
-# at 70% of the 32-client throughput with continuous and with wave-by-wave batching, and the
+# at 70% of the 32-client throughput with continuous and with wave-by-wave batching, the same
+# closed-loop clients on the int8 planner right after fp32's (when the model ships planner.int8.onnx;
+# then bench/precision_forms.py, the two graphs call by call), and the
 # reference Python server (bench/python_server.py) at 32 clients on the same model directory,
 # then the planner graph's two forms at batch 1 (bench/graph_forms.py). The CPU's flags
 # (AVX-512, VNNI, AMX) go with the results.
@@ -41,6 +43,15 @@ rate=$("$py" -c "import json;print(round(0.7*json.load(open('$out/closed32.json'
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-continuous.json"
 flops=$("$cli" info --server "http://127.0.0.1:$port" | sed -n 's/.*flops_per_plan: \([0-9.e+]*\).*/\1/p')
 stop
+# The int8 planner (precision = "int8"), the same clients right after fp32's, when the model ships one.
+if grep -q '"planner_int8"' "$model/manifest.json"; then
+  serve continuous int8
+  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 100 --concurrency 1 --json "$out/int8-closed1.json"
+  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 320 --concurrency 32 --json "$out/int8-closed32.json"
+  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 384 --concurrency 64 --json "$out/int8-closed64.json"
+  stop
+  "$py" bench/precision_forms.py --model-dir "$model" > "$out/precision_forms.json"
+fi
 # Peer (b): the reference Python server (grpcio + onnxruntime), same graphs and scenes.
 pport=$((port + 2))
 "$py" bench/python_server.py --addr "127.0.0.1:$pport" --model-dir "$model" > "$out/python-server.log" 2>&1 &
@@ -52,15 +63,6 @@ kill "$ppid"; wait "$ppid" 2>/dev/null || true
 serve wave
 "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-wave.json"
 stop
-# The int8 planner (precision = "int8"), the same clients, when the model ships one.
-if grep -q '"planner_int8"' "$model/manifest.json"; then
-  serve continuous int8
-  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 100 --concurrency 1 --json "$out/int8-closed1.json"
-  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 320 --concurrency 32 --json "$out/int8-closed32.json"
-  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 384 --concurrency 64 --json "$out/int8-closed64.json"
-  stop
-  "$py" bench/precision_forms.py --model-dir "$model" > "$out/precision_forms.json"
-fi
 # The graph forms at batch 1, same weights: form 1 (concatenating cache, dense MoE) and form 2.
 "$py" bench/graph_forms.py --model-dir "$model" --scenes $scenes > "$out/graph_forms.json"
 # The MoE layers, sparse (shipped) against dense, call by call at batches 1, 4 and 32.

@@ -161,3 +161,20 @@ def test_compare_runs_its_rows_on_the_profile_and_families_it_is_given(tmp_path,
     assert [e["family"] for e in eps] == ["exit"]
     assert json.loads((tmp_path / "out" / "constant-velocity" / "run.json").read_text())["profile"] == "v2"
     assert "constant-velocity" in capsys.readouterr().out
+
+
+def test_compare_runs_a_models_int8_planner_beside_its_fp32_one(tmp_path, server_bin):
+    """--int8-of LABEL adds LABEL-int8, a row on the server started with precision = "int8"; the server's
+    ModelInfo (kept in runs.json) says which planner graph drove."""
+    from dap_train.eval.closed_loop import compare
+
+    labels = [r[r.index("--label") + 1] for r in compare.rows([("m", "d"), ("n", "e")], True, None, 0, 1.0, {"m"})
+              if "--label" in r]
+    assert labels == ["m", "m-int8", "n"]
+    rec = tmp_path / "records"
+    compare.main(["--model", f"fx={ROOT / 'models' / 'dap-fixture'}", "--int8-of", "fx", "--no-ablation", "--only", "fx-int8",
+                  "--episodes", "1", "--families", "highway", "--max-seconds", "2", "--workers", "1",
+                  "--server-bin", str(server_bin), "--out", str(tmp_path / "out"), "--records", str(rec)])
+    runs = json.loads((rec / "runs.json").read_text())
+    assert set(runs) == {"fx-int8"}
+    assert runs["fx-int8"]["precision"] == "int8" and runs["fx-int8"]["model_info"]["precision"] == "int8"

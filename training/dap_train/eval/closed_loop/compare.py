@@ -26,13 +26,15 @@ from dap_train.eval.closed_loop import harness, table
 
 
 def rows(models: list[tuple[str, str]], no_ablation: bool, no_post_tuning_of: set | None, num_samples: int,
-         temperature: float) -> list[list[str]]:
+         temperature: float, int8_of: set | None = None) -> list[list[str]]:
     out = [["--planner", "expert"], ["--planner", "expert-tracked"], ["--planner", "cv"], ["--planner", "lane-cv"]]
     for label, d in models:
         base = ["--planner", "dap", "--model-dir", d]
         out.append(base + ["--label", label])
         if not no_ablation and (no_post_tuning_of is None or label in no_post_tuning_of):
             out.append(base + ["--label", f"{label}-no-post-tuning", "--skip-post-tuning"])
+        if int8_of and label in int8_of:
+            out.append(base + ["--label", f"{label}-int8", "--precision", "int8"])
         if num_samples > 1:
             out.append(base + ["--label", f"{label}-k{num_samples}-t{temperature:g}",
                                "--num-samples", str(num_samples), "--temperature", str(temperature)])
@@ -64,6 +66,8 @@ def main(argv=None) -> None:
                    help="the scenarios' traffic profile of every row (harness --profile)")
     p.add_argument("--num-samples", type=int, default=0, help="also a sampled row per model with K candidates")
     p.add_argument("--temperature", type=float, default=1.0, help="temperature of the sampled rows")
+    p.add_argument("--int8-of", help="comma-separated model labels that also get a row on their int8 planner "
+                   "(LABEL-int8; the manifest must list planner_int8)")
     p.add_argument("--no-ablation", action="store_true", help="skip the no-post-tuning rows")
     p.add_argument("--no-post-tuning-of", help="comma-separated labels whose no-post-tuning row runs (default: every model's)")
     p.add_argument("--only", help="comma-separated row labels to run (the others are skipped)")
@@ -92,7 +96,8 @@ def main(argv=None) -> None:
     runs_path = records / "runs.json" if records else None
     runs_log = json.loads(runs_path.read_text()) if runs_path and runs_path.exists() else {}
     labels = []
-    for r in rows(models, a.no_ablation, npt, a.num_samples, a.temperature):
+    for r in rows(models, a.no_ablation, npt, a.num_samples, a.temperature,
+                  set(a.int8_of.split(",")) if a.int8_of else None):
         args = harness.parse(r + common)
         label = harness.row_label(args)
         if only is not None and label not in only:
@@ -107,6 +112,7 @@ def main(argv=None) -> None:
             prev = runs_log.get(s["label"], {})
             runs_log[s["label"]] = {
                 "args": r, "planner": args.planner, "model_dir": args.model_dir, "skip_post_tuning": args.skip_post_tuning,
+                "precision": (args.precision or "fp32") if args.planner == "dap" else None,
                 "model_info": s["model_info"], "episodes_per_family": a.episodes, "split": a.split,
                 "profile": a.profile, "families": args.families,
                 "seed_base": args.seed_base, "max_seconds": a.max_seconds, "workers": a.workers,

@@ -139,7 +139,7 @@ def run(args) -> dict:
     if args.planner == "dap" and args.model_dir and not args.server:
         from dap_train.eval.closed_loop.planners import start_server
 
-        proc, args.server = start_server(args.model_dir, args.server_bin)
+        proc, args.server = start_server(args.model_dir, args.server_bin, precision=args.precision)
         try:
             # The server of its own is plaintext on loopback, whatever the DAP_CLI_* variables say.
             return _run_all(args, connect={"env": False})
@@ -186,6 +186,9 @@ def _run_all(args, connect: dict | None = None) -> dict:
     records = []
     if args.resume and ep_path.exists():
         before = json.loads(run_path.read_text()) if run_path.exists() else None
+        if before is not None and before.get("model_info"):
+            # Records from before ModelInfo.precision ran the fp32 planner.
+            before["model_info"].setdefault("precision", "fp32")
         if before is not None and {k: before.get(k) for k in RUN_KEYS} != {k: this_run.get(k) for k in RUN_KEYS}:
             diff = [k for k in RUN_KEYS if before.get(k) != this_run.get(k)]
             raise SystemExit(f"{run_path}: --resume of a different run ({', '.join(diff)} differ); use another --out or --label")
@@ -235,6 +238,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--server", help="HOST:PORT of a running dap-server (planner dap)")
     p.add_argument("--model-dir", help="instead of --server: start dap-server with this model directory for the run")
     p.add_argument("--server-bin", help="the dap-server binary for --model-dir (default <repo>/target/release/dap-server)")
+    p.add_argument("--precision", choices=["fp32", "int8"],
+                   help="with --model-dir: the server's planner graph (default: the server's configuration, fp32)")
     p.add_argument("--label", help="row name and output folder (default: the planner's name)")
     p.add_argument("--model", help="model name sent with each request (empty: the server's default)")
     p.add_argument("--skip-post-tuning", action="store_true", help="send skip_post_tuning=true (ablation row)")

@@ -249,17 +249,20 @@ def model_info(server: str, timeout: float = 30.0, connect: dict | None = None) 
     r = mi.raster
     return {"name": mi.name, "version": mi.version, "history_steps": mi.history_steps,
             "horizon_steps": mi.horizon_steps, "step_seconds": mi.step_seconds, "parameters": mi.parameters,
+            "precision": mi.precision or "fp32",
             "raster": {"channels": list(r.channels), "height": r.height, "width": r.width,
                        "meters_per_pixel": r.meters_per_pixel, "ego_row": r.ego_row, "ego_col": r.ego_col,
                        "orientation": "row0_front_col0_left"}}
 
 
 def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.0, args: tuple = (),
-                 connect: dict | None = None):
+                 connect: dict | None = None, precision: str | None = None):
     """Starts dap-server (default <repo>/target/release/dap-server) on free loopback ports with
     `model_dir` and the extra command-line `args` (e.g. --config FILE); returns (process,
     "127.0.0.1:PORT") once it answers GetModelInfo, asked with `connect` (dap_client.Planner's
-    keywords; default: plaintext, the DAP_CLI_* variables ignored)."""
+    keywords; default: plaintext, the DAP_CLI_* variables ignored). `precision` ("fp32" or
+    "int8") sets the server's `precision` key (DAP_PRECISION); None leaves it to the environment."""
+    import os
     import socket
     import subprocess
     import time
@@ -273,8 +276,9 @@ def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.
     if not exe.exists():
         raise FileNotFoundError(f"{exe} is missing: build it with `cargo build --release`")
     addr = f"127.0.0.1:{free_port()}"
+    env = dict(os.environ, **({"DAP_PRECISION": precision} if precision else {}))
     proc = subprocess.Popen([str(exe), "--addr", addr, "--metrics-addr", f"127.0.0.1:{free_port()}",
-                             "--model-dir", str(model_dir), *map(str, args)], stdout=subprocess.DEVNULL)
+                             "--model-dir", str(model_dir), *map(str, args)], stdout=subprocess.DEVNULL, env=env)
     client = dap_client()
     t0 = time.time()
     with client.Planner(addr, timeout=1.0, **(connect or {"env": False})) as p:
