@@ -33,36 +33,7 @@ from dap_train.model.decode import OrtBackend, decode, encode_scene_codes  # noq
 from dap_train.model.layout import Layout  # noqa: E402
 from dap_train.train.run_files import load_model  # noqa: E402
 
-
-class Timed:
-    """A backend whose run() time is summed."""
-
-    def __init__(self, backend):
-        self.backend, self.seconds, self.calls = backend, 0.0, 0
-
-    def __getattr__(self, name):
-        return getattr(self.backend, name)
-
-    def run(self, *args):
-        t = time.perf_counter()
-        out = self.backend.run(*args)
-        self.seconds += time.perf_counter() - t
-        self.calls += 1
-        return out
-
-
-def cpu_flags() -> dict:
-    flags, model = set(), ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags") and not flags:
-                flags = set(line.split(":", 1)[1].split())
-            elif line.startswith("model name") and not model:
-                model = line.split(":", 1)[1].strip()
-    except OSError as e:
-        return {"error": f"/proc/cpuinfo: {e}"}
-    return {"model": model, "avx2": "avx2" in flags, "avx512f": "avx512f" in flags,
-            "avx512_vnni": "avx512_vnni" in flags, "amx": sorted(f for f in flags if f.startswith("amx"))}
+from bench_util import Timed, cpu_flags  # noqa: E402
 
 
 def measure(runs: dict, n_scenes: int, reps: int) -> dict:

@@ -39,22 +39,10 @@ from dap_train.model.action_tokens import ActionTokenizer  # noqa: E402
 from dap_train.model.decode import OrtBackend, decode  # noqa: E402
 from dap_train.model.layout import Layout  # noqa: E402
 
-FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_tile", "amx_int8")
+from bench_util import Timed, cpu_flags  # noqa: E402
+
 KERNELS = ("MatMul", "Gemm", "FusedMatMul", "MatMulIntegerToFloat", "QLinearMatMul", "MatMulInteger",
            "DynamicQuantizeMatMul", "DynamicQuantizeLinear", "QuantizeLinear", "DequantizeLinear")
-
-
-def cpu_flags() -> dict:
-    flags, model = set(), ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags") and not flags:
-                flags = set(line.split(":", 1)[1].split())
-            elif line.startswith("model name") and not model:
-                model = line.split(":", 1)[1].strip()
-    except OSError as e:
-        return {"error": f"/proc/cpuinfo: {e}"}
-    return {"model": model, **{f: f in flags for f in FLAGS}}
 
 
 def feeds(cfg, cap: int, batch: int, rng) -> dict:
@@ -123,23 +111,6 @@ def calls(paths: dict, cfg, cap: int, batches: list[int], threads: int, reps: in
                            "int8_over_fp32": round(med["int8"] / med["fp32"], 3),
                            "max_abs_logit_diff": float(np.abs(logits["fp32"] - logits["int8"]).max())}
     return out
-
-
-class Timed:
-    """A backend whose run() time is summed."""
-
-    def __init__(self, backend):
-        self.backend, self.seconds, self.calls = backend, 0.0, 0
-
-    def __getattr__(self, name):
-        return getattr(self.backend, name)
-
-    def run(self, *args):
-        t = time.perf_counter()
-        out = self.backend.run(*args)
-        self.seconds += time.perf_counter() - t
-        self.calls += 1
-        return out
 
 
 def generate(paths: dict, manifest: dict, model_dir: Path, scenes_path: Path, threads: int, reps: int) -> dict:
