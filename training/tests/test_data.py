@@ -308,6 +308,38 @@ def test_an_interrupted_generation_resumes_to_the_same_bytes(tmp_path, monkeypat
     assert sorted(p.name for p in cut.glob("val-*.dapscene")) == ["val-00000.dapscene", "val-00001.dapscene"]
 
 
+def test_a_finished_split_grows_with_resume_to_what_one_run_writes(tmp_path):
+    """--resume with a larger --samples keeps the shards written and goes on from where they end:
+    the same shards as one run when the earlier count filled whole shards, and the same scenes in
+    the same order otherwise; a smaller count than was written starts over."""
+    from dap_train.data import generate as G
+    from dap_train.data.scene_format import read_scenes, shard_paths
+
+    args = dict(split="val", workers=1, shard_size=4, families=("u_turn", "racetrack"), progress=False, profile="v2")
+    whole = tmp_path / "whole"
+    G.generate(whole, samples=9, **args)
+    grown = tmp_path / "grown"
+    G.generate(grown, samples=4, **args)
+    first = (grown / "val-00000.dapscene").read_bytes()
+    summary = G.generate(grown, samples=9, resume=True, **args)
+    assert (grown / "val-00000.dapscene").read_bytes() == first
+    names = sorted(p.name for p in whole.glob("val-*.dapscene"))
+    assert names == sorted(p.name for p in grown.glob("val-*.dapscene"))
+    for n in names:
+        assert (whole / n).read_bytes() == (grown / n).read_bytes(), n
+    assert summary["samples"] == 9 and json.loads((grown / "val.json").read_text())["samples"] == 9
+
+    def scenes(d):
+        return [(s.scene_id, s.seed, s.t0_s) for p in shard_paths(d, "val") for s in read_scenes(p)]
+
+    odd = tmp_path / "odd"
+    G.generate(odd, samples=5, **args)
+    G.generate(odd, samples=9, resume=True, **args)
+    assert scenes(odd) == scenes(whole) and len(scenes(whole)) == 9
+    G.generate(odd, samples=3, resume=True, **args)  # fewer than were written: a new split
+    assert scenes(odd) == scenes(whole)[:3] and len(shard_paths(odd, "val")) == 1
+
+
 @pytest.mark.parametrize("family", ["racetrack", "u_turn", "exit"])
 def test_v2_families_drive_their_route(family):
     """The v2 layouts give scenes on the road, with the episode's drawn traffic temperament; the v1

@@ -11,6 +11,8 @@ DIR/{split}.json (counts, seeds, raster spec, timing).
 Resumable: DIR/{split}.progress.json records every finished shard and where the next one starts
 (episode, samples of it already written). With --resume, a run with the same settings keeps
 those shards and continues from there; the result is the same bytes as an uninterrupted run.
+A split can also grow: --resume with a larger --samples and otherwise the same settings keeps
+what was written and goes on to the new count.
 """
 from __future__ import annotations
 
@@ -75,6 +77,18 @@ def _settings(split: str, samples: int, shard_size: int, stride: int | None, fam
             "stride": stride, "families": list(families), "profile": profile}
 
 
+def _resumable(old: dict, settings: dict) -> bool:
+    """Whether an earlier run's progress record can be continued under `settings`: the same
+    settings, or the same but for a count of samples at least what it wrote. Episodes are
+    generated in seed order whatever the count, so a split made in two runs (8,000 samples, then
+    --samples 16000) has the same shards as one made at once."""
+    s = old.get("settings")
+    if not isinstance(s, dict):
+        return False
+    same_but_count = {**s, "samples": settings["samples"]} == settings
+    return same_but_count and int(old.get("written", 0)) <= settings["samples"]
+
+
 def generate(out: Path, split: str, samples: int, workers: int, shard_size: int = 2000, stride: int | None = None,
              families: tuple[str, ...] = FAMILIES, progress: bool = True, profile: str = "v1",
              resume: bool = False) -> dict:
@@ -88,8 +102,8 @@ def generate(out: Path, split: str, samples: int, workers: int, shard_size: int 
             old = json.loads(progress_path.read_text())
         except (OSError, ValueError) as e:
             raise SystemExit(f"{progress_path}: unreadable progress record ({e}); remove it to start over")
-        if old.get("settings") == settings and all((out / n).exists() for n in old.get("shards", [])):
-            state = old
+        if _resumable(old, settings) and all((out / n).exists() for n in old.get("shards", [])):
+            state = {**old, "settings": settings}
     keep = set(state["shards"])
     for old_shard in out.glob(f"{split}-*{EXTENSION}"):
         if old_shard.name not in keep:
