@@ -297,12 +297,14 @@ def test_an_interrupted_generation_resumes_to_the_same_bytes(tmp_path, monkeypat
     monkeypatch.setattr(G, "SceneWriter", real)
     prog = json.loads((cut / "val.progress.json").read_text())
     assert prog["shards"] == ["val-00000.dapscene"] and prog["written"] == 4
-    (cut / "val-00001.dapscene").write_bytes(b"partial")  # what a killed run leaves
+    (cut / "val-00001.dapscene").write_bytes(b"partial")  # what a stopped run may leave
+    (cut / "val-00002.dapscene.part").write_bytes(b"partial")  # what a killed SceneWriter leaves
     G.generate(cut, **args, resume=True)
     names = sorted(p.name for p in whole.glob("val-*.dapscene"))
     assert names == sorted(p.name for p in cut.glob("val-*.dapscene")) and len(names) == 3
     for n in names:
         assert (whole / n).read_bytes() == (cut / n).read_bytes(), n
+    assert not list(cut.glob("*.part"))
     # Other settings: the old shards are not kept.
     G.generate(cut, **{**args, "samples": 5}, resume=True)
     assert sorted(p.name for p in cut.glob("val-*.dapscene")) == ["val-00000.dapscene", "val-00001.dapscene"]

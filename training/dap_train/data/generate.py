@@ -105,9 +105,9 @@ def generate(out: Path, split: str, samples: int, workers: int, shard_size: int 
         if _resumable(old, settings) and all((out / n).exists() for n in old.get("shards", [])):
             state = {**old, "settings": settings}
     keep = set(state["shards"])
-    for old_shard in out.glob(f"{split}-*{EXTENSION}"):
+    for old_shard in [*out.glob(f"{split}-*{EXTENSION}"), *out.glob(f"{split}-*{EXTENSION}.part")]:
         if old_shard.name not in keep:
-            old_shard.unlink()  # a shorter or interrupted run must not leave other shards behind
+            old_shard.unlink()  # a shorter or killed run must not leave other shards (or a partial one) behind
     if not keep:
         progress_path.unlink(missing_ok=True)
     t0 = time.time() - float(state["elapsed_s"])
