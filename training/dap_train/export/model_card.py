@@ -288,7 +288,9 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
                   + (f", Stage II on the first {card['stage2_train_scenes']:,} of the train scenes (`--max-train`)"
                      if card.get("stage2_train_scenes", card["train_scenes"]) != card["train_scenes"] else "")
                   + ". The one command above trains every stage from scratch.", ""]
-    lines += [f"VQ-VAE {card['vq_steps']} steps; each Stage-I variant {card['bc_steps']} steps of batch "
+    vq_text = (f"VQ-VAE and Stage-I starting weights from `--init-from {card['init_from']}` (the VQ-VAE not "
+               f"trained again)" if card.get("init_from") else f"VQ-VAE {card['vq_steps']} steps")
+    lines += [f"{vq_text}; each Stage-I variant {card['bc_steps']} steps of batch "
               f"{card['batch']} (AdamW, peak lr {card.get('bc_lr', 1e-3)}, cosine decay, weight decay 1e-4, gradient "
               f"clip 1.0, scheduled sampling p {_ss_text(card.get('ss_warmup', 0.0), card.get('ss_full', 1.0))}, MoE balance loss"
               + (f"; then {card['bc_tail_steps']} more steps at p = 1 with a constant lr {card['bc_tail_lr']}"
