@@ -11,8 +11,8 @@ DIR/{split}.json (counts, seeds, raster spec, timing).
 Resumable: DIR/{split}.progress.json records every finished shard and where the next one starts
 (episode, samples of it already written). With --resume, a run with the same settings keeps
 those shards and continues from there; the result is the same bytes as an uninterrupted run.
-A split can also grow: --resume with a larger --samples and otherwise the same settings keeps
-what was written and goes on to the new count.
+The count may change: --resume with another --samples, not below what was written, and otherwise
+the same settings keeps what was written and goes on to the new count.
 """
 from __future__ import annotations
 
@@ -81,7 +81,8 @@ def _resumable(old: dict, settings: dict) -> bool:
     """Whether an earlier run's progress record can be continued under `settings`: the same
     settings, or the same but for a count of samples at least what it wrote. Episodes are
     generated in seed order whatever the count, so a split made in two runs (8,000 samples, then
-    --samples 16000) has the same shards as one made at once."""
+    --samples 16000) has the same scenes in the same order as one made at once, and the same shards
+    when the first count filled whole shards."""
     s = old.get("settings")
     if not isinstance(s, dict):
         return False
