@@ -85,3 +85,26 @@ def test_a_stopped_collection_continues_from_its_finished_episodes(tmp_path, mon
     (model / "checkpoint.pt").write_bytes(b"two")
     with pytest.raises(SystemExit, match="another model or other settings"):
         dagger.parts_folder(tmp_path / "out", model, "train", "v2", 2)
+
+
+def test_workers_give_the_collection_one_process_gives(tmp_path):
+    torch.manual_seed(0)
+    cfg = _tiny()
+    planner = TorchPlanner(cfg, VQVAE(cfg).eval(), Planner(cfg).eval())
+    jobs = [("highway", 42), ("merge", 43), ("highway", 44)]
+    one, two = tmp_path / "one", tmp_path / "two"
+    one.mkdir()
+    two.mkdir()
+    serial, st1 = collect(cfg, planner, jobs, "train", every=1, log=lambda m: None, max_seconds=3.0, parts=one)
+    dagger.drive_in_workers(cfg, planner, jobs, "train", 1, "v2", two, workers=2, max_seconds=3.0)
+    assert sorted(p.name for p in two.glob("*.json")) == sorted(p.name for p in one.glob("*.json"))
+
+    def no_driving(*a, **k):
+        raise AssertionError("an episode the workers finished was driven again")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dagger, "run_episode", no_driving)
+        merged, st2 = collect(cfg, planner, jobs, "train", every=1, log=lambda m: None, max_seconds=3.0, parts=two)
+    assert len(serial) >= 3 and [s.scene_id for s in merged] == [s.scene_id for s in serial]
+    assert all(np.array_equal(a.future, b.future) and np.array_equal(a.bev, b.bev) for a, b in zip(serial, merged))
+    assert [e["samples"] for e in st2["episodes"]] == [e["samples"] for e in st1["episodes"]]

@@ -2,7 +2,7 @@
 with the IDM/MOBIL expert, and write them as scenes to train on with the logged data.
 
     python -m dap_train.train.dagger --model MODEL_DIR --out DIR --split train --episodes N \
-        [--profile v2] [--families ...] [--every 2] [--round K]
+        [--profile v2] [--families ...] [--every 2] [--round K] [--workers N]
 
 At every `every`-th replan of an episode (the planner drives, `eval.closed_loop.sim`), the world
 is copied (the other road users, their states, the road) and the ego in the copy is handed back
@@ -182,6 +182,31 @@ def collect(cfg: ModelConfig, planner: Planner, jobs: list[tuple[str, int]], spl
     return samples, {"episodes": stats}
 
 
+def drive_in_workers(cfg: ModelConfig, planner: Planner, jobs: list[tuple[str, int]], split: str, every: int,
+                     profile: str, parts: Path, workers: int, max_seconds: float | None = None) -> None:
+    """Drives `jobs` in `workers` forked processes (every workers-th job each, one torch thread
+    each), each keeping its finished episodes in `parts`; the caller then reads them all back
+    with `collect` in job order, so the result does not depend on the number of workers. A
+    worker that fails fails the collection, naming the worker and its exit code."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    procs = [ctx.Process(target=_worker, args=(cfg, planner, jobs[w::workers], split, every, profile, parts, max_seconds),
+                         name=f"dagger-worker-{w}") for w in range(workers)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    bad = [f"{p.name} exited with {p.exitcode}" for p in procs if p.exitcode != 0]
+    if bad:
+        raise SystemExit("dagger: " + "; ".join(bad) + f" (finished episodes are kept in {parts})")
+
+
+def _worker(cfg, planner, jobs, split, every, profile, parts, max_seconds) -> None:
+    torch.set_num_threads(1)
+    collect(cfg, planner, jobs, split, every, profile, max_seconds=max_seconds, parts=parts)
+
+
 def parts_folder(out: Path, model: Path, split: str, profile: str, every: int) -> Path:
     """OUT/parts, the episodes of one collection: refused when it holds another model's or
     other settings' episodes (its key.json: the checkpoint's sha256, split, profile, every)."""
@@ -232,14 +257,21 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--every", type=int, default=2, help="relabel every N-th replan (2 Hz ticks)")
     ap.add_argument("--round", type=int, default=0, help="the DAgger round (its seeds)")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--workers", type=int, default=1,
+                    help="episodes driven in N processes at once (one thread each); they meet in DIR/parts")
     a = ap.parse_args(argv)
+    if a.workers < 1:
+        raise SystemExit(f"--workers: expected a count of at least 1, got {a.workers}")
     if a.threads:
         torch.set_num_threads(a.threads)
     cfg, vq, pl = load_model(a.model)
     fams = [f for f in a.families.split(",") if f]
     t0 = time.time()
-    samples, stats = collect(cfg, TorchPlanner(cfg, vq, pl), round_jobs(a.split, fams, a.episodes, a.round), a.split,
-                             a.every, a.profile, parts=parts_folder(a.out, a.model, a.split, a.profile, a.every))
+    planner, jobs = TorchPlanner(cfg, vq, pl), round_jobs(a.split, fams, a.episodes, a.round)
+    parts = parts_folder(a.out, a.model, a.split, a.profile, a.every)
+    if a.workers > 1:
+        drive_in_workers(cfg, planner, jobs, a.split, a.every, a.profile, parts, a.workers)
+    samples, stats = collect(cfg, planner, jobs, a.split, a.every, a.profile, parts=parts)
     pdms = [e["pdms"] for e in stats["episodes"] if np.isfinite(e["pdms"])]
     summary = {"dagger_round": a.round, "model": str(a.model), "profile": a.profile, "families_requested": fams,
                "every": a.every, "elapsed_s": round(time.time() - t0, 1),
