@@ -308,3 +308,7 @@ def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
     text = render(out)
     assert "### Learning curves" in text and (out / "learning_curves.png").stat().st_size > 1000
     assert "--ss-passes 2 --curve-every 4" in text and "copy-last" in text
+    # The round's command says where its VQ-VAE came from, not a VQ-VAE training it did not have.
+    rtext = render(tmp_path / "models" / "dap-tiny-r1")
+    assert f"--init-from {out}" in rtext and f"--extra-data {extra}" in rtext
+    assert "--vq-steps" not in rtext and "--vq-steps" in text

@@ -261,8 +261,9 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
     variants = card.get("variants", ["bc", "sac_bc"])
     cmd = (f"$DAP_VENV/bin/python -m dap_train.train.pipeline --data {card['data']} --out ../models/{man['name']} "
            f"--preset {card['preset']} --variants {','.join(variants)}"
+           # Under --init-from the VQ-VAE is kept, and --vq-steps would say a training it did not have.
            + "".join(f" --{k.replace('_', '-')} {card[k]}" for k in ("vq_steps", "bc_steps", "sac_steps", "batch")
-                     if k != "sac_steps" or "sac_bc" in variants)
+                     if (k != "sac_steps" or "sac_bc" in variants) and (k != "vq_steps" or not card.get("init_from")))
            + (f" --eval-scenes {card['eval_scenes']}"
               if card['preset'] in PRESETS and card["eval_scenes"] != PRESETS[card["preset"]].eval_scenes else "")
            # A record without the key predates the option: that run trained in float32.

@@ -177,8 +177,10 @@ def collect(cfg: ModelConfig, planner: Planner, jobs: list[tuple[str, int]], spl
                 tmp.replace(parts / f"{name}.dapscene")
             done.with_suffix(".json.tmp").write_text(json.dumps(st) + "\n")
             done.with_suffix(".json.tmp").replace(done)
-        log(f"dagger {fam} {seed}: {rec['end']}, {len(rl.samples)} samples ({rl.dropped} dropped), "
-            f"PDMS {rec['pdms']:.3f}")
+        # The rollouts have no expert reference run beside them, so an episode's PDMS (its progress
+        # term) is mostly undefined; it is said only where it is a number.
+        log(f"dagger {fam} {seed}: {rec['end']}, {len(rl.samples)} samples ({rl.dropped} dropped)"
+            + (f", PDMS {rec['pdms']:.3f}" if np.isfinite(rec["pdms"]) else ""))
     return samples, {"episodes": stats}
 
 
@@ -273,13 +275,17 @@ def main(argv: list[str] | None = None) -> None:
         drive_in_workers(cfg, planner, jobs, a.split, a.every, a.profile, parts, a.workers)
     samples, stats = collect(cfg, planner, jobs, a.split, a.every, a.profile, parts=parts)
     pdms = [e["pdms"] for e in stats["episodes"] if np.isfinite(e["pdms"])]
+    ends: dict[str, int] = {}
+    for e in stats["episodes"]:
+        ends[e["end"]] = ends.get(e["end"], 0) + 1
     summary = {"dagger_round": a.round, "model": str(a.model), "profile": a.profile, "families_requested": fams,
                "every": a.every, "elapsed_s": round(time.time() - t0, 1),
                "episodes_wall_s": round(sum(e["wall_s"] for e in stats["episodes"]), 1),
-               "mean_pdms": round(float(np.mean(pdms)), 4) if pdms else None, **stats}
+               "mean_pdms": round(float(np.mean(pdms)), 4) if pdms else None, "ends": ends, **stats}
     write_split(a.out, a.split, samples, summary)
-    print(f"{len(samples)} relabelled {a.split} scenes from {a.episodes} episodes in {summary['elapsed_s']} s "
-          f"(mean PDMS of the rollouts {summary['mean_pdms']}) → {a.out}")
+    print(f"{len(samples)} relabelled {a.split} scenes from {a.episodes} episodes "
+          f"({', '.join(f'{k} {v}' for k, v in sorted(ends.items()))}; {summary['episodes_wall_s']} s of rollouts) "
+          f"→ {a.out}")
 
 
 if __name__ == "__main__":
