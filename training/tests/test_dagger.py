@@ -87,7 +87,7 @@ def test_a_stopped_collection_continues_from_its_finished_episodes(tmp_path, mon
         dagger.parts_folder(tmp_path / "out", model, "train", "v2", 2)
 
 
-def test_workers_give_the_collection_one_process_gives(tmp_path):
+def test_workers_give_the_collection_one_process_gives(tmp_path, monkeypatch):
     torch.manual_seed(0)
     cfg = _tiny()
     planner = TorchPlanner(cfg, VQVAE(cfg).eval(), Planner(cfg).eval())
@@ -102,9 +102,8 @@ def test_workers_give_the_collection_one_process_gives(tmp_path):
     def no_driving(*a, **k):
         raise AssertionError("an episode the workers finished was driven again")
 
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(dagger, "run_episode", no_driving)
-        merged, st2 = collect(cfg, planner, jobs, "train", every=1, log=lambda m: None, max_seconds=3.0, parts=two)
+    monkeypatch.setattr(dagger, "run_episode", no_driving)
+    merged, st2 = collect(cfg, planner, jobs, "train", every=1, log=lambda m: None, max_seconds=3.0, parts=two)
     assert len(serial) >= 3 and [s.scene_id for s in merged] == [s.scene_id for s in serial]
     assert all(np.array_equal(a.future, b.future) and np.array_equal(a.bev, b.bev) for a, b in zip(serial, merged))
     assert [e["samples"] for e in st2["episodes"]] == [e["samples"] for e in st1["episodes"]]

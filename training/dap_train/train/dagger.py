@@ -26,6 +26,7 @@ import argparse
 import copy
 import json
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -275,9 +276,7 @@ def main(argv: list[str] | None = None) -> None:
         drive_in_workers(cfg, planner, jobs, a.split, a.every, a.profile, parts, a.workers)
     samples, stats = collect(cfg, planner, jobs, a.split, a.every, a.profile, parts=parts)
     pdms = [e["pdms"] for e in stats["episodes"] if np.isfinite(e["pdms"])]
-    ends: dict[str, int] = {}
-    for e in stats["episodes"]:
-        ends[e["end"]] = ends.get(e["end"], 0) + 1
+    ends = dict(Counter(e["end"] for e in stats["episodes"]))
     summary = {"dagger_round": a.round, "model": str(a.model), "profile": a.profile, "families_requested": fams,
                "every": a.every, "elapsed_s": round(time.time() - t0, 1),
                "episodes_wall_s": round(sum(e["wall_s"] for e in stats["episodes"]), 1),
