@@ -107,3 +107,10 @@ def test_workers_give_the_collection_one_process_gives(tmp_path, monkeypatch):
     assert len(serial) >= 3 and [s.scene_id for s in merged] == [s.scene_id for s in serial]
     assert all(np.array_equal(a.future, b.future) and np.array_equal(a.bev, b.bev) for a, b in zip(serial, merged))
     assert [e["samples"] for e in st2["episodes"]] == [e["samples"] for e in st1["episodes"]]
+
+
+@pytest.mark.parametrize("flag", ["--episodes", "--every", "--workers"])
+def test_a_count_below_one_is_refused_naming_the_flag(tmp_path, flag):
+    with pytest.raises(SystemExit, match=f"{flag}: expected a count of at least 1, got 0"):
+        dagger.main(["--model", str(tmp_path / "model"), "--out", str(tmp_path / "out"), flag, "0"])
+    assert not (tmp_path / "out").exists()

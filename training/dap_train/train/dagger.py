@@ -263,8 +263,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--workers", type=int, default=1,
                     help="episodes driven in N processes at once (one thread each); they meet in DIR/parts")
     a = ap.parse_args(argv)
-    if a.workers < 1:
-        raise SystemExit(f"--workers: expected a count of at least 1, got {a.workers}")
+    for flag, v in (("--workers", a.workers), ("--episodes", a.episodes), ("--every", a.every)):
+        if v < 1:
+            raise SystemExit(f"{flag}: expected a count of at least 1, got {v}")
     if a.threads:
         torch.set_num_threads(a.threads)
     cfg, vq, pl = load_model(a.model)
