@@ -114,3 +114,51 @@ def test_a_count_below_one_is_refused_naming_the_flag(tmp_path, flag):
     with pytest.raises(SystemExit, match=f"{flag}: expected a count of at least 1, got 0"):
         dagger.main(["--model", str(tmp_path / "model"), "--out", str(tmp_path / "out"), flag, "0"])
     assert not (tmp_path / "out").exists()
+
+
+class _Fixed(dagger.Planner):
+    """A planner whose every plan says who made it (its speed)."""
+
+    def __init__(self, speed: float):
+        self.speed, self.begun = speed, []
+
+    def begin(self, episode_id: str) -> None:
+        self.begun.append(episode_id)
+
+    def plan(self, obs):
+        t = np.arange(1, 9) * 0.5
+        return dagger.Plan(t=t, xyyaw=np.zeros((8, 3)), speed=np.full(8, self.speed))
+
+
+def _whose(mixed, episode_id: str, n: int = 400) -> list[float]:
+    mixed.begin(episode_id)
+    return [float(mixed.plan(None).speed[0]) for _ in range(n)]
+
+
+def test_the_mixture_takes_the_experts_plan_with_probability_beta():
+    learner, expert = _Fixed(1.0), _Fixed(2.0)
+    assert set(_whose(dagger.MixedPlanner(learner, expert, 0.0), "a")) == {1.0}
+    assert set(_whose(dagger.MixedPlanner(learner, expert, 1.0), "a")) == {2.0}
+    mixed = dagger.MixedPlanner(learner, expert, 0.3)
+    drawn = _whose(mixed, "highway-cl-s1")
+    share = drawn.count(2.0) / len(drawn)
+    assert 0.22 < share < 0.38
+    assert mixed.counts["expert"] == drawn.count(2.0) and mixed.counts["learner"] == drawn.count(1.0)
+    # The draws are the episode's: the same episode is driven the same way, another differently.
+    assert _whose(mixed, "highway-cl-s1") == drawn and _whose(mixed, "highway-cl-s2") != drawn
+    assert learner.begun[-1] == expert.begun[-1] == "highway-cl-s2"
+    with pytest.raises(ValueError, match="beta"):
+        dagger.MixedPlanner(learner, expert, 1.5)
+
+
+def test_a_mixed_collection_counts_whose_plans_drove(monkeypatch):
+    torch.manual_seed(0)
+    cfg = _tiny()
+    from dap_train.eval.closed_loop.planners import TrackedExpert
+
+    mixed = dagger.MixedPlanner(TorchPlanner(cfg, VQVAE(cfg).eval(), Planner(cfg).eval()), TrackedExpert(), 0.5)
+    samples, stats = collect(cfg, mixed, [("highway", 42)], "train", every=1, profile="v2", log=lambda m: None,
+                             max_seconds=4.0)
+    ep = stats["episodes"][0]
+    assert ep["expert_plans"] >= 1 and ep["learner_plans"] >= 1 and ep["samples"] == len(samples) >= 1
+    json.dumps(ep, allow_nan=False)  # null, not NaN, where the episode's PDMS is undefined

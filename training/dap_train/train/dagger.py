@@ -2,7 +2,7 @@
 with the IDM/MOBIL expert, and write them as scenes to train on with the logged data.
 
     python -m dap_train.train.dagger --model MODEL_DIR --out DIR --split train --episodes N \
-        [--profile v2] [--families ...] [--every 2] [--round K] [--workers N]
+        [--profile v2] [--families ...] [--every 2] [--round K] [--workers N] [--beta B]
 
 At every `every`-th replan of an episode (the planner drives, `eval.closed_loop.sim`), the world
 is copied (the other road users, their states, the road) and the ego in the copy is handed back
@@ -19,6 +19,13 @@ Writes DIR/{split}-00000.dapscene … and DIR/{split}.json, the format of data.g
 the pipeline reads them as another split directory. Each finished episode is kept in DIR/parts
 first, so that a stopped collection, run again with the same arguments, drives only the episodes
 it had not finished.
+
+With --beta B the episodes are driven by DAgger's mixture policy (Ross, Gordon and Bagnell 2011:
+π = β·π* + (1 − β)·π̂): at each replan the expert's own plan (the closed-loop harness's
+expert-tracked planner) is taken with probability B, the model's otherwise, drawn from a
+generator seeded by the episode. A planner that leaves the road within seconds of a curve gives
+few states to relabel; the mixture keeps such episodes going through the curve while most of
+the plans, and the states they lead to, are still the model's.
 """
 from __future__ import annotations
 
@@ -26,6 +33,7 @@ import argparse
 import copy
 import json
 import time
+import zlib
 from collections import Counter
 from pathlib import Path
 
@@ -75,6 +83,45 @@ class TorchPlanner(Planner):
         return Plan(t=(np.arange(T) + 1) * self.cfg.dt_s,
                     xyyaw=np.array([[p["x"], p["y"], p["yaw"]] for p in det]),
                     speed=np.array([p["speed"] for p in det]))
+
+
+class MixedPlanner(Planner):
+    """DAgger's mixture policy, drawn per replan: the expert's plan with probability `beta`, the
+    learner's otherwise. The draws come from a generator seeded by the episode id (and `seed`),
+    so an episode is driven the same way again; `counts` says whose plans an episode took."""
+
+    native = False
+    needs_raster = True
+
+    def __init__(self, learner: Planner, expert: Planner, beta: float, seed: int = 0):
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta: expected a probability in [0, 1], got {beta}")
+        self.learner, self.expert, self.beta, self.seed = learner, expert, float(beta), int(seed)
+        self.label = f"{getattr(learner, 'label', 'planner')}+expert@{beta:g}"
+        self.rng = np.random.default_rng(seed)
+        self.counts: Counter = Counter()
+        self._last = None
+
+    def begin(self, episode_id: str) -> None:
+        self.rng = np.random.default_rng([zlib.crc32(episode_id.encode()), self.seed])
+        self.counts = Counter()
+        self._last = None
+        self.learner.begin(episode_id)
+        self.expert.begin(episode_id)
+
+    def plan(self, obs: Observation) -> Plan:
+        who = "expert" if self.rng.random() < self.beta else "learner"
+        if who == "expert" and self._last == "learner" and hasattr(self.expert, "_carry"):
+            # The tracked expert carries its lane decision from its previous tick; after the
+            # learner's plans it starts again from the lane the ego is in, as at an episode's start.
+            self.expert._carry = None
+        self.counts[who] += 1
+        self._last = who
+        return (self.expert if who == "expert" else self.learner).plan(obs)
+
+    def end(self) -> None:
+        self.learner.end()
+        self.expert.end()
 
 
 class Relabeler:
@@ -166,8 +213,13 @@ def collect(cfg: ModelConfig, planner: Planner, jobs: list[tuple[str, int]], spl
         rec = run_episode(planner, fam, seed, cfg.raster, cfg.history_steps, max_seconds=max_seconds, profile=profile,
                           on_log=rl)
         samples += rl.samples
+        # No expert reference run beside the rollouts: an episode's PDMS (its progress term) is
+        # mostly undefined, kept as null rather than as JSON's non-standard NaN.
         st = {"family": fam, "seed": seed, "end": rec["end"], "samples": len(rl.samples),
-              "dropped": rl.dropped, "pdms": rec["pdms"], "wall_s": rec["wall_s"]}
+              "dropped": rl.dropped, "pdms": rec["pdms"] if np.isfinite(rec["pdms"]) else None,
+              "wall_s": rec["wall_s"]}
+        if isinstance(planner, MixedPlanner):
+            st["expert_plans"], st["learner_plans"] = planner.counts["expert"], planner.counts["learner"]
         stats.append(st)
         if done is not None:
             if rl.samples:
@@ -178,10 +230,10 @@ def collect(cfg: ModelConfig, planner: Planner, jobs: list[tuple[str, int]], spl
                 tmp.replace(parts / f"{name}.dapscene")
             done.with_suffix(".json.tmp").write_text(json.dumps(st) + "\n")
             done.with_suffix(".json.tmp").replace(done)
-        # The rollouts have no expert reference run beside them, so an episode's PDMS (its progress
-        # term) is mostly undefined; it is said only where it is a number.
         log(f"dagger {fam} {seed}: {rec['end']}, {len(rl.samples)} samples ({rl.dropped} dropped)"
-            + (f", PDMS {rec['pdms']:.3f}" if np.isfinite(rec["pdms"]) else ""))
+            + (f", PDMS {st['pdms']:.3f}" if st["pdms"] is not None else "")
+            + (f", {st['expert_plans']} of {st['expert_plans'] + st['learner_plans']} plans the expert's"
+               if "expert_plans" in st else ""))
     return samples, {"episodes": stats}
 
 
@@ -210,13 +262,16 @@ def _worker(cfg, planner, jobs, split, every, profile, parts, max_seconds) -> No
     collect(cfg, planner, jobs, split, every, profile, max_seconds=max_seconds, parts=parts)
 
 
-def parts_folder(out: Path, model: Path, split: str, profile: str, every: int) -> Path:
+def parts_folder(out: Path, model: Path, split: str, profile: str, every: int, beta: float = 0.0) -> Path:
     """OUT/parts, the episodes of one collection: refused when it holds another model's or
-    other settings' episodes (its key.json: the checkpoint's sha256, split, profile, every)."""
+    other settings' episodes (its key.json: the checkpoint's sha256, split, profile, every and,
+    when the mixture drives, beta)."""
     import hashlib
 
     key = {"checkpoint_sha256": hashlib.sha256((model / "checkpoint.pt").read_bytes()).hexdigest(), "split": split,
            "profile": profile, "every": every}
+    if beta:
+        key["beta"] = beta
     parts = out / "parts"
     kf = parts / "key.json"
     if kf.exists() and json.loads(kf.read_text()) != key:
@@ -262,7 +317,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--workers", type=int, default=1,
                     help="episodes driven in N processes at once (one thread each); they meet in DIR/parts")
+    ap.add_argument("--beta", type=float, default=0.0,
+                    help="the mixture policy: the expert's plan is driven at a replan with this probability")
     a = ap.parse_args(argv)
+    if not 0.0 <= a.beta <= 1.0:
+        raise SystemExit(f"--beta: expected a probability in [0, 1], got {a.beta}")
     for flag, v in (("--workers", a.workers), ("--episodes", a.episodes), ("--every", a.every)):
         if v < 1:
             raise SystemExit(f"{flag}: expected a count of at least 1, got {v}")
@@ -272,16 +331,24 @@ def main(argv: list[str] | None = None) -> None:
     fams = [f for f in a.families.split(",") if f]
     t0 = time.time()
     planner, jobs = TorchPlanner(cfg, vq, pl), round_jobs(a.split, fams, a.episodes, a.round)
-    parts = parts_folder(a.out, a.model, a.split, a.profile, a.every)
+    if a.beta:
+        from dap_train.eval.closed_loop.planners import TrackedExpert
+
+        planner = MixedPlanner(planner, TrackedExpert(cfg.horizon_steps, cfg.dt_s), a.beta, seed=a.round)
+    parts = parts_folder(a.out, a.model, a.split, a.profile, a.every, a.beta)
     if a.workers > 1:
         drive_in_workers(cfg, planner, jobs, a.split, a.every, a.profile, parts, a.workers)
     samples, stats = collect(cfg, planner, jobs, a.split, a.every, a.profile, parts=parts)
-    pdms = [e["pdms"] for e in stats["episodes"] if np.isfinite(e["pdms"])]
+    pdms = [e["pdms"] for e in stats["episodes"] if e["pdms"] is not None and np.isfinite(e["pdms"])]
     ends = dict(Counter(e["end"] for e in stats["episodes"]))
     summary = {"dagger_round": a.round, "model": str(a.model), "profile": a.profile, "families_requested": fams,
                "every": a.every, "elapsed_s": round(time.time() - t0, 1),
                "episodes_wall_s": round(sum(e["wall_s"] for e in stats["episodes"]), 1),
                "mean_pdms": round(float(np.mean(pdms)), 4) if pdms else None, "ends": ends, **stats}
+    if a.beta:
+        ex = sum(e.get("expert_plans", 0) for e in stats["episodes"])
+        summary["beta"] = a.beta
+        summary["expert_plan_share"] = round(ex / max(ex + sum(e.get("learner_plans", 0) for e in stats["episodes"]), 1), 4)
     write_split(a.out, a.split, samples, summary)
     print(f"{len(samples)} relabelled {a.split} scenes from {a.episodes} episodes "
           f"({', '.join(f'{k} {v}' for k, v in sorted(ends.items()))}; {summary['episodes_wall_s']} s of rollouts) "
