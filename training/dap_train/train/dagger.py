@@ -100,21 +100,21 @@ class MixedPlanner(Planner):
         self.label = f"{getattr(learner, 'label', 'planner')}+expert@{beta:g}"
         self.rng = np.random.default_rng(seed)
         self.counts: Counter = Counter()
-        self._last = None
+        self._last, self._episode = None, ""
 
     def begin(self, episode_id: str) -> None:
         self.rng = np.random.default_rng([zlib.crc32(episode_id.encode()), self.seed])
         self.counts = Counter()
-        self._last = None
+        self._last, self._episode = None, episode_id
         self.learner.begin(episode_id)
         self.expert.begin(episode_id)
 
     def plan(self, obs: Observation) -> Plan:
         who = "expert" if self.rng.random() < self.beta else "learner"
-        if who == "expert" and self._last == "learner" and hasattr(self.expert, "_carry"):
-            # The tracked expert carries its lane decision from its previous tick; after the
-            # learner's plans it starts again from the lane the ego is in, as at an episode's start.
-            self.expert._carry = None
+        if who == "expert" and self._last == "learner":
+            # An expert that carries state from its previous tick (the tracked expert's lane
+            # decision) starts again after the learner's plans, as at the episode's start.
+            self.expert.begin(self._episode)
         self.counts[who] += 1
         self._last = who
         return (self.expert if who == "expert" else self.learner).plan(obs)
