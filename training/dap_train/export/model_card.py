@@ -31,7 +31,7 @@ COLUMNS = [("l2_1s", "L2@1s"), ("l2_2s", "L2@2s"), ("l2_3s", "L2@3s"), ("l2_4s",
 
 
 CLOSED_LOOP_INTRO = ("Reproduce with {how} (highway-env at 10 Hz, a replan every 0.5 s over "
-                     "`PlanStream`, pure pursuit plus a speed controller between replans, every row on the same "
+                     "`PlanStream`, the tracker that the section names between replans, every row on the same "
                      "seeds; definitions, and where they depart from NAVSIM's, in `docs/CLOSED_LOOP.md`). Every "
                      "DAP row decodes with its manifest's action rule. The section below is made from the "
                      "per-episode records in `closed_loop/` by `python -m dap_train.eval.closed_loop.card`.")

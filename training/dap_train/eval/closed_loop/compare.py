@@ -19,10 +19,11 @@ import json
 import os
 import platform
 import shutil
+import subprocess
 import time
 from pathlib import Path
 
-from dap_train.eval.closed_loop import harness, table
+from dap_train.eval.closed_loop import harness, sim, table
 
 
 def rows(models: list[tuple[str, str]], no_ablation: bool, no_post_tuning_of: set | None, num_samples: int,
@@ -49,6 +50,19 @@ def cpu_flags() -> str:
     except OSError:
         pass
     return ""
+
+
+def source_commit() -> str | None:
+    """The checkout's commit, with "-dirty" when tracked files differ from it; None outside git."""
+    root = Path(__file__).resolve().parents[4]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root, capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("-dirty" if dirty else "")
 
 
 def main(argv=None) -> None:
@@ -119,6 +133,7 @@ def main(argv=None) -> None:
                 # A resumed row adds the wall time of its earlier part.
                 "wall_s": round(s["wall_s"] + (prev.get("wall_s", 0.0) if a.resume else 0.0), 1),
                 "errors": s["errors"], "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "tracker": sim.TRACKER, "commit": source_commit(),
                 "machine": {"cpus": os.cpu_count(), "cpu": platform.processor() or platform.machine(),
                             "cpu_flags": cpu_flags()},
             }

@@ -4,8 +4,8 @@ The simulation runs at 10 Hz as in the data generator. The ego is the expert (hi
 IDM/MOBIL vehicle of the scenario) until the planner has H history frames, i.e. for the 1 s
 warm-up plus (H − 1) log steps; from then on, at 2 Hz, the planner gets the ego history, the
 BEV rasters (rendered exactly as the data generator renders them) and the route command, and
-returns T poses; between replans a pure-pursuit steering controller and a speed controller
-track the latest plan. The `expert` planner keeps highway-env's IDM/MOBIL driving throughout
+returns T poses; between replans a path-following steering controller (curvature feed-forward
+with lateral and heading feedback) and a speed controller track the latest plan. The `expert` planner keeps highway-env's IDM/MOBIL driving throughout
 and gives the reference progress of EP.
 """
 from __future__ import annotations
@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from highway_env.road.lane import StraightLane
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -28,9 +29,22 @@ from dap_train.data.scenarios import LOG_HZ, SIM_HZ, make_episode
 from dap_train.data.world import CURVE_STEP_M, extract_lanes, mirror_xy, painted_lines, pose_of, snapshot
 from dap_train.eval.closed_loop import metrics as M
 
-# Tracker (pure pursuit + speed controller).
-LOOKAHEAD_MIN_M = 4.0
-LOOKAHEAD_S = 0.8  # look-ahead distance = max(LOOKAHEAD_MIN_M, LOOKAHEAD_S × speed)
+# Tracker (curvature feed-forward with lateral and heading feedback, and a speed controller).
+# Every closed-loop row records the tracker's id; docs/CLOSED_LOOP.md describes each.
+PURE_PURSUIT = "pure-pursuit"  # the tracker before TRACKER (rows recorded without the field)
+TRACKER = "curvature-feedback-1"
+TRACKERS = {
+    PURE_PURSUIT: "pure pursuit (look-ahead max(4 m, 0.8 s × speed)) and a speed controller",
+    TRACKER: "curvature feed-forward with lateral and heading feedback and a speed controller",
+}
+TRACK_OMEGA = 1.5  # rad/s, natural frequency of the lateral error
+TRACK_ZETA = 1.0  # damping of the lateral error
+FEEDBACK_MIN_SPEED = 4.0  # m/s, the speed below which the feedback gains stop growing
+FF_WINDOW_S, FF_WINDOW_MIN_M = 0.3, 1.5  # the feed-forward curvature's preview window
+PATH_STEP_M = 0.25  # the smoothed path's sampling
+PATH_EXTEND_M = 50.0  # the path goes on straight beyond the plan's last point
+MIN_POINT_GAP_M = 0.05  # plan points closer than this to the previous one are dropped
+MIN_PATH_M = 0.5  # a plan shorter than this does not steer
 SPEED_GAIN = 2.0  # 1/s, on the speed error
 SPEED_PREVIEW_S = 0.2
 ACCEL_LIMITS = (-8.0, 6.0)  # m/s², what the tracker may command
@@ -127,8 +141,16 @@ def trim_route(ego) -> None:
 
 
 class Tracker:
-    """Pure pursuit on the plan's path plus a speed controller on its speed profile, in
-    highway-env's kinematic bicycle model (yaw rate = v·sin β / (L/2), β = atan(tan δ / 2))."""
+    """Tracks a plan in highway-env's kinematic bicycle model (yaw rate = v·sin β / (L/2),
+    β = atan(tan δ / 2), the position moving along heading + β).
+
+    Path: the plan's points (the ego's pose first) joined by a cubic spline in chord length,
+    sampled every PATH_STEP_M. Steering: the path's mean curvature just ahead of the ego's
+    projection (feed-forward) plus linear feedback on the lateral and heading errors, with the heading
+    taken as the direction of travel (heading + β, β at the feed-forward curvature):
+        κ = κ_path − k_y·e_y − k_ψ·sin e_ψ,  k_y = ω²/v²,  k_ψ = 2ζω/v  (v ≥ FEEDBACK_MIN_SPEED),
+    a second-order lateral error dynamics of natural frequency ω and damping ζ. Speed: the
+    plan's speed profile, previewed, plus proportional feedback."""
 
     def __init__(self, length: float):
         self.length = length
@@ -140,52 +162,80 @@ class Tracker:
         px = x0 + c * plan.xyyaw[:, 0] - s * plan.xyyaw[:, 1]
         py = y0 + s * plan.xyyaw[:, 0] + c * plan.xyyaw[:, 1]
         self.path = np.concatenate([[[x0, y0]], np.stack([px, py], 1)])
-        self.arc = M.polyline_arclength(self.path)
         self.times = np.concatenate([[0.0], plan.t])
         self.speeds = np.concatenate([[speed0], np.maximum(plan.speed, 0.0)])
         self.t0 = t0
-
-    def _point_at(self, s: float) -> np.ndarray:
-        arc, p = self.arc, self.path
-        if arc[-1] < 1e-6:
-            return None
-        if s <= arc[-1]:
-            k = int(np.clip(np.searchsorted(arc, s) - 1, 0, len(arc) - 2))
-            while arc[k + 1] - arc[k] < 1e-9 and k + 2 < len(arc):
-                k += 1
-            u = (s - arc[k]) / max(arc[k + 1] - arc[k], 1e-9)
-            return p[k] + u * (p[k + 1] - p[k])
-        # Beyond the end: on along the last non-degenerate segment.
-        k = len(arc) - 2
-        while k > 0 and arc[k + 1] - arc[k] < 1e-6:
-            k -= 1
-        d = (p[k + 1] - p[k]) / max(arc[k + 1] - arc[k], 1e-9)
-        return p[-1] + (s - arc[-1]) * d
+        self.dense, self.dense_s, self.dense_yaw, self.dense_kappa = smooth_path(self.path)
 
     def control(self, t: float, x: float, y: float, yaw: float, v: float, dt: float) -> tuple[float, float]:
-        """(steering, acceleration) in highway-env's conventions (its frame is mirrored: the
-        caller flips the steering sign)."""
+        """(steering, acceleration) in our frame (highway-env's is mirrored: the caller flips the
+        steering's sign)."""
         tau = t - self.t0
         v_ref = float(np.interp(tau + SPEED_PREVIEW_S, self.times, self.speeds))
         v_next = float(np.interp(tau + SPEED_PREVIEW_S + dt, self.times, self.speeds))
         a = (v_next - v_ref) / dt + SPEED_GAIN * (v_ref - v)
         a = float(np.clip(a, *ACCEL_LIMITS))
         a = max(a, -v / dt)  # no reversing
-        steer = 0.0
-        if self.arc[-1] > 0.5:
-            s_e = M.project_on_polyline(self.path, (x, y))
-            ld = max(LOOKAHEAD_MIN_M, LOOKAHEAD_S * v)
-            tgt = self._point_at(s_e + ld)
-            if tgt is not None:
-                dx, dy = tgt[0] - x, tgt[1] - y
-                alpha = math.atan2(dy, dx) - yaw
-                dist = max(math.hypot(dx, dy), 1e-3)
-                kappa = 2.0 * math.sin(alpha) / dist
-                sb = float(np.clip(kappa * self.length / 2.0, -0.99, 0.99))
-                beta = math.asin(sb)
-                steer = math.atan(2.0 * math.tan(beta))
-                steer = float(np.clip(steer, -ControlledVehicle.MAX_STEERING_ANGLE, ControlledVehicle.MAX_STEERING_ANGLE))
+        if self.dense is None:  # a plan that does not move: hold the wheel straight
+            return 0.0, a
+        q, qs = self.dense, self.dense_s
+        s_e = M.project_on_polyline(q, (x, y))
+        k = int(np.clip(np.searchsorted(qs, s_e) - 1, 0, len(qs) - 2))
+        u = (s_e - qs[k]) / max(qs[k + 1] - qs[k], 1e-9)
+        ref = q[k] + u * (q[k + 1] - q[k])
+        # The simulator moves the ego along its heading at the step's start (explicit Euler): the
+        # heading is compared with the path's half a step ahead, where that move is aimed.
+        yaw_ref = float(np.interp(s_e + 0.5 * max(v, 0.0) * dt, qs, np.unwrap(self.dense_yaw)))
+        # Feed-forward: the path's mean curvature over the next FF_WINDOW_S of travel (at least
+        # FF_WINDOW_MIN_M), so that a kink where the plan leaves the ego is not steered at once.
+        w = np.linspace(s_e, s_e + max(FF_WINDOW_MIN_M, FF_WINDOW_S * max(v, 0.0)), 9)
+        kappa_ff = float(np.interp(w, qs, self.dense_kappa).mean())
+        # Signed lateral error (left of the path positive) and the travel direction's error.
+        e_y = -math.sin(yaw_ref) * (x - ref[0]) + math.cos(yaw_ref) * (y - ref[1])
+        # The direction of travel is heading + β; β taken at the feed-forward curvature (taking it
+        # at the last command would close a loop through β, which the bicycle moves at once).
+        travel = yaw + math.asin(float(np.clip(kappa_ff * self.length / 2.0, -0.99, 0.99)))
+        e_psi = math.atan2(math.sin(travel - yaw_ref), math.cos(travel - yaw_ref))
+        vf = max(v, FEEDBACK_MIN_SPEED)
+        kappa = kappa_ff - (TRACK_OMEGA ** 2 / vf ** 2) * e_y - (2.0 * TRACK_ZETA * TRACK_OMEGA / vf) * math.sin(e_psi)
+        sb = float(np.clip(kappa * self.length / 2.0, -0.99, 0.99))
+        steer = math.atan(2.0 * math.tan(math.asin(sb)))
+        steer = float(np.clip(steer, -ControlledVehicle.MAX_STEERING_ANGLE, ControlledVehicle.MAX_STEERING_ANGLE))
         return steer, a
+
+
+def smooth_path(path: np.ndarray):
+    """The plan's points joined by a not-a-knot cubic spline in chord length (points closer than
+    MIN_POINT_GAP_M to the previous one dropped), sampled every PATH_STEP_M and extended
+    straight by PATH_EXTEND_M: (points [n, 2], arc length [n], direction [n], curvature [n]).
+    None for a path shorter than MIN_PATH_M (the tracker then holds the wheel straight)."""
+    keep = [0]
+    for i in range(1, len(path)):
+        if np.hypot(*(path[i] - path[keep[-1]])) >= MIN_POINT_GAP_M:
+            keep.append(i)
+    p = path[keep]
+    if len(p) < 2:
+        return None, None, None, None
+    chord = M.polyline_arclength(p)
+    if chord[-1] < MIN_PATH_M:
+        return None, None, None, None
+    n = max(int(math.ceil(chord[-1] / PATH_STEP_M)), 2)
+    u = np.linspace(0.0, chord[-1], n + 1)
+    if len(p) == 2:
+        q = p[0] + (u / chord[-1])[:, None] * (p[1] - p[0])
+        d1 = np.repeat(((p[1] - p[0]) / chord[-1])[None], len(u), 0)
+        d2 = np.zeros_like(d1)
+    else:
+        # Not-a-knot ends: natural ones would straighten the path where the ego is.
+        sp = CubicSpline(chord, p)
+        q, d1, d2 = sp(u), sp(u, 1), sp(u, 2)
+    yaw = np.arctan2(d1[:, 1], d1[:, 0])
+    kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.hypot(*d1.T), 1e-6) ** 3
+    end = q[-1] + PATH_EXTEND_M * np.array([math.cos(yaw[-1]), math.sin(yaw[-1])])
+    q = np.concatenate([q, end[None]])
+    yaw = np.concatenate([yaw, yaw[-1:]])
+    kappa = np.concatenate([kappa, [0.0]])
+    return q, M.polyline_arclength(q), yaw, kappa
 
 
 # ---------------------------------------------------------------------------------------------
