@@ -23,7 +23,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from dap_train.eval.closed_loop import harness, sim, table
+from dap_train.eval.closed_loop import harness, table
 
 
 def rows(models: list[tuple[str, str]], no_ablation: bool, no_post_tuning_of: set | None, num_samples: int,
@@ -109,6 +109,7 @@ def main(argv=None) -> None:
     records = Path(a.records) if a.records else None
     runs_path = records / "runs.json" if records else None
     runs_log = json.loads(runs_path.read_text()) if runs_path and runs_path.exists() else {}
+    commit = source_commit()  # before the rows' records change the checkout
     labels = []
     for r in rows(models, a.no_ablation, npt, a.num_samples, a.temperature,
                   set(a.int8_of.split(",")) if a.int8_of else None):
@@ -130,10 +131,10 @@ def main(argv=None) -> None:
                 "model_info": s["model_info"], "episodes_per_family": a.episodes, "split": a.split,
                 "profile": a.profile, "families": args.families,
                 "seed_base": args.seed_base, "max_seconds": a.max_seconds, "workers": a.workers,
-                # A resumed row adds the wall time of its earlier part.
-                "wall_s": round(s["wall_s"] + (prev.get("wall_s", 0.0) if a.resume else 0.0), 1),
+                # A row that resumed episodes adds the wall time of its earlier part.
+                "wall_s": round(s["wall_s"] + (prev.get("wall_s", 0.0) if s.get("resumed_episodes") else 0.0), 1),
                 "errors": s["errors"], "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "tracker": sim.TRACKER, "commit": source_commit(),
+                "tracker": s["tracker"], "commit": commit,
                 "machine": {"cpus": os.cpu_count(), "cpu": platform.processor() or platform.machine(),
                             "cpu_flags": cpu_flags()},
             }

@@ -30,6 +30,7 @@ from pathlib import Path
 from dap_train.config import RasterSpec
 from dap_train.data.scenarios import ALL_FAMILIES, FAMILIES, PROFILES
 from dap_train.eval.closed_loop import metrics as M
+from dap_train.eval.closed_loop import sim
 from dap_train.eval.closed_loop.planners import PLANNERS, add_connect_args
 
 # Closed-loop seeds: 30 000 000.. are scored for the model card only; recipes are chosen on the
@@ -114,7 +115,7 @@ def summarise(records: list[dict]) -> dict:
 
 
 RUN_KEYS = ("label", "planner", "model", "skip_post_tuning", "sampling", "seed_base", "max_seconds", "families",
-            "history_steps", "model_info", "profile")
+            "history_steps", "model_info", "profile", "tracker")
 
 
 def row_label(args) -> str:
@@ -181,18 +182,22 @@ def _run_all(args, connect: dict | None = None) -> dict:
                 "families": fams, "history_steps": history,
                 # Runs before profiles existed were v1 (a record without the key reads as v1).
                 "profile": None if args.profile == "v1" else args.profile,
-                "model_info": {k: v for k, v in (info or {}).items() if k != "parameters"} or None}
+                "model_info": {k: v for k, v in (info or {}).items() if k != "parameters"} or None,
+                "tracker": sim.TRACKER}
     ep_path, run_path = out_dir / "episodes.jsonl", out_dir / "run.json"
-    records = []
+    records, resumed = [], 0
     if args.resume and ep_path.exists():
         before = json.loads(run_path.read_text()) if run_path.exists() else None
         if before is not None and before.get("model_info"):
             # Records from before ModelInfo.precision ran the fp32 planner.
             before["model_info"].setdefault("precision", "fp32")
+        if before is not None:
+            before.setdefault("tracker", sim.PURE_PURSUIT)  # runs from before the field
         if before is not None and {k: before.get(k) for k in RUN_KEYS} != {k: this_run.get(k) for k in RUN_KEYS}:
             diff = [k for k in RUN_KEYS if before.get(k) != this_run.get(k)]
             raise SystemExit(f"{run_path}: --resume of a different run ({', '.join(diff)} differ); use another --out or --label")
         records = [r for r in _read_done(ep_path) if r.get("end") != "error"]
+        resumed = len(records)
         done = {(r["family"], r["seed"]) for r in records}
         jobs = [j for j in jobs if j not in done]
     run_path.write_text(json.dumps(this_run, indent=2))
@@ -226,7 +231,8 @@ def _run_all(args, connect: dict | None = None) -> dict:
                     "skip_post_tuning": args.skip_post_tuning, "sampling": sampling or None,
                     "model_dir": args.model_dir, "episodes_per_family": args.episodes,
                     "seed_base": args.seed_base, "max_seconds": args.max_seconds, "workers": args.workers,
-                    "wall_s": round(time.time() - t0, 1), "reference": str(ref_path) if reference else None})
+                    "wall_s": round(time.time() - t0, 1), "reference": str(ref_path) if reference else None,
+                    "resumed_episodes": resumed, "tracker": sim.TRACKER})
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
     return summary
 
