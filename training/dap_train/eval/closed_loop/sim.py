@@ -185,7 +185,7 @@ class Tracker:
         ref = q[k] + u * (q[k + 1] - q[k])
         # The simulator moves the ego along its heading at the step's start (explicit Euler): the
         # heading is compared with the path's half a step ahead, where that move is aimed.
-        yaw_ref = float(np.interp(s_e + 0.5 * max(v, 0.0) * dt, qs, np.unwrap(self.dense_yaw)))
+        yaw_ref = float(np.interp(s_e + 0.5 * max(v, 0.0) * dt, qs, self.dense_yaw))
         # Feed-forward: the path's mean curvature over the next FF_WINDOW_S of travel (at least
         # FF_WINDOW_MIN_M), so that a kink where the plan leaves the ego is not steered at once.
         w = np.linspace(s_e, s_e + max(FF_WINDOW_MIN_M, FF_WINDOW_S * max(v, 0.0)), 9)
@@ -207,7 +207,8 @@ class Tracker:
 def smooth_path(path: np.ndarray):
     """The plan's points joined by a not-a-knot cubic spline in chord length (points closer than
     MIN_POINT_GAP_M to the previous one dropped), sampled every PATH_STEP_M and extended
-    straight by PATH_EXTEND_M: (points [n, 2], arc length [n], direction [n], curvature [n]).
+    straight by PATH_EXTEND_M: (points [n, 2], arc length [n], direction [n] (unwrapped),
+    curvature [n]).
     None for a path shorter than MIN_PATH_M (the tracker then holds the wheel straight)."""
     keep = [0]
     for i in range(1, len(path)):
@@ -229,7 +230,7 @@ def smooth_path(path: np.ndarray):
         # Not-a-knot ends: natural ones would straighten the path where the ego is.
         sp = CubicSpline(chord, p)
         q, d1, d2 = sp(u), sp(u, 1), sp(u, 2)
-    yaw = np.arctan2(d1[:, 1], d1[:, 0])
+    yaw = np.unwrap(np.arctan2(d1[:, 1], d1[:, 0]))  # continuous, for interpolation
     kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.hypot(*d1.T), 1e-6) ** 3
     end = q[-1] + PATH_EXTEND_M * np.array([math.cos(yaw[-1]), math.sin(yaw[-1])])
     q = np.concatenate([q, end[None]])
