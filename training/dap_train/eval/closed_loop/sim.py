@@ -5,8 +5,8 @@ IDM/MOBIL vehicle of the scenario) until the planner has H history frames, i.e. 
 warm-up plus (H − 1) log steps; from then on, at 2 Hz, the planner gets the ego history, the
 BEV rasters (rendered exactly as the data generator renders them) and the route command, and
 returns T poses; between replans a path-following steering controller (curvature feed-forward
-with lateral and heading feedback) and a speed controller track the latest plan. The `expert` planner keeps highway-env's IDM/MOBIL driving throughout
-and gives the reference progress of EP.
+with lateral and heading feedback) and a speed controller track the latest plan. The `expert`
+planner keeps highway-env's IDM/MOBIL driving throughout and gives the reference progress of EP.
 """
 from __future__ import annotations
 
