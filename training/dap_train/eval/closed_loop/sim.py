@@ -15,11 +15,11 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 from highway_env.road.lane import StraightLane
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
+from scipy.interpolate import CubicSpline
 
 from dap_train.config import RasterSpec
 from dap_train.data.command import route_command
@@ -222,14 +222,10 @@ def smooth_path(path: np.ndarray):
         return None, None, None, None
     n = max(int(math.ceil(chord[-1] / PATH_STEP_M)), 2)
     u = np.linspace(0.0, chord[-1], n + 1)
-    if len(p) == 2:
-        q = p[0] + (u / chord[-1])[:, None] * (p[1] - p[0])
-        d1 = np.repeat(((p[1] - p[0]) / chord[-1])[None], len(u), 0)
-        d2 = np.zeros_like(d1)
-    else:
-        # Not-a-knot ends: natural ones would straighten the path where the ego is.
-        sp = CubicSpline(chord, p)
-        q, d1, d2 = sp(u), sp(u, 1), sp(u, 2)
+    # Not-a-knot ends (natural ones would straighten the path where the ego is); through two
+    # points this is the straight segment, through three the parabola.
+    sp = CubicSpline(chord, p)
+    q, d1, d2 = sp(u), sp(u, 1), sp(u, 2)
     yaw = np.unwrap(np.arctan2(d1[:, 1], d1[:, 0]))  # continuous, for interpolation
     kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.hypot(*d1.T), 1e-6) ** 3
     end = q[-1] + PATH_EXTEND_M * np.array([math.cos(yaw[-1]), math.sin(yaw[-1])])
