@@ -235,3 +235,48 @@ def test_boxes_overlap_matches_geometry():
 def test_aggregate_skips_missing_values():
     agg = M.aggregate([{"pdms": 1.0, "nc": 1.0}, {"pdms": float("nan"), "nc": 0.0}])
     assert agg["episodes"] == 2 and agg["pdms"] == 1.0 and agg["nc"] == 0.5
+
+
+def _straight_plan(t0, x0, y0, v=10.0, lateral=0.0, steps=8, dt=0.5):
+    """A plan made at t0 from (x0, y0), along +x at v, ending `lateral` m to the left at 4 s
+    (the offset growing linearly with time)."""
+    times = np.arange(steps + 1) * dt
+    frac = times / times[-1]
+    poses = np.stack([x0 + v * times, y0 + lateral * frac, np.zeros_like(times)], 1)
+    return (t0, times, poses)
+
+
+def test_plan_change_is_zero_for_plans_that_agree():
+    # The ego follows the plan exactly: each new plan continues the old one.
+    plans = [_straight_plan(0.5 * i, 5.0 * i, 0.0) for i in range(6)]
+    pc = M.plan_change(plans)
+    assert pc is not None and set(pc) == {"1s", "1s_lateral", "2s", "2s_lateral"}
+    assert all(abs(v) < 1e-9 for v in pc.values())
+
+
+def test_plan_change_measures_a_flip_across_the_previous_plan():
+    # Plans alternate between ending 4 m left and 4 m right; the ego stays on the centre line.
+    plans = [_straight_plan(0.5 * i, 5.0 * i, 0.0, lateral=4.0 if i % 2 == 0 else -4.0) for i in range(5)]
+    pc = M.plan_change(plans)
+    # At the new tick + h the old plan (made 0.5 s earlier) is at ±4·(h + 0.5)/4, the new one at ∓4·h/4.
+    for h in (1.0, 2.0):
+        expect = 4.0 * (h + 0.5) / 4.0 + 4.0 * h / 4.0
+        assert pc[f"{h:g}s"] == pytest.approx(expect, abs=1e-4)
+        # The old plan drifts 1 m/s sideways at 10 m/s: "across" is normal to that direction.
+        assert pc[f"{h:g}s_lateral"] == pytest.approx(expect * math.cos(math.atan2(1.0, 10.0)), abs=1e-4)
+
+
+def test_plan_change_splits_along_and_across():
+    # The new plan is slower (8 m/s against 10) and does not turn: the change is along the road.
+    plans = [_straight_plan(0.0, 0.0, 0.0), _straight_plan(0.5, 5.0, 0.0, v=8.0)]
+    pc = M.plan_change(plans)
+    assert pc["1s"] == pytest.approx(2.0, abs=1e-6)  # old plan at 15 m, new at 13 m
+    assert pc["1s_lateral"] == pytest.approx(0.0, abs=1e-6)
+    assert pc["2s"] == pytest.approx(4.0, abs=1e-6)
+
+
+def test_plan_change_needs_two_plans_that_overlap():
+    assert M.plan_change([]) is None
+    assert M.plan_change([_straight_plan(0.0, 0.0, 0.0)]) is None
+    # A second plan made after the first one ends: no time both plans cover.
+    assert M.plan_change([_straight_plan(0.0, 0.0, 0.0), _straight_plan(5.0, 50.0, 0.0)]) is None

@@ -121,6 +121,9 @@ def test_constant_velocity_on_a_straight_highway_keeps_its_lane():
     assert rec["dac"] == 1.0 and rec["end"] == "time_limit"
     assert rec["progress_m"] > 3.5 * rec["mean_speed"] * 0.9
     assert math.isnan(rec["ep"])  # no reference: EP (and PDMS) undefined, not guessed
+    # Tracked, a straight constant-velocity plan is carried on by the next one.
+    pc = rec["plan_change_m"]
+    assert set(pc) == {"1s", "1s_lateral", "2s", "2s_lateral"} and 0.0 <= pc["1s_lateral"] <= pc["1s"] < 0.5, pc
 
 
 def test_episodes_are_a_function_of_their_seed():

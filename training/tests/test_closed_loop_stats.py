@@ -81,6 +81,23 @@ def test_tables_mark_only_the_resolved_differences():
     assert len(table.common_episodes(runs)) == len(keys) - 1
 
 
+def test_plan_change_table_skips_rows_without_plans():
+    runs = toy_runs()
+    keys = table.common_episodes(runs)
+    assert table.plan_change_table(runs, keys) is None  # no row records plan changes
+    for i, r in enumerate(runs["a"]):
+        # The first episode ended before its second plan; the others change by 1 or 3 m.
+        r["plan_change_m"] = None if i == 0 else {"1s": 1.0 + 2 * (i % 2), "1s_lateral": 0.5, "2s": 2.0,
+                                                    "2s_lateral": None}
+    t = table.plan_change_table(runs, keys)
+    row = next(line for line in t.splitlines() if line.startswith("| a |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == str(len(keys) - 1)
+    m = np.mean([1.0 + 2 * (i % 2) for i in range(1, len(keys))])
+    assert cells[2].startswith(f"{m:.2f} [") and cells[3] == "0.50 [0.50, 0.50]" and cells[5] == "–"
+    assert "No plans recorded for: a-minus, shuffled." in t
+
+
 @pytest.mark.parametrize("name", ["dap-small", "dap-v2"])
 def test_model_card_section_is_what_the_committed_records_give(tmp_path, name):
     model = ROOT / "models" / name

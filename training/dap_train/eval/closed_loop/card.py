@@ -81,6 +81,15 @@ def _tracker_note(runs_info: dict, labels: list[str]) -> str:
             + "; ".join(f"{name(t)}: {', '.join(lbs)}" for t, lbs in by.items()) + ".\n")
 
 
+def _plan_change_part(runs: dict, keys: list) -> list[str]:
+    t = table.plan_change_table(runs, keys)
+    if t is None:
+        return []
+    return ["Plan consistency (not part of PDMS): how far each replan moves the ego's planned position 1 s and 2 s "
+            "ahead from where the plan before it had put it, in metres, and the part of that across the earlier "
+            "plan's direction (`docs/CLOSED_LOOP.md`):", "", t]
+
+
 def section(model_dir: Path) -> str:
     spec, runs_info, runs = load_records(model_dir)
     keys = table.common_episodes(runs)
@@ -102,6 +111,7 @@ def section(model_dir: Path) -> str:
         "Rates:",
         "",
         table.scores_table(runs, keys, table.RATES),
+        *_plan_change_part(runs, keys),
         "PDMS per family:",
         "",
         table.family_table(runs, keys),

@@ -336,6 +336,52 @@ def pose_along_plan(actual, plan_t: np.ndarray, plan_pose: np.ndarray, tau: floa
     return np.array([x + c * lx - s * ly, y + s * lx + c * ly, yaw + (b[2] - a[2])])
 
 
+# Plan consistency: how far each new plan moves the ego's position h seconds ahead from where the
+# plan before it had put it (not part of PDMS; a planner whose plans flip between replans weaves
+# when they are tracked faithfully).
+PLAN_CHANGE_HORIZONS_S = (1.0, 2.0)
+
+
+def _plan_xy_at(times: np.ndarray, poses: np.ndarray, tau: float) -> np.ndarray:
+    return np.array([np.interp(tau, times, poses[:, 0]), np.interp(tau, times, poses[:, 1])])
+
+
+def plan_change(plans: list, horizons=PLAN_CHANGE_HORIZONS_S) -> dict | None:
+    """Mean over consecutive plan pairs of the distance between the new plan's position h s after
+    it was made and the previous plan's position at the same time, for each h: {"<h>s": total,
+    "<h>s_lateral": its component across the previous plan's direction there}, in metres.
+
+    plans: (t0, times [T + 1] from 0, world poses [T + 1, 3]) per replan, in time order (the
+    first pose is where the ego was). Pairs whose previous plan does not reach that time are
+    skipped; None when no pair counts (fewer than two plans)."""
+    sums = {h: [0.0, 0.0, 0] for h in horizons}
+    for (ta, times_a, pa), (tb, times_b, pb) in zip(plans, plans[1:]):
+        times_a, pa = np.asarray(times_a, np.float64), np.asarray(pa, np.float64)
+        times_b, pb = np.asarray(times_b, np.float64), np.asarray(pb, np.float64)
+        for h in horizons:
+            tau_a = tb + h - ta
+            if tau_a > times_a[-1] + 1e-9 or h > times_b[-1] + 1e-9:
+                continue
+            qa, qb = _plan_xy_at(times_a, pa, tau_a), _plan_xy_at(times_b, pb, h)
+            # The previous plan's direction at tau_a, from its neighbouring points.
+            eps = 0.05
+            d = _plan_xy_at(times_a, pa, min(tau_a + eps, times_a[-1])) - _plan_xy_at(times_a, pa, max(tau_a - eps, 0.0))
+            n = float(np.hypot(*d))
+            yaw = math.atan2(d[1], d[0]) if n > 1e-6 else float(np.interp(tau_a, times_a, np.unwrap(pa[:, 2])))
+            dx, dy = qb - qa
+            sums[h][0] += math.hypot(float(dx), float(dy))
+            sums[h][1] += abs(-math.sin(yaw) * float(dx) + math.cos(yaw) * float(dy))
+            sums[h][2] += 1
+    if not any(v[2] for v in sums.values()):
+        return None
+    out = {}
+    for h, (tot, lat, n) in sums.items():
+        key = f"{h:g}s"
+        out[key] = round(tot / n, 4) if n else None
+        out[f"{key}_lateral"] = round(lat / n, 4) if n else None
+    return out
+
+
 def ttc_score(ego: np.ndarray, ego_speed: np.ndarray, ego_future: np.ndarray, others: list,
               multi_or_off: np.ndarray, size: tuple[float, float], horizon_steps=TTC_HORIZON_STEPS) -> tuple[float, int | None]:
     """TTC ∈ {0, 1} and the first step of a violation.

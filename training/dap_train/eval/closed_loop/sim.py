@@ -461,7 +461,7 @@ def run_episode(planner: Planner, family: str, seed: int, raster: RasterSpec, hi
         "progress_m": round(progress, 3), "reference_progress_m": None if ref is None else round(float(ref), 3),
         "ep": ep_score, "pdms": M.pdms(nc, dac, ttc, ep_score, c) if math.isfinite(ep_score) else float("nan"),
         "completed": float(completed), "mean_speed": float(st[:, 4].mean()) if len(st) else 0.0,
-        "plans": len(latencies), "plan_latency_ms": round(1e3 * float(np.mean(latencies)), 2) if latencies else None,
+        "plans": len(latencies), "plan_change_m": M.plan_change(plans), "plan_latency_ms": round(1e3 * float(np.mean(latencies)), 2) if latencies else None,
         "wall_s": round(time.perf_counter() - wall0, 2),
     }
     if record_frames:

@@ -84,6 +84,37 @@ def scores_table(runs: dict[str, list[dict]], keys: list, columns=SCORES) -> str
     return "\n".join(out) + "\n"
 
 
+PLAN_CHANGE = [("plan change @1 s (m)", "1s"), ("lateral @1 s", "1s_lateral"), ("@2 s", "2s"),
+               ("lateral @2 s", "2s_lateral")]
+
+
+def plan_change_table(runs: dict[str, list[dict]], keys: list) -> str | None:
+    """Plan consistency per planner (metrics.plan_change): mean [95% interval] over the episodes
+    with at least two plans, stratified by family; rows without the records' `plan_change_m`
+    (the native expert, which makes no plans, and rows recorded before the field) are named
+    below the table. None when no row has it."""
+    out, without = _head(["planner", "episodes"] + [c for c, _ in PLAN_CHANGE]), []
+    for label, recs in runs.items():
+        by = {(r["family"], int(r["seed"])): r.get("plan_change_m") for r in recs}
+        ks = [k for k in keys if by.get(k)]
+        if not ks:
+            without.append(label)
+            continue
+        cells = [label, str(len(ks))]
+        for _, c in PLAN_CHANGE:
+            v = [(k[0], by[k][c]) for k in ks if by[k].get(c) is not None]
+            if not v:
+                cells.append("–")
+                continue
+            m, lo, hi = stats.interval(np.array([x for _, x in v], np.float64), [f for f, _ in v])
+            cells.append(f"{m:.2f} [{lo:.2f}, {hi:.2f}]")
+        out.append(_row(cells))
+    if len(out) == 2:
+        return None
+    note = f"\nNo plans recorded for: {', '.join(without)}.\n" if without else ""
+    return "\n".join(out) + "\n" + note
+
+
 def family_table(runs: dict[str, list[dict]], keys: list) -> str:
     """PDMS per family per planner: mean [95% interval] over that family's episodes."""
     fams = [f for f in FAMILIES if any(k[0] == f for k in keys)]
