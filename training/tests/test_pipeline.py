@@ -293,6 +293,16 @@ def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
     assert not any(f"training sequences of {extra} from" in m for m in lines)
     assert rnd["train_sequences"] == first["train_sequences"] + n_extra and len(list(seqs.glob("*.pt"))) == 2
     assert rnd["init_from"] == str(out) and rnd["extra_data"] == [str(extra)]
+    # The round's traj-only ablation starts from the same (bc) weights as the round's bc, in a
+    # stage cache of its own; so does a Stage II on another run's Stage I.
+    key = lambda **kw: P.run_cache(data, out, "tiny", 0, ("traj_only",), {}, SACBCConfig(), **kw)
+    assert len({key(), key(init_from=out), key(init_from=out, init_variant="bc"), key(stage1_from=out)}) == 4
+    lines.clear()
+    abl = P.run(data, tmp_path / "models" / "dap-tiny-r1-traj", "tiny", variants=("traj_only",), seq_cache=seqs,
+                extra_data=(extra,), init_from=out, init_variant="bc", log=lines.append)
+    assert abl["init_variant"] == "bc" and any("each from its bc weights" in m for m in lines)
+    with pytest.raises(SystemExit, match="no Stage-I weights for"):
+        P.run(data, tmp_path / "models" / "x", "tiny", variants=("traj_only",), seq_cache=seqs, init_from=out)
     # Another VQ-VAE tokenizes the same scenes to other codes: another key.
     from dap_train.model.vqvae import VQVAE
     from dap_train.train.rewards import RewardConfig
@@ -312,3 +322,4 @@ def test_a_v2_style_run_resumes_from_its_stage_cache(tmp_path, monkeypatch):
     rtext = render(tmp_path / "models" / "dap-tiny-r1")
     assert f"--init-from {out}" in rtext and f"--extra-data {extra}" in rtext
     assert "--vq-steps" not in rtext and "--vq-steps" in text
+    assert "--init-variant bc" in render(tmp_path / "models" / "dap-tiny-r1-traj")

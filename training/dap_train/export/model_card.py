@@ -275,6 +275,7 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
            + (f" --curve-every {card['curve_every']}" if card.get("curve_every") else "")
            + "".join(f" --extra-data {e}" for e in card.get("extra_data", []))
            + (f" --init-from {card['init_from']}" if card.get("init_from") else "")
+           + (f" --init-variant {card['init_variant']}" if card.get("init_variant") else "")
            + "".join(f" --sac {k}={v}" for k, v in _sac_overrides(card).items())
            + (f" --ship {shipped}" if shipped != default_ship(variants) else "")
            + f" --threads {card.get('threads', 2)}")
@@ -288,7 +289,8 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
                   "export were run again on them with `--stage1-from` (`dap_train.train.pipeline`)"
                   + (f", Stage II on the first {card['stage2_train_scenes']:,} of the train scenes (`--max-train`)"
                      if card.get("stage2_train_scenes", card["train_scenes"]) != card["train_scenes"] else "")
-                  + ". The one command above trains every stage from scratch.", ""]
+                  + (". The one command above trains Stage I from the `--init-from` weights, then Stage II."
+                     if card.get("init_from") else ". The one command above trains every stage from scratch."), ""]
     vq_text = (f"VQ-VAE and Stage-I starting weights from `--init-from {card['init_from']}` (the VQ-VAE not "
                f"trained again)" if card.get("init_from") else f"VQ-VAE {card['vq_steps']} steps")
     lines += [f"{vq_text}; each Stage-I variant {card['bc_steps']} steps of batch "

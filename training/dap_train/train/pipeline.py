@@ -182,7 +182,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         steps: dict | None = None, log=print, stage1_from: Path | None = None,
         sac: SACBCConfig | None = None, ship: str | None = None, cache: Path | None = None,
         extra_data: tuple[Path, ...] = (), init_from: Path | None = None,
-        seq_cache: Path | None = None) -> dict:
+        seq_cache: Path | None = None, init_variant: str | None = None) -> dict:
     """Trains `variants` on the same data and step budget, evaluates each (and constant velocity)
     on the test split, and exports the last Stage-I/II variant (sac_bc when trained) to `out`;
     the others go to out/ablations/<variant>/ (graphs and manifest).
@@ -254,13 +254,19 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     if init_from is not None:
         # A DAgger round: the earlier run's VQ-VAE as it is, its Stage-I planners as the starting
         # weights of this Stage I (train.dagger's relabelled states added with --extra-data).
-        cfg0, vq0, init_planners, before = load_stage1(init_from, variants)
+        # With init_variant, every Stage-I variant starts from that one variant's weights (e.g. the
+        # traj-only ablation of a round, from the same weights as the round's bc).
+        cfg0, vq0, init_planners, before = load_stage1(init_from, (init_variant,) if init_variant else variants)
         if earlier is not None:
             raise SystemExit("--init-from and --stage1-from exclude each other")
         cfg = replace(cfg0, name=out.name)
-        init_weights = {v: p.state_dict() for v, p in init_planners.items()}
+        if init_variant:
+            init_weights = {v: init_planners[init_variant].state_dict() for v in variants if v != "sac_bc"}
+        else:
+            init_weights = {v: p.state_dict() for v, p in init_planners.items()}
         earlier_vq = (vq0, before["vqvae"])
-        log(f"Stage I starts from {init_from}: {sorted(init_weights)}")
+        log(f"Stage I starts from {init_from}: {sorted(init_weights)}"
+            + (f", each from its {init_variant} weights" if init_variant else ""))
     log(f"{n_train} train scenes, {len(test)} {eval_split} scenes; {cfg.name}: M={cfg.bev_tokens}, "
         f"T={cfg.horizon_steps}, H={cfg.history_steps}; variants {list(variants)}")
 
@@ -393,12 +399,16 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "ss_passes": preset.ss_passes, "curve_every": preset.curve_every, "curves": curves,
             "reward": asdict(reward), "extra_data": [str(e) for e in extra_data],
             "init_from": None if init_from is None else str(init_from),
+            "init_variant": init_variant,
             "critic_warmup": sac.critic_warmup, "sac_bc_config": asdict(sac), "vqvae": vq_stats,
             "bc_final_losses": losses.get("bc", losses.get("traj_only")), "sac_bc_final_losses": losses.get("sac_bc"),
             "final_losses": losses, "mean_logged_reward": float(sb.rewards.mean()),
             "threads": torch.get_num_threads()}
     if earlier is not None:
         card["stage1_from"] = str(stage1_from)
+        # The Stage I reused was itself a round from earlier weights: the command that reproduces
+        # the whole run names them.
+        card["init_from"], card["init_variant"] = earlier.get("init_from"), earlier.get("init_variant")
         card["train_scenes"] = earlier.get("train_scenes", n_train)
         card["stage2_train_scenes"] = n_train
         for k in ("vq_steps", "bc_steps", "batch", "bc_lr", "ss_warmup", "ss_full", "bf16"):
@@ -429,18 +439,22 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
 
 
 def run_cache(data: Path, out: Path, preset_name: str, seed: int, variants, over: dict, sac: SACBCConfig,
-              extra: tuple[Path, ...] = (), init_from: Path | None = None) -> Path:
+              extra: tuple[Path, ...] = (), init_from: Path | None = None, stage1_from: Path | None = None,
+              init_variant: str | None = None) -> Path:
     """~/.cache/dap/runs/<out name>-<hash>: the stage cache of a run, keyed by everything that
-    decides what it trains (preset, overrides, seed, variants, Stage-II settings) and by the data
-    (each split's summary, which names its shards, counts and seeds)."""
+    decides what it trains (preset, overrides, seed, variants, Stage-II settings, the checkpoint it
+    starts from) and by the data (each split's summary, which names its shards, counts and seeds)."""
     import hashlib
     import os
 
     summaries = {sp: (data / f"{sp}.json").read_text() for sp in ("train", "val", "test") if (data / f"{sp}.json").exists()}
     summaries["extra"] = [(Path(e) / "train.json").read_text() for e in extra if (Path(e) / "train.json").exists()]
-    if init_from is not None:
-        ck = Path(init_from) / "checkpoint.pt"
-        summaries["init_from"] = hashlib.sha256(ck.read_bytes()).hexdigest() if ck.exists() else str(init_from)
+    for name, start in (("init_from", init_from), ("stage1_from", stage1_from)):
+        if start is not None:
+            ck = Path(start) / "checkpoint.pt"
+            summaries[name] = hashlib.sha256(ck.read_bytes()).hexdigest() if ck.exists() else str(start)
+    if init_variant:
+        summaries["init_variant"] = init_variant
     key = json.dumps({"preset": asdict(replace(PRESETS[preset_name], **over)), "seed": seed, "variants": list(variants),
                       "sac": asdict(sac), "data": summaries}, sort_keys=True, default=str)
     root = Path(os.environ.get("DAP_CACHE", Path.home() / ".cache" / "dap")) / "runs"
@@ -479,6 +493,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--init-from", type=Path, default=None,
                     help="an earlier run's output folder: its VQ-VAE, and its Stage-I planners as the starting "
                          "weights (a DAgger round)")
+    ap.add_argument("--init-variant", choices=[v for v in VARIANTS if v != "sac_bc"], default=None,
+                    help="with --init-from: every Stage-I variant starts from this variant's weights (default: "
+                         "each from its own), e.g. --variants traj_only --init-variant bc for a round's ablation")
     ap.add_argument("--resume", action="store_true",
                     help="keep each finished stage in a cache outside the repository (~/.cache/dap/runs/, keyed by "
                          "the settings and the data) and continue a stopped run from it")
@@ -499,10 +516,13 @@ def main(argv: list[str] | None = None) -> None:
         over["bf16"] = a.bf16
     variants = tuple(v for v in a.variants.split(",") if v)
     sac = sac_config(a.sac)
-    cache = (run_cache(a.data, a.out, a.preset, a.seed, variants, over, sac, tuple(a.extra_data), a.init_from)
+    if a.init_variant and a.init_from is None:
+        raise SystemExit("--init-variant needs --init-from")
+    cache = (run_cache(a.data, a.out, a.preset, a.seed, variants, over, sac, tuple(a.extra_data), a.init_from,
+                       a.stage1_from, a.init_variant)
              if a.resume else None)
     run(a.data, a.out, a.preset, a.seed, variants, over, stage1_from=a.stage1_from, sac=sac, ship=a.ship, cache=cache,
-        extra_data=tuple(a.extra_data), init_from=a.init_from)
+        extra_data=tuple(a.extra_data), init_from=a.init_from, init_variant=a.init_variant)
 
 
 if __name__ == "__main__":
