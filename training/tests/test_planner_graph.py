@@ -18,7 +18,8 @@ from dap_train.model.planner import Planner, capacity_mask
 from dap_train.model.vocab import TYPE_ACTION, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY
 
 MODEL_DIRS = ["models/dap-fixture", "models/dap-small", "models/dap-small/ablations/sac_bc",
-              "models/dap-small/ablations/traj_only"]
+              "models/dap-small/ablations/traj_only", "models/dap-v2", "models/dap-v2/ablations/sac_bc",
+              "models/dap-v2/ablations/traj_only"]
 
 
 @pytest.fixture(params=[(), ("speed",)], ids=["plain", "ego_state"])
