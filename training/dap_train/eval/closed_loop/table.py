@@ -109,7 +109,7 @@ def plan_change_table(runs: dict[str, list[dict]], keys: list) -> str | None:
             m, lo, hi = stats.interval(np.array([x for _, x in v], np.float64), [f for f, _ in v])
             cells.append(f"{m:.2f} [{lo:.2f}, {hi:.2f}]")
         out.append(_row(cells))
-    if len(out) == 2:
+    if len(without) == len(runs):
         return None
     note = f"\nNo plans recorded for: {', '.join(without)}.\n" if without else ""
     return "\n".join(out) + "\n" + note
