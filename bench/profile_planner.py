@@ -53,6 +53,8 @@ for rows, wi, logit_pos in ((lay.action(a.step - 1, 0) + lay.query_block(a.step)
     calls.append({"input_ids": t("ids"), "step_ids": t("steps"), "slot_ids": t("slots"), "type_ids": t("types"),
                   "attention_mask": np.broadcast_to(mask, (B, S, CAP)).copy(), "write_index": np.full(B, wi, np.int64),
                   "logit_index": (np.arange(B)[:, None] * S + np.array(list(logit_pos))[None]).reshape(-1)})
+    if "ego_state" in man["graphs"]["planner"]["inputs"]:  # a model that takes the ego's state
+        calls[-1]["ego_state"] = np.ones((B, len(man["ego_state"]["features"])), np.float32)
 cache = [ort.OrtValue.ortvalue_from_numpy(rng.standard_normal((B, h, CAP, hd)).astype(np.float32))
          for _ in range(2 * L)]
 

@@ -33,7 +33,12 @@
 //! centre found within anchor_max_offset_m is the anchor; one that lies at or beyond it (a
 //! straight plan drifting off a curving or merging lane) gives an anchor at anchor_max_offset_m
 //! toward it, where P there is at least anchor_min_likelihood, and the next refinement, starting
-//! nearer, finds it nearer. An anchored waypoint moves to its anchor, as far as the lateral
+//! nearer, finds it nearer. The anchor is not the ridge itself but the near edge of a band of
+//! anchor_tolerance_px pixels around it: the models' rasters draw the lane centre as whole
+//! pixels (2 m), which say where the centre is only to within half a pixel, and a waypoint
+//! already inside that band is its own anchor. Pulling onto the lit pixel's centre instead moved
+//! the plan by up to a metre whenever the grid shifted under the car, tick by tick (the weaving
+//! and the yaw-acceleration failures of the closed loop). An anchored waypoint moves to its anchor, as far as the lateral
 //! bound allows and not past it. The other waypoints yield: they keep their offsets in least
 //! squares with a small weight against the anchored ones, so they follow the anchored
 //! neighbours where the lateral bound ties them together (each by at most
@@ -156,6 +161,13 @@ pub struct PostTuneConfig {
     pub anchor_max_offset_m: f64,
     /// Minimum P at the anchor for a waypoint to get one, in [0, 1].
     pub anchor_min_likelihood: f64,
+    /// How near (in pixels of the map, in [0, 1]) an anchor brings a waypoint to the lane
+    /// centre it found: a waypoint within this distance of the ridge stays where it is, one
+    /// farther moves to this distance from it. A lane centre drawn as whole pixels (the models'
+    /// binary rasters) is only known to within half a pixel, so pulling every waypoint onto the
+    /// lit pixel's centre moves the plan by up to half a pixel whenever the grid shifts under
+    /// the car; 0 anchors on the ridge itself (a map whose profile gives the centre sub-pixel).
+    pub anchor_tolerance_px: f64,
     /// Largest change (m) of a waypoint's arc length s by the longitudinal smoothing (keeping s
     /// monotone takes precedence).
     pub max_long_shift_m: f64,
@@ -171,6 +183,7 @@ impl Default for PostTuneConfig {
         Self {
             enabled: true, max_lat_accel_mps2: 2.0, max_long_accel_mps2: 6.0,
             anchor_steps: 30, anchor_step_m: 0.25, anchor_max_offset_m: 1.5, anchor_min_likelihood: 0.3,
+            anchor_tolerance_px: 0.5,
             max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, max_yaw_accel_rad_s2: 2.0,
         }
     }
@@ -187,6 +200,7 @@ impl PostTuneConfig {
             ("anchor_step_m", self.anchor_step_m, 0.0, true, inf),
             ("anchor_max_offset_m", self.anchor_max_offset_m, 0.0, false, inf),
             ("anchor_min_likelihood", self.anchor_min_likelihood, 0.0, false, 1.0),
+            ("anchor_tolerance_px", self.anchor_tolerance_px, 0.0, false, 1.0),
             ("max_long_shift_m", self.max_long_shift_m, 0.0, false, inf),
             ("max_yaw_rate_rad_s", self.max_yaw_rate_rad_s, 0.0, true, inf),
             ("max_yaw_accel_rad_s2", self.max_yaw_accel_rad_s2, 0.0, true, inf),
@@ -391,7 +405,10 @@ fn lane_anchor(m: &LaneMap<'_>, p: P2, n: P2, cfg: &PostTuneConfig) -> Option<f6
     // A centre at or past the bound is taken at the bound, where P is high enough; the next
     // refinement, starting nearer, finds it nearer (see `settle`).
     if u.abs() < lim {
-        return Some(u);
+        // Within the ridge's uncertainty the waypoint is its own anchor; beyond it, the anchor
+        // is the near edge of that band.
+        let tol = cfg.anchor_tolerance_px * d;
+        return Some(u.signum() * (u.abs() - tol).max(0.0));
     }
     let at = lim.copysign(u);
     (f(at) >= cfg.anchor_min_likelihood && f(at) > 0.0).then_some(at)

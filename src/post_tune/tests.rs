@@ -16,8 +16,13 @@ fn map(data: &[f32]) -> LaneMap<'_> {
 fn pose(x: f64, y: f64, yaw: f64) -> Pose {
     Pose { x, y, yaw }
 }
+/// The maps above draw the lane centre as a Gaussian ridge, whose centre the anchor finds
+/// sub-pixel, so these tests anchor on the ridge itself (no tolerance band).
+fn exact() -> PostTuneConfig {
+    PostTuneConfig { anchor_tolerance_px: 0.0, ..PostTuneConfig::default() }
+}
 fn tuned(raw: &[Pose], lane: Option<&[f32]>) -> Vec<Pose> {
-    let out = post_tune(raw, lane.map(map).as_ref(), &PostTuneConfig::default(), DT);
+    let out = post_tune(raw, lane.map(map).as_ref(), &exact(), DT);
     assert_eq!(out.len(), raw.len());
     out
 }
@@ -122,7 +127,7 @@ fn non_finite_and_degenerate_inputs() {
 
 #[test]
 fn yaw_rate_is_limited() {
-    let cfg = PostTuneConfig { max_yaw_rate_rad_s: 0.4, ..PostTuneConfig::default() };
+    let cfg = PostTuneConfig { max_yaw_rate_rad_s: 0.4, ..exact() };
     let xy = [(5.0, 0.0), (9.0, 1.0), (11.0, 4.0), (11.5, 8.0), (10.0, 12.0), (7.0, 14.5), (3.0, 15.5), (-1., 15.)];
     let raw: Vec<Pose> = xy.iter().enumerate().map(|(i, &(x, y))| pose(x, y, wrap(0.45 * i as f64))).collect();
     let out = post_tune(&raw, None, &cfg, DT);
@@ -211,8 +216,51 @@ fn validate_names_bad_keys() {
     assert!(e.starts_with("post_tune.max_long_accel_mps2:"), "{e}");
     let e = err(PostTuneConfig { max_yaw_accel_rad_s2: 0.0, ..Default::default() });
     assert!(e.starts_with("post_tune.max_yaw_accel_rad_s2:") && e.contains("> 0"), "{e}");
+    let e = err(PostTuneConfig { anchor_tolerance_px: 1.5, ..Default::default() });
+    assert!(e.starts_with("post_tune.anchor_tolerance_px:") && e.contains("<= 1"), "{e}");
     let e = err(PostTuneConfig { max_yaw_rate_rad_s: 0.0, ..Default::default() });
     assert!(e.starts_with("post_tune.max_yaw_rate_rad_s:"), "{e}");
     let cfg = PostTuneConfig { max_lat_accel_mps2: f64::INFINITY, ..Default::default() };
     assert!(cfg.validate().is_err() && post_tune(&zigzag(), None, &cfg, DT) == zigzag());
+}
+
+/// A lane centre drawn as the models' rasters draw it: 2 m pixels, 255 where the pixel centre
+/// lies within half a pixel of the line y = c (ego-frame metres), else 0; 64 × 32 pixels with
+/// the ego at row 56, column 16 (x ∈ [−14, 112] m, y ∈ [−31, 32] m).
+fn binary_lane(c: f64) -> Vec<f32> {
+    (0..64 * 32).map(|k| ((((16 - (k % 32) as i64) as f64) * 2.0 - c).abs() <= 1.0) as u8 as f32).collect()
+}
+fn coarse(data: &[f32]) -> LaneMap<'_> {
+    LaneMap { data, height: 64, width: 32, meters_per_pixel: 2.0, ego_row: 56, ego_col: 16 }
+}
+
+#[test]
+fn a_whole_pixel_lane_moves_a_plan_only_past_half_a_pixel() {
+    let cfg = PostTuneConfig::default();
+    assert_eq!(cfg.anchor_tolerance_px, 0.5);
+    let lateral = |c: f64, y: f64| {
+        let raw: Vec<Pose> = (1..=8).map(|i| pose(5.0 * i as f64, y, 0.0)).collect();
+        post_tune(&raw, Some(&coarse(&binary_lane(c))), &cfg, DT)
+    };
+    // The line at 0.0, 0.4 and 0.8 m lights the same pixel column (y = 0): the plan at y = 0
+    // is inside that pixel, where the line may be, and stays; with no band, the anchor would
+    // be the pixel's centre whatever the line's true place.
+    for c in [0.0, 0.4, 0.8] {
+        let out = lateral(c, 0.0);
+        assert!(out.iter().all(|p| p.y.abs() < 0.05), "line at {c} m: {out:?}");
+    }
+    let out = lateral(0.0, 0.6);
+    assert!(out.iter().all(|p| (p.y - 0.6).abs() < 0.05), "0.6 m off the lit pixel's centre stays: {out:?}");
+    // 3 m off, the plan moves into the lit pixel (within 1 m of its centre), and not past it.
+    let out = lateral(0.0, 3.0);
+    assert!(out.iter().all(|p| p.y > 0.0 && p.y < 1.2), "{out:?}");
+    // The band at 0 is the old rule: the far waypoints go onto the pixel's centre.
+    let old = PostTuneConfig { anchor_tolerance_px: 0.0, ..cfg.clone() };
+    let raw: Vec<Pose> = (1..=8).map(|i| pose(5.0 * i as f64, 0.6, 0.0)).collect();
+    let out = post_tune(&raw, Some(&coarse(&binary_lane(0.0))), &old, DT);
+    assert!(out[7].y.abs() < 0.1, "{out:?}");
+    // And the result is a fixed point.
+    let once = lateral(0.0, 3.0);
+    let twice = post_tune(&once, Some(&coarse(&binary_lane(0.0))), &cfg, DT);
+    assert!(max_shift(&once, &twice) < 1e-12, "{once:?} → {twice:?}");
 }

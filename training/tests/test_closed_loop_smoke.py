@@ -84,6 +84,28 @@ def test_sampled_candidates_run_in_closed_loop(server):
     assert rec["plans"] == 2 and math.isfinite(rec["pdms"])
 
 
+def test_the_action_rule_a_row_asks_for_reaches_the_server(server):
+    """The fixture model's own rule is argmax: asking for it changes nothing, asking for the
+    expected-value rule changes the plans of the same episode."""
+    def plans(**kw):
+        p = DapServer(server, label="rule", **kw)
+        seen = []
+        orig = p.plan
+        p.plan = lambda obs: seen.append(orig(obs)) or seen[-1]
+        try:
+            run_episode(p, "highway", 30_000_002, RasterSpec(), max_seconds=1.5)
+        finally:
+            p.close()
+        return np.stack([q.xyyaw for q in seen])
+
+    own, argmax, expected = plans(), plans(action_decode="argmax"), plans(action_decode="expected")
+    assert own.shape == argmax.shape == expected.shape and len(own) >= 3
+    assert np.array_equal(own, argmax)
+    assert np.abs(own - expected).max() > 1e-3
+    with pytest.raises(ValueError, match="action_decode 'mode': expected argmax or expected"):
+        DapServer(server, label="rule", action_decode="mode")
+
+
 def test_stream_plans_are_in_the_ego_frame(server):
     """On the highway the fixture model plans forward at about the current speed."""
     p = DapServer(server, label="dap-fixture")

@@ -171,6 +171,8 @@ def _run_all(args, connect: dict | None = None) -> dict:
     if args.num_samples > 1 or args.temperature > 0:
         sampling = {"num_samples": args.num_samples, "temperature": args.temperature, "top_k": args.top_k,
                     "top_p": args.top_p}
+    if getattr(args, "action_decode", None):
+        sampling["action_decode"] = args.action_decode
     jobs = episode_jobs(fams, args.episodes, args.seed_base)
     wargs = {"planner": args.planner, "server": args.server, "label": label, "model": args.model or "",
              "skip_post_tuning": args.skip_post_tuning, "raster": raster, "history_steps": history,
@@ -251,6 +253,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-post-tuning", action="store_true", help="send skip_post_tuning=true (ablation row)")
     p.add_argument("--num-samples", type=int, default=0, help="sampled candidates per plan (0/1: greedy, one plan)")
     p.add_argument("--temperature", type=float, default=0.0, help="sampling temperature (0: greedy)")
+    p.add_argument("--action-decode", choices=["argmax", "expected"],
+                   help="the greedy action rule each request asks for (default: the model's own, its manifest's)")
     p.add_argument("--top-k", type=int, default=0)
     p.add_argument("--top-p", type=float, default=0.0)
     p.add_argument("--episodes", type=int, default=8, help="episodes per family")

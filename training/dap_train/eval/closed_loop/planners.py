@@ -307,7 +307,7 @@ class DapServer(Planner):
     def __init__(self, server: str, label: str = "dap", model: str = "", skip_post_tuning: bool = False,
                  return_bev_forecast: bool = False, decode_bev_forecast: bool = False, timeout_s: float = 30.0,
                  num_samples: int = 0, temperature: float = 0.0, top_k: int = 0, top_p: float = 0.0,
-                 connect: dict | None = None):
+                 action_decode: str | None = None, connect: dict | None = None):
         client = dap_client()
         self.pb, self.obs = client.pb, client.observations
         self.label = label
@@ -317,6 +317,11 @@ class DapServer(Planner):
         self.decode_bev_forecast = decode_bev_forecast
         self.timeout_s = timeout_s
         self.sampling = dict(num_samples=num_samples, temperature=temperature, top_k=top_k, top_p=top_p)
+        # The greedy action rule asked for ("argmax", "expected"; None: the model's own).
+        rules = {None: None, "argmax": self.pb.ACTION_DECODE_ARGMAX, "expected": self.pb.ACTION_DECODE_EXPECTED}
+        if action_decode not in rules:
+            raise ValueError(f"action_decode {action_decode!r}: expected argmax or expected")
+        self.action_decode = rules[action_decode]
         self.client = client.Planner(server, timeout=timeout_s, **(connect or {}))
         self.client.wait_ready(timeout=timeout_s)
         self._session = None
@@ -348,9 +353,10 @@ class DapServer(Planner):
             bevs = [self._raster(obs.bev_history[-1])]
         self._tick += 1
         sampling = None
-        if self.sampling["num_samples"] > 1 or self.sampling["temperature"] > 0:
+        if self.sampling["num_samples"] > 1 or self.sampling["temperature"] > 0 or self.action_decode is not None:
             # A seed per episode and tick: reproducible, and not the same draw at every tick.
-            sampling = pb.SamplingOptions(seed=self._seed * 1000 + self._tick, **self.sampling)
+            sampling = pb.SamplingOptions(seed=self._seed * 1000 + self._tick, **self.sampling,
+                                          action_decode=self.action_decode or pb.ACTION_DECODE_MODEL_DEFAULT)
         resp = self._session.tick(scene_id=self.episode_id, command=int(obs.command), ego_history=egos,
                                   bev_history=bevs, skip_post_tuning=self.skip_post_tuning, model=self.model,
                                   sampling=sampling, return_bev_forecast=self.return_bev_forecast,

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dap_train.config import RasterSpec
+from dap_train.data.scenarios import PROFILES
 
 # Channel colours (RGB), blended in channel order over black.
 COLOURS = {"drivable": (70, 70, 70), "lane_centerline": (210, 210, 210), "lane_divider": (230, 200, 40),
@@ -104,7 +105,7 @@ def draw_strip(frames: list[dict], spec: RasterSpec, title: str, png: Path, box=
 
 def render_episode(server: str, family: str, seed: int, out: Path, ticks: int, skip_post_tuning: bool = False,
                    max_seconds: float | None = None, last: bool = False, png: Path | None = None,
-                   expected: dict | None = None) -> Path:
+                   expected: dict | None = None, profile: str = "v1") -> Path:
     """Runs the episode (to `max_seconds`, or for `ticks` ticks) and draws its first (or, with
     `last`, its last) `ticks` ticks; returns the folder of episode.json (the strip is there, or
     at `png`)."""
@@ -117,7 +118,7 @@ def render_episode(server: str, family: str, seed: int, out: Path, ticks: int, s
     try:
         rec = run_episode(p, family, seed, spec, int(info["history_steps"]),
                           max_seconds=max_seconds if max_seconds is not None else ticks * 0.5,
-                          record_frames=True, reference_progress_m=None)
+                          record_frames=True, reference_progress_m=None, profile=profile)
     finally:
         p.close()
     frames = rec["_frames"][-ticks:] if last else rec["_frames"][:ticks]
@@ -162,6 +163,8 @@ def main(argv=None) -> None:
     p.add_argument("--pick", default="collision", help="collision (the first at-fault one), or an end reason")
     p.add_argument("--ticks", type=int, default=8, help="2 Hz ticks to draw")
     p.add_argument("--skip-post-tuning", action="store_true")
+    p.add_argument("--profile", choices=PROFILES, default="v1",
+                   help="the scenarios' traffic profile, as the run that made --records used (v2 for the dap-v2 card)")
     p.add_argument("--out", default="../out/closed-loop/frames")
     p.add_argument("--png", type=Path, help="write the strip here")
     a = p.parse_args(argv)
@@ -175,7 +178,8 @@ def main(argv=None) -> None:
 
         proc, server = start_server(a.model_dir, a.server_bin)
     try:
-        d = render_episode(server, family, seed, Path(a.out), a.ticks, a.skip_post_tuning, max_s, last, a.png, expected)
+        d = render_episode(server, family, seed, Path(a.out), a.ticks, a.skip_post_tuning, max_s, last, a.png, expected,
+                           a.profile)
     finally:
         if proc is not None:
             proc.kill()
