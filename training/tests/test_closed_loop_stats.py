@@ -81,6 +81,22 @@ def test_tables_mark_only_the_resolved_differences():
     assert len(table.common_episodes(runs)) == len(keys) - 1
 
 
+def test_the_table_command_writes_contrasts_and_refuses_unknown_rows(tmp_path, capsys):
+    runs = toy_runs()
+    for label, recs in runs.items():
+        (tmp_path / f"{label}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    files = [str(tmp_path / f"{label}.jsonl") for label in runs]
+    table.main(files + ["--contrast", "a:a-minus", "--out", str(tmp_path / "t.md")])
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("| a vs a-minus (a − a-minus) |"))
+    assert "**+0.100 [+0.100, +0.100]**" in row and row.endswith("| PDMS, EP |")
+    assert (tmp_path / "t.md").read_text() + "\n" == out
+    for bad in (["--contrast", "a:nope"], ["--contrast", "a"]):
+        with pytest.raises(SystemExit):
+            table.main(files + bad)
+        assert "--contrast" in capsys.readouterr().err
+
+
 def test_plan_change_table_skips_rows_without_plans():
     runs = toy_runs()
     keys = table.common_episodes(runs)

@@ -178,11 +178,20 @@ def contrast_table(runs: dict[str, list[dict]], keys: list, contrasts: list[tupl
     return "\n".join(out) + "\n"
 
 
-def table(runs: dict[str, list[dict]], baselines: list[str] | None = None) -> str:
+def table(runs: dict[str, list[dict]], baselines: list[str] | None = None,
+          contrasts: list[tuple[str, str, str]] | None = None) -> str:
     keys = common_episodes(runs)
     parts = [scores_table(runs, keys), scores_table(runs, keys, RATES), family_table(runs, keys)]
+    pc = plan_change_table(runs, keys)
+    if pc is not None:
+        parts.append(pc)
     if baselines:
         parts.append(difference_table(runs, keys, baselines))
+    if contrasts:
+        missing = [x for _, a, b in contrasts for x in (a, b) if x not in runs]
+        if missing:
+            raise ValueError(f"--contrast names rows the results lack: {', '.join(missing)} (rows: {', '.join(runs)})")
+        parts.append(contrast_table(runs, keys, contrasts))
     n = {f: sum(1 for k in keys if k[0] == f) for f in FAMILIES if any(k[0] == f for k in keys)}
     note = (f"{len(keys)} episodes common to every row ({', '.join(f'{v} {f}' for f, v in n.items())}); "
             f"95% intervals from a {stats.N_BOOT:,}-resample bootstrap over episodes, stratified by family.\n")
@@ -194,13 +203,24 @@ def main(argv=None) -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results", nargs="+", help="episodes.jsonl files or the folders holding them")
     p.add_argument("--baseline", action="append", default=[], help="a label to difference every row against (paired)")
+    p.add_argument("--contrast", action="append", default=[], metavar="A:B",
+                   help="a paired contrast A − B on every score, with its resolved scores (repeatable)")
     p.add_argument("--out", help="also write the table to this file")
     a = p.parse_args(argv)
+    contrasts = []
+    for c in a.contrast:
+        if c.count(":") != 1 or not all(c.split(":")):
+            p.error(f"--contrast {c!r}: expected A:B, two row labels")
+        x, y = c.split(":")
+        contrasts.append((f"{x} vs {y}", x, y))
     runs: dict[str, list[dict]] = {}
     for path in a.results:
         recs = load(Path(path))
         runs[label_of(recs, Path(path))] = recs
-    md = table(runs, a.baseline)
+    try:
+        md = table(runs, a.baseline, contrasts)
+    except ValueError as e:
+        p.error(str(e))
     print(md)
     if a.out:
         Path(a.out).write_text(md)
