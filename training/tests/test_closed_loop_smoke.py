@@ -47,7 +47,7 @@ def test_closed_loop_runner_on_the_fixture_model(server, server_bin, tmp_path):
     assert summary["model_info"]["name"] == "dap-fixture" and summary["model_dir"].endswith("dap-fixture")
     md = table.table({"dap-fixture": recs})
     rows = [line for line in md.splitlines() if line.startswith("| dap-fixture |")]
-    assert len(rows) == 3, md  # the scores, the rates, PDMS per family
+    assert len(rows) == 4, md  # the scores, the rates, PDMS per family, plan consistency
     assert rows[0].startswith("| dap-fixture | 4 |") and rows[0].count(" [") == 6  # six scores, each with its interval
     assert rows[2].count(" [") == 4  # one PDMS per family
 
