@@ -171,7 +171,7 @@ def _run_all(args, connect: dict | None = None) -> dict:
     if args.num_samples > 1 or args.temperature > 0:
         sampling = {"num_samples": args.num_samples, "temperature": args.temperature, "top_k": args.top_k,
                     "top_p": args.top_p}
-    if getattr(args, "action_decode", None):
+    if args.action_decode:
         sampling["action_decode"] = args.action_decode
     jobs = episode_jobs(fams, args.episodes, args.seed_base)
     wargs = {"planner": args.planner, "server": args.server, "label": label, "model": args.model or "",

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dap_train.data.scenarios import ALL_FAMILIES as FAMILIES
+from dap_train.eval.closed_loop import metrics as M
 from dap_train.eval.closed_loop import stats
 
 SCORES = [("PDMS", "pdms"), ("NC", "nc"), ("DAC", "dac"), ("TTC", "ttc"), ("EP", "ep"), ("C", "c")]
@@ -84,8 +85,11 @@ def scores_table(runs: dict[str, list[dict]], keys: list, columns=SCORES) -> str
     return "\n".join(out) + "\n"
 
 
-PLAN_CHANGE = [("plan change @1 s (m)", "1s"), ("lateral @1 s", "1s_lateral"), ("@2 s", "2s"),
-               ("lateral @2 s", "2s_lateral")]
+# (header, key of the records' plan_change_m) for each horizon of metrics.plan_change: the
+# distance, then its part across the earlier plan's direction.
+PLAN_CHANGE = [col for i, h in enumerate(M.PLAN_CHANGE_HORIZONS_S)
+               for col in ((f"plan change @{h:g} s (m)" if i == 0 else f"@{h:g} s", f"{h:g}s"),
+                           (f"lateral @{h:g} s", f"{h:g}s_lateral"))]
 
 
 def plan_change_table(runs: dict[str, list[dict]], keys: list) -> str | None:
