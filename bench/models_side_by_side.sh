@@ -2,8 +2,10 @@
 # Batch-1 Plan latency of two model directories, side by side in one run: one dap-server per
 # model (both up for the whole run), then ROUNDS interleaved rounds of `dap-cli bench --requests
 # 100 --concurrency 1` on the same scene list, A then B. Prints each round's client p50, the
-# medians over rounds, their ratio B / A, and the CPU's flags; the JSON goes to OUT_DIR.
+# medians over rounds, their ratio B / A, and the CPU's flags; the JSON goes to OUT_DIR. A model
+# given as DIR:PRECISION is served at that precision (fp32 or int8, the server's `precision`).
 #   bench/models_side_by_side.sh [MODEL_A] [MODEL_B] [OUT_DIR]
+#   bench/models_side_by_side.sh models/dap-small models/dap-v2:int8
 #   (defaults models/dap-small models/dap-v2 bench/out-models; ROUNDS=5, SCENES=tests/fixtures/dap-v2/parity.json)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,8 +23,11 @@ pids=()
 trap 'kill "${pids[@]}" 2>/dev/null || true' EXIT
 i=0
 for m in "$a" "$b"; do
-  target/release/dap-server --addr "127.0.0.1:$((port + 2 * i))" --metrics-addr "127.0.0.1:$((port + 2 * i + 1))" \
-    --model-dir "$m" > "$out/server-$i.log" 2>&1 &
+  dir=${m%%:*}
+  prec=fp32
+  [ "$dir" = "$m" ] || prec=${m#*:}
+  DAP_PRECISION=$prec target/release/dap-server --addr "127.0.0.1:$((port + 2 * i))" --metrics-addr "127.0.0.1:$((port + 2 * i + 1))" \
+    --model-dir "$dir" > "$out/server-$i.log" 2>&1 &
   pids+=($!)
   ok=0
   for _ in $(seq 150); do "$cli" health --server "http://127.0.0.1:$((port + 2 * i))" >/dev/null 2>&1 && { ok=1; break; }; sleep 0.2; done

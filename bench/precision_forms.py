@@ -53,9 +53,12 @@ def feeds(cfg, cap: int, batch: int, rng) -> dict:
     mask[:, :, :w] = True
     for r in range(s):
         mask[:, r, w:w + r + 1] = True
-    return {"input_ids": rng.integers(4, 260, (batch, s)), "step_ids": np.full((batch, s), 7),
-            "slot_ids": np.tile(np.arange(s) % cfg.bev_tokens, (batch, 1)), "type_ids": np.ones((batch, s), np.int64),
-            "attention_mask": mask, "write_index": np.full(batch, w), "logit_index": np.arange(0, batch * s, 2)}
+    f = {"input_ids": rng.integers(4, 260, (batch, s)), "step_ids": np.full((batch, s), 7),
+         "slot_ids": np.tile(np.arange(s) % cfg.bev_tokens, (batch, 1)), "type_ids": np.ones((batch, s), np.int64),
+         "attention_mask": mask, "write_index": np.full(batch, w), "logit_index": np.arange(0, batch * s, 2)}
+    if cfg.ego_features:  # a model that takes the ego's state: one value per feature and row
+        f["ego_state"] = np.ones((batch, len(cfg.ego_features)), np.float32)
+    return f
 
 
 def options(threads: int, **kw) -> ort.SessionOptions:
@@ -149,7 +152,7 @@ def generate(paths: dict, manifest: dict, model_dir: Path, scenes_path: Path, th
                "planner_calls_ms": {"p50": q(planner[k], 50), "p90": q(planner[k], 90)},
                "calls_per_plan": n_calls[k], "plans": len(gen[k])} for k in paths}
     ratio = lambda key, p: round(res["int8"][key][p] / res["fp32"][key][p], 3)
-    return {"scenes": str(scenes_path.relative_to(ROOT) if scenes_path.resolve().is_relative_to(ROOT) else scenes_path),
+    return {"scenes": str(scenes_path.resolve().relative_to(ROOT) if scenes_path.resolve().is_relative_to(ROOT) else scenes_path),
             "n_scenes": len(scenes), "batch": 1, "action_rule": rule, "same_plans": f"{same}/{len(scenes)}", **res,
             "int8_over_fp32": {"generate_p50": ratio("generate_ms", "p50"), "generate_p90": ratio("generate_ms", "p90"),
                                "planner_calls_p50": ratio("planner_calls_ms", "p50"),
@@ -203,8 +206,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", type=Path, default=ROOT / "models/dap-small")
     ap.add_argument("--scenes", type=Path, default=None,
-                    help="parity.json (default: tests/fixtures/dap-small/parity.json for dap-small, else "
-                         "tests/fixtures/parity.json)")
+                    help="parity.json (default: tests/fixtures/NAME/parity.json for a model directory NAME "
+                         "that has one, such as dap-small and dap-v2, else tests/fixtures/parity.json)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=15, help="calls per graph and batch")
     ap.add_argument("--gen-reps", type=int, default=3, help="rounds over the scenes for the generate time")
@@ -221,8 +224,8 @@ def main() -> None:
     paths = {"fp32": a.model_dir / g["planner"]["file"], "int8": a.model_dir / g["planner_int8"]["file"]}
     cfg = config_from_manifest(manifest)
     cap = manifest["kv_capacity"]
-    scenes = a.scenes or ROOT / ("tests/fixtures/dap-small/parity.json" if a.model_dir.resolve().name == "dap-small"
-                                 else "tests/fixtures/parity.json")
+    own = ROOT / "tests/fixtures" / a.model_dir.resolve().name / "parity.json"
+    scenes = a.scenes or (own if own.is_file() else ROOT / "tests/fixtures/parity.json")
     batches = [int(b) for b in a.batches.split(",")]
     q = manifest.get("quantization", {})
     out = {"model_dir": str(a.model_dir), "threads": a.threads, "onnxruntime": ort.__version__,
