@@ -216,6 +216,23 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     for bad in (["--bc-tail-steps", "-1"], ["--bc-tail-steps", "2", "--bc-tail-lr", "0"]):
         with pytest.raises(SystemExit, match="expected a step count >= 0 and a learning rate > 0"):
             main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", *bad])
+    for bad in ("0", "-1e-3", "nan"):
+        with pytest.raises(SystemExit, match="--bc-lr .*expected a finite learning rate > 0"):
+            main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", f"--bc-lr={bad}"])
+    with pytest.raises(SystemExit, match="--bc-lr: .*--stage1-from"):
+        main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--variants", "bc",
+              "--stage1-from", str(first), "--bc-lr", "0.0004"])
+    assert not (tmp_path / "x").exists()
+    # A round from earlier weights at a lower peak learning rate: it trains under it, and the record
+    # and the card's command say so.
+    low = tmp_path / "low"
+    main(["--data", str(data), "--out", str(low), "--preset", "tiny", "--variants", "bc", "--init-from", str(first),
+          "--bc-lr", "0.0004"])
+    assert json.loads((low / "training.json").read_text())["bc_lr"] == 0.0004
+    model_card.main([str(low)])
+    text = (low / "MODEL_CARD.md").read_text()
+    assert "--bc-lr 0.0004" in text and "peak lr 0.0004" in text
+    assert "--bc-lr" not in (first / "MODEL_CARD.md").read_text()
     # Stage II on a prefix of the train split Stage I saw (--max-train): recorded, and named by the card.
     n = first_card["train_scenes"]
     part = tmp_path / "part"

@@ -268,6 +268,8 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
               if card['preset'] in PRESETS and card["eval_scenes"] != PRESETS[card["preset"]].eval_scenes else "")
            # A record without the key predates the option: that run trained in float32.
            + f" --ss-warmup {card.get('ss_warmup', 0.0)} --ss-full {card.get('ss_full', 1.0)}"
+           + (f" --bc-lr {card['bc_lr']}" if card['preset'] in PRESETS and "bc_lr" in card
+              and card["bc_lr"] != PRESETS[card["preset"]].bc_lr else "")
            + (f" --bc-tail-steps {card['bc_tail_steps']} --bc-tail-lr {card['bc_tail_lr']}"
               if card.get("bc_tail_steps") else "")
            + (" --bf16" if card.get("bf16") else " --no-bf16")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -212,6 +213,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         check_schedule(preset.ss_warmup, preset.ss_full)
     except ValueError as e:
         raise SystemExit(f"--ss-warmup/--ss-full: {e}") from None
+    if not (math.isfinite(preset.bc_lr) and preset.bc_lr > 0):
+        raise SystemExit(f"--bc-lr {preset.bc_lr}: expected a finite learning rate > 0")
     if preset.bc_tail_steps < 0 or not preset.bc_tail_lr > 0:
         raise SystemExit(f"--bc-tail-steps {preset.bc_tail_steps} / --bc-tail-lr {preset.bc_tail_lr}: expected "
                          f"a step count >= 0 and a learning rate > 0")
@@ -475,6 +478,9 @@ def main(argv: list[str] | None = None) -> None:
     for k in ("ss_warmup", "ss_full"):
         ap.add_argument("--" + k.replace("_", "-"), type=float, default=None,
                         help="override the preset's scheduled-sampling schedule (fractions of the Stage-I steps)")
+    ap.add_argument("--bc-lr", type=float, default=None,
+                    help="the peak learning rate of Stage I's cosine schedule (default: the preset's), e.g. lower "
+                         "for a DAgger round that continues from --init-from")
     ap.add_argument("--bc-tail-lr", type=float, default=None,
                     help="the constant learning rate of the --bc-tail-steps phase (at p = 1)")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
@@ -510,12 +516,15 @@ def main(argv: list[str] | None = None) -> None:
         rescore(a.data, a.out, ship=a.ship, eval_scenes=a.eval_scenes)
         return
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
-                                       "eval_scenes", "ss_warmup", "ss_full", "bc_tail_lr", "ss_passes", "curve_every")
+                                       "eval_scenes", "ss_warmup", "ss_full", "bc_lr", "bc_tail_lr", "ss_passes",
+                                       "curve_every")
             if getattr(a, k) is not None}
     if a.bf16 is not None:
         over["bf16"] = a.bf16
     variants = tuple(v for v in a.variants.split(",") if v)
     sac = sac_config(a.sac)
+    if a.bc_lr is not None and a.stage1_from is not None:
+        raise SystemExit("--bc-lr: the Stage I of --stage1-from is reused as it was trained; this run trains none")
     if a.init_variant and a.init_from is None:
         raise SystemExit("--init-variant needs --init-from")
     cache = (run_cache(a.data, a.out, a.preset, a.seed, variants, over, sac, tuple(a.extra_data), a.init_from,
