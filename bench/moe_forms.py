@@ -22,18 +22,7 @@ sys.path.insert(0, str(ROOT / "training"))
 from dap_train.export.planner_graph import build_planner_graph  # noqa: E402
 from dap_train.train.run_files import load_model  # noqa: E402
 
-
-def feeds(cfg, cap: int, batch: int, rng) -> dict:
-    """A call (b)-like step at position 7·(M+1): every row attends to its past and causally."""
-    s = cfg.bev_tokens + 1
-    w = 7 * s
-    mask = np.zeros((batch, s, cap), bool)
-    mask[:, :, :w] = True
-    for r in range(s):
-        mask[:, r, w:w + r + 1] = True
-    return {"input_ids": rng.integers(4, 4 + cfg.codebook_size, (batch, s)), "step_ids": np.full((batch, s), 7),
-            "slot_ids": np.tile(np.arange(s) % cfg.bev_tokens, (batch, 1)), "type_ids": np.ones((batch, s), np.int64),
-            "attention_mask": mask, "write_index": np.full(batch, w), "logit_index": np.arange(0, batch * s, 2)}
+from bench_util import step_feeds  # noqa: E402
 
 
 def main() -> None:
@@ -53,9 +42,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     out = {"model_dir": str(a.model_dir), "threads": a.threads, "onnxruntime": ort.__version__, "batches": {}}
     for batch in (int(b) for b in a.batches.split(",")):
-        f = feeds(cfg, cap, batch, rng)
-        if cfg.ego_features:  # a model that takes the ego's state: one value per feature and row
-            f["ego_state"] = np.ones((batch, len(cfg.ego_features)), np.float32)
+        f = step_feeds(cfg, cap, batch, rng)
         shape = (batch, cfg.n_heads, cap, cfg.head_dim)
         cache = {f"{kv}_{i}": rng.standard_normal(shape).astype(np.float32)
                  for i in range(cfg.n_layers) for kv in ("key", "value")}

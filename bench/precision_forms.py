@@ -39,26 +39,10 @@ from dap_train.model.action_tokens import ActionTokenizer  # noqa: E402
 from dap_train.model.decode import OrtBackend, decode  # noqa: E402
 from dap_train.model.layout import Layout  # noqa: E402
 
-from bench_util import Timed, cpu_flags  # noqa: E402
+from bench_util import Timed, cpu_flags, step_feeds  # noqa: E402
 
 KERNELS = ("MatMul", "Gemm", "FusedMatMul", "MatMulIntegerToFloat", "QLinearMatMul", "MatMulInteger",
            "DynamicQuantizeMatMul", "DynamicQuantizeLinear", "QuantizeLinear", "DequantizeLinear")
-
-
-def feeds(cfg, cap: int, batch: int, rng) -> dict:
-    """A call (b)-like step at position 7·(M+1): every row attends to its past and causally."""
-    s = cfg.bev_tokens + 1
-    w = 7 * s
-    mask = np.zeros((batch, s, cap), bool)
-    mask[:, :, :w] = True
-    for r in range(s):
-        mask[:, r, w:w + r + 1] = True
-    f = {"input_ids": rng.integers(4, 260, (batch, s)), "step_ids": np.full((batch, s), 7),
-         "slot_ids": np.tile(np.arange(s) % cfg.bev_tokens, (batch, 1)), "type_ids": np.ones((batch, s), np.int64),
-         "attention_mask": mask, "write_index": np.full(batch, w), "logit_index": np.arange(0, batch * s, 2)}
-    if cfg.ego_features:  # a model that takes the ego's state: one value per feature and row
-        f["ego_state"] = np.ones((batch, len(cfg.ego_features)), np.float32)
-    return f
 
 
 def options(threads: int, **kw) -> ort.SessionOptions:
@@ -90,7 +74,7 @@ def calls(paths: dict, cfg, cap: int, batches: list[int], threads: int, reps: in
     rng = np.random.default_rng(0)
     out = {}
     for batch in batches:
-        f = feeds(cfg, cap, batch, rng)
+        f = step_feeds(cfg, cap, batch, rng)
         shape = (batch, cfg.n_heads, cap, cfg.head_dim)
         cache = {f"{kv}_{i}": rng.standard_normal(shape).astype(np.float32)
                  for i in range(cfg.n_layers) for kv in ("key", "value")}
@@ -164,7 +148,7 @@ def kernels(paths: dict, cfg, cap: int, batch: int, threads: int, n_calls: int) 
     `n_calls` profiled calls at `batch`."""
     out = {}
     rng = np.random.default_rng(1)
-    f = feeds(cfg, cap, batch, rng)
+    f = step_feeds(cfg, cap, batch, rng)
     shape = (batch, cfg.n_heads, cap, cfg.head_dim)
     cache = {f"{kv}_{i}": rng.standard_normal(shape).astype(np.float32)
              for i in range(cfg.n_layers) for kv in ("key", "value")}
