@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::error::ModelError;
-use crate::post_tune::{lane_likelihood, post_tune, LaneMap, Pose, PostTuneConfig};
+use crate::post_tune::{lane_likelihood, post_tune_among, tracks, LaneMap, Pose, PostTuneConfig, Traffic};
 use crate::spec::Vocab;
 use crate::tokens::{ActionTokenizer, KinematicPoint};
 pub use candidates::CandidateConfig;
@@ -484,7 +484,16 @@ fn post_tuned(model: &Model, inp: &PlanInput, raw: &[KinematicPoint], pt: &PostT
     let lane = lane_likelihood(current, r);
     let map = LaneMap::on_raster(&lane, r);
     let raw_poses: Vec<Pose> = raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect();
-    let tuned = post_tune(&raw_poses, Some(&map), pt, model.manifest.dt_s);
+    let dt = model.manifest.dt_s;
+    let mut traffic = Traffic { tracks: Vec::new(), ego_length_m: r.ego_length_m, ego_speed: inp.speed };
+    if pt.lead_guard {
+        // The history frames, each with the ego's pose then, give the vehicles' velocities.
+        let history: Vec<(&[u8], [f64; 3])> = (0..h)
+            .filter_map(|k| Some((inp.bev.get(k * r.bytes()..(k + 1) * r.bytes())?, *inp.poses.get(k)?)))
+            .collect();
+        traffic.tracks = tracks(&history, r, dt, inp.speed, pt);
+    }
+    let tuned = post_tune_among(&raw_poses, Some(&map), &traffic, pt, dt);
     let xyz: Vec<[f64; 3]> = tuned.iter().map(|p| [p.x, p.y, p.yaw]).collect();
     let kin = model.tokenizer.kinematics(&xyz);
     tuned

@@ -63,8 +63,10 @@ use std::f64::consts::{PI, TAU};
 
 use crate::spec::RasterSpec;
 
+mod lead;
 mod qp;
 mod reference;
+pub use lead::{tracks, vehicle_blobs, Track, VEHICLE_CHANNEL};
 use qp::{box_rows, diff_rows, project};
 use reference::Reference;
 
@@ -175,6 +177,22 @@ pub struct PostTuneConfig {
     pub max_yaw_rate_rad_s: f64,
     /// Bound (rad/s², > 0) on the yaw acceleration: |D₂yaw| <= max_yaw_accel_rad_s2 * dt².
     pub max_yaw_accel_rad_s2: f64,
+    /// The lead guard (`lead.rs`): cap each waypoint's arc length behind the vehicles of the
+    /// rasters that are in the plan's way, at the gap below. Not part of the paper's §3.3.
+    pub lead_guard: bool,
+    /// Time gap (s, >= 0) the guard keeps to a vehicle ahead, times that vehicle's speed along
+    /// the path, on top of the standstill gap.
+    pub lead_headway_s: f64,
+    /// Gap (m, >= 0) between bumpers the guard keeps to a stopped vehicle ahead.
+    pub lead_standstill_m: f64,
+    /// How far (m, > 0) sideways from the plan a vehicle's centre may be and still be in its way.
+    pub lead_corridor_m: f64,
+    /// How far (m, >= 0) a vehicle's blob one history step earlier may lie from where it would
+    /// have been had it moved as the ego did, to be matched to it for its velocity.
+    pub lead_match_m: f64,
+    /// Hardest braking (m/s², > 0) the guard asks for: where a gap cannot be kept braking this
+    /// hard from the current speed, it brakes this hard and no harder.
+    pub lead_max_decel_mps2: f64,
 }
 
 impl Default for PostTuneConfig {
@@ -185,6 +203,8 @@ impl Default for PostTuneConfig {
             anchor_steps: 30, anchor_step_m: 0.25, anchor_max_offset_m: 1.5, anchor_min_likelihood: 0.3,
             anchor_tolerance_px: 0.5,
             max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, max_yaw_accel_rad_s2: 2.0,
+            lead_guard: false, lead_headway_s: 0.6, lead_standstill_m: 1.5, lead_corridor_m: 2.0, lead_match_m: 4.0,
+            lead_max_decel_mps2: 4.0,
         }
     }
 }
@@ -204,6 +224,11 @@ impl PostTuneConfig {
             ("max_long_shift_m", self.max_long_shift_m, 0.0, false, inf),
             ("max_yaw_rate_rad_s", self.max_yaw_rate_rad_s, 0.0, true, inf),
             ("max_yaw_accel_rad_s2", self.max_yaw_accel_rad_s2, 0.0, true, inf),
+            ("lead_headway_s", self.lead_headway_s, 0.0, false, inf),
+            ("lead_standstill_m", self.lead_standstill_m, 0.0, false, inf),
+            ("lead_corridor_m", self.lead_corridor_m, 0.0, true, inf),
+            ("lead_match_m", self.lead_match_m, 0.0, false, inf),
+            ("lead_max_decel_mps2", self.lead_max_decel_mps2, 0.0, true, inf),
         ];
         for (key, v, lo, strict, hi) in checks {
             if !(v.is_finite() && (v > lo || (!strict && v == lo)) && v <= hi) {
@@ -230,10 +255,30 @@ const MIN_HEADING_SPAN_M: f64 = 0.2;
 /// non-finite component replaced by that component of the previous returned pose (the start
 /// pose (0, 0, 0) for the first), i.e. the trajectory holds its last finite value.
 pub fn post_tune(raw: &[Pose], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64) -> Vec<Pose> {
+    post_tune_among(raw, lane, &Traffic::default(), cfg, dt)
+}
+
+/// The other road users the lead guard keeps its gaps to, and the ego's length (m).
+#[derive(Debug, Clone, Default)]
+pub struct Traffic {
+    pub tracks: Vec<Track>,
+    pub ego_length_m: f64,
+    /// The ego's speed now (m/s), from which the guard's braking is bounded.
+    pub ego_speed: f64,
+}
+
+/// [`post_tune`] with the lead guard's traffic (used where `cfg.lead_guard` is on).
+pub fn post_tune_among(
+    raw: &[Pose],
+    lane: Option<&LaneMap<'_>>,
+    traffic: &Traffic,
+    cfg: &PostTuneConfig,
+    dt: f64,
+) -> Vec<Pose> {
     let finite = |p: &Pose| p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite();
     let ok = !raw.is_empty() && cfg.enabled && cfg.validate().is_ok() && dt.is_finite() && dt > 0.0;
     if ok && raw.iter().all(finite) {
-        if let Some(out) = tune(raw, lane.filter(|m| m.usable()), cfg, dt) {
+        if let Some(out) = tune(raw, lane.filter(|m| m.usable()), traffic, cfg, dt) {
             if out.len() == raw.len() && out.iter().all(finite) {
                 return out;
             }
@@ -249,9 +294,15 @@ pub fn post_tune(raw: &[Pose], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig,
         .collect()
 }
 
-fn tune(raw: &[Pose], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64) -> Option<Vec<Pose>> {
+fn tune(
+    raw: &[Pose],
+    lane: Option<&LaneMap<'_>>,
+    traffic: &Traffic,
+    cfg: &PostTuneConfig,
+    dt: f64,
+) -> Option<Vec<Pose>> {
     let pts: Vec<P2> = raw.iter().map(|p| [p.x, p.y]).collect();
-    let moved = settle(&pts, lane, cfg, dt).unwrap_or(pts);
+    let moved = settle(&pts, lane, traffic, cfg, dt).unwrap_or(pts);
     let yaw = refine_yaw(&moved, raw, cfg, dt)?;
     Some(moved.iter().zip(yaw).map(|(p, yaw)| Pose { x: p[0], y: p[1], yaw }).collect())
 }
@@ -278,10 +329,10 @@ const SETTLED_M: f64 = 0.05;
 /// [`SETTLED_M`]) makes the tuner idempotent: a second pass repeats that last refinement.
 /// `None` (keep the raw points) where the path has no reference or does not settle within
 /// [`MAX_PASSES`] refinements.
-fn settle(pts: &[P2], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64) -> Option<Vec<P2>> {
+fn settle(pts: &[P2], lane: Option<&LaneMap<'_>>, traffic: &Traffic, cfg: &PostTuneConfig, dt: f64) -> Option<Vec<P2>> {
     let mut cur = pts.to_vec();
     for _ in 0..MAX_PASSES {
-        let next = refine_xy(&cur, &Reference::fit(&cur)?, lane, cfg, dt);
+        let next = refine_xy(&cur, &Reference::fit(&cur)?, lane, traffic, cfg, dt);
         let moved = cur.iter().zip(&next).map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1])).fold(0.0, f64::max);
         if moved <= SETTLED_M {
             return Some(cur);
@@ -295,7 +346,14 @@ fn settle(pts: &[P2], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64)
 /// projected onto their bounds (kept where the bounds cannot be met near the input), then (2)
 /// anchored waypoints move toward their lane centres as far as the lateral bound allows, every
 /// other offset held where (1) left it.
-fn refine_xy(pts: &[P2], r: &Reference, lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig, dt: f64) -> Vec<P2> {
+fn refine_xy(
+    pts: &[P2],
+    r: &Reference,
+    lane: Option<&LaneMap<'_>>,
+    traffic: &Traffic,
+    cfg: &PostTuneConfig,
+    dt: f64,
+) -> Vec<P2> {
     let n = pts.len();
     let frames: Vec<(f64, f64, P2)> = pts.iter().map(|&p| r.project(p)).collect();
     let (s_raw, l_raw): (Vec<f64>, Vec<f64>) = frames.iter().map(|f| (f.0, f.1)).unzip();
@@ -313,7 +371,14 @@ fn refine_xy(pts: &[P2], r: &Reference, lane: Option<&LaneMap<'_>>, cfg: &PostTu
     // Eq. post-long likewise, with s₀ = 0 fixed and s monotone (the car does not reverse); each
     // waypoint moves by at most max_long_shift_m and the mean of its raw steps, so a stopped car
     // does not creep. Where the acceleration bound cannot be met within the shift bound, s is
-    // only made monotone, within the shift bound if it can be.
+    // only made monotone, within the shift bound if it can be. The lead guard's caps bound s
+    // from above in every case, past the shift bound where they must (each cap is no more than
+    // any later one, so monotone s meets them all).
+    let tangent = |p: P2| {
+        let (s, l, n) = r.project(p);
+        (s, l, [n[1], -n[0]])
+    };
+    let cap = lead::caps(&traffic.tracks, &s_raw, &l_raw, tangent, cfg, (traffic.ego_length_m, traffic.ego_speed), dt);
     let c_s = cfg.max_long_accel_mps2 * dt * dt;
     let mut long = diff_rows(n, 2, -c_s, c_s);
     let accel = long.len();
@@ -323,18 +388,24 @@ fn refine_xy(pts: &[P2], r: &Reference, lane: Option<&LaneMap<'_>>, cfg: &PostTu
     long.extend(box_rows(n, |i| {
         let local = if i + 1 < n { 0.5 * (step(i) + step(i + 1)) } else { step(i) };
         let b = cfg.max_long_shift_m.min(local);
-        (s_raw[i] - b, s_raw[i] + b)
+        ((s_raw[i] - b).min(cap[i]), (s_raw[i] + b).min(cap[i]))
     }));
     let s_new = [&long[..], &long[accel..], &long[accel..mono]]
         .iter()
         .find_map(|rows| project(&s_raw, &ones, rows))
-        .unwrap_or_else(|| s_raw.clone());
+        .unwrap_or_else(|| s_raw.iter().zip(&cap).map(|(s, c)| s.min(*c)).collect());
     let place = |i: usize, s2: f64, l2: f64| {
         let ((q0, n0), (q1, n1), l, p) = (r.frame(s_raw[i]), r.frame(s2), l_raw[i], pts[i]);
         // As a displacement of the raw point, so Δs = Δℓ = 0 returns it exactly.
         let d = |k: usize| q1[k] - q0[k] + l2 * n1[k] - l * n0[k];
         [p[0] + d(0), p[1] + d(1)]
     };
+    // A waypoint the lead guard holds back stays on the path: its offset becomes the path's at
+    // its new arc length, not the one it had farther on (a lane change would otherwise be made
+    // in the few metres left before a stop).
+    let held = |i: usize| cap[i] < s_raw[i] && s_new[i] < s_raw[i];
+    let l_smooth: Vec<f64> =
+        (0..n).map(|i| if held(i) { lead::offset_at(&s_raw, &l_smooth, s_new[i]) } else { l_smooth[i] }).collect();
     let smooth: Vec<P2> = (0..n).map(|i| place(i, s_new[i], l_smooth[i])).collect();
     let Some(m) = lane else { return smooth };
     // (2) The lane: anchors searched from the smoothed points. An anchored offset moves toward

@@ -222,6 +222,12 @@ fn validate_names_bad_keys() {
     assert!(e.starts_with("post_tune.max_yaw_rate_rad_s:"), "{e}");
     let cfg = PostTuneConfig { max_lat_accel_mps2: f64::INFINITY, ..Default::default() };
     assert!(cfg.validate().is_err() && post_tune(&zigzag(), None, &cfg, DT) == zigzag());
+    let e = err(PostTuneConfig { lead_headway_s: -0.5, ..Default::default() });
+    assert!(e.starts_with("post_tune.lead_headway_s:") && e.contains(">= 0"), "{e}");
+    let e = err(PostTuneConfig { lead_corridor_m: 0.0, ..Default::default() });
+    assert!(e.starts_with("post_tune.lead_corridor_m:") && e.contains("> 0"), "{e}");
+    let e = err(PostTuneConfig { lead_max_decel_mps2: f64::NAN, ..Default::default() });
+    assert!(e.starts_with("post_tune.lead_max_decel_mps2:"), "{e}");
 }
 
 /// A lane centre drawn as the models' rasters draw it: 2 m pixels, 255 where the pixel centre
@@ -263,4 +269,156 @@ fn a_whole_pixel_lane_moves_a_plan_only_past_half_a_pixel() {
     let once = lateral(0.0, 3.0);
     let twice = post_tune(&once, Some(&coarse(&binary_lane(0.0))), &cfg, DT);
     assert!(max_shift(&once, &twice) < 1e-12, "{once:?} → {twice:?}");
+}
+
+// The lead guard (lead.rs), on the models' raster: 64 x 32 at 2 m/px, the ego at (56, 16).
+fn raster_spec() -> RasterSpec {
+    crate::spec::models_raster()
+}
+/// A raster with a 3 x 1 pixel car (6 x 2 m) centred at ego-frame (x, y) for each car given,
+/// in the frame of the raster.
+fn cars(spec: &RasterSpec, at: &[(f64, f64)]) -> Vec<u8> {
+    let mut r = vec![0u8; spec.bytes()];
+    let ch = spec.channel(VEHICLE_CHANNEL).expect("vehicles");
+    for &(x, y) in at {
+        let (row, col) = ((56.0 - x / 2.0).round() as i64, (16.0 - y / 2.0).round() as i64);
+        for dr in -1..=1 {
+            let (rr, cc) = (row + dr, col);
+            if (0..64).contains(&rr) && (0..32).contains(&cc) {
+                r[ch * spec.plane() + rr as usize * 32 + cc as usize] = 255;
+            }
+        }
+    }
+    r
+}
+fn guard() -> PostTuneConfig {
+    PostTuneConfig { lead_guard: true, ..PostTuneConfig::default() }
+}
+/// Four history frames 0.5 s apart of an ego driving straight at `v` m/s behind a car that
+/// drives at `lead_v` m/s and is at `x_now` m ahead now; poses in the current ego frame.
+fn following(spec: &RasterSpec, v: f64, lead_v: f64, x_now: f64) -> (Vec<Vec<u8>>, Vec<[f64; 3]>) {
+    (0..4)
+        .map(|k| {
+            let t = -0.5 * (3 - k) as f64;
+            let ego_x = v * t;
+            (cars(spec, &[(x_now + lead_v * t - ego_x, 0.0)]), [ego_x, 0.0, 0.0])
+        })
+        .unzip()
+}
+fn tracks_of(spec: &RasterSpec, frames: &[Vec<u8>], poses: &[[f64; 3]], v: f64) -> Vec<Track> {
+    let history: Vec<(&[u8], [f64; 3])> = frames.iter().map(Vec::as_slice).zip(poses.iter().copied()).collect();
+    tracks(&history, spec, DT, v, &guard())
+}
+fn among(raw: &[Pose], tracks: Vec<Track>, speed: f64, cfg: &PostTuneConfig) -> Vec<Pose> {
+    let traffic = Traffic { tracks, ego_length_m: 5.0, ego_speed: speed };
+    post_tune_among(raw, None, &traffic, cfg, DT)
+}
+fn cruise(v: f64) -> Vec<Pose> {
+    (1..=8).map(|i| pose(v * DT * i as f64, 0.0, 0.0)).collect()
+}
+
+#[test]
+fn blobs_are_found_where_the_cars_are() {
+    let spec = raster_spec();
+    let mut b = vehicle_blobs(&cars(&spec, &[(20.0, 0.0), (40.0, 4.0)]), &spec);
+    b.sort_by(|p, q| p[0].total_cmp(&q[0]));
+    assert_eq!(b.len(), 2, "{b:?}");
+    assert!((b[0][0] - 20.0).abs() < 1e-9 && b[0][1].abs() < 1e-9, "{b:?}");
+    assert!((b[1][0] - 40.0).abs() < 1e-9 && (b[1][1] - 4.0).abs() < 1e-9, "{b:?}");
+    // A raster of the wrong size, or without a vehicles channel, has none.
+    assert!(vehicle_blobs(&[0u8; 10], &spec).is_empty());
+    let mut other = spec.clone();
+    other.channels[3] = "cars".into();
+    assert!(vehicle_blobs(&cars(&spec, &[(20.0, 0.0)]), &other).is_empty());
+}
+
+#[test]
+fn a_track_gets_its_velocity_from_the_history() {
+    let spec = raster_spec();
+    // The ego at 20 m/s, a car 24 m ahead at 12 m/s: 8 m/s slower, closing.
+    let (frames, poses) = following(&spec, 20.0, 12.0, 24.0);
+    let t = tracks_of(&spec, &frames, &poses, 20.0);
+    assert_eq!(t.len(), 1, "{t:?}");
+    assert!((t[0].vx - 12.0).abs() < 1.5 && t[0].vy.abs() < 0.5, "{t:?}");
+    assert!((t[0].x - 24.0).abs() < 2.0, "{t:?}");
+    // Seen only now, a car is taken to move as the ego does.
+    let alone = tracks_of(&spec, &frames[3..], &poses[3..], 20.0);
+    assert_eq!((alone[0].vx, alone[0].vy), (20.0, 0.0), "{alone:?}");
+}
+
+#[test]
+fn the_guard_stops_a_plan_behind_a_stopped_car() {
+    // 10 m/s straight at a stopped car 30 m ahead: the raw plan drives 40 m, through it; braking
+    // at lead_max_decel_mps2 stops the car in 12.5 m.
+    let raw = cruise(10.0);
+    let stopped = vec![Track { x: 30.0, y: 0.0, vx: 0.0, vy: 0.0 }];
+    let out = among(&raw, stopped.clone(), 10.0, &guard());
+    let limit = 30.0 - 5.0 - guard().lead_standstill_m;
+    assert!(out.iter().all(|p| p.x <= limit + 0.05), "{out:?}");
+    assert!(out.iter().all(|p| p.y.abs() < 1e-6), "{out:?}");
+    // s is monotone: the car does not back up.
+    assert!(out.windows(2).all(|w| w[1].x >= w[0].x - 1e-9), "{out:?}");
+    // The guard off, or the car in the next lane (4 m to the left): the plan comes back as it was.
+    let off = among(&raw, stopped, 10.0, &PostTuneConfig::default());
+    let aside = among(&raw, vec![Track { x: 30.0, y: 4.0, vx: 0.0, vy: 0.0 }], 10.0, &guard());
+    // Too fast to stop in the gap at that braking (15 m/s needs 28 m), it brakes that hard and
+    // no harder, and so still reaches the car: the guard does not brake past its bound.
+    let late = among(&cruise(15.0), vec![Track { x: 30.0, y: 0.0, vx: 0.0, vy: 0.0 }], 15.0, &guard());
+    let v1 = late[0].x / DT;
+    assert!(v1 >= 15.0 - guard().lead_max_decel_mps2 * DT - 0.1 && late[7].x > limit, "{late:?}");
+    assert!(max_shift(&off, &raw) < 1e-6 && max_shift(&aside, &raw) < 1e-6, "{off:?} {aside:?}");
+}
+
+#[test]
+fn the_guard_keeps_a_gap_to_a_slower_car_and_leaves_a_faster_one() {
+    let raw = cruise(20.0);
+    let slower = among(&raw, vec![Track { x: 20.0, y: 0.0, vx: 10.0, vy: 0.0 }], 20.0, &guard());
+    // At every waypoint the ego stays behind the car's bumper with the standstill gap.
+    for (i, p) in slower.iter().enumerate() {
+        let lead = 20.0 + 10.0 * DT * (i + 1) as f64;
+        assert!(p.x <= lead - 5.0 - guard().lead_standstill_m + 0.05, "waypoint {i}: {} against {lead}", p.x);
+    }
+    // Its braking is bounded: no step slows by more than lead_max_decel_mps2 (or the
+    // tuner's own bound) allows, from the current speed.
+    let mut prev = (0.0, 20.0);
+    for p in &slower {
+        let v = (p.x - prev.0) / DT;
+        assert!(prev.1 - v <= guard().max_long_accel_mps2 * DT + 1e-6, "{slower:?}");
+        prev = (p.x, v);
+    }
+    let faster = among(&raw, vec![Track { x: 30.0, y: 0.0, vx: 30.0, vy: 0.0 }], 20.0, &guard());
+    assert!(max_shift(&faster, &raw) < 1e-6, "{faster:?}");
+}
+
+#[test]
+fn a_guarded_plan_passes_a_second_time_unchanged() {
+    let lanes = ridge(|_, y| y);
+    let cases = [
+        (cruise(15.0), Track { x: 30.0, y: 0.0, vx: 0.0, vy: 0.0 }, 15.0),
+        (drive(18.0, 0.5, 0.01), Track { x: 25.0, y: 0.5, vx: 8.0, vy: 0.0 }, 18.0),
+    ];
+    for (raw, track, speed) in cases {
+        let traffic = Traffic { tracks: vec![track], ego_length_m: 5.0, ego_speed: speed };
+        let once = post_tune_among(&raw, Some(&map(&lanes)), &traffic, &guard(), DT);
+        let twice = post_tune_among(&once, Some(&map(&lanes)), &traffic, &guard(), DT);
+        assert!(max_shift(&once, &raw) > 1.0, "the guard did nothing: {once:?}");
+        assert!(max_shift(&once, &twice) < 1e-6, "{once:?}\n{twice:?}");
+    }
+}
+
+#[test]
+fn the_guard_holds_a_lane_change_back_with_the_car() {
+    // A lane change to the left (4 m, an S over 60 m) behind a stopped car: the held-back
+    // waypoints take the path's offset at their new arc lengths, so the plan does not step
+    // sideways in the few metres left.
+    let side = |x: f64| {
+        let u = (x / 60.0).clamp(0.0, 1.0);
+        4.0 * u * u * (3.0 - 2.0 * u)
+    };
+    let raw: Vec<Pose> = (1..=8).map(|i| pose(7.5 * i as f64, side(7.5 * i as f64), 0.0)).collect();
+    let out = among(&raw, vec![Track { x: 30.0, y: 1.0, vx: 0.0, vy: 0.0 }], 15.0, &guard());
+    assert!(out[7].x < 0.5 * raw[7].x, "the guard did nothing: {out:?}");
+    for p in &out {
+        assert!((p.y - side(p.x)).abs() < 0.3, "{out:?}");
+    }
 }

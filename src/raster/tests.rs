@@ -2,12 +2,7 @@ use super::*;
 use crate::proto::Agent;
 
 fn spec() -> RasterSpec {
-    serde_json::from_value(serde_json::json!({
-        "channels": ["drivable", "lane_centerline", "lane_divider", "vehicles", "ego"],
-        "height": 64, "width": 32, "meters_per_pixel": 2.0, "ego_row": 56, "ego_col": 16,
-        "orientation": "row0_front_col0_left", "lane_centre_channel": "lane_centerline"
-    }))
-    .expect("spec")
+    crate::spec::models_raster()
 }
 
 fn p(x: f64, y: f64) -> Point2 {

@@ -4,5 +4,7 @@
 mod raster;
 mod vocab;
 
+#[cfg(test)]
+pub(crate) use raster::models_raster;
 pub use raster::RasterSpec;
 pub use vocab::{ActionSpec, Vocab, VocabSpec, TYPE_ACTION, TYPE_BEV, TYPE_COMMAND, TYPE_QUERY};

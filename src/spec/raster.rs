@@ -89,3 +89,14 @@ impl RasterSpec {
         Ok(())
     }
 }
+
+/// The shipped models' raster (64 × 32 at 2 m/px, the ego at row 56, column 16), for tests.
+#[cfg(test)]
+pub(crate) fn models_raster() -> RasterSpec {
+    serde_json::from_value(serde_json::json!({
+        "channels": ["drivable", "lane_centerline", "lane_divider", "vehicles", "ego"],
+        "height": 64, "width": 32, "meters_per_pixel": 2.0, "ego_row": 56, "ego_col": 16,
+        "orientation": "row0_front_col0_left", "lane_centre_channel": "lane_centerline"
+    }))
+    .unwrap_or_else(|e| panic!("the models' raster spec: {e}"))
+}
