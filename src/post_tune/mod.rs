@@ -204,7 +204,7 @@ impl Default for PostTuneConfig {
             anchor_tolerance_px: 0.5,
             max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, max_yaw_accel_rad_s2: 2.0,
             lead_guard: false, lead_headway_s: 0.6, lead_standstill_m: 1.5, lead_corridor_m: 2.0, lead_match_m: 4.0,
-            lead_max_decel_mps2: 4.0,
+            lead_max_decel_mps2: 3.0,
         }
     }
 }

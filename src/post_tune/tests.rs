@@ -349,7 +349,7 @@ fn a_track_gets_its_velocity_from_the_history() {
 #[test]
 fn the_guard_stops_a_plan_behind_a_stopped_car() {
     // 10 m/s straight at a stopped car 30 m ahead: the raw plan drives 40 m, through it; braking
-    // at lead_max_decel_mps2 stops the car in 12.5 m.
+    // at lead_max_decel_mps2 (3 m/s²) stops the car in 16.7 m.
     let raw = cruise(10.0);
     let stopped = vec![Track { x: 30.0, y: 0.0, vx: 0.0, vy: 0.0 }];
     let out = among(&raw, stopped.clone(), 10.0, &guard());
@@ -361,7 +361,7 @@ fn the_guard_stops_a_plan_behind_a_stopped_car() {
     // The guard off, or the car in the next lane (4 m to the left): the plan comes back as it was.
     let off = among(&raw, stopped, 10.0, &PostTuneConfig::default());
     let aside = among(&raw, vec![Track { x: 30.0, y: 4.0, vx: 0.0, vy: 0.0 }], 10.0, &guard());
-    // Too fast to stop in the gap at that braking (15 m/s needs 28 m), it brakes that hard and
+    // Too fast to stop in the gap at that braking (15 m/s needs 37.5 m), it brakes that hard and
     // no harder, and so still reaches the car: the guard does not brake past its bound.
     let late = among(&cruise(15.0), vec![Track { x: 30.0, y: 0.0, vx: 0.0, vy: 0.0 }], 15.0, &guard());
     let v1 = late[0].x / DT;
@@ -372,10 +372,12 @@ fn the_guard_stops_a_plan_behind_a_stopped_car() {
 #[test]
 fn the_guard_keeps_a_gap_to_a_slower_car_and_leaves_a_faster_one() {
     let raw = cruise(20.0);
-    let slower = among(&raw, vec![Track { x: 20.0, y: 0.0, vx: 10.0, vy: 0.0 }], 20.0, &guard());
+    // 10 m/s faster, 30 m behind (23.5 m between bumpers less the standstill gap): braking at
+    // 3 m/s² sheds the difference in 16.7 m.
+    let slower = among(&raw, vec![Track { x: 30.0, y: 0.0, vx: 10.0, vy: 0.0 }], 20.0, &guard());
     // At every waypoint the ego stays behind the car's bumper with the standstill gap.
     for (i, p) in slower.iter().enumerate() {
-        let lead = 20.0 + 10.0 * DT * (i + 1) as f64;
+        let lead = 30.0 + 10.0 * DT * (i + 1) as f64;
         assert!(p.x <= lead - 5.0 - guard().lead_standstill_m + 0.05, "waypoint {i}: {} against {lead}", p.x);
     }
     // Its braking is bounded: no step slows by more than lead_max_decel_mps2 (or the
@@ -408,15 +410,15 @@ fn a_guarded_plan_passes_a_second_time_unchanged() {
 
 #[test]
 fn the_guard_holds_a_lane_change_back_with_the_car() {
-    // A lane change to the left (4 m, an S over 60 m) behind a stopped car: the held-back
+    // A lane change to the left (4 m, an S over 40 m) behind a stopped car: the held-back
     // waypoints take the path's offset at their new arc lengths, so the plan does not step
     // sideways in the few metres left.
     let side = |x: f64| {
-        let u = (x / 60.0).clamp(0.0, 1.0);
+        let u = (x / 40.0).clamp(0.0, 1.0);
         4.0 * u * u * (3.0 - 2.0 * u)
     };
-    let raw: Vec<Pose> = (1..=8).map(|i| pose(7.5 * i as f64, side(7.5 * i as f64), 0.0)).collect();
-    let out = among(&raw, vec![Track { x: 30.0, y: 1.0, vx: 0.0, vy: 0.0 }], 15.0, &guard());
+    let raw: Vec<Pose> = (1..=8).map(|i| pose(5.0 * i as f64, side(5.0 * i as f64), 0.0)).collect();
+    let out = among(&raw, vec![Track { x: 25.0, y: 1.0, vx: 0.0, vy: 0.0 }], 10.0, &guard());
     assert!(out[7].x < 0.5 * raw[7].x, "the guard did nothing: {out:?}");
     for p in &out {
         assert!((p.y - side(p.x)).abs() < 0.3, "{out:?}");
