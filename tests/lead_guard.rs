@@ -1,0 +1,82 @@
+//! The lead guard through the real server (`post_tune.lead_guard`, docs/ARCHITECTURE.md): a car
+//! painted into every history raster just ahead of the ego, moving with it, slows the plan of a
+//! server with the guard on and leaves the plan of one with it off as the raw post-tuned plan;
+//! a car painted in the next lane slows neither.
+mod common;
+
+use common::*;
+use dap::proto::planner_client::PlannerClient;
+use dap::proto::{PlanRequest, TrajectoryPoint};
+
+/// Paints a 3 × 1 pixel car (6 × 2 m) at ego-frame (x, y) into every history raster of the
+/// fixture model's kind (2 m pixels, the ego at row 56, column 16; vehicles are channel 3), so
+/// that it moves with the ego.
+fn paint_car(req: &mut PlanRequest, x: f64, y: f64) {
+    for r in &mut req.bev_history {
+        let (h, w) = (r.height as usize, r.width as usize);
+        let (row, col) = ((56.0 - x / 2.0).round() as usize, (16.0 - y / 2.0).round() as usize);
+        for rr in row - 1..=row + 1 {
+            r.data[3 * h * w + rr * w + col] = 255;
+        }
+    }
+}
+
+/// The first fixture scene's request, greedy, with its vehicles channel cleared (so that only
+/// the painted car is in it).
+fn base() -> PlanRequest {
+    let scenes = fixtures().scenes;
+    let s = scenes.first().expect("a fixture scene");
+    let mut req = scene_request(s);
+    req.sampling = None;
+    for r in &mut req.bev_history {
+        let n = (r.height * r.width) as usize;
+        r.data[3 * n..4 * n].iter_mut().for_each(|v| *v = 0);
+    }
+    req
+}
+
+fn travelled(p: &[TrajectoryPoint]) -> Vec<f64> {
+    let mut prev = (0.0, 0.0);
+    let mut d = 0.0;
+    p.iter()
+        .map(|q| {
+            let pose = q.pose.clone().unwrap_or_default();
+            d += (pose.x - prev.0).hypot(pose.y - prev.1);
+            prev = (pose.x, pose.y);
+            d
+        })
+        .collect()
+}
+
+async fn plan(ch: &tonic::transport::Channel, req: PlanRequest) -> Vec<f64> {
+    let resp = PlannerClient::new(ch.clone()).plan(req).await.unwrap_or_else(|e| panic!("plan: {e}")).into_inner();
+    travelled(&resp.trajectory.unwrap_or_default().points)
+}
+
+#[tokio::test]
+async fn a_car_just_ahead_slows_the_plan_only_with_the_guard_on() {
+    let dir = TempDir::new("lead-guard");
+    let off = start(&model_dir(), &[]).await;
+    let on = start_configured(&dir, "[post_tune]\nlead_guard = true\n").await;
+    let (off_ch, on_ch) = (off.channel().await, on.channel().await);
+    let free = base();
+    let (mut ahead, mut aside) = (base(), base());
+    // 8 m ahead (3 m between bumpers) at the ego's speed: the guard wants 1.5 m + 0.6 s × the
+    // ego's speed (about 16.6 m/s here). The other car is two lanes over, 8 m to the left.
+    paint_car(&mut ahead, 8.0, 0.0);
+    paint_car(&mut aside, 8.0, 8.0);
+    let raw = plan(&off_ch, free.clone()).await;
+    assert!(raw[raw.len() - 1] > 20.0, "the raw plan barely moves ({raw:?}): the test needs one that does");
+    // The painted car may change the model's own tokens, so each plan with a car is compared
+    // with the same request's plan from the server without the guard.
+    let (on_free, on_ahead, on_aside) =
+        (plan(&on_ch, free).await, plan(&on_ch, ahead.clone()).await, plan(&on_ch, aside.clone()).await);
+    let (off_ahead, off_aside) = (plan(&off_ch, ahead).await, plan(&off_ch, aside).await);
+    assert_eq!(on_free, raw, "no car: the guard must leave the plan as it was");
+    let last = |v: &[f64]| v[v.len() - 1];
+    assert!(last(&on_ahead) < last(&off_ahead) - 2.0, "guarded {on_ahead:?} against {off_ahead:?}");
+    for (g, u) in on_ahead.iter().zip(&off_ahead) {
+        assert!(g <= &(u + 0.05), "the guard lengthened the plan: {on_ahead:?} against {off_ahead:?}");
+    }
+    assert_eq!(on_aside, off_aside, "a car in the next lane is not in the way");
+}
