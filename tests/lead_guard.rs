@@ -40,7 +40,7 @@ fn travelled(p: &[TrajectoryPoint]) -> Vec<f64> {
     let mut d = 0.0;
     p.iter()
         .map(|q| {
-            let pose = q.pose.clone().unwrap_or_default();
+            let pose = q.pose.unwrap_or_default();
             d += (pose.x - prev.0).hypot(pose.y - prev.1);
             prev = (pose.x, pose.y);
             d
