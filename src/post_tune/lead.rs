@@ -11,7 +11,7 @@
 //! The bounds are the positions of an IDM follower driven along the path behind the tracks in
 //! its way ([`caps`]).
 
-use super::{PostTuneConfig, P2};
+use super::{PostTuneConfig, Traffic, P2};
 use crate::spec::RasterSpec;
 
 /// Another road user seen in the rasters, in the ego frame at t = 0: position (m) and velocity
@@ -153,22 +153,24 @@ fn slope(pts: &[(f64, P2)]) -> P2 {
 /// anything the plan asks for (1 m/s over its fastest step, and its free acceleration
 /// `IDM_FREE_ACCEL_MPS2`), so on a free road it runs ahead of the plan and bounds nothing; its
 /// time gap is `lead_headway_s`, its standstill gap `lead_standstill_m`, its comfortable braking
-/// `lead_max_decel_mps2` and its hardest braking `max_long_accel_mps2`. The bounds do not depend
-/// on the waypoints' arc lengths, only on the path's shape (which tracks it meets), so a plan
-/// already within them is left where it is. `project(p)` gives (s, ℓ, unit tangent) of a point
-/// against the reference; `s_raw`, `l_raw` are the waypoints' own.
+/// `IDM_COMFORT_DECEL_MPS2` and its hardest braking `lead_max_decel_mps2`. The positions never
+/// decrease. The bounds depend on the waypoints through the path's shape (which tracks it
+/// meets) and its fastest step (the desired speed), so a plan slowed onto them can be bounded a
+/// little lower on the next refinement; `settle` repeats the refinement until it leaves the
+/// points in place, and that plan is the one returned. `project(p)` gives (s, ℓ, unit tangent)
+/// of a point against the reference; `s_raw`, `l_raw` are the waypoints' own.
 pub(super) fn caps(
-    tracks: &[Track],
+    traffic: &Traffic,
     s_raw: &[f64],
     l_raw: &[f64],
     project: impl Fn(P2) -> (f64, f64, P2),
     cfg: &PostTuneConfig,
-    traffic: (f64, f64),
     dt: f64,
 ) -> Vec<f64> {
     let n = s_raw.len();
     let none = vec![f64::INFINITY; n];
-    let (ego_length_m, ego_speed) = traffic;
+    let Traffic { tracks, ego_length_m, ego_speed } = traffic;
+    let (ego_length_m, ego_speed) = (*ego_length_m, *ego_speed);
     if !cfg.lead_guard || tracks.is_empty() || n == 0 {
         return none;
     }

@@ -177,18 +177,19 @@ pub struct PostTuneConfig {
     pub max_yaw_rate_rad_s: f64,
     /// Bound (rad/s², > 0) on the yaw acceleration: |D₂yaw| <= max_yaw_accel_rad_s2 * dt².
     pub max_yaw_accel_rad_s2: f64,
-    /// The lead guard (`lead.rs`): cap each waypoint's arc length behind the vehicles of the
-    /// rasters that are in the plan's way, at the gap below. Not part of the paper's §3.3.
+    /// The lead guard (`lead.rs`): cap each waypoint's arc length where an IDM follower of the
+    /// vehicles of the rasters that are in the plan's way would be. Not part of the paper's §3.3.
     pub lead_guard: bool,
-    /// Time gap (s, >= 0) the guard keeps to a vehicle ahead, times that vehicle's speed along
-    /// the path, on top of the standstill gap.
+    /// Time gap (s, >= 0) the guard's follower keeps to a vehicle ahead (times its own speed),
+    /// on top of the standstill gap.
     pub lead_headway_s: f64,
     /// Gap (m, >= 0) between bumpers the guard keeps to a stopped vehicle ahead.
     pub lead_standstill_m: f64,
     /// How far (m, > 0) sideways from the plan a vehicle's centre may be and still be in its way.
     pub lead_corridor_m: f64,
-    /// How far (m, >= 0) a vehicle's blob one history step earlier may lie from where it would
-    /// have been had it moved as the ego did, to be matched to it for its velocity.
+    /// How far (m, >= 0) a vehicle's blob one history frame earlier may lie from where its
+    /// velocity so far puts it (at first: where it would be had it moved as the ego did), to be
+    /// matched to it.
     pub lead_match_m: f64,
     /// Hardest braking (m/s², > 0) the guard asks for: where a gap cannot be kept braking this
     /// hard from the current speed, it brakes this hard and no harder.
@@ -372,13 +373,13 @@ fn refine_xy(
     // waypoint moves by at most max_long_shift_m and the mean of its raw steps, so a stopped car
     // does not creep. Where the acceleration bound cannot be met within the shift bound, s is
     // only made monotone, within the shift bound if it can be. The lead guard's caps bound s
-    // from above in every case, past the shift bound where they must (each cap is no more than
-    // any later one, so monotone s meets them all).
+    // from above in every case, past the shift bound where they must (they never decrease, so
+    // monotone s can meet them all).
     let tangent = |p: P2| {
         let (s, l, n) = r.project(p);
         (s, l, [n[1], -n[0]])
     };
-    let cap = lead::caps(&traffic.tracks, &s_raw, &l_raw, tangent, cfg, (traffic.ego_length_m, traffic.ego_speed), dt);
+    let cap = lead::caps(traffic, &s_raw, &l_raw, tangent, cfg, dt);
     let c_s = cfg.max_long_accel_mps2 * dt * dt;
     let mut long = diff_rows(n, 2, -c_s, c_s);
     let accel = long.len();
