@@ -1,7 +1,8 @@
 //! The lead guard through the real server (`post_tune.lead_guard`, docs/ARCHITECTURE.md): a car
 //! painted into every history raster just ahead of the ego, moving with it, slows the plan of a
 //! server with the guard on and leaves the plan of one with it off as the raw post-tuned plan;
-//! a car painted in the next lane slows neither.
+//! a car painted in the next lane slows neither. The road guard (`post_tune.road_guard`) likewise:
+//! a drivable area painted to end 60 m ahead stops the plan short of it only with the guard on.
 mod common;
 
 use common::*;
@@ -79,4 +80,43 @@ async fn a_car_just_ahead_slows_the_plan_only_with_the_guard_on() {
         assert!(g <= &(u + 0.05), "the guard lengthened the plan: {on_ahead:?} against {off_ahead:?}");
     }
     assert_eq!(on_aside, off_aside, "a car in the next lane is not in the way");
+}
+
+/// Sets the drivable channel (channel 0) of every history raster: lit wherever the pixel centre
+/// is less than `ahead_m` ahead of the ego (ego-frame x), dark beyond.
+fn road_ending_at(req: &mut PlanRequest, ahead_m: f64) {
+    for r in &mut req.bev_history {
+        let (h, w) = (r.height as usize, r.width as usize);
+        for row in 0..h {
+            let lit = (56.0 - row as f64) * 2.0 < ahead_m;
+            r.data[row * w..(row + 1) * w].iter_mut().for_each(|v| *v = if lit { 255 } else { 0 });
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_road_that_ends_stops_the_plan_only_with_the_road_guard_on() {
+    let dir = TempDir::new("road-guard");
+    let off = start(&model_dir(), &[]).await;
+    let on = start_configured(&dir, "[post_tune]\nroad_guard = true\n").await;
+    let (off_ch, on_ch) = (off.channel().await, on.channel().await);
+    let (mut open, mut ends) = (base(), base());
+    road_ending_at(&mut open, f64::INFINITY);
+    road_ending_at(&mut ends, 60.0);
+    let (off_open, off_ends) = (plan(&off_ch, open.clone()).await, plan(&off_ch, ends.clone()).await);
+    let (on_open, on_ends) = (plan(&on_ch, open).await, plan(&on_ch, ends).await);
+    let last = |v: &[f64]| v[v.len() - 1];
+    assert!(
+        last(&off_ends) > 65.0,
+        "the raw plan stops short by itself ({off_ends:?}): the test needs one that does not"
+    );
+    assert_eq!(on_open, off_open, "a road that goes on: the guard must leave the plan as it was");
+    // The last lit pixel centre is at 58 m, the first dark one at 60 m: a front corner (2.5 m
+    // ahead of the centre) leaves the road by 59 m, and the centre stops road_margin_m (1 m)
+    // short of where it would. At about 16.6 m/s the follower needs 46 m at its 3 m/s² bound.
+    assert!(last(&on_ends) <= 59.0 - 2.5 - 1.0 + 0.6, "guarded {on_ends:?} against {off_ends:?}");
+    assert!(last(&on_ends) < last(&off_ends) - 10.0, "guarded {on_ends:?} against {off_ends:?}");
+    for (g, u) in on_ends.iter().zip(&off_ends) {
+        assert!(g <= &(u + 0.05), "the guard lengthened the plan: {on_ends:?} against {off_ends:?}");
+    }
 }

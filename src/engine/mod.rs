@@ -14,7 +14,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::error::ModelError;
-use crate::post_tune::{lane_likelihood, post_tune_among, tracks, LaneMap, Pose, PostTuneConfig, Traffic};
+use crate::post_tune::{
+    drivable_area, lane_likelihood, post_tune_among, tracks, LaneMap, Pose, PostTuneConfig, Traffic,
+};
 use crate::spec::Vocab;
 use crate::tokens::{ActionTokenizer, KinematicPoint};
 pub use candidates::CandidateConfig;
@@ -485,7 +487,14 @@ fn post_tuned(model: &Model, inp: &PlanInput, raw: &[KinematicPoint], pt: &PostT
     let map = LaneMap::on_raster(&lane, r);
     let raw_poses: Vec<Pose> = raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect();
     let dt = model.manifest.dt_s;
-    let mut traffic = Traffic { tracks: Vec::new(), ego_length_m: r.ego_length_m, ego_speed: inp.speed };
+    let drivable = if pt.road_guard { drivable_area(current, r) } else { Vec::new() };
+    let mut traffic = Traffic {
+        tracks: Vec::new(),
+        ego_length_m: r.ego_length_m,
+        ego_width_m: r.ego_width_m,
+        ego_speed: inp.speed,
+        road: (!drivable.is_empty()).then(|| LaneMap::on_raster(&drivable, r)),
+    };
     if pt.lead_guard {
         // The history frames, each with the ego's pose then, give the vehicles' velocities.
         let history: Vec<(&[u8], [f64; 3])> = (0..h)

@@ -10,8 +10,14 @@
 //!
 //! The bounds are the positions of an IDM follower driven along the path behind the tracks in
 //! its way ([`caps`]).
+//!
+//! The road guard puts one more obstacle in the follower's way: a stopped one, where the ego's
+//! box driven along the path would first put a front corner off the drivable area of the
+//! current raster ([`road_end`]), so that the plan stops `road_margin_m` short of it rather than
+//! leaving the road.
 
-use super::{PostTuneConfig, Traffic, P2};
+use super::reference::Reference;
+use super::{LaneMap, PostTuneConfig, Traffic, P2};
 use crate::spec::RasterSpec;
 
 /// Another road user seen in the rasters, in the ego frame at t = 0: position (m) and velocity
@@ -161,6 +167,7 @@ fn slope(pts: &[(f64, P2)]) -> P2 {
 /// of a point against the reference; `s_raw`, `l_raw` are the waypoints' own.
 pub(super) fn caps(
     traffic: &Traffic,
+    road_end: Option<f64>,
     s_raw: &[f64],
     l_raw: &[f64],
     project: impl Fn(P2) -> (f64, f64, P2),
@@ -169,14 +176,20 @@ pub(super) fn caps(
 ) -> Vec<f64> {
     let n = s_raw.len();
     let none = vec![f64::INFINITY; n];
-    let Traffic { tracks, ego_length_m, ego_speed } = traffic;
-    let (ego_length_m, ego_speed) = (*ego_length_m, *ego_speed);
-    if !cfg.lead_guard || tracks.is_empty() || n == 0 {
+    let (ego_length_m, ego_speed) = (traffic.ego_length_m, traffic.ego_speed);
+    let tracks: &[Track] = if cfg.lead_guard { &traffic.tracks } else { &[] };
+    if n == 0 {
         return none;
     }
     let v0 = if ego_speed.is_finite() { ego_speed.max(0.0) } else { 0.0 };
     let fastest = (0..n).map(|i| s_raw[i] - if i == 0 { 0.0 } else { s_raw[i - 1] }).fold(0.0, f64::max) / dt;
     let v_des = v0.max(fastest) + 1.0;
+    // The road's end as a stopped lead: at standstill the follower keeps lead_standstill_m to
+    // it, so its "gap" is the centre's distance to road_margin_m short of the end plus that.
+    let road = road_end.filter(|_| cfg.road_guard);
+    if tracks.is_empty() && road.is_none() {
+        return none;
+    }
     let (a, b) = (IDM_FREE_ACCEL_MPS2, IDM_COMFORT_DECEL_MPS2);
     let h = dt / f64::from(IDM_SUBSTEPS);
     let (mut s, mut v, mut met) = (0.0_f64, v0, false);
@@ -192,6 +205,7 @@ pub(super) fn caps(
                 let within = (lj - offset_at(s_raw, l_raw, sj)).abs() <= cfg.lead_corridor_m;
                 (ahead && within).then(|| (sj - s - ego_length_m, (tr.vx * tan[0] + tr.vy * tan[1]).max(0.0)))
             })
+            .chain(road.map(|e| (e - cfg.road_margin_m - s + cfg.lead_standstill_m, 0.0)))
             .min_by(|x, y| x.0.total_cmp(&y.0));
         let free = 1.0 - (v / v_des).powi(4);
         let acc = match lead {
@@ -215,6 +229,58 @@ pub(super) fn caps(
         none
     }
 }
+
+/// The first arc length (along `r`) at which the ego's box, its centre driven along the
+/// polyline from the start (0, 0) through `pts` and its heading along the polyline, puts a
+/// front corner off the drivable area `road` (a bilinear sample below [`ROAD_OFF_BELOW`]; what
+/// the grid does not cover counts as drivable), checked every [`ROAD_STEP_M`]. `None` when the whole
+/// path stays on, and when the start already does not (a guard cannot keep on the road a car
+/// that is off it; stopping it there would only strand it).
+pub(super) fn road_end(road: &LaneMap<'_>, pts: &[P2], traffic: &Traffic, r: &Reference) -> Option<f64> {
+    if !road.usable() {
+        return None;
+    }
+    let (half_l, half_w) = (0.5 * traffic.ego_length_m.max(0.0), 0.5 * traffic.ego_width_m.max(0.0));
+    let off = |p: P2, d: P2| {
+        [1.0, -1.0].iter().any(|side| {
+            let c = [p[0] + d[0] * half_l - side * d[1] * half_w, p[1] + d[1] * half_l + side * d[0] * half_w];
+            road.covers(c[0], c[1]) && road.sample(c[0], c[1]) < ROAD_OFF_BELOW
+        })
+    };
+    let mut prev = [0.0, 0.0];
+    let mut first = true;
+    for &q in pts {
+        let len = (q[0] - prev[0]).hypot(q[1] - prev[1]);
+        if len < 1e-6 {
+            continue;
+        }
+        let d = [(q[0] - prev[0]) / len, (q[1] - prev[1]) / len];
+        if first && off(prev, [1.0, 0.0]) {
+            return None;
+        }
+        first = false;
+        let steps = (len / ROAD_STEP_M).ceil().max(1.0) as usize;
+        for k in 1..=steps {
+            let u = len * k as f64 / steps as f64;
+            let p = [prev[0] + d[0] * u, prev[1] + d[1] * u];
+            if off(p, d) {
+                return Some(r.project(p).0);
+            }
+        }
+        prev = q;
+    }
+    None
+}
+
+/// The drivable sample below which a point counts as off the road: the half-way contour
+/// between lit and unlit pixel centres. The models' rasters light a pixel whose centre lies
+/// within half a lane width of a lane centre, so this contour lies within half a pixel of the
+/// road's true edge, inside it or outside. A quarter (never inside a centred
+/// car's corners) was measured on val too: progress +0.037, PDMS −0.014 (not resolved).
+const ROAD_OFF_BELOW: f64 = 0.5;
+
+/// Spacing (m) of the road guard's checks along the path: a quarter of the models' 2 m pixels.
+const ROAD_STEP_M: f64 = 0.5;
 
 /// Free-road acceleration (m/s²) of the guard's IDM follower; above what the plans ask for, so
 /// that on a free road the follower runs ahead of the plan.

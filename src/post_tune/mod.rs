@@ -80,14 +80,30 @@ pub struct Pose {
 /// P of one uint8 C×H×W raster of `spec`: its lane-centre channel scaled to [0, 1]. Empty when
 /// `frame` is not one such raster, which leaves the tuner without a map.
 pub fn lane_likelihood(frame: &[u8], spec: &RasterSpec) -> Vec<f32> {
-    let (plane, ch) = (spec.plane(), spec.lane_channel_index());
+    channel_plane(frame, spec, spec.lane_channel_index())
+}
+
+/// Name of the raster channel that holds the drivable area (the road guard's map).
+pub const DRIVABLE_CHANNEL: &str = "drivable";
+
+/// The drivable channel of one uint8 C×H×W raster of `spec`, scaled to [0, 1]; empty when the
+/// raster has no such channel or `frame` is not one such raster (the road guard then has no map
+/// and bounds nothing).
+pub fn drivable_area(frame: &[u8], spec: &RasterSpec) -> Vec<f32> {
+    spec.channel(DRIVABLE_CHANNEL).map_or_else(Vec::new, |ch| channel_plane(frame, spec, ch))
+}
+
+fn channel_plane(frame: &[u8], spec: &RasterSpec, ch: usize) -> Vec<f32> {
+    let plane = spec.plane();
     match (frame.len() == spec.bytes()).then(|| frame.get(ch * plane..(ch + 1) * plane)).flatten() {
         Some(p) => p.iter().map(|b| *b as f32 / 255.0).collect(),
         None => Vec::new(),
     }
 }
 
-/// Lane-centre likelihood map P (paper §3.3), borrowed from a BEV channel scaled to [0, 1].
+/// Lane-centre likelihood map P (paper §3.3), borrowed from a BEV channel scaled to [0, 1]; the
+/// road guard reads the drivable channel through the same type.
+#[derive(Debug, Clone, Copy)]
 pub struct LaneMap<'a> {
     pub data: &'a [f32],
     pub height: usize,
@@ -109,6 +125,14 @@ impl<'a> LaneMap<'a> {
             ego_row: spec.ego_row as usize,
             ego_col: spec.ego_col as usize,
         }
+    }
+
+    /// Whether ego-frame (x, y) lies on the grid (the road guard takes what it cannot see as
+    /// drivable).
+    fn covers(&self, x: f64, y: f64) -> bool {
+        let r = self.ego_row as f64 - x / self.meters_per_pixel;
+        let c = self.ego_col as f64 - y / self.meters_per_pixel;
+        r >= 0.0 && c >= 0.0 && r <= (self.height as f64 - 1.0) && c <= (self.width as f64 - 1.0)
     }
 
     fn usable(&self) -> bool {
@@ -192,8 +216,17 @@ pub struct PostTuneConfig {
     /// matched to it.
     pub lead_match_m: f64,
     /// Hardest braking (m/s², > 0) the guard asks for: where a gap cannot be kept braking this
-    /// hard from the current speed, it brakes this hard and no harder.
+    /// hard from the current speed, it brakes this hard and no harder. The road guard brakes
+    /// within the same bound.
     pub lead_max_decel_mps2: f64,
+    /// The road guard (`lead.rs`): where the ego's box, driven along the plan's path, would
+    /// first put a front corner off the drivable area of the current raster, the lead guard's
+    /// follower stops the plan `road_margin_m` short of it, as behind a stopped car (the lead
+    /// guard's time gap, standstill gap and braking bound). Not part of the paper's §3.3.
+    pub road_guard: bool,
+    /// How far short (m, >= 0) of the first arc length at which a front corner leaves the
+    /// drivable area the road guard stops the ego's centre.
+    pub road_margin_m: f64,
 }
 
 impl Default for PostTuneConfig {
@@ -205,7 +238,7 @@ impl Default for PostTuneConfig {
             anchor_tolerance_px: 0.5,
             max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, max_yaw_accel_rad_s2: 2.0,
             lead_guard: false, lead_headway_s: 0.6, lead_standstill_m: 1.5, lead_corridor_m: 2.0, lead_match_m: 4.0,
-            lead_max_decel_mps2: 3.0,
+            lead_max_decel_mps2: 3.0, road_guard: false, road_margin_m: 1.0,
         }
     }
 }
@@ -230,6 +263,7 @@ impl PostTuneConfig {
             ("lead_corridor_m", self.lead_corridor_m, 0.0, true, inf),
             ("lead_match_m", self.lead_match_m, 0.0, false, inf),
             ("lead_max_decel_mps2", self.lead_max_decel_mps2, 0.0, true, inf),
+            ("road_margin_m", self.road_margin_m, 0.0, false, inf),
         ];
         for (key, v, lo, strict, hi) in checks {
             if !(v.is_finite() && (v > lo || (!strict && v == lo)) && v <= hi) {
@@ -259,13 +293,17 @@ pub fn post_tune(raw: &[Pose], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig,
     post_tune_among(raw, lane, &Traffic::default(), cfg, dt)
 }
 
-/// The other road users the lead guard keeps its gaps to, and the ego's length (m).
+/// What the lead and road guards bound a plan against: the other road users, the drivable
+/// area, and the ego's size and speed.
 #[derive(Debug, Clone, Default)]
-pub struct Traffic {
+pub struct Traffic<'a> {
     pub tracks: Vec<Track>,
     pub ego_length_m: f64,
+    pub ego_width_m: f64,
     /// The ego's speed now (m/s), from which the guard's braking is bounded.
     pub ego_speed: f64,
+    /// The current raster's drivable channel in [0, 1] ([`drivable_area`]), for the road guard.
+    pub road: Option<LaneMap<'a>>,
 }
 
 /// [`post_tune`] with the lead guard's traffic (used where `cfg.lead_guard` is on).
@@ -379,7 +417,9 @@ fn refine_xy(
         let (s, l, n) = r.project(p);
         (s, l, [n[1], -n[0]])
     };
-    let cap = lead::caps(traffic, &s_raw, &l_raw, tangent, cfg, dt);
+    let road_end =
+        if cfg.road_guard { traffic.road.as_ref().and_then(|m| lead::road_end(m, pts, traffic, r)) } else { None };
+    let cap = lead::caps(traffic, road_end, &s_raw, &l_raw, tangent, cfg, dt);
     let c_s = cfg.max_long_accel_mps2 * dt * dt;
     let mut long = diff_rows(n, 2, -c_s, c_s);
     let accel = long.len();

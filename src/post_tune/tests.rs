@@ -228,6 +228,8 @@ fn validate_names_bad_keys() {
     assert!(e.starts_with("post_tune.lead_corridor_m:") && e.contains("> 0"), "{e}");
     let e = err(PostTuneConfig { lead_max_decel_mps2: f64::NAN, ..Default::default() });
     assert!(e.starts_with("post_tune.lead_max_decel_mps2:"), "{e}");
+    let e = err(PostTuneConfig { road_margin_m: -1.0, ..Default::default() });
+    assert!(e.starts_with("post_tune.road_margin_m:") && e.contains(">= 0"), "{e}");
 }
 
 /// A lane centre drawn as the models' rasters draw it: 2 m pixels, 255 where the pixel centre
@@ -310,7 +312,7 @@ fn tracks_of(spec: &RasterSpec, frames: &[Vec<u8>], poses: &[[f64; 3]], v: f64) 
     tracks(&history, spec, DT, v, &guard())
 }
 fn among(raw: &[Pose], tracks: Vec<Track>, speed: f64, cfg: &PostTuneConfig) -> Vec<Pose> {
-    let traffic = Traffic { tracks, ego_length_m: 5.0, ego_speed: speed };
+    let traffic = Traffic { tracks, ego_length_m: 5.0, ego_speed: speed, ..Traffic::default() };
     post_tune_among(raw, None, &traffic, cfg, DT)
 }
 fn cruise(v: f64) -> Vec<Pose> {
@@ -400,7 +402,7 @@ fn a_guarded_plan_passes_a_second_time_unchanged() {
         (drive(18.0, 0.5, 0.01), Track { x: 25.0, y: 0.5, vx: 8.0, vy: 0.0 }, 18.0),
     ];
     for (raw, track, speed) in cases {
-        let traffic = Traffic { tracks: vec![track], ego_length_m: 5.0, ego_speed: speed };
+        let traffic = Traffic { tracks: vec![track], ego_length_m: 5.0, ego_speed: speed, ..Traffic::default() };
         let once = post_tune_among(&raw, Some(&map(&lanes)), &traffic, &guard(), DT);
         let twice = post_tune_among(&once, Some(&map(&lanes)), &traffic, &guard(), DT);
         assert!(max_shift(&once, &raw) > 1.0, "the guard did nothing: {once:?}");
@@ -422,5 +424,90 @@ fn the_guard_holds_a_lane_change_back_with_the_car() {
     assert!(out[7].x < 0.5 * raw[7].x, "the guard did nothing: {out:?}");
     for p in &out {
         assert!((p.y - side(p.x)).abs() < 0.3, "{out:?}");
+    }
+}
+
+/// A drivable plane on the models' raster grid (2 m pixels, ego at row 56, column 16): 1 where
+/// `on(x, y)` holds at the pixel centre (ego-frame metres), else 0.
+fn road(on: impl Fn(f64, f64) -> bool) -> Vec<f32> {
+    (0..64 * 32)
+        .map(|k| if on((56.0 - (k / 32) as f64) * 2.0, (16.0 - (k % 32) as f64) * 2.0) { 1.0 } else { 0.0 })
+        .collect()
+}
+fn road_guard() -> PostTuneConfig {
+    PostTuneConfig { road_guard: true, ..PostTuneConfig::default() }
+}
+fn on_road(raw: &[Pose], plane: &[f32], speed: f64, cfg: &PostTuneConfig) -> Vec<Pose> {
+    let traffic = Traffic {
+        ego_length_m: 5.0,
+        ego_width_m: 2.0,
+        ego_speed: speed,
+        road: Some(LaneMap::on_raster(plane, &raster_spec())),
+        ..Traffic::default()
+    };
+    post_tune_among(raw, None, &traffic, cfg, DT)
+}
+
+#[test]
+fn the_road_guard_stops_a_plan_short_of_the_road_end() {
+    // 10 m/s straight along a 12 m wide road that ends 30 m ahead (its last pixel centres at
+    // x = 30): the raw plan drives 40 m, off its end.
+    let ends = road(|x, y| x <= 30.0 && y.abs() <= 6.0);
+    let raw = cruise(10.0);
+    let out = on_road(&raw, &ends, 10.0, &road_guard());
+    // The front bumper (2.5 m ahead of the centre) stays road_margin_m short of where a corner
+    // leaves the road; the pixels say where that is to within one (the last lit centre at 30 m,
+    // the next unlit at 32 m).
+    let limit = 32.0 - 2.5 - road_guard().road_margin_m;
+    assert!(out.iter().all(|p| p.x <= limit + 0.05 && p.y.abs() < 1e-6), "{out:?}");
+    assert!(out[7].x > limit - 4.0, "stopped far short: {out:?}");
+    assert!(out.windows(2).all(|w| w[1].x >= w[0].x - 1e-9), "{out:?}");
+    // Braking within lead_max_decel_mps2 from the current speed (the follower's bound; the
+    // tuner's own smoothing may spread it, never sharpen it past max_long_accel_mps2).
+    let mut prev = (0.0, 10.0);
+    for p in &out {
+        let v = (p.x - prev.0) / DT;
+        assert!(prev.1 - v <= road_guard().max_long_accel_mps2 * DT + 1e-6, "{out:?}");
+        prev = (p.x, v);
+    }
+    assert!(out[0].x / DT >= 10.0 - road_guard().lead_max_decel_mps2 * DT - 0.1, "{out:?}");
+    // The guard off, a road that goes on, or no drivable channel: the plan comes back as it was.
+    let off = on_road(&raw, &ends, 10.0, &PostTuneConfig::default());
+    let goes_on = on_road(&raw, &road(|_, y| y.abs() <= 6.0), 10.0, &road_guard());
+    let blind = among(&raw, Vec::new(), 10.0, &road_guard());
+    for other in [&off, &goes_on, &blind] {
+        assert!(max_shift(other, &raw) < 1e-6, "{other:?}");
+    }
+}
+
+#[test]
+fn the_road_guard_stops_a_plan_whose_corner_leaves_a_curving_road() {
+    // The road bends right (y = −x²/60 at its centre, 8 m wide) and the plan goes straight on:
+    // its left front corner leaves the road where the centre has moved 4 m − 1 m = 3 m right,
+    // at x ≈ 13.4 m less the pixels' slack. The guard stops the plan before that.
+    let bends = road(|x, y| (y + x * x / 60.0).abs() <= 4.0);
+    let raw = cruise(10.0);
+    let out = on_road(&raw, &bends, 10.0, &road_guard());
+    assert!(out[7].x < 20.0, "did not stop: {out:?}");
+    assert!(out.windows(2).all(|w| w[1].x >= w[0].x - 1e-9), "{out:?}");
+}
+
+#[test]
+fn a_car_already_off_the_road_is_left_alone() {
+    // The road begins 10 m ahead: the ego is off it now, and stopping it there would strand it.
+    let ahead = road(|x, y| x >= 10.0 && y.abs() <= 6.0);
+    let raw = cruise(10.0);
+    assert!(max_shift(&on_road(&raw, &ahead, 10.0, &road_guard()), &raw) < 1e-6);
+}
+
+#[test]
+fn a_road_guarded_plan_passes_a_second_time_unchanged() {
+    let ends = road(|x, y| x <= 30.0 && y.abs() <= 6.0);
+    let cfg = PostTuneConfig { lead_guard: true, ..road_guard() };
+    for (raw, speed) in [(cruise(10.0), 10.0), (drive(12.0, 0.5, 0.01), 12.0)] {
+        let once = on_road(&raw, &ends, speed, &cfg);
+        let twice = on_road(&once, &ends, speed, &cfg);
+        assert!(max_shift(&once, &raw) > 1.0, "the guard did nothing: {once:?}");
+        assert!(max_shift(&once, &twice) < 1e-6, "{once:?}\n{twice:?}");
     }
 }
