@@ -81,6 +81,18 @@ def _tracker_note(runs_info: dict, labels: list[str]) -> str:
             + "; ".join(f"{name(t)}: {', '.join(lbs)}" for t, lbs in by.items()) + ".\n")
 
 
+def _server_env_note(runs_info: dict, labels: list[str]) -> str:
+    """Which rows ran their server with config overrides (the run's `server_env`); empty when
+    none did."""
+    env = {lb: runs_info.get(lb, {}).get("server_env") for lb in labels}
+    over = {lb: e for lb, e in env.items() if e}
+    if not over:
+        return ""
+    say = lambda e: ", ".join(f"`{k}={v}`" for k, v in sorted(e.items()))
+    return ("Server configuration: " + "; ".join(f"{lb} ran with {say(e)}" for lb, e in over.items())
+            + "; every other row ran the server's defaults (`docs/DEPLOYMENT.md`).\n")
+
+
 def _plan_change_part(runs: dict, keys: list) -> list[str]:
     t = table.plan_change_table(runs, keys)
     if t is None:
@@ -107,6 +119,7 @@ def section(model_dir: Path) -> str:
         "episodes, stratified by family; differences paired by episode. Definitions in `docs/CLOSED_LOOP.md`.",
         "",
         _tracker_note(runs_info, list(runs)),
+        *filter(None, [_server_env_note(runs_info, list(runs))]),
         table.scores_table(runs, keys),
         "Rates:",
         "",

@@ -134,7 +134,7 @@ def main(argv=None) -> None:
                 # A row that resumed episodes adds the wall time of its earlier part.
                 "wall_s": round(s["wall_s"] + (prev.get("wall_s", 0.0) if s.get("resumed_episodes") else 0.0), 1),
                 "errors": s["errors"], "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "tracker": s["tracker"], "commit": commit,
+                "tracker": s["tracker"], "commit": commit, "server_env": s.get("server_env"),
                 "machine": {"cpus": os.cpu_count(), "cpu": platform.processor() or platform.machine(),
                             "cpu_flags": cpu_flags()},
             }

@@ -115,7 +115,16 @@ def summarise(records: list[dict]) -> dict:
 
 
 RUN_KEYS = ("label", "planner", "model", "skip_post_tuning", "sampling", "seed_base", "max_seconds", "families",
-            "history_steps", "model_info", "profile", "tracker")
+            "history_steps", "model_info", "profile", "tracker", "server_env")
+
+
+def server_env(args) -> dict | None:
+    """The server config overrides (DAP_SECTION__KEY variables and DAP_CONFIG, docs/DEPLOYMENT.md)
+    that the server this run starts (--model-dir) inherits; None for none, or for --server."""
+    if not getattr(args, "model_dir", None):
+        return None
+    env = {k: v for k, v in sorted(os.environ.items()) if k.startswith("DAP_") and ("__" in k or k == "DAP_CONFIG")}
+    return env or None
 
 
 def row_label(args) -> str:
@@ -185,7 +194,9 @@ def _run_all(args, connect: dict | None = None) -> dict:
                 # Runs before profiles existed were v1 (a record without the key reads as v1).
                 "profile": None if args.profile == "v1" else args.profile,
                 "model_info": {k: v for k, v in (info or {}).items() if k != "parameters"} or None,
-                "tracker": sim.TRACKER}
+                "tracker": sim.TRACKER,
+                # The server's config overrides (DAP_* variables) when this run starts it.
+                "server_env": server_env(args)}
     ep_path, run_path = out_dir / "episodes.jsonl", out_dir / "run.json"
     records, resumed = [], 0
     if args.resume and ep_path.exists():
@@ -234,7 +245,7 @@ def _run_all(args, connect: dict | None = None) -> dict:
                     "model_dir": args.model_dir, "episodes_per_family": args.episodes,
                     "seed_base": args.seed_base, "max_seconds": args.max_seconds, "workers": args.workers,
                     "wall_s": round(time.time() - t0, 1), "reference": str(ref_path) if reference else None,
-                    "resumed_episodes": resumed, "tracker": sim.TRACKER})
+                    "resumed_episodes": resumed, "tracker": sim.TRACKER, "server_env": server_env(args)})
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
     return summary
 
