@@ -1,6 +1,6 @@
 //! The lead guard through the real server (`post_tune.lead_guard`, docs/ARCHITECTURE.md): a car
 //! painted into every history raster just ahead of the ego, moving with it, slows the plan of a
-//! server with the guard on and leaves the plan of one with it off as the raw post-tuned plan;
+//! server with the guard on, against one with both guards off (the raw post-tuned plan);
 //! a car painted in the next lane slows neither. The road guard (`post_tune.road_guard`) likewise:
 //! a drivable area painted to end 60 m ahead stops the plan short of it only with the guard on.
 mod common;
@@ -36,6 +36,9 @@ fn base() -> PlanRequest {
     req
 }
 
+/// The paper's post-tuning alone: both guards off (they are on by default).
+const UNGUARDED: &str = "[post_tune]\nlead_guard = false\nroad_guard = false\n";
+
 fn travelled(p: &[TrajectoryPoint]) -> Vec<f64> {
     let mut prev = (0.0, 0.0);
     let mut d = 0.0;
@@ -56,9 +59,9 @@ async fn plan(ch: &tonic::transport::Channel, req: PlanRequest) -> Vec<f64> {
 
 #[tokio::test]
 async fn a_car_just_ahead_slows_the_plan_only_with_the_guard_on() {
-    let dir = TempDir::new("lead-guard");
-    let off = start(&model_dir(), &[]).await;
-    let on = start_configured(&dir, "[post_tune]\nlead_guard = true\n").await;
+    let (dir, dir_off) = (TempDir::new("lead-guard"), TempDir::new("lead-guard-off"));
+    let off = start_configured(&dir_off, UNGUARDED).await;
+    let on = start_configured(&dir, "[post_tune]\nlead_guard = true\nroad_guard = false\n").await;
     let (off_ch, on_ch) = (off.channel().await, on.channel().await);
     let free = base();
     let (mut ahead, mut aside) = (base(), base());
@@ -96,9 +99,9 @@ fn road_ending_at(req: &mut PlanRequest, ahead_m: f64) {
 
 #[tokio::test]
 async fn a_road_that_ends_stops_the_plan_only_with_the_road_guard_on() {
-    let dir = TempDir::new("road-guard");
-    let off = start(&model_dir(), &[]).await;
-    let on = start_configured(&dir, "[post_tune]\nroad_guard = true\n").await;
+    let (dir, dir_off) = (TempDir::new("road-guard"), TempDir::new("road-guard-off"));
+    let off = start_configured(&dir_off, UNGUARDED).await;
+    let on = start_configured(&dir, "[post_tune]\nroad_guard = true\nlead_guard = false\n").await;
     let (off_ch, on_ch) = (off.channel().await, on.channel().await);
     let (mut open, mut ends) = (base(), base());
     road_ending_at(&mut open, f64::INFINITY);

@@ -202,7 +202,8 @@ pub struct PostTuneConfig {
     /// Bound (rad/s², > 0) on the yaw acceleration: |D₂yaw| <= max_yaw_accel_rad_s2 * dt².
     pub max_yaw_accel_rad_s2: f64,
     /// The lead guard (`lead.rs`): cap each waypoint's arc length where an IDM follower of the
-    /// vehicles of the rasters that are in the plan's way would be. Not part of the paper's §3.3.
+    /// vehicles of the rasters that are in the plan's way would be. Not part of the paper's §3.3;
+    /// on by default, with the road guard (chosen on val, `docs/ARCHITECTURE.md`).
     pub lead_guard: bool,
     /// Time gap (s, >= 0) the guard's follower keeps to a vehicle ahead (times its own speed),
     /// on top of the standstill gap.
@@ -237,8 +238,8 @@ impl Default for PostTuneConfig {
             anchor_steps: 30, anchor_step_m: 0.25, anchor_max_offset_m: 1.5, anchor_min_likelihood: 0.3,
             anchor_tolerance_px: 0.5,
             max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, max_yaw_accel_rad_s2: 2.0,
-            lead_guard: false, lead_headway_s: 0.6, lead_standstill_m: 1.5, lead_corridor_m: 2.0, lead_match_m: 4.0,
-            lead_max_decel_mps2: 3.0, road_guard: false, road_margin_m: 1.0,
+            lead_guard: true, lead_headway_s: 0.6, lead_standstill_m: 1.5, lead_corridor_m: 2.0, lead_match_m: 4.0,
+            lead_max_decel_mps2: 3.0, road_guard: true, road_margin_m: 1.0,
         }
     }
 }

@@ -209,6 +209,8 @@ fn a_car_backing_up_keeps_its_yaw() {
 #[test]
 fn validate_names_bad_keys() {
     assert!(PostTuneConfig::default().validate().is_ok());
+    // Both guards are on by default.
+    assert!(PostTuneConfig::default().lead_guard && PostTuneConfig::default().road_guard);
     let err = |cfg: PostTuneConfig| cfg.validate().err().unwrap_or_default();
     let e = err(PostTuneConfig { max_lat_accel_mps2: -1.0, ..Default::default() });
     assert!(e.starts_with("post_tune.max_lat_accel_mps2:") && e.ends_with("got -1"), "{e}");
@@ -293,8 +295,13 @@ fn cars(spec: &RasterSpec, at: &[(f64, f64)]) -> Vec<u8> {
     }
     r
 }
+/// Neither guard: the paper's post-tuning alone.
+fn unguarded() -> PostTuneConfig {
+    PostTuneConfig { lead_guard: false, road_guard: false, ..PostTuneConfig::default() }
+}
+/// The lead guard alone.
 fn guard() -> PostTuneConfig {
-    PostTuneConfig { lead_guard: true, ..PostTuneConfig::default() }
+    PostTuneConfig { lead_guard: true, ..unguarded() }
 }
 /// Four history frames 0.5 s apart of an ego driving straight at `v` m/s behind a car that
 /// drives at `lead_v` m/s and is at `x_now` m ahead now; poses in the current ego frame.
@@ -361,7 +368,7 @@ fn the_guard_stops_a_plan_behind_a_stopped_car() {
     // s is monotone: the car does not back up.
     assert!(out.windows(2).all(|w| w[1].x >= w[0].x - 1e-9), "{out:?}");
     // The guard off, or the car in the next lane (4 m to the left): the plan comes back as it was.
-    let off = among(&raw, stopped, 10.0, &PostTuneConfig::default());
+    let off = among(&raw, stopped, 10.0, &unguarded());
     let aside = among(&raw, vec![Track { x: 30.0, y: 4.0, vx: 0.0, vy: 0.0 }], 10.0, &guard());
     // Too fast to stop in the gap at that braking (15 m/s needs 37.5 m), it brakes that hard and
     // no harder, and so still reaches the car: the guard does not brake past its bound.
@@ -434,8 +441,9 @@ fn road(on: impl Fn(f64, f64) -> bool) -> Vec<f32> {
         .map(|k| if on((56.0 - (k / 32) as f64) * 2.0, (16.0 - (k % 32) as f64) * 2.0) { 1.0 } else { 0.0 })
         .collect()
 }
+/// The road guard alone.
 fn road_guard() -> PostTuneConfig {
-    PostTuneConfig { road_guard: true, ..PostTuneConfig::default() }
+    PostTuneConfig { road_guard: true, ..unguarded() }
 }
 fn on_road(raw: &[Pose], plane: &[f32], speed: f64, cfg: &PostTuneConfig) -> Vec<Pose> {
     let traffic = Traffic {
@@ -472,7 +480,7 @@ fn the_road_guard_stops_a_plan_short_of_the_road_end() {
     }
     assert!(out[0].x / DT >= 10.0 - road_guard().lead_max_decel_mps2 * DT - 0.1, "{out:?}");
     // The guard off, a road that goes on, or no drivable channel: the plan comes back as it was.
-    let off = on_road(&raw, &ends, 10.0, &PostTuneConfig::default());
+    let off = on_road(&raw, &ends, 10.0, &unguarded());
     let goes_on = on_road(&raw, &road(|_, y| y.abs() <= 6.0), 10.0, &road_guard());
     let blind = among(&raw, Vec::new(), 10.0, &road_guard());
     for other in [&off, &goes_on, &blind] {
