@@ -90,7 +90,7 @@ def _server_env_note(runs_info: dict, labels: list[str]) -> str:
         return ""
     say = lambda e: ", ".join(f"`{k}={v}`" for k, v in sorted(e.items()))
     return ("Server configuration: " + "; ".join(f"{lb} ran with {say(e)}" for lb, e in over.items())
-            + "; every other row ran the server's defaults (`docs/DEPLOYMENT.md`).\n")
+            + "; every other row ran the server defaults of its commit (`commit` in runs.json).\n")
 
 
 def _plan_change_part(runs: dict, keys: list) -> list[str]:
