@@ -4,7 +4,10 @@
 # 100 --concurrency 1` on the same scene list, A then B. Prints each round's client p50, the
 # medians over rounds, their ratio B / A, and the CPU's flags; the JSON goes to OUT_DIR. A model
 # given as DIR:PRECISION is served at that precision (fp32 or int8, the server's `precision`).
+# ENV_A and ENV_B are extra server config overrides (space-separated DAP_KEY=VALUE) for A and B.
 #   bench/models_side_by_side.sh [MODEL_A] [MODEL_B] [OUT_DIR]
+#   ENV_A="DAP_POST_TUNE__LEAD_GUARD=false DAP_POST_TUNE__ROAD_GUARD=false" \
+#     bench/models_side_by_side.sh models/dap-small models/dap-small   # the guards' cost
 #   bench/models_side_by_side.sh models/dap-small models/dap-v2:int8
 #   (defaults models/dap-small models/dap-v2 bench/out-models; ROUNDS=5, SCENES=tests/fixtures/dap-v2/parity.json)
 set -euo pipefail
@@ -26,7 +29,10 @@ for m in "$a" "$b"; do
   dir=${m%%:*}
   prec=fp32
   [ "$dir" = "$m" ] || prec=${m#*:}
-  DAP_PRECISION=$prec target/release/dap-server --addr "127.0.0.1:$((port + 2 * i))" --metrics-addr "127.0.0.1:$((port + 2 * i + 1))" \
+  extra=${ENV_A:-}
+  [ "$i" = 0 ] || extra=${ENV_B:-}
+  # shellcheck disable=SC2086  # word splitting of the assignments is intended
+  env $extra DAP_PRECISION=$prec target/release/dap-server --addr "127.0.0.1:$((port + 2 * i))" --metrics-addr "127.0.0.1:$((port + 2 * i + 1))" \
     --model-dir "$dir" > "$out/server-$i.log" 2>&1 &
   pids+=($!)
   ok=0
@@ -40,16 +46,17 @@ for r in $(seq "$rounds"); do
       --warmup 10 --json "$out/round$r-$i.json" > /dev/null
   done
 done
-"$DAP_VENV/bin/python" - "$a" "$b" "$out" "$rounds" "$scenes" <<'PY'
+"$DAP_VENV/bin/python" - "$a" "$b" "$out" "$rounds" "$scenes" "${ENV_A:-}" "${ENV_B:-}" <<'PY'
 import json, re, statistics, sys
 a, b, out, rounds, scenes = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]
+env_a, env_b = sys.argv[6], sys.argv[7]
 info = open("/proc/cpuinfo").read()
 flags = set(info.split("flags")[1].split("\n")[0].replace(":", " ").split())
 model = re.search(r"model name\s*:\s*(.*)", info)
 p50 = {i: [json.load(open(f"{out}/round{r}-{i}.json"))["latency_ms"]["p50"] for r in range(1, rounds + 1)] for i in (0, 1)}
 med = {i: statistics.median(v) for i, v in p50.items()}
 res = {"cpu": model.group(1) if model else "", "flags": sorted(flags & {"avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_tile"}),
-       "scenes": scenes, "rounds": rounds, "models": [a, b], "p50_ms_by_round": [p50[0], p50[1]],
+       "scenes": scenes, "rounds": rounds, "models": [a, b], "server_env": [env_a, env_b], "p50_ms_by_round": [p50[0], p50[1]],
        "median_p50_ms": [med[0], med[1]], "ratio_b_over_a": med[1] / med[0]}
 json.dump(res, open(f"{out}/summary.json", "w"), indent=1)
 print(json.dumps(res, indent=1))
