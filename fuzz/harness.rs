@@ -14,7 +14,7 @@ use prost::Message;
 use dap::config::Limits;
 use dap::engine::Model;
 use dap::error::PlanError;
-use dap::post_tune::{post_tune as tune, LaneMap, Pose, PostTuneConfig};
+use dap::post_tune::{post_tune as tune, post_tune_among, LaneMap, Pose, PostTuneConfig, Track, Traffic};
 use dap::proto::PlanRequest;
 use dap::scene::SceneReader;
 
@@ -227,7 +227,9 @@ pub fn action_tokens(data: &[u8]) -> Vec<String> {
 /// The post-tuner on random trajectories and lane maps: exactly as many poses back, all finite.
 /// Outcomes: `non_finite_pose` (a raw pose held NaN or Inf), `map_size_mismatch` (a lane map
 /// whose pixel count disagrees with its dimensions), `nan_pixel`, `no_map`, `odd_dt` (a dt other
-/// than 0.5 s, any bit pattern), `tuned` (every call that returned).
+/// than 0.5 s, any bit pattern), `tuned` (every call that returned), `guarded` (the same call
+/// again with the lead and road guards given random tracks, ego size and speed, and the map as
+/// the drivable area).
 pub fn post_tune(data: &[u8]) -> Vec<String> {
     let mut reached = Vec::new();
     let mut inp = Input(data);
@@ -269,7 +271,32 @@ pub fn post_tune(data: &[u8]) -> Vec<String> {
             "non-finite post-tuned pose {p:?} from {raw:?}"
         );
     }
+    // The guards: any tracks (NaN and Inf included), any ego size and speed, the map as the road.
+    let tracks: Vec<Track> = (0..inp.u8() % 5)
+        .map(|_| Track {
+            x: inp.f64_mixed(-20.0, 120.0),
+            y: inp.f64_mixed(-20.0, 20.0),
+            vx: inp.f64_mixed(-30.0, 40.0),
+            vy: inp.f64_mixed(-5.0, 5.0),
+        })
+        .collect();
+    let traffic = Traffic {
+        tracks,
+        ego_length_m: inp.f64_mixed(0.0, 10.0),
+        ego_width_m: inp.f64_mixed(0.0, 4.0),
+        ego_speed: inp.f64_mixed(0.0, 40.0),
+        road: use_map.then_some(map),
+    };
+    let guarded = post_tune_among(&raw, use_map.then_some(&map), &traffic, &cfg, dt);
+    assert_eq!(guarded.len(), raw.len(), "guarded post-tuning must return one pose per input pose");
+    for p in &guarded {
+        assert!(
+            p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite(),
+            "non-finite guarded pose {p:?} from {raw:?} among {traffic:?}"
+        );
+    }
     let flags = [
+        (true, "guarded"),
         (raw.iter().any(|p| !(p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite())), "non_finite_pose"),
         (use_map && len != h * w, "map_size_mismatch"),
         (use_map && data.iter().any(|v| v.is_nan()), "nan_pixel"),
