@@ -36,6 +36,17 @@ fn base() -> PlanRequest {
     req
 }
 
+/// `dap_post_tune_guarded_total{guard="..."}` on the server's /metrics.
+fn guarded(server: &Server, guard: &str) -> f64 {
+    let (code, body) = http::get(&server.metrics_addr, "/metrics").expect("scrape /metrics");
+    assert_eq!(code, 200);
+    let key = format!("dap_post_tune_guarded_total{{guard=\"{guard}\"}} ");
+    body.lines()
+        .find_map(|l| l.strip_prefix(&key))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{key}: not on /metrics"))
+}
+
 /// The paper's post-tuning alone: both guards off (they are on by default).
 const UNGUARDED: &str = "[post_tune]\nlead_guard = false\nroad_guard = false\n";
 
@@ -83,6 +94,9 @@ async fn a_car_just_ahead_slows_the_plan_only_with_the_guard_on() {
         assert!(g <= &(u + 0.05), "the guard lengthened the plan: {on_ahead:?} against {off_ahead:?}");
     }
     assert_eq!(on_aside, off_aside, "a car in the next lane is not in the way");
+    // Of the three plans, the guard held back one, and the servers count exactly that.
+    assert_eq!((guarded(&on, "lead"), guarded(&on, "road")), (1.0, 0.0));
+    assert_eq!((guarded(&off, "lead"), guarded(&off, "road")), (0.0, 0.0));
 }
 
 /// Sets the drivable channel (channel 0) of every history raster: lit wherever the pixel centre
@@ -122,4 +136,6 @@ async fn a_road_that_ends_stops_the_plan_only_with_the_road_guard_on() {
     for (g, u) in on_ends.iter().zip(&off_ends) {
         assert!(g <= &(u + 0.05), "the guard lengthened the plan: {on_ends:?} against {off_ends:?}");
     }
+    assert_eq!((guarded(&on, "road"), guarded(&on, "lead")), (1.0, 0.0));
+    assert_eq!((guarded(&off, "road"), guarded(&off, "lead")), (0.0, 0.0));
 }

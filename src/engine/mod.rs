@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use crate::error::ModelError;
 use crate::post_tune::{
-    drivable_area, lane_likelihood, post_tune_among, tracks, LaneMap, Pose, PostTuneConfig, Traffic,
+    drivable_area, lane_likelihood, post_tune_guarded, tracks, Guarded, LaneMap, Pose, PostTuneConfig, Traffic,
 };
 use crate::spec::Vocab;
 use crate::tokens::{ActionTokenizer, KinematicPoint};
@@ -122,6 +122,8 @@ pub struct Candidate {
     pub action_logits: Vec<f32>,
     /// T × C×H×W probabilities of the predicted BEV (the best candidate, when asked for).
     pub bev_probs: Vec<f32>,
+    /// Which of the post-tuner's guards held this trajectory back (none when not post-tuned).
+    pub guarded: Guarded,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -459,7 +461,8 @@ fn candidate(
         .tokenizer
         .detokenize(&out.actions, inp.speed)
         .ok_or_else(|| EngineError::output(Graph::Planner, "sampled an action token outside the action range"))?;
-    let points = if inp.skip_post_tuning { raw.clone() } else { post_tuned(model, inp, &raw, pt) };
+    let (points, guarded) =
+        if inp.skip_post_tuning { (raw.clone(), Guarded::default()) } else { post_tuned(model, inp, &raw, pt) };
     // The last line of defence: never reply with a non-finite trajectory.
     check_finite("raw trajectory", &raw)?;
     check_finite("trajectory", &points)?;
@@ -474,12 +477,19 @@ fn candidate(
         bev_logits: out.bev_logits,
         action_logits: out.action_logits,
         bev_probs: Vec::new(),
+        guarded,
     })
 }
 
 /// Paper §3.3 on one raw trajectory, against the lane-centre map of the current (last) history
-/// raster; speed, curvature and acceleration recomputed from the tuned poses.
-fn post_tuned(model: &Model, inp: &PlanInput, raw: &[KinematicPoint], pt: &PostTuneConfig) -> Vec<KinematicPoint> {
+/// raster, with the guards that `pt` turns on; speed, curvature and acceleration recomputed from
+/// the tuned poses. With them, which guards held the trajectory back.
+fn post_tuned(
+    model: &Model,
+    inp: &PlanInput,
+    raw: &[KinematicPoint],
+    pt: &PostTuneConfig,
+) -> (Vec<KinematicPoint>, Guarded) {
     let r = &model.manifest.raster;
     let h = model.layout.h;
     let current = inp.bev.get((h - 1) * r.bytes()..h * r.bytes()).unwrap_or_default();
@@ -502,10 +512,10 @@ fn post_tuned(model: &Model, inp: &PlanInput, raw: &[KinematicPoint], pt: &PostT
             .collect();
         traffic.tracks = tracks(&history, r, dt, inp.speed, pt);
     }
-    let tuned = post_tune_among(&raw_poses, Some(&map), &traffic, pt, dt);
+    let (tuned, guarded) = post_tune_guarded(&raw_poses, Some(&map), &traffic, pt, dt);
     let xyz: Vec<[f64; 3]> = tuned.iter().map(|p| [p.x, p.y, p.yaw]).collect();
     let kin = model.tokenizer.kinematics(&xyz);
-    tuned
+    let points = tuned
         .iter()
         .zip(kin)
         .map(|(p, (speed, curvature, acceleration))| KinematicPoint {
@@ -516,5 +526,6 @@ fn post_tuned(model: &Model, inp: &PlanInput, raw: &[KinematicPoint], pt: &PostT
             curvature,
             acceleration,
         })
-        .collect()
+        .collect();
+    (points, guarded)
 }

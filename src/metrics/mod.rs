@@ -12,6 +12,7 @@ use prometheus::{
 
 use crate::engine::graphs::{CallObserver, Graph};
 use crate::engine::EngineTiming;
+use crate::post_tune::Guarded;
 
 /// Durations, 10 µs to 10 s: a post-tune solve takes tens of microseconds, one planner call a
 /// millisecond or more, a plan under load a few hundred milliseconds. Coarse (×2 to ×2.5) below
@@ -36,6 +37,8 @@ pub const RELOAD_OUTCOMES: [&str; 4] = ["ok", "load_failed", "incompatible", "pr
 /// The `reason` label values of `dap_lane_restarts_total`: the lane thread ended while the
 /// scheduler was open, or one engine call ran past `scheduler.call_timeout_s`.
 pub const LANE_RESTART_REASONS: [&str; 2] = ["exited", "hung"];
+/// Labels of `dap_post_tune_guarded_total`: the lead guard and the road guard.
+pub const GUARDS: [&str; 2] = ["lead", "road"];
 
 pub struct Metrics {
     pub registry: Registry,
@@ -61,6 +64,7 @@ pub struct Metrics {
     pub lane_restarts: IntCounterVec,
     pub lanes_ready: IntGauge,
     pub lanes_abandoned: IntGauge,
+    pub guarded: IntCounterVec,
 }
 
 fn hist(name: &str, help: &str, buckets: &[f64]) -> HistogramOpts {
@@ -147,6 +151,13 @@ impl Metrics {
                 "dap_lanes_abandoned",
                 "Hung executor lanes replaced whose thread has not returned yet",
             )?,
+            guarded: IntCounterVec::new(
+                Opts::new(
+                    "dap_post_tune_guarded_total",
+                    "Plans whose returned trajectory a post-tuning guard held back, by guard: lead, road",
+                ),
+                &["guard"],
+            )?,
         };
         let r = &m.registry;
         r.register(Box::new(m.request_duration.clone()))?;
@@ -171,6 +182,7 @@ impl Metrics {
         r.register(Box::new(m.lane_restarts.clone()))?;
         r.register(Box::new(m.lanes_ready.clone()))?;
         r.register(Box::new(m.lanes_abandoned.clone()))?;
+        r.register(Box::new(m.guarded.clone()))?;
         // Counters that exist from the start read 0, not "no data", so rates and ratios over
         // them are defined before the first rejection.
         for reason in REJECT_REASONS {
@@ -185,6 +197,9 @@ impl Metrics {
         for reason in LANE_RESTART_REASONS {
             let _ = m.lane_restarts.with_label_values(&[reason]);
         }
+        for guard in GUARDS {
+            let _ = m.guarded.with_label_values(&[guard]);
+        }
         let _ = m.requests.with_label_values(&["Plan", "OK"]);
         Ok(m)
     }
@@ -197,6 +212,15 @@ impl Metrics {
         s.with_label_values(&[STAGES[1]]).observe(t.prefill_s);
         s.with_label_values(&[STAGES[2]]).observe((t.decode_s - t.prefill_s).max(0.0));
         s.with_label_values(&[STAGES[3]]).observe(t.post_tune_s);
+    }
+
+    /// Records which guards held back the trajectory of one answered plan (its best candidate).
+    pub fn observe_guards(&self, g: Guarded) {
+        for (on, guard) in [(g.lead, GUARDS[0]), (g.road, GUARDS[1])] {
+            if on {
+                self.guarded.with_label_values(&[guard]).inc();
+            }
+        }
     }
 
     /// Records one planner call: its rows, and whether they were at mixed steps.

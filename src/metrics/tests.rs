@@ -120,6 +120,7 @@ fn metrics_text_parses_and_follows_the_conventions() {
         ("dap_lane_restarts_total", "counter", &["reason"]),
         ("dap_lanes_ready", "gauge", &[]),
         ("dap_lanes_abandoned", "gauge", &[]),
+        ("dap_post_tune_guarded_total", "counter", &["guard"]),
     ];
     for (name, ty, labels) in want {
         assert_eq!(types.get(name).map(String::as_str), Some(ty), "{name}: missing or of the wrong type");
@@ -190,4 +191,15 @@ fn a_plan_is_observed_with_the_values_of_its_timing() {
     assert!((sum("decode") - 0.034).abs() < 1e-12, "decode is the time after prefill");
     assert!((sum("post_tune") - 8e-5).abs() < 1e-12);
     assert!(STAGES.iter().all(|s| count(s) == 2));
+}
+
+#[test]
+fn the_guards_are_counted_per_plan_by_guard() {
+    let m = Metrics::new().unwrap();
+    let n = |g: &str| m.guarded.with_label_values(&[g]).get();
+    assert_eq!((n("lead"), n("road")), (0, 0));
+    m.observe_guards(Guarded { lead: true, road: false });
+    m.observe_guards(Guarded { lead: true, road: true });
+    m.observe_guards(Guarded::default());
+    assert_eq!((n("lead"), n("road")), (2, 1));
 }

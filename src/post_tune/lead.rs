@@ -165,6 +165,15 @@ fn slope(pts: &[(f64, P2)]) -> P2 {
 /// little lower on the next refinement; `settle` repeats the refinement until it leaves the
 /// points in place, and that plan is the one returned. `project(p)` gives (s, ℓ, unit tangent)
 /// of a point against the reference; `s_raw`, `l_raw` are the waypoints' own.
+/// What the guard's follower kept its gap to at a waypoint's time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Obstacle {
+    Track,
+    RoadEnd,
+}
+
+/// With the bounds, the obstacle the follower kept its gap to at each waypoint's time (`None`
+/// on a free road).
 pub(super) fn caps(
     traffic: &Traffic,
     road_end: Option<f64>,
@@ -173,9 +182,9 @@ pub(super) fn caps(
     project: impl Fn(P2) -> (f64, f64, P2),
     cfg: &PostTuneConfig,
     dt: f64,
-) -> Vec<f64> {
+) -> (Vec<f64>, Vec<Option<Obstacle>>) {
     let n = s_raw.len();
-    let none = vec![f64::INFINITY; n];
+    let none = (vec![f64::INFINITY; n], vec![None; n]);
     let (ego_length_m, ego_speed) = (traffic.ego_length_m, traffic.ego_speed);
     let tracks: &[Track] = if cfg.lead_guard { &traffic.tracks } else { &[] };
     if n == 0 {
@@ -194,6 +203,7 @@ pub(super) fn caps(
     let h = dt / f64::from(IDM_SUBSTEPS);
     let (mut s, mut v, mut met) = (0.0_f64, v0, false);
     let mut out = Vec::with_capacity(n);
+    let mut by = Vec::with_capacity(n);
     for k in 1..=n * IDM_SUBSTEPS as usize {
         let t = (k - 1) as f64 * h;
         // The nearest track ahead in the corridor: its bumper-to-bumper gap and speed along.
@@ -203,13 +213,14 @@ pub(super) fn caps(
                 let (sj, lj, tan) = project([tr.x + tr.vx * t, tr.y + tr.vy * t]);
                 let ahead = sj > s + 0.5 * ego_length_m && sj > 0.5 * ego_length_m;
                 let within = (lj - offset_at(s_raw, l_raw, sj)).abs() <= cfg.lead_corridor_m;
-                (ahead && within).then(|| (sj - s - ego_length_m, (tr.vx * tan[0] + tr.vy * tan[1]).max(0.0)))
+                (ahead && within)
+                    .then(|| (sj - s - ego_length_m, (tr.vx * tan[0] + tr.vy * tan[1]).max(0.0), Obstacle::Track))
             })
-            .chain(road.map(|e| (e - cfg.road_margin_m - s + cfg.lead_standstill_m, 0.0)))
+            .chain(road.map(|e| (e - cfg.road_margin_m - s + cfg.lead_standstill_m, 0.0, Obstacle::RoadEnd)))
             .min_by(|x, y| x.0.total_cmp(&y.0));
         let free = 1.0 - (v / v_des).powi(4);
         let acc = match lead {
-            Some((gap, vl)) => {
+            Some((gap, vl, _)) => {
                 met = true;
                 let want =
                     cfg.lead_standstill_m + (v * cfg.lead_headway_s + v * (v - vl) / (2.0 * (a * b).sqrt())).max(0.0);
@@ -221,10 +232,11 @@ pub(super) fn caps(
         s += v * h;
         if k % IDM_SUBSTEPS as usize == 0 {
             out.push(s);
+            by.push(lead.map(|l| l.2));
         }
     }
     if met {
-        out
+        (out, by)
     } else {
         none
     }

@@ -307,7 +307,22 @@ pub struct Traffic<'a> {
     pub road: Option<LaneMap<'a>>,
 }
 
-/// [`post_tune`] with the lead guard's traffic (used where `cfg.lead_guard` is on).
+/// Which guards held a plan back: a guard is set when its bound moved at least one waypoint
+/// to a shorter arc length than the refinement's input had (the obstacle the follower kept its
+/// gap to at that waypoint's time was a track, or the road's end).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Guarded {
+    pub lead: bool,
+    pub road: bool,
+}
+
+impl Guarded {
+    fn or(self, o: Guarded) -> Guarded {
+        Guarded { lead: self.lead || o.lead, road: self.road || o.road }
+    }
+}
+
+/// [`post_tune`] with the guards' traffic (used where `cfg.lead_guard` or `cfg.road_guard` is on).
 pub fn post_tune_among(
     raw: &[Pose],
     lane: Option<&LaneMap<'_>>,
@@ -315,23 +330,37 @@ pub fn post_tune_among(
     cfg: &PostTuneConfig,
     dt: f64,
 ) -> Vec<Pose> {
+    post_tune_guarded(raw, lane, traffic, cfg, dt).0
+}
+
+/// [`post_tune_among`], and which guards held the plan back (none where the raw poses are
+/// returned).
+pub fn post_tune_guarded(
+    raw: &[Pose],
+    lane: Option<&LaneMap<'_>>,
+    traffic: &Traffic,
+    cfg: &PostTuneConfig,
+    dt: f64,
+) -> (Vec<Pose>, Guarded) {
     let finite = |p: &Pose| p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite();
     let ok = !raw.is_empty() && cfg.enabled && cfg.validate().is_ok() && dt.is_finite() && dt > 0.0;
     if ok && raw.iter().all(finite) {
-        if let Some(out) = tune(raw, lane.filter(|m| m.usable()), traffic, cfg, dt) {
+        if let Some((out, guarded)) = tune(raw, lane.filter(|m| m.usable()), traffic, cfg, dt) {
             if out.len() == raw.len() && out.iter().all(finite) {
-                return out;
+                return (out, guarded);
             }
         }
     }
     let pick = |v: f64, prev: f64| if v.is_finite() { v } else { prev };
     let mut prev = Pose { x: 0.0, y: 0.0, yaw: 0.0 };
-    raw.iter()
+    let held = raw
+        .iter()
         .map(|p| {
             prev = Pose { x: pick(p.x, prev.x), y: pick(p.y, prev.y), yaw: pick(p.yaw, prev.yaw) };
             prev
         })
-        .collect()
+        .collect();
+    (held, Guarded::default())
 }
 
 fn tune(
@@ -340,11 +369,11 @@ fn tune(
     traffic: &Traffic,
     cfg: &PostTuneConfig,
     dt: f64,
-) -> Option<Vec<Pose>> {
+) -> Option<(Vec<Pose>, Guarded)> {
     let pts: Vec<P2> = raw.iter().map(|p| [p.x, p.y]).collect();
-    let moved = settle(&pts, lane, traffic, cfg, dt).unwrap_or(pts);
+    let (moved, guarded) = settle(&pts, lane, traffic, cfg, dt).unwrap_or((pts, Guarded::default()));
     let yaw = refine_yaw(&moved, raw, cfg, dt)?;
-    Some(moved.iter().zip(yaw).map(|(p, yaw)| Pose { x: p[0], y: p[1], yaw }).collect())
+    Some((moved.iter().zip(yaw).map(|(p, yaw)| Pose { x: p[0], y: p[1], yaw }).collect(), guarded))
 }
 
 /// Weight of an unanchored waypoint's offset against an anchored one's in the lane step: it
@@ -368,14 +397,22 @@ const SETTLED_M: f64 = 0.05;
 /// point. Returning only a point that has been refined once more and not moved (by more than
 /// [`SETTLED_M`]) makes the tuner idempotent: a second pass repeats that last refinement.
 /// `None` (keep the raw points) where the path has no reference or does not settle within
-/// [`MAX_PASSES`] refinements.
-fn settle(pts: &[P2], lane: Option<&LaneMap<'_>>, traffic: &Traffic, cfg: &PostTuneConfig, dt: f64) -> Option<Vec<P2>> {
+/// [`MAX_PASSES`] refinements. With the points, which guards held them back in any pass.
+fn settle(
+    pts: &[P2],
+    lane: Option<&LaneMap<'_>>,
+    traffic: &Traffic,
+    cfg: &PostTuneConfig,
+    dt: f64,
+) -> Option<(Vec<P2>, Guarded)> {
     let mut cur = pts.to_vec();
+    let mut guarded = Guarded::default();
     for _ in 0..MAX_PASSES {
-        let next = refine_xy(&cur, &Reference::fit(&cur)?, lane, traffic, cfg, dt);
+        let (next, g) = refine_xy(&cur, &Reference::fit(&cur)?, lane, traffic, cfg, dt);
+        guarded = guarded.or(g);
         let moved = cur.iter().zip(&next).map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1])).fold(0.0, f64::max);
         if moved <= SETTLED_M {
-            return Some(cur);
+            return Some((cur, guarded));
         }
         cur = next;
     }
@@ -393,7 +430,7 @@ fn refine_xy(
     traffic: &Traffic,
     cfg: &PostTuneConfig,
     dt: f64,
-) -> Vec<P2> {
+) -> (Vec<P2>, Guarded) {
     let n = pts.len();
     let frames: Vec<(f64, f64, P2)> = pts.iter().map(|&p| r.project(p)).collect();
     let (s_raw, l_raw): (Vec<f64>, Vec<f64>) = frames.iter().map(|f| (f.0, f.1)).unzip();
@@ -420,7 +457,7 @@ fn refine_xy(
     };
     let road_end =
         if cfg.road_guard { traffic.road.as_ref().and_then(|m| lead::road_end(m, pts, traffic, r)) } else { None };
-    let cap = lead::caps(traffic, road_end, &s_raw, &l_raw, tangent, cfg, dt);
+    let (cap, by) = lead::caps(traffic, road_end, &s_raw, &l_raw, tangent, cfg, dt);
     let c_s = cfg.max_long_accel_mps2 * dt * dt;
     let mut long = diff_rows(n, 2, -c_s, c_s);
     let accel = long.len();
@@ -446,16 +483,18 @@ fn refine_xy(
     // its new arc length, not the one it had farther on (a lane change would otherwise be made
     // in the few metres left before a stop).
     let held = |i: usize| cap[i] < s_raw[i] && s_new[i] < s_raw[i];
+    let held_by = |o: lead::Obstacle| (0..n).any(|i| held(i) && by[i] == Some(o));
+    let guarded = Guarded { lead: held_by(lead::Obstacle::Track), road: held_by(lead::Obstacle::RoadEnd) };
     let l_smooth: Vec<f64> =
         (0..n).map(|i| if held(i) { lead::offset_at(&s_raw, &l_smooth, s_new[i]) } else { l_smooth[i] }).collect();
     let smooth: Vec<P2> = (0..n).map(|i| place(i, s_new[i], l_smooth[i])).collect();
-    let Some(m) = lane else { return smooth };
+    let Some(m) = lane else { return (smooth, guarded) };
     // (2) The lane: anchors searched from the smoothed points. An anchored offset moves toward
     // its lane centre and not past it, the others stay. There is no trade-off weight between
     // the lane and the path: a compromise would be struck again by every later pass.
     let anchors: Vec<Option<f64>> = (0..n).map(|i| lane_anchor(m, smooth[i], r.frame(s_new[i]).1, cfg)).collect();
     if anchors.iter().all(Option::is_none) {
-        return smooth;
+        return (smooth, guarded);
     }
     let target: Vec<f64> = l_smooth.iter().zip(&anchors).map(|(l, a)| l + a.unwrap_or(0.0)).collect();
     let weight: Vec<f64> = anchors.iter().map(|a| if a.is_some() { 1.0 } else { YIELD_WEIGHT }).collect();
@@ -465,7 +504,7 @@ fn refine_xy(
         None => (l_smooth[i] - lim, l_smooth[i] + lim),
     }));
     let l_new = project(&target, &weight, &lat).unwrap_or(l_smooth);
-    (0..n).map(|i| place(i, s_new[i], l_new[i])).collect()
+    ((0..n).map(|i| place(i, s_new[i], l_new[i])).collect(), guarded)
 }
 
 /// Lateral offset u of the lane anchor from `p` along the unit normal `n`: the ridge of P found

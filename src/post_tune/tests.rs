@@ -519,3 +519,28 @@ fn a_road_guarded_plan_passes_a_second_time_unchanged() {
         assert!(max_shift(&once, &twice) < 1e-6, "{once:?}\n{twice:?}");
     }
 }
+
+#[test]
+fn the_report_names_the_guard_that_held_the_plan_back() {
+    let report = |raw: &[Pose], tracks: Vec<Track>, plane: &[f32], cfg: &PostTuneConfig| {
+        let traffic = Traffic {
+            tracks,
+            ego_length_m: 5.0,
+            ego_width_m: 2.0,
+            ego_speed: 10.0,
+            road: Some(LaneMap::on_raster(plane, &raster_spec())),
+        };
+        post_tune_guarded(raw, None, &traffic, cfg, DT).1
+    };
+    let both = PostTuneConfig { lead_guard: true, road_guard: true, ..unguarded() };
+    let (open, ends) = (road(|_, y| y.abs() <= 6.0), road(|x, y| x <= 30.0 && y.abs() <= 6.0));
+    let stopped = || vec![Track { x: 30.0, y: 0.0, vx: 0.0, vy: 0.0 }];
+    let raw = cruise(10.0);
+    assert_eq!(report(&raw, stopped(), &open, &both), Guarded { lead: true, road: false });
+    assert_eq!(report(&raw, Vec::new(), &ends, &both), Guarded { lead: false, road: true });
+    assert_eq!(report(&raw, Vec::new(), &open, &both), Guarded::default());
+    // The guards off: nothing held back, whatever is in the way.
+    assert_eq!(report(&raw, stopped(), &ends, &unguarded()), Guarded::default());
+    // A plan that stops short of everything by itself is not counted.
+    assert_eq!(report(&cruise(2.0), stopped(), &ends, &both), Guarded::default());
+}

@@ -314,6 +314,9 @@ impl Lane {
                     let Some(job) = job else { continue };
                     m.tokens_decoded.inc_by(per_row * out.candidates.len() as u64);
                     m.observe_plan(&out.timing);
+                    if let Some(best) = out.candidates.first() {
+                        m.observe_guards(best.guarded);
+                    }
                     out.timing.batch_id = batch_id;
                     let q = (started - job.enqueued).as_secs_f64();
                     if job.reply.is_closed() {
