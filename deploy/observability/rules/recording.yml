@@ -57,3 +57,11 @@ groups:
       # The fullest the queue was over the last minute, as a share of its capacity, per server.
       - record: job_instance:dap_queue_saturation:ratio_max1m
         expr: max_over_time(dap_queue_depth[1m]) / dap_queue_capacity
+      # The share of answered plans whose trajectory a post-tuning guard held back, per guard
+      # (lead, road): every answered plan is one observation of dap_stage_duration_seconds for
+      # each stage. A rising road share means the model keeps planning off the road.
+      - record: job_guard:dap_post_tune_guarded:ratio_rate5m
+        expr: |
+          sum by (job, guard) (rate(dap_post_tune_guarded_total[5m]))
+          / on (job) group_left
+          sum by (job) (rate(dap_stage_duration_seconds_count{stage="post_tune"}[5m]))

@@ -142,3 +142,21 @@ tests:
             exp_annotations:
               summary: ": no model loaded (target down or not serving a model)"
               description: "dap-server exits when its model directory does not load: check its logs for the file it names."
+
+  # 100 plans a minute; the lead guard held back 20 of them, the road guard 5.
+  - interval: 1m
+    input_series:
+      - series: 'dap_stage_duration_seconds_count{job="dap-planner",instance="a",stage="post_tune"}'
+        values: '0+100x20'
+      - series: 'dap_post_tune_guarded_total{job="dap-planner",instance="a",guard="lead"}'
+        values: '0+20x20'
+      - series: 'dap_post_tune_guarded_total{job="dap-planner",instance="a",guard="road"}'
+        values: '0+5x20'
+    promql_expr_test:
+      - expr: job_guard:dap_post_tune_guarded:ratio_rate5m
+        eval_time: 10m
+        exp_samples:
+          - labels: 'job_guard:dap_post_tune_guarded:ratio_rate5m{job="dap-planner",guard="lead"}'
+            value: 0.2
+          - labels: 'job_guard:dap_post_tune_guarded:ratio_rate5m{job="dap-planner",guard="road"}'
+            value: 0.05
