@@ -228,8 +228,8 @@ pub fn action_tokens(data: &[u8]) -> Vec<String> {
 /// Outcomes: `non_finite_pose` (a raw pose held NaN or Inf), `map_size_mismatch` (a lane map
 /// whose pixel count disagrees with its dimensions), `nan_pixel`, `no_map`, `odd_dt` (a dt other
 /// than 0.5 s, any bit pattern), `tuned` (every call that returned), `guarded` (the same call
-/// again with the lead and road guards given random tracks, ego size and speed, and the map as
-/// the drivable area).
+/// again with the lead and road guards and the lane follower, given random tracks, ego size and
+/// speed, and the map as the drivable area).
 pub fn post_tune(data: &[u8]) -> Vec<String> {
     let mut reached = Vec::new();
     let mut inp = Input(data);
@@ -287,7 +287,8 @@ pub fn post_tune(data: &[u8]) -> Vec<String> {
         ego_speed: inp.f64_mixed(0.0, 40.0),
         road: use_map.then_some(map),
     };
-    let guarded = post_tune_among(&raw, use_map.then_some(&map), &traffic, &cfg, dt);
+    let follow = PostTuneConfig { road_follow_lane: true, ..cfg.clone() };
+    let guarded = post_tune_among(&raw, use_map.then_some(&map), &traffic, &follow, dt);
     assert_eq!(guarded.len(), raw.len(), "guarded post-tuning must return one pose per input pose");
     for p in &guarded {
         assert!(

@@ -249,6 +249,12 @@ pub(super) fn caps(
 /// path stays on, and when the start already does not (a guard cannot keep on the road a car
 /// that is off it; stopping it there would only strand it).
 pub(super) fn road_end(road: &LaneMap<'_>, pts: &[P2], traffic: &Traffic, r: &Reference) -> Option<f64> {
+    road_exit(road, pts, traffic).map(|(p, _)| r.project(p).0)
+}
+
+/// Where along the polyline from (0, 0) through `pts` the ego's box first puts a front corner
+/// off the road (see [`road_end`]): the centre's position then and the distance driven to it.
+pub(super) fn road_exit(road: &LaneMap<'_>, pts: &[P2], traffic: &Traffic) -> Option<(P2, f64)> {
     if !road.usable() {
         return None;
     }
@@ -259,7 +265,7 @@ pub(super) fn road_end(road: &LaneMap<'_>, pts: &[P2], traffic: &Traffic, r: &Re
             road.covers(c[0], c[1]) && road.sample(c[0], c[1]) < ROAD_OFF_BELOW
         })
     };
-    let mut prev = [0.0, 0.0];
+    let (mut prev, mut driven) = ([0.0, 0.0], 0.0);
     let mut first = true;
     for &q in pts {
         let len = (q[0] - prev[0]).hypot(q[1] - prev[1]);
@@ -276,10 +282,10 @@ pub(super) fn road_end(road: &LaneMap<'_>, pts: &[P2], traffic: &Traffic, r: &Re
             let u = len * k as f64 / steps as f64;
             let p = [prev[0] + d[0] * u, prev[1] + d[1] * u];
             if off(p, d) {
-                return Some(r.project(p).0);
+                return Some((p, driven + u));
             }
         }
-        prev = q;
+        (prev, driven) = (q, driven + len);
     }
     None
 }

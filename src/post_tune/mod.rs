@@ -63,6 +63,7 @@ use std::f64::consts::{PI, TAU};
 
 use crate::spec::RasterSpec;
 
+mod follow;
 mod lead;
 mod qp;
 mod reference;
@@ -228,6 +229,10 @@ pub struct PostTuneConfig {
     /// How far short (m, >= 0) of the first arc length at which a front corner leaves the
     /// drivable area the road guard stops the ego's centre.
     pub road_margin_m: f64,
+    /// With the road guard on: where the plan's path would leave the road, move its waypoints
+    /// (at the distances it drives) onto a path traced along the lane centre the ego is on, when
+    /// that stays on the road longer (`follow.rs`). Not part of the paper's §3.3.
+    pub road_follow_lane: bool,
 }
 
 impl Default for PostTuneConfig {
@@ -239,7 +244,7 @@ impl Default for PostTuneConfig {
             anchor_tolerance_px: 0.5,
             max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, max_yaw_accel_rad_s2: 2.0,
             lead_guard: true, lead_headway_s: 0.6, lead_standstill_m: 1.5, lead_corridor_m: 2.0, lead_match_m: 4.0,
-            lead_max_decel_mps2: 3.0, road_guard: true, road_margin_m: 1.0,
+            lead_max_decel_mps2: 3.0, road_guard: true, road_margin_m: 1.0, road_follow_lane: false,
         }
     }
 }
@@ -370,8 +375,18 @@ fn tune(
     cfg: &PostTuneConfig,
     dt: f64,
 ) -> Option<(Vec<Pose>, Guarded)> {
-    let pts: Vec<P2> = raw.iter().map(|p| [p.x, p.y]).collect();
+    let mut pts: Vec<P2> = raw.iter().map(|p| [p.x, p.y]).collect();
+    // The road guard's lane follower moves a path that would leave the road onto its lane first.
+    let followed = match lane.filter(|_| cfg.road_guard && cfg.road_follow_lane) {
+        Some(m) => follow::onto_lane(&pts, m, traffic),
+        None => None,
+    };
+    let on_lane = followed.is_some();
+    if let Some(f) = followed {
+        pts = f;
+    }
     let (moved, guarded) = settle(&pts, lane, traffic, cfg, dt).unwrap_or((pts, Guarded::default()));
+    let guarded = guarded.or(Guarded { lead: false, road: on_lane });
     let yaw = refine_yaw(&moved, raw, cfg, dt)?;
     Some((moved.iter().zip(yaw).map(|(p, yaw)| Pose { x: p[0], y: p[1], yaw }).collect(), guarded))
 }

@@ -544,3 +544,40 @@ fn the_report_names_the_guard_that_held_the_plan_back() {
     // A plan that stops short of everything by itself is not counted.
     assert_eq!(report(&cruise(2.0), stopped(), &ends, &both), Guarded::default());
 }
+
+#[test]
+fn the_lane_follower_keeps_a_plan_on_a_curving_road_instead_of_stopping_it() {
+    // The road of the curving-road test (8 m wide, bending right, y = −x²/60 at its centre), its
+    // lane centre drawn as the models' rasters draw it; the plan goes straight on at 10 m/s.
+    let centre = |x: f64| -x * x / 60.0;
+    let (bends, lane) = (road(|x, y| (y - centre(x)).abs() <= 4.0), road(|x, y| (y - centre(x)).abs() <= 1.0));
+    let raw = cruise(10.0);
+    let cfg = PostTuneConfig { road_follow_lane: true, ..road_guard() };
+    let lanes = LaneMap::on_raster(&lane, &raster_spec());
+    let traffic = Traffic {
+        ego_length_m: 5.0,
+        ego_width_m: 2.0,
+        ego_speed: 10.0,
+        road: Some(LaneMap::on_raster(&bends, &raster_spec())),
+        ..Traffic::default()
+    };
+    let (out, guarded) = post_tune_guarded(&raw, Some(&lanes), &traffic, &cfg, DT);
+    assert!(guarded.road, "the road guard did not act");
+    // It follows the bend, within the 2 m pixels' slack of the lane centre, and drives on.
+    for p in &out {
+        assert!((p.y - centre(p.x)).abs() < 1.5, "off the lane: {out:?}");
+    }
+    let driven = out.iter().fold((0.0, [0.0, 0.0]), |(d, q), p| (d + (p.x - q[0]).hypot(p.y - q[1]), [p.x, p.y])).0;
+    assert!(driven > 30.0, "stopped: {out:?}");
+    // Without the follower the same plan is stopped before the bend takes it off the road.
+    let (stopped, _) = post_tune_guarded(&raw, Some(&lanes), &traffic, &road_guard(), DT);
+    assert!(stopped[7].x < 20.0, "{stopped:?}");
+    // A plan that stays on the road is left to the model: a straight road, the same plan.
+    let straight = road(|_, y| y.abs() <= 4.0);
+    let on = Traffic { road: Some(LaneMap::on_raster(&straight, &raster_spec())), ..traffic.clone() };
+    let (kept, g) = post_tune_guarded(&raw, Some(&lanes), &on, &cfg, DT);
+    assert!(!g.road && max_shift(&kept, &post_tune_among(&raw, Some(&lanes), &on, &road_guard(), DT)) < 1e-9);
+    // Post-tuning the followed plan again changes it no more than the tuner's settling tolerance.
+    let (twice, _) = post_tune_guarded(&out, Some(&lanes), &traffic, &cfg, DT);
+    assert!(max_shift(&out, &twice) < 0.1, "{out:?}\n{twice:?}");
+}
