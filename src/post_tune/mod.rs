@@ -314,7 +314,8 @@ pub struct Traffic<'a> {
 
 /// Which guards held a plan back: a guard is set when its bound moved at least one waypoint
 /// to a shorter arc length than the refinement's input had (the obstacle the follower kept its
-/// gap to at that waypoint's time was a track, or the road's end).
+/// gap to at that waypoint's time was a track, or the road's end); `road` also when the lane
+/// follower moved the plan onto its lane.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Guarded {
     pub lead: bool,
