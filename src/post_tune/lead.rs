@@ -277,7 +277,9 @@ pub(super) fn road_exit(road: &LaneMap<'_>, pts: &[P2], traffic: &Traffic) -> Op
             return None;
         }
         first = false;
-        let steps = (len / ROAD_STEP_M).ceil().max(1.0) as usize;
+        // At most MAX_ROAD_CHECKS per segment: a segment kilometres long (no plan's) is checked
+        // more coarsely rather than for ever.
+        let steps = (len / ROAD_STEP_M).ceil().clamp(1.0, MAX_ROAD_CHECKS) as usize;
         for k in 1..=steps {
             let u = len * k as f64 / steps as f64;
             let p = [prev[0] + d[0] * u, prev[1] + d[1] * u];
@@ -299,6 +301,8 @@ const ROAD_OFF_BELOW: f64 = 0.5;
 
 /// Spacing (m) of the road guard's checks along the path: a quarter of the models' 2 m pixels.
 const ROAD_STEP_M: f64 = 0.5;
+/// Most checks along one segment of the path (512 m at [`ROAD_STEP_M`]).
+const MAX_ROAD_CHECKS: f64 = 1024.0;
 
 /// Free-road acceleration (m/s²) of the guard's IDM follower; above what the plans ask for, so
 /// that on a free road the follower runs ahead of the plan.
