@@ -106,7 +106,7 @@ fn absent_precision_is_refused_naming_the_manifest() {
         g.remove("planner_int8");
     }
     std::fs::write(&p, serde_json::to_string(&m).expect("ser")).expect("write");
-    let (mut cmd, _, _) = server_command(d, &[]);
+    let (mut cmd, _pending) = server_command(d, &[]);
     cmd.env("DAP_PRECISION", "int8");
     let out = cmd.stdout(Stdio::null()).stderr(Stdio::piped()).output().expect("run");
     let err = String::from_utf8_lossy(&out.stderr);

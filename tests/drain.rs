@@ -7,7 +7,7 @@ mod common;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use common::{fixtures, one_row_per_batch, scene_request, spawn_plans, wait_count, wait_serving};
+use common::{fixtures, one_row_per_batch, scene_request, spawn_plans, wait_count};
 use dap::proto::{planner_client::PlannerClient, PlanRequest, PlanResponse};
 use tokio::sync::mpsc;
 use tonic::transport::Channel;
@@ -16,10 +16,10 @@ use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
 #[tokio::test]
 async fn sigterm_finishes_every_accepted_request() {
     // One row per batch, so that most requests wait in the queue when the signal comes.
-    let (mut cmd, addr, metrics_addr) = common::server_command(&common::model_dir(), &[]);
+    let (mut cmd, pending) = common::server_command(&common::model_dir(), &[]);
     one_row_per_batch(&mut cmd).env("DAP_DRAIN__TIMEOUT_S", "60");
     let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
-    let mut server = wait_serving(common::Server { child, addr, metrics_addr }).await;
+    let mut server = pending.serving(child).await;
     let ch = server.channel().await;
 
     let mut watch = HealthClient::new(ch.clone())
@@ -74,10 +74,10 @@ async fn sigterm_finishes_every_accepted_request() {
 #[tokio::test]
 async fn a_drain_that_times_out_exits_non_zero_and_says_so() {
     // One row per batch and far more queued work than drain.timeout_s = 1 s holds.
-    let (mut cmd, addr, metrics_addr) = common::server_command(&common::model_dir(), &[]);
+    let (mut cmd, pending) = common::server_command(&common::model_dir(), &[]);
     one_row_per_batch(&mut cmd).env("DAP_DRAIN__TIMEOUT_S", "1");
     let child = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).spawn().expect("spawn");
-    let mut server = wait_serving(common::Server { child, addr, metrics_addr }).await;
+    let mut server = pending.serving(child).await;
     let ch = server.channel().await;
     const N: usize = 200;
     let (done, tasks) = spawn_plans(&ch, N);
@@ -129,10 +129,10 @@ async fn ends_draining(rx: &mut tonic::Streaming<PlanResponse>, what: &str) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_under_load_answers_everything_and_ends_streams_with_unavailable() {
-    let (mut cmd, addr, metrics_addr) = common::server_command(&common::model_dir(), &[]);
+    let (mut cmd, pending) = common::server_command(&common::model_dir(), &[]);
     one_row_per_batch(&mut cmd).env("DAP_DRAIN__TIMEOUT_S", "60");
     let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
-    let mut server = wait_serving(common::Server { child, addr, metrics_addr }).await;
+    let mut server = pending.serving(child).await;
     let ticks = scene_ticks();
 
     // Three connections, each with a session two ticks in and eight Plan requests at once.

@@ -38,10 +38,10 @@ async fn start_faulty() -> Option<Server> {
 /// `start_faulty` with more environment (later settings win).
 async fn start_faulty_with(env: &[(&str, &str)]) -> Option<Server> {
     let bin = fault_server_binary()?;
-    let (mut cmd, addr, metrics_addr) = server_command_with(&bin, &model_dir(), &[]);
+    let (mut cmd, pending) = server_command_with(&bin, &model_dir(), &[]);
     one_row_per_batch(&mut cmd).env("DAP_SCHEDULER__LANES", "1").envs(env.iter().copied());
     let child = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().expect("spawn");
-    Some(wait_serving(Server { child, addr, metrics_addr }).await)
+    Some(pending.serving(child).await)
 }
 
 fn with_fault(good: &PlanRequest, kind: &str) -> PlanRequest {

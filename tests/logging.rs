@@ -20,7 +20,7 @@ struct Logged {
 
 impl Logged {
     async fn start(extra: &[&str], rust_log: &str) -> Self {
-        let (mut cmd, addr, metrics_addr) = server_command(&model_dir(), extra);
+        let (mut cmd, pending) = server_command(&model_dir(), extra);
         let mut child = cmd
             .env("RUST_LOG", rust_log)
             .stdout(Stdio::null())
@@ -35,7 +35,7 @@ impl Logged {
                 sink.lock().unwrap().push(line);
             }
         });
-        let server = wait_serving(Server { child, addr, metrics_addr }).await;
+        let server = pending.serving(child).await;
         Self { server: Some(server), lines, reader: Some(reader) }
     }
 

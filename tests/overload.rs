@@ -117,12 +117,12 @@ async fn closed_loop(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ten_times_capacity_is_shed_with_resource_exhausted_and_the_server_recovers() {
-    let (mut cmd, addr, metrics_addr) = server_command(&model_dir(), &[]);
+    let (mut cmd, pending) = server_command(&model_dir(), &[]);
     cmd.env("DAP_SCHEDULER__MAX_QUEUE_SIZE", QUEUE.to_string())
         .env("DAP_SCHEDULER__MAX_INFLIGHT_ROWS", INFLIGHT.to_string())
         .env("DAP_SCHEDULER__MAX_BATCH_SIZE", "16");
     let child = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::inherit()).spawn().expect("spawn");
-    let mut server = wait_serving(Server { child, addr, metrics_addr }).await;
+    let mut server = pending.serving(child).await;
     let pid = server.child.id();
     let mut chs = Vec::new();
     for _ in 0..4 {

@@ -14,10 +14,10 @@ use dap::proto::{GetModelInfoRequest, PlanResponse};
 const MIN_AGREEMENT: f64 = 0.95;
 
 async fn start_int8(model: &std::path::Path) -> Server {
-    let (mut cmd, addr, metrics_addr) = server_command(model, &[]);
+    let (mut cmd, pending) = server_command(model, &[]);
     cmd.env("DAP_PRECISION", "int8");
     let child = cmd.stdout(Stdio::null()).stderr(Stdio::inherit()).spawn().expect("spawn dap-server");
-    wait_serving(Server { child, addr, metrics_addr }).await
+    pending.serving(child).await
 }
 
 fn action_tokens(r: &PlanResponse) -> Vec<u32> {

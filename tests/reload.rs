@@ -7,7 +7,7 @@ mod common;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use common::{fixtures, one_row_per_batch, scene_request, spawn_plans, wait_count, wait_serving, TempDir};
+use common::{fixtures, one_row_per_batch, scene_request, spawn_plans, wait_count, TempDir};
 use dap::proto::{
     planner_client::PlannerClient, BevRaster, EgoState, GetModelInfoRequest, PlanRequest, PlanResponse, Pose2D,
 };
@@ -44,10 +44,10 @@ fn model_copy(dir: &TempDir) -> std::path::PathBuf {
 
 /// The server on `model`, one row per batch (so that concurrent requests queue).
 async fn start_one_row(model: &std::path::Path) -> common::Server {
-    let (mut cmd, addr, metrics_addr) = common::server_command(model, &[]);
+    let (mut cmd, pending) = common::server_command(model, &[]);
     one_row_per_batch(&mut cmd);
     let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
-    wait_serving(common::Server { child, addr, metrics_addr }).await
+    pending.serving(child).await
 }
 
 #[tokio::test]

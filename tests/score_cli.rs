@@ -168,13 +168,16 @@ async fn score_asks_for_the_action_rule_and_records_it() {
 // 127.0.0.3 at one port (Linux routes all of 127.0.0.0/8 to loopback), the name mapped to
 // them by --hosts-file.
 
-/// The real server listening on `ip:port` (its /metrics on 127.0.0.1), not yet waited for.
-/// Every batch waits `delay_ms` for more requests, so that a run lasts long enough to change
-/// the set of servers midway.
-fn spawn_at(ip: &str, port: u16, delay_ms: u64, extra: &[&str]) -> Server {
-    let (addr, metrics_addr) = (format!("{ip}:{port}"), format!("127.0.0.1:{}", free_port()));
-    let child = Command::new(env!("CARGO_BIN_EXE_dap-server"))
-        .args(["--addr", &addr, "--metrics-addr", &metrics_addr, "--model-dir"])
+/// The real server listening on `ip:port` (its /metrics on 127.0.0.1, at the port it chose),
+/// bound but not yet waited for. Every batch waits `delay_ms` for more requests, so that a run
+/// lasts long enough to change the set of servers midway.
+async fn spawn_at(ip: &str, port: u16, delay_ms: u64, extra: &[&str]) -> Server {
+    let pending = common::Pending::new();
+    let addr = format!("{ip}:{port}");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dap-server"))
+        .args(["--addr", &addr, "--metrics-addr", "127.0.0.1:0", "--ready-file"])
+        .arg(pending.ready_file())
+        .arg("--model-dir")
         .arg(model_dir())
         .args(extra)
         .env("RUST_LOG", "warn")
@@ -183,14 +186,15 @@ fn spawn_at(ip: &str, port: u16, delay_ms: u64, extra: &[&str]) -> Server {
         .stdout(Stdio::null())
         .spawn()
         .expect("spawn dap-server");
+    let (addr, metrics_addr) = pending.addresses(&mut child).await;
     Server { child, addr, metrics_addr }
 }
 
 /// Plaintext servers on 127.0.0.2 and 127.0.0.3 at one port, SERVING.
 async fn replicas(delay_ms: u64) -> (u16, Server, Server) {
     let port = free_port();
-    let a = wait_serving(spawn_at("127.0.0.2", port, delay_ms, &[])).await;
-    let b = wait_serving(spawn_at("127.0.0.3", port, delay_ms, &[])).await;
+    let a = wait_serving(spawn_at("127.0.0.2", port, delay_ms, &[]).await).await;
+    let b = wait_serving(spawn_at("127.0.0.3", port, delay_ms, &[]).await).await;
     (port, a, b)
 }
 
@@ -303,7 +307,7 @@ async fn score_over_a_name_keeps_tls_sni_and_the_token_on_every_address() {
     let port = free_port();
     let mut servers = Vec::new();
     for ip in ["127.0.0.2", "127.0.0.3"] {
-        let mut s = spawn_at(ip, port, 2, &["--config", &config]);
+        let mut s = spawn_at(ip, port, 2, &["--config", &config]).await;
         let t0 = Instant::now();
         loop {
             assert!(s.child.try_wait().expect("wait").is_none(), "dap-server exited early");

@@ -250,10 +250,10 @@ impl Flood {
 
 /// A server whose lane plans one row at a time behind a queue of `queue` requests.
 async fn small_server(queue: usize) -> Server {
-    let (mut cmd, addr, metrics_addr) = server_command(&model_dir(), &[]);
+    let (mut cmd, pending) = server_command(&model_dir(), &[]);
     one_row_per_batch(&mut cmd).env("DAP_SCHEDULER__MAX_QUEUE_SIZE", queue.to_string());
     let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
-    wait_serving(Server { child, addr, metrics_addr }).await
+    pending.serving(child).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

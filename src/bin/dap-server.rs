@@ -44,6 +44,11 @@ struct Args {
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
+    /// Once both listeners are bound, write their addresses as JSON
+    /// (`{"addr": …, "metrics_addr": …, "pid": …}`) to this file, in one step (a rename). With
+    /// port 0 in `--addr` or `--metrics-addr` it is how a supervisor learns the ports chosen.
+    #[arg(long)]
+    ready_file: Option<PathBuf>,
 }
 
 fn effective_config(a: &Args) -> Result<Config, String> {
@@ -97,7 +102,7 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match rt.block_on(run(cfg)) {
+    match rt.block_on(run(cfg, args.ready_file)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e}");
@@ -248,7 +253,27 @@ async fn lane_health(planner: Reloadable, reporter: tonic_health::server::Health
     }
 }
 
-async fn run(cfg: Config) -> Result<(), String> {
+/// Writes the bound addresses to `path` through a temporary file beside it and a rename, so that
+/// a reader never sees half of it.
+fn write_ready_file(
+    path: &std::path::Path,
+    addr: std::net::SocketAddr,
+    metrics: std::net::SocketAddr,
+) -> Result<(), String> {
+    let body = serde_json::json!({
+        "addr": addr.to_string(),
+        "metrics_addr": metrics.to_string(),
+        "pid": std::process::id(),
+    });
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, format!("{body}\n"))
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| format!("ready file {}: {e}", path.display()))
+}
+
+async fn run(cfg: Config, ready_file: Option<PathBuf>) -> Result<(), String> {
     let model = Arc::new(Model::load_with(&cfg.model_dir, cfg.precision).map_err(|e| e.to_string())?);
     let m = &model.manifest;
     let env = runtime::environment(Some(&cfg.ort_dylib_path)).map_err(|e| e.to_string())?;
@@ -263,6 +288,7 @@ async fn run(cfg: Config) -> Result<(), String> {
     let metrics_listener = tokio::net::TcpListener::bind(&cfg.metrics_addr)
         .await
         .map_err(|e| format!("metrics_addr {}: cannot bind: {e}", cfg.metrics_addr))?;
+    let metrics_bound = metrics_listener.local_addr().map_err(|e| format!("metrics_addr {}: {e}", cfg.metrics_addr))?;
     let mm = metrics.clone();
     tokio::spawn(async move {
         if let Err(e) = dap::metrics::serve(metrics_listener, mm).await {
@@ -352,7 +378,12 @@ async fn run(cfg: Config) -> Result<(), String> {
     };
     let addr: std::net::SocketAddr = cfg.addr.parse().map_err(|e| format!("addr {}: {e}", cfg.addr))?;
     let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| format!("addr {addr}: cannot bind: {e}"))?;
-    tracing::info!(%addr, metrics = %cfg.metrics_addr, transport = mode, auth = auth.enabled(), max_connections = t.max_connections, "serving");
+    // The bound addresses, which differ from the configured ones where a port is 0.
+    let addr = listener.local_addr().map_err(|e| format!("addr {addr}: {e}"))?;
+    if let Some(path) = &ready_file {
+        write_ready_file(path, addr, metrics_bound)?;
+    }
+    tracing::info!(%addr, metrics = %metrics_bound, transport = mode, auth = auth.enabled(), max_connections = t.max_connections, "serving");
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let router =
         builder.add_service(health).add_service(reflection).add_service(reflection_v1alpha).add_service(planner);

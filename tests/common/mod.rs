@@ -42,8 +42,53 @@ pub fn parity_sets() -> Vec<(PathBuf, PathBuf)> {
     ]
 }
 
+/// A port that was free a moment ago, for the processes that cannot report the port they bound
+/// (Prometheus; replicas that must share one port on several addresses). Another process can
+/// take it before it is used: the server is given port 0 and its ready file instead.
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port")
+}
+
+/// A server command not yet spawned: it binds port 0 for both listeners and writes the ports it
+/// got to a ready file in a directory of its own, so that two servers never race for a port.
+pub struct Pending {
+    dir: TempDir,
+}
+
+impl Pending {
+    pub fn new() -> Self {
+        Self { dir: TempDir::new("ready") }
+    }
+
+    pub fn ready_file(&self) -> PathBuf {
+        self.dir.path().join("ready.json")
+    }
+
+    /// Waits (60 s at most) for the ready file of `child` and returns its (addr, metrics_addr).
+    pub async fn addresses(&self, child: &mut Child) -> (String, String) {
+        let p = self.ready_file();
+        let t0 = Instant::now();
+        loop {
+            if let Ok(Some(status)) = child.try_wait() {
+                panic!("dap-server exited early: {status}");
+            }
+            if let Ok(text) = std::fs::read_to_string(&p) {
+                let v: serde_json::Value =
+                    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}: {text}", p.display()));
+                let field =
+                    |k: &str| v[k].as_str().unwrap_or_else(|| panic!("{}: no {k}: {text}", p.display())).to_string();
+                return (field("addr"), field("metrics_addr"));
+            }
+            assert!(t0.elapsed() < Duration::from_secs(60), "dap-server wrote no {} in 60 s", p.display());
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Waits for the ready file of `child`, then until its health says SERVING.
+    pub async fn serving(self, mut child: Child) -> Server {
+        let (addr, metrics_addr) = self.addresses(&mut child).await;
+        wait_serving(Server { child, addr, metrics_addr }).await
+    }
 }
 
 /// The dap-server binary, killed on drop.
@@ -73,7 +118,7 @@ impl Server {
 /// Runs the server on `dir` until it exits (at most 60 s: a server still running then is a test
 /// failure) and returns (exit success, stderr): for models and configs the server must refuse.
 pub fn run_until_exit(dir: &Path) -> (bool, String) {
-    let (mut cmd, _, _) = server_command(dir, &[]);
+    let (mut cmd, _pending) = server_command(dir, &[]);
     let mut child = cmd.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("spawn");
     let t0 = Instant::now();
     loop {
@@ -89,28 +134,29 @@ pub fn run_until_exit(dir: &Path) -> (bool, String) {
     }
 }
 
-pub fn server_command(model: &Path, extra: &[&str]) -> (Command, String, String) {
+pub fn server_command(model: &Path, extra: &[&str]) -> (Command, Pending) {
     server_command_with(Path::new(env!("CARGO_BIN_EXE_dap-server")), model, extra)
 }
 
 /// As `server_command`, for another build of the server binary.
-pub fn server_command_with(bin: &Path, model: &Path, extra: &[&str]) -> (Command, String, String) {
-    let addr = format!("127.0.0.1:{}", free_port());
-    let metrics_addr = format!("127.0.0.1:{}", free_port());
+pub fn server_command_with(bin: &Path, model: &Path, extra: &[&str]) -> (Command, Pending) {
+    let pending = Pending::new();
     let mut cmd = Command::new(bin);
-    cmd.args(["--addr", &addr, "--metrics-addr", &metrics_addr, "--model-dir"])
+    cmd.args(["--addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0", "--ready-file"])
+        .arg(pending.ready_file())
+        .arg("--model-dir")
         .arg(model)
         .args(extra)
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null());
-    (cmd, addr, metrics_addr)
+    (cmd, pending)
 }
 
 /// Starts the server and waits until health says SERVING.
 pub async fn start(model: &Path, extra: &[&str]) -> Server {
-    let (mut cmd, addr, metrics_addr) = server_command(model, extra);
+    let (mut cmd, pending) = server_command(model, extra);
     let child = cmd.stdout(Stdio::null()).stderr(Stdio::inherit()).spawn().expect("spawn dap-server");
-    wait_serving(Server { child, addr, metrics_addr }).await
+    pending.serving(child).await
 }
 
 /// Waits until a spawned server's health says SERVING.

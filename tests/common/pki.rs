@@ -102,9 +102,9 @@ pub async fn start_tls(pki: &Pki, mtls: bool, auth: bool) -> Server {
 
 /// As `start_tls`, with the configuration file `file` (a client certificate is offered).
 pub async fn start_tls_with(pki: &Pki, file: &std::path::Path) -> Server {
-    let (mut cmd, addr, metrics_addr) =
-        super::server_command(&super::model_dir(), &["--config", file.to_str().unwrap()]);
-    let child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
+    let (mut cmd, pending) = super::server_command(&super::model_dir(), &["--config", file.to_str().unwrap()]);
+    let mut child = cmd.stdout(std::process::Stdio::null()).spawn().expect("spawn dap-server");
+    let (addr, metrics_addr) = pending.addresses(&mut child).await;
     let mut server = Server { child, addr, metrics_addr };
     let t0 = std::time::Instant::now();
     loop {

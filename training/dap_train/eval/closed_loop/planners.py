@@ -262,23 +262,32 @@ def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.
     "127.0.0.1:PORT") once it answers GetModelInfo, asked with `connect` (dap_client.Planner's
     keywords; default: plaintext, the DAP_CLI_* variables ignored). `precision` ("fp32" or
     "int8") sets the server's `precision` key (DAP_PRECISION); None leaves it to the environment."""
+    import json
     import os
-    import socket
     import subprocess
+    import tempfile
     import time
-
-    def free_port() -> int:
-        with socket.socket() as so:
-            so.bind(("127.0.0.1", 0))
-            return so.getsockname()[1]
 
     exe = Path(binary) if binary else ROOT / "target" / "release" / "dap-server"
     if not exe.exists():
         raise FileNotFoundError(f"{exe} is missing: build it with `cargo build --release`")
-    addr = f"127.0.0.1:{free_port()}"
     env = dict(os.environ, **({"DAP_PRECISION": precision} if precision else {}))
-    proc = subprocess.Popen([str(exe), "--addr", addr, "--metrics-addr", f"127.0.0.1:{free_port()}",
-                             "--model-dir", str(model_dir), *map(str, args)], stdout=subprocess.DEVNULL, env=env)
+    # Port 0 for both listeners, and the ports the server got read back from its ready file: a
+    # port picked here and handed over could be taken by another process in between.
+    with tempfile.TemporaryDirectory(prefix="dap-ready-") as tmp:
+        ready = Path(tmp) / "ready.json"
+        proc = subprocess.Popen([str(exe), "--addr", "127.0.0.1:0", "--metrics-addr", "127.0.0.1:0",
+                                 "--ready-file", str(ready), "--model-dir", str(model_dir), *map(str, args)],
+                                stdout=subprocess.DEVNULL, env=env)
+        t0 = time.time()
+        while not ready.exists():
+            if proc.poll() is not None:
+                raise RuntimeError(f"dap-server exited with status {proc.returncode} (model dir {model_dir})")
+            if time.time() - t0 > timeout:
+                proc.kill()
+                raise RuntimeError(f"dap-server did not bind its ports in {timeout:.0f} s (no {ready})")
+            time.sleep(0.05)
+        addr = json.loads(ready.read_text())["addr"]
     client = dap_client()
     t0 = time.time()
     with client.Planner(addr, timeout=1.0, **(connect or {"env": False})) as p:
