@@ -281,7 +281,7 @@ pub fn post_tune(data: &[u8]) -> Vec<String> {
         })
         .collect();
     let traffic = Traffic {
-        tracks,
+        tracks: &tracks,
         ego_length_m: inp.f64_mixed(0.0, 10.0),
         ego_width_m: inp.f64_mixed(0.0, 4.0),
         ego_speed: inp.f64_mixed(0.0, 40.0),

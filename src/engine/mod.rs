@@ -389,10 +389,13 @@ impl Executor {
                 timing: EngineTiming::default(),
             })
             .collect();
+        // Each scene's maps and tracks, built at its first candidate that is post-tuned.
+        let mut around: Vec<Option<Surroundings>> = (0..b.inputs.len()).map(|_| None).collect();
         for (row, hits) in rows.into_iter().zip(collisions) {
             let inp = &b.inputs[row.scene];
             let score = row.out.log_prob - cc.collision_penalty * hits as f64;
-            results[row.scene].candidates.push(candidate(model, inp, row.out, pt, score, hits)?);
+            let c = candidate(model, inp, &mut around[row.scene], row.out, pt, score, hits)?;
+            results[row.scene].candidates.push(c);
         }
         let post_tune_s = t_post.elapsed().as_secs_f64() / b.inputs.len().max(1) as f64;
         for (i, res) in results.iter_mut().enumerate() {
@@ -452,6 +455,7 @@ impl Executor {
 fn candidate(
     model: &Model,
     inp: &PlanInput,
+    around: &mut Option<Surroundings>,
     out: RowOut,
     pt: &PostTuneConfig,
     score: f64,
@@ -461,8 +465,12 @@ fn candidate(
         .tokenizer
         .detokenize(&out.actions, inp.speed)
         .ok_or_else(|| EngineError::output(Graph::Planner, "sampled an action token outside the action range"))?;
-    let (points, guarded) =
-        if inp.skip_post_tuning { (raw.clone(), Guarded::default()) } else { post_tuned(model, inp, &raw, pt) };
+    let (points, guarded) = if inp.skip_post_tuning {
+        (raw.clone(), Guarded::default())
+    } else {
+        let around = around.get_or_insert_with(|| Surroundings::of(model, inp, pt));
+        post_tuned(model, inp, around, &raw, pt)
+    };
     // The last line of defence: never reply with a non-finite trajectory.
     check_finite("raw trajectory", &raw)?;
     check_finite("trajectory", &points)?;
@@ -481,38 +489,59 @@ fn candidate(
     })
 }
 
-/// Paper §3.3 on one raw trajectory, against the lane-centre map of the current (last) history
-/// raster, with the guards that `pt` turns on; speed, curvature and acceleration recomputed from
-/// the tuned poses. With them, which guards held the trajectory back.
+/// What the post-tuner reads from one request, built once and shared by all its candidates:
+/// the lane-centre map and the drivable area of the current (last) history raster, and the
+/// other vehicles' tracks through the history frames (each only when a guard that reads it is
+/// on).
+struct Surroundings {
+    lane: Vec<f32>,
+    drivable: Vec<f32>,
+    tracks: Vec<crate::post_tune::Track>,
+}
+
+impl Surroundings {
+    fn of(model: &Model, inp: &PlanInput, pt: &PostTuneConfig) -> Self {
+        let r = &model.manifest.raster;
+        let h = model.layout.h;
+        let frame = |k: usize| inp.bev.get(k * r.bytes()..(k + 1) * r.bytes());
+        let current = h.checked_sub(1).and_then(frame).unwrap_or_default();
+        let tracks = if pt.lead_guard {
+            // The history frames, each with the ego's pose then, give the vehicles' velocities.
+            let history: Vec<(&[u8], [f64; 3])> =
+                (0..h).filter_map(|k| Some((frame(k)?, *inp.poses.get(k)?))).collect();
+            tracks(&history, r, model.manifest.dt_s, inp.speed, pt)
+        } else {
+            Vec::new()
+        };
+        Self {
+            lane: lane_likelihood(current, r),
+            drivable: if pt.road_guard { drivable_area(current, r) } else { Vec::new() },
+            tracks,
+        }
+    }
+}
+
+/// Paper §3.3 on one raw trajectory, against the lane-centre map of the request's current
+/// raster, with the guards that `pt` turns on; speed, curvature and acceleration recomputed
+/// from the tuned poses. With them, which guards held the trajectory back.
 fn post_tuned(
     model: &Model,
     inp: &PlanInput,
+    around: &Surroundings,
     raw: &[KinematicPoint],
     pt: &PostTuneConfig,
 ) -> (Vec<KinematicPoint>, Guarded) {
     let r = &model.manifest.raster;
-    let h = model.layout.h;
-    let current = inp.bev.get((h - 1) * r.bytes()..h * r.bytes()).unwrap_or_default();
-    let lane = lane_likelihood(current, r);
-    let map = LaneMap::on_raster(&lane, r);
+    let map = LaneMap::on_raster(&around.lane, r);
     let raw_poses: Vec<Pose> = raw.iter().map(|p| Pose { x: p.x, y: p.y, yaw: p.yaw }).collect();
-    let dt = model.manifest.dt_s;
-    let drivable = if pt.road_guard { drivable_area(current, r) } else { Vec::new() };
-    let mut traffic = Traffic {
-        tracks: Vec::new(),
+    let traffic = Traffic {
+        tracks: &around.tracks,
         ego_length_m: r.ego_length_m,
         ego_width_m: r.ego_width_m,
         ego_speed: inp.speed,
-        road: (!drivable.is_empty()).then(|| LaneMap::on_raster(&drivable, r)),
+        road: (!around.drivable.is_empty()).then(|| LaneMap::on_raster(&around.drivable, r)),
     };
-    if pt.lead_guard {
-        // The history frames, each with the ego's pose then, give the vehicles' velocities.
-        let history: Vec<(&[u8], [f64; 3])> = (0..h)
-            .filter_map(|k| Some((inp.bev.get(k * r.bytes()..(k + 1) * r.bytes())?, *inp.poses.get(k)?)))
-            .collect();
-        traffic.tracks = tracks(&history, r, dt, inp.speed, pt);
-    }
-    let (tuned, guarded) = post_tune_guarded(&raw_poses, Some(&map), &traffic, pt, dt);
+    let (tuned, guarded) = post_tune_guarded(&raw_poses, Some(&map), &traffic, pt, model.manifest.dt_s);
     let xyz: Vec<[f64; 3]> = tuned.iter().map(|p| [p.x, p.y, p.yaw]).collect();
     let kin = model.tokenizer.kinematics(&xyz);
     let points = tuned

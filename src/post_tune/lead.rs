@@ -186,7 +186,7 @@ pub(super) fn caps(
     let n = s_raw.len();
     let none = (vec![f64::INFINITY; n], vec![None; n]);
     let (ego_length_m, ego_speed) = (traffic.ego_length_m, traffic.ego_speed);
-    let tracks: &[Track] = if cfg.lead_guard { &traffic.tracks } else { &[] };
+    let tracks: &[Track] = if cfg.lead_guard { traffic.tracks } else { &[] };
     if n == 0 {
         return none;
     }

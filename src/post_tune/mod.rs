@@ -58,16 +58,17 @@
 //! takes one gear for the whole trajectory, forward or backing up, whichever is nearer the
 //! input yaw.
 
-use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 
-use crate::spec::RasterSpec;
-
+mod config;
 mod follow;
 mod lead;
+mod map;
 mod qp;
 mod reference;
+pub use config::PostTuneConfig;
 pub use lead::{tracks, vehicle_blobs, Track, VEHICLE_CHANNEL};
+pub use map::{drivable_area, lane_likelihood, LaneMap, DRIVABLE_CHANNEL};
 use qp::{box_rows, diff_rows, project};
 use reference::Reference;
 
@@ -76,210 +77,6 @@ pub struct Pose {
     pub x: f64,
     pub y: f64,
     pub yaw: f64,
-}
-
-/// P of one uint8 C×H×W raster of `spec`: its lane-centre channel scaled to [0, 1]. Empty when
-/// `frame` is not one such raster, which leaves the tuner without a map.
-pub fn lane_likelihood(frame: &[u8], spec: &RasterSpec) -> Vec<f32> {
-    channel_plane(frame, spec, spec.lane_channel_index())
-}
-
-/// Name of the raster channel that holds the drivable area (the road guard's map).
-pub const DRIVABLE_CHANNEL: &str = "drivable";
-
-/// The drivable channel of one uint8 C×H×W raster of `spec`, scaled to [0, 1]; empty when the
-/// raster has no such channel or `frame` is not one such raster (the road guard then has no map
-/// and bounds nothing).
-pub fn drivable_area(frame: &[u8], spec: &RasterSpec) -> Vec<f32> {
-    spec.channel(DRIVABLE_CHANNEL).map_or_else(Vec::new, |ch| channel_plane(frame, spec, ch))
-}
-
-fn channel_plane(frame: &[u8], spec: &RasterSpec, ch: usize) -> Vec<f32> {
-    let plane = spec.plane();
-    match (frame.len() == spec.bytes()).then(|| frame.get(ch * plane..(ch + 1) * plane)).flatten() {
-        Some(p) => p.iter().map(|b| *b as f32 / 255.0).collect(),
-        None => Vec::new(),
-    }
-}
-
-/// Lane-centre likelihood map P (paper §3.3), borrowed from a BEV channel scaled to [0, 1]; the
-/// road guard reads the drivable channel through the same type.
-#[derive(Debug, Clone, Copy)]
-pub struct LaneMap<'a> {
-    pub data: &'a [f32],
-    pub height: usize,
-    pub width: usize,
-    pub meters_per_pixel: f64,
-    pub ego_row: usize,
-    pub ego_col: usize,
-}
-
-impl<'a> LaneMap<'a> {
-    /// P on the grid of `spec`'s rasters; `data` is one H×W plane in [0, 1]
-    /// ([`lane_likelihood`]).
-    pub fn on_raster(data: &'a [f32], spec: &RasterSpec) -> Self {
-        Self {
-            data,
-            height: spec.height as usize,
-            width: spec.width as usize,
-            meters_per_pixel: spec.meters_per_pixel,
-            ego_row: spec.ego_row as usize,
-            ego_col: spec.ego_col as usize,
-        }
-    }
-
-    /// Whether ego-frame (x, y) lies on the grid (the road guard takes what it cannot see as
-    /// drivable).
-    fn covers(&self, x: f64, y: f64) -> bool {
-        let r = self.ego_row as f64 - x / self.meters_per_pixel;
-        let c = self.ego_col as f64 - y / self.meters_per_pixel;
-        r >= 0.0 && c >= 0.0 && r <= (self.height as f64 - 1.0) && c <= (self.width as f64 - 1.0)
-    }
-
-    fn usable(&self) -> bool {
-        self.height > 0
-            && self.height.checked_mul(self.width) == Some(self.data.len())
-            && self.width > 0
-            && self.meters_per_pixel.is_finite()
-            && self.meters_per_pixel > 0.0
-    }
-
-    /// Bilinear sample of P at ego-frame (x, y); reads 0 outside the grid, at non-finite pixels
-    /// and for a map whose sizes are inconsistent.
-    pub fn sample(&self, x: f64, y: f64) -> f64 {
-        let (h, w) = (self.height as f64, self.width as f64);
-        let r = self.ego_row as f64 - x / self.meters_per_pixel;
-        let c = self.ego_col as f64 - y / self.meters_per_pixel;
-        if !(self.usable() && r > -1.0 && r < h && c > -1.0 && c < w) {
-            return 0.0;
-        }
-        let px = |ri: f64, ci: f64| {
-            let inside = ri >= 0.0 && ci >= 0.0 && ri < h && ci < w;
-            let v = self.data.get(ri as usize * self.width + ci as usize).copied().filter(|v| inside && v.is_finite());
-            v.map_or(0.0, |v| f64::from(v).clamp(0.0, 1.0))
-        };
-        let (r0, c0) = (r.floor(), c.floor());
-        let (fr, fc) = (r - r0, c - c0);
-        (1.0 - fr) * ((1.0 - fc) * px(r0, c0) + fc * px(r0, c0 + 1.0))
-            + fr * ((1.0 - fc) * px(r0 + 1.0, c0) + fc * px(r0 + 1.0, c0 + 1.0))
-    }
-}
-
-/// Bounds and search settings of the post-tuner; lives in the server config.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PostTuneConfig {
-    /// Run the post-tuner; when false the raw trajectory is returned (non-finite values held).
-    pub enabled: bool,
-    /// Bound (m/s², > 0) on the lateral acceleration about the reference line, |D₂ℓ| <=
-    /// max_lat_accel_mps2 * dt² (Eq. post-lat's D₂ penalty as a bound); the turn the reference
-    /// follows is not counted.
-    pub max_lat_accel_mps2: f64,
-    /// Bound (m/s², > 0) on the longitudinal acceleration: |D₂s| <= max_long_accel_mps2 * dt²
-    /// (Eq. post-long's D₂ penalty as a bound).
-    pub max_long_accel_mps2: f64,
-    /// Maximum ascent iterations per waypoint in the lane anchor search (<= 1000).
-    pub anchor_steps: u32,
-    /// Initial anchor search step (m); halved whenever a step either way fails to increase P.
-    pub anchor_step_m: f64,
-    /// Largest lateral distance (m) of a lane anchor from its waypoint (a centre farther away
-    /// is anchored at this distance toward it), and of any lateral correction from the waypoint
-    /// it corrects, per refinement.
-    pub anchor_max_offset_m: f64,
-    /// Minimum P at the anchor for a waypoint to get one, in [0, 1].
-    pub anchor_min_likelihood: f64,
-    /// How near (in pixels of the map, in [0, 1]) an anchor brings a waypoint to the lane
-    /// centre it found: a waypoint within this distance of the ridge stays where it is, one
-    /// farther moves to this distance from it. A lane centre drawn as whole pixels (the models'
-    /// binary rasters) is only known to within half a pixel, so pulling every waypoint onto the
-    /// lit pixel's centre moves the plan by up to half a pixel whenever the grid shifts under
-    /// the car; 0 anchors on the ridge itself (a map whose profile gives the centre sub-pixel).
-    pub anchor_tolerance_px: f64,
-    /// Largest change (m) of a waypoint's arc length s by the longitudinal smoothing (keeping s
-    /// monotone takes precedence).
-    pub max_long_shift_m: f64,
-    /// Yaw rate limit (rad/s): |Δyaw| <= max_yaw_rate_rad_s * dt per step, from the start yaw 0.
-    pub max_yaw_rate_rad_s: f64,
-    /// Bound (rad/s², > 0) on the yaw acceleration: |D₂yaw| <= max_yaw_accel_rad_s2 * dt².
-    pub max_yaw_accel_rad_s2: f64,
-    /// The lead guard (`lead.rs`): cap each waypoint's arc length where an IDM follower of the
-    /// vehicles of the rasters that are in the plan's way would be. Not part of the paper's §3.3;
-    /// on by default, with the road guard (chosen on val, `docs/ARCHITECTURE.md`).
-    pub lead_guard: bool,
-    /// Time gap (s, >= 0) the guard's follower keeps to a vehicle ahead (times its own speed),
-    /// on top of the standstill gap.
-    pub lead_headway_s: f64,
-    /// Gap (m, >= 0) between bumpers the guard keeps to a stopped vehicle ahead.
-    pub lead_standstill_m: f64,
-    /// How far (m, > 0) sideways from the plan a vehicle's centre may be and still be in its way.
-    pub lead_corridor_m: f64,
-    /// How far (m, >= 0) a vehicle's blob one history frame earlier may lie from where its
-    /// velocity so far puts it (at first: where it would be had it moved as the ego did), to be
-    /// matched to it.
-    pub lead_match_m: f64,
-    /// Hardest braking (m/s², > 0) the guard asks for: where a gap cannot be kept braking this
-    /// hard from the current speed, it brakes this hard and no harder. The road guard brakes
-    /// within the same bound.
-    pub lead_max_decel_mps2: f64,
-    /// The road guard (`lead.rs`): where the ego's box, driven along the plan's path, would
-    /// first put a front corner off the drivable area of the current raster, the lead guard's
-    /// follower stops the plan `road_margin_m` short of it, as behind a stopped car (the lead
-    /// guard's time gap, standstill gap and braking bound). Not part of the paper's §3.3.
-    pub road_guard: bool,
-    /// How far short (m, >= 0) of the first arc length at which a front corner leaves the
-    /// drivable area the road guard stops the ego's centre.
-    pub road_margin_m: f64,
-    /// With the road guard on: where the plan's path would leave the road, move its waypoints
-    /// (at the distances it drives) onto a path traced along the lane centre the ego is on, when
-    /// that stays on the road longer (`follow.rs`). Not part of the paper's §3.3.
-    pub road_follow_lane: bool,
-}
-
-impl Default for PostTuneConfig {
-    #[rustfmt::skip]
-    fn default() -> Self {
-        Self {
-            enabled: true, max_lat_accel_mps2: 2.0, max_long_accel_mps2: 6.0,
-            anchor_steps: 30, anchor_step_m: 0.25, anchor_max_offset_m: 1.5, anchor_min_likelihood: 0.3,
-            anchor_tolerance_px: 0.5,
-            max_long_shift_m: 1.0, max_yaw_rate_rad_s: 1.0, max_yaw_accel_rad_s2: 2.0,
-            lead_guard: true, lead_headway_s: 0.6, lead_standstill_m: 1.5, lead_corridor_m: 2.0, lead_match_m: 4.0,
-            lead_max_decel_mps2: 3.0, road_guard: true, road_margin_m: 1.0, road_follow_lane: false,
-        }
-    }
-}
-
-impl PostTuneConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        // (key, value, lower bound, lower bound exclusive, upper bound)
-        let inf = f64::INFINITY;
-        let checks = [
-            ("max_lat_accel_mps2", self.max_lat_accel_mps2, 0.0, true, inf),
-            ("max_long_accel_mps2", self.max_long_accel_mps2, 0.0, true, inf),
-            ("anchor_steps", f64::from(self.anchor_steps), 0.0, false, 1000.0),
-            ("anchor_step_m", self.anchor_step_m, 0.0, true, inf),
-            ("anchor_max_offset_m", self.anchor_max_offset_m, 0.0, false, inf),
-            ("anchor_min_likelihood", self.anchor_min_likelihood, 0.0, false, 1.0),
-            ("anchor_tolerance_px", self.anchor_tolerance_px, 0.0, false, 1.0),
-            ("max_long_shift_m", self.max_long_shift_m, 0.0, false, inf),
-            ("max_yaw_rate_rad_s", self.max_yaw_rate_rad_s, 0.0, true, inf),
-            ("max_yaw_accel_rad_s2", self.max_yaw_accel_rad_s2, 0.0, true, inf),
-            ("lead_headway_s", self.lead_headway_s, 0.0, false, inf),
-            ("lead_standstill_m", self.lead_standstill_m, 0.0, false, inf),
-            ("lead_corridor_m", self.lead_corridor_m, 0.0, true, inf),
-            ("lead_match_m", self.lead_match_m, 0.0, false, inf),
-            ("lead_max_decel_mps2", self.lead_max_decel_mps2, 0.0, true, inf),
-            ("road_margin_m", self.road_margin_m, 0.0, false, inf),
-        ];
-        for (key, v, lo, strict, hi) in checks {
-            if !(v.is_finite() && (v > lo || (!strict && v == lo)) && v <= hi) {
-                let op = if strict { ">" } else { ">=" };
-                let upper = if hi.is_finite() { format!(" and <= {hi}") } else { String::new() };
-                return Err(format!("post_tune.{key}: expected a finite value {op} {lo}{upper}, got {v}"));
-            }
-        }
-        Ok(())
-    }
 }
 
 type P2 = [f64; 2];
@@ -303,7 +100,7 @@ pub fn post_tune(raw: &[Pose], lane: Option<&LaneMap<'_>>, cfg: &PostTuneConfig,
 /// area, and the ego's size and speed.
 #[derive(Debug, Clone, Default)]
 pub struct Traffic<'a> {
-    pub tracks: Vec<Track>,
+    pub tracks: &'a [Track],
     pub ego_length_m: f64,
     pub ego_width_m: f64,
     /// The ego's speed now (m/s), from which the guard's braking is bounded.

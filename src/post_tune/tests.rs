@@ -1,6 +1,7 @@
 //! Unit tests of the post-tuner: smoothing, lane centring within its bound, the endpoint and yaw-rate limits, degenerate inputs and idempotence.
 
 use super::*;
+use crate::spec::RasterSpec;
 
 // 100 x 64 map at 0.5 m/px with the ego at (90, 32): x ∈ [−4.5, 45] m, y ∈ [−15.5, 16] m.
 const DT: f64 = 0.5;
@@ -319,7 +320,7 @@ fn tracks_of(spec: &RasterSpec, frames: &[Vec<u8>], poses: &[[f64; 3]], v: f64) 
     tracks(&history, spec, DT, v, &guard())
 }
 fn among(raw: &[Pose], tracks: Vec<Track>, speed: f64, cfg: &PostTuneConfig) -> Vec<Pose> {
-    let traffic = Traffic { tracks, ego_length_m: 5.0, ego_speed: speed, ..Traffic::default() };
+    let traffic = Traffic { tracks: &tracks, ego_length_m: 5.0, ego_speed: speed, ..Traffic::default() };
     post_tune_among(raw, None, &traffic, cfg, DT)
 }
 fn cruise(v: f64) -> Vec<Pose> {
@@ -409,7 +410,7 @@ fn a_guarded_plan_passes_a_second_time_unchanged() {
         (drive(18.0, 0.5, 0.01), Track { x: 25.0, y: 0.5, vx: 8.0, vy: 0.0 }, 18.0),
     ];
     for (raw, track, speed) in cases {
-        let traffic = Traffic { tracks: vec![track], ego_length_m: 5.0, ego_speed: speed, ..Traffic::default() };
+        let traffic = Traffic { tracks: &[track], ego_length_m: 5.0, ego_speed: speed, ..Traffic::default() };
         let once = post_tune_among(&raw, Some(&map(&lanes)), &traffic, &guard(), DT);
         let twice = post_tune_among(&once, Some(&map(&lanes)), &traffic, &guard(), DT);
         assert!(max_shift(&once, &raw) > 1.0, "the guard did nothing: {once:?}");
@@ -524,7 +525,7 @@ fn a_road_guarded_plan_passes_a_second_time_unchanged() {
 fn the_report_names_the_guard_that_held_the_plan_back() {
     let report = |raw: &[Pose], tracks: Vec<Track>, plane: &[f32], cfg: &PostTuneConfig| {
         let traffic = Traffic {
-            tracks,
+            tracks: &tracks,
             ego_length_m: 5.0,
             ego_width_m: 2.0,
             ego_speed: 10.0,
