@@ -76,7 +76,7 @@ async fn concurrent_requests_batch_and_match_their_solo_runs() {
     let mut ids = std::collections::HashSet::new();
     for (i, t) in tasks.into_iter().enumerate() {
         let resp = t.await.expect("join").expect("concurrent plan");
-        let timing = resp.timing.clone().expect("timing");
+        let timing = resp.timing.expect("timing");
         max_rows = max_rows.max(timing.batch_size);
         mixed += u32::from(timing.mixed_step_calls > 0);
         ids.insert(timing.batch_id);

@@ -66,7 +66,7 @@ async fn greedy_parity(model: &std::path::Path, fixture_dir: &std::path::Path) {
         assert_eq!(t.points.len(), info.horizon_steps as usize);
         assert_eq!(r.raw_trajectory.as_ref().map(|t| t.points.len()), Some(info.horizon_steps as usize));
         for p in t.points.iter().chain(r.raw_trajectory.iter().flat_map(|t| &t.points)) {
-            let q = p.pose.clone().expect("pose");
+            let q = p.pose.expect("pose");
             assert!(q.x.is_finite() && q.y.is_finite() && q.yaw.is_finite() && p.speed >= 0.0);
         }
     }

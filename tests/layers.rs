@@ -206,7 +206,7 @@ fn test_support_stays_out_of_the_library() {
     let mut declared: Vec<&str> = lib
         .lines()
         .filter_map(|l| l.trim().strip_prefix("pub mod "))
-        .map(|l| l.trim_end_matches(|c| c == ';' || c == '{').trim())
+        .map(|l| l.trim_end_matches([';', '{']).trim())
         .collect();
     declared.sort_unstable();
     let mut layered: Vec<&str> = LAYERS.iter().map(|(m, _)| *m).filter(|m| *m != "lib").collect();

@@ -17,7 +17,7 @@ fn scenes() -> Vec<Scene> {
 }
 
 fn pose(s: &Scene, k: usize) -> Pose2D {
-    s.ego_history[k].pose.clone().expect("pose")
+    s.ego_history[k].pose.expect("pose")
 }
 
 fn ego_size(s: &Scene) -> VehicleSize {
@@ -221,7 +221,7 @@ async fn bad_observations_are_refused_naming_the_field() {
         (
             "100,000 agents",
             "observations[2].agents: expected at most 512 agents per frame, got 100000",
-            Box::new(move |r| r.observations[2].agents = vec![agent.clone(); 100_000]),
+            Box::new(move |r| r.observations[2].agents = vec![agent; 100_000]),
         ),
         (
             "an agent of no size",

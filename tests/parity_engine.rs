@@ -41,11 +41,7 @@ fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
         let bev: Vec<u8> = req.bev_history.iter().flat_map(|b| b.data.clone()).collect();
         inputs.push(PlanInput {
             command: req.command as usize,
-            poses: req
-                .ego_history
-                .iter()
-                .map(|e| e.pose.clone().map(|p| [p.x, p.y, p.yaw]).unwrap_or_default())
-                .collect(),
+            poses: req.ego_history.iter().map(|e| e.pose.map(|p| [p.x, p.y, p.yaw]).unwrap_or_default()).collect(),
             speed: req.ego_history.last().map_or(0.0, |e| e.speed),
             bev,
             sampling: SamplingParams::greedy(),
@@ -75,7 +71,7 @@ fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
         let hist: Vec<i64> = s
             .expected
             .as_ref()
-            .map(|e| serde_json::from_value(e["history_codes"].clone().into()).expect("codes"))
+            .map(|e| serde_json::from_value(e["history_codes"].clone()).expect("codes"))
             .map(|v: Vec<Vec<i64>>| v.concat())
             .unwrap_or_default();
         assert_eq!(out.history_codes, hist, "{}: VQ-VAE codes of the history", s.scene_id);

@@ -227,7 +227,7 @@ proptest! {
         skip in any::<bool>(),
     ) {
         let m = model();
-        let mut req = request(v0, kappa, raster_seed, s.clone(), command);
+        let mut req = request(v0, kappa, raster_seed, s, command);
         req.skip_post_tuning = skip;
         let input = dap::service::validate::validate(&req, m, &dap::config::Limits::default())
             .map_err(|e| TestCaseError::fail(format!("valid request refused: {e}")))?;

@@ -18,7 +18,7 @@ use common::drive_state as ego;
 
 fn key(r: &PlanResponse) -> (Vec<u32>, Vec<Vec<u32>>, Vec<(f64, f64, f64)>) {
     let t = r.trajectory.clone().unwrap_or_default();
-    let pts = t.points.iter().map(|p| p.pose.clone().map(|q| (q.x, q.y, q.yaw)).unwrap_or_default()).collect();
+    let pts = t.points.iter().map(|p| p.pose.map(|q| (q.x, q.y, q.yaw)).unwrap_or_default()).collect();
     (t.action_tokens, r.bev_forecast.iter().map(|f| f.tokens.clone()).collect(), pts)
 }
 

@@ -251,7 +251,7 @@ async fn run(cli: Cli) -> Result<bool, String> {
             println!("scene {} · model {} {}", r.scene_id, r.model, r.model_version);
             println!("{:>5} {:>9} {:>9} {:>8} {:>7} {:>9} {:>7}", "t", "x", "y", "yaw", "v", "kappa", "a");
             for p in r.trajectory.iter().flat_map(|t| &t.points) {
-                let q = p.pose.clone().unwrap_or_default();
+                let q = p.pose.unwrap_or_default();
                 println!(
                     "{:>5.1} {:>9.3} {:>9.3} {:>8.4} {:>7.3} {:>9.5} {:>7.3}",
                     p.t, q.x, q.y, q.yaw, p.speed, p.curvature, p.acceleration
@@ -322,14 +322,14 @@ fn plan_json(r: &dap::proto::PlanResponse) -> serde_json::Value {
                 "action_tokens": t.action_tokens,
                 "log_prob": t.log_prob,
                 "points": t.points.iter().map(|p| {
-                    let q = p.pose.clone().unwrap_or_default();
+                    let q = p.pose.unwrap_or_default();
                     serde_json::json!({"t": p.t, "x": q.x, "y": q.y, "yaw": q.yaw, "speed": p.speed,
                                        "curvature": p.curvature, "acceleration": p.acceleration})
                 }).collect::<Vec<_>>()
             })
         })
     };
-    let t = r.timing.clone().unwrap_or_default();
+    let t = r.timing.unwrap_or_default();
     serde_json::json!({
         "scene_id": r.scene_id, "model": r.model, "model_version": r.model_version,
         "trajectory": traj(&r.trajectory), "raw_trajectory": traj(&r.raw_trajectory),

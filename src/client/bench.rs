@@ -122,7 +122,7 @@ pub async fn run(
 ) -> Result<Summary, String> {
     let mut reqs: Vec<PlanRequest> = crate::client::read_requests(scenes)?;
     if let Some(s) = sampling {
-        reqs.iter_mut().for_each(|r| r.sampling = Some(s.clone()));
+        reqs.iter_mut().for_each(|r| r.sampling = Some(s));
     }
     if reqs.is_empty() {
         return Err(format!("{scenes}: no scenes"));

@@ -300,9 +300,7 @@ impl Canvas {
 
 fn traj(t: &Option<crate::proto::Trajectory>) -> Vec<[f64; 2]> {
     let pts = t.as_ref().map(|t| t.points.as_slice()).unwrap_or_default();
-    std::iter::once([0.0, 0.0])
-        .chain(pts.iter().map(|p| p.pose.clone().map(|q| [q.x, q.y]).unwrap_or_default()))
-        .collect()
+    std::iter::once([0.0, 0.0]).chain(pts.iter().map(|p| p.pose.map(|q| [q.x, q.y]).unwrap_or_default())).collect()
 }
 
 /// Draws one panel at `at`: `r`, and on it the trajectories `paths` (clipped to the panel).
@@ -346,7 +344,7 @@ pub fn draw(scene: &Scene, r: &PlanResponse) -> Result<Canvas, String> {
         rasters.push(scene.truth.bev_future.get(k).ok_or_else(|| format!("the scene has no future raster {}", k + 1))?);
     }
     let truth: Vec<[f64; 2]> = std::iter::once([0.0, 0.0])
-        .chain(scene.truth.future.iter().map(|e| e.pose.clone().map(|p| [p.x, p.y]).unwrap_or_default()))
+        .chain(scene.truth.future.iter().map(|e| e.pose.map(|p| [p.x, p.y]).unwrap_or_default()))
         .collect();
     let paths = [(truth, TRUTH), (traj(&r.raw_trajectory), RAW), (traj(&r.trajectory), POST_TUNED)];
 

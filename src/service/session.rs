@@ -95,7 +95,7 @@ impl Session {
             for (i, e) in msg.ego_history.iter().enumerate() {
                 validate::ego_state(&format!("ego_history[{i}]"), e)?;
             }
-            let poses: Vec<Pose2D> = msg.ego_history.iter().map(|e| e.pose.clone().unwrap_or_default()).collect();
+            let poses: Vec<Pose2D> = msg.ego_history.iter().map(|e| e.pose.unwrap_or_default()).collect();
             msg.bev_history = raster::rasterize_history(spec, &poses, &msg.observations, msg.ego_size.as_ref())?;
             msg.observations.clear();
         }
@@ -177,13 +177,13 @@ impl Session {
             }
         }
         // Re-express the chosen frames in the ego frame of the newest state.
-        let p0 = newest.ego.pose.clone().unwrap_or_default();
+        let p0 = newest.ego.pose.unwrap_or_default();
         let (c, s) = (p0.yaw.cos(), p0.yaw.sin());
         let mut request = msg.clone();
         request.ego_history = picks
             .iter()
             .map(|(t, _, f)| {
-                let p = f.ego.pose.clone().unwrap_or_default();
+                let p = f.ego.pose.unwrap_or_default();
                 let (dx, dy) = (p.x - p0.x, p.y - p0.y);
                 EgoState {
                     pose: Some(Pose2D { x: c * dx + s * dy, y: -s * dx + c * dy, yaw: wrap(p.yaw - p0.yaw) }),
@@ -364,7 +364,7 @@ mod tests {
         let mut s = Session::new(4, 0.5);
         let ts: Vec<f64> = (0..=20).map(|k| k as f64 * 0.1).collect();
         let b = feed(&mut s, &ts).expect("covered");
-        let xs: Vec<f64> = b.request.ego_history.iter().map(|e| e.pose.clone().unwrap_or_default().x).collect();
+        let xs: Vec<f64> = b.request.ego_history.iter().map(|e| e.pose.unwrap_or_default().x).collect();
         for (x, want) in xs.iter().zip([-1.5, -1.0, -0.5, 0.0]) {
             assert!((x - want).abs() < 1e-9, "{xs:?}");
         }

@@ -180,7 +180,7 @@ pub fn validate(req: &PlanRequest, model: &Model, limits: &Limits) -> Result<Pla
         bev.extend_from_slice(&b.data);
     }
 
-    let s = req.sampling.clone().unwrap_or_default();
+    let s = req.sampling.unwrap_or_default();
     let temperature = s.temperature;
     if !temperature.is_finite() || temperature < 0.0 {
         return Err(PlanError::invalid(

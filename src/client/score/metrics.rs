@@ -60,7 +60,7 @@ fn truth_poses(scene: &Scene) -> Vec<Pose> {
         .future
         .iter()
         .map(|e| {
-            let p = e.pose.clone().unwrap_or_default();
+            let p = e.pose.unwrap_or_default();
             Pose { t: e.t, x: p.x, y: p.y, yaw: p.yaw }
         })
         .collect()

@@ -112,7 +112,7 @@ fn poses(r: &crate::proto::PlanResponse) -> Vec<Pose> {
     let pts = r.trajectory.as_ref().map(|t| t.points.as_slice()).unwrap_or_default();
     pts.iter()
         .map(|p| {
-            let q = p.pose.clone().unwrap_or_default();
+            let q = p.pose.unwrap_or_default();
             Pose { t: p.t, x: q.x, y: q.y, yaw: q.yaw }
         })
         .collect()
@@ -132,7 +132,7 @@ async fn work(
         let out = match item {
             None => return,
             Some(Item::Failed { at, error }) => Done::Failed { at, error },
-            Some(Item::Scene { key, scene }) => match planner.plan(scene.to_request(sampling.clone())).await {
+            Some(Item::Scene { key, scene }) => match planner.plan(scene.to_request(sampling)).await {
                 Err(s) => Done::Failed { at: key, error: planner.explain(&s) },
                 Ok(a) => {
                     let pred = poses(&a.response);
@@ -268,7 +268,7 @@ pub async fn run(o: Options) -> Result<bool, String> {
     let reader = std::thread::spawn(move || read_all(paths, done, item_tx));
     let item_rx = Arc::new(Mutex::new(item_rx));
     for _ in 0..workers {
-        tokio::spawn(work(planner.clone(), item_rx.clone(), done_tx.clone(), sampling.clone()));
+        tokio::spawn(work(planner.clone(), item_rx.clone(), done_tx.clone(), sampling));
     }
     drop(done_tx);
     let mut worst: Vec<(f64, String)> = Vec::new();
