@@ -162,3 +162,38 @@ def test_a_mixed_collection_counts_whose_plans_drove(monkeypatch):
     ep = stats["episodes"][0]
     assert ep["expert_plans"] >= 1 and ep["learner_plans"] >= 1 and ep["samples"] == len(samples) >= 1
     json.dumps(ep, allow_nan=False)  # null, not NaN, where the episode's PDMS is undefined
+
+
+def test_the_served_planner_drives_the_collection_through_dap_server(tmp_path):
+    """--served: the states come from dap-server's plans (with its post-tuning and guards), one
+    PlanStream session per episode, in the forked workers too."""
+    from dap_train.eval.closed_loop.planners import ROOT, start_server
+    from dap_train.train.run_files import load_model
+
+    model = ROOT / "models" / "dap-fixture"
+    cfg, _, _ = load_model(model)
+    proc, addr = start_server(str(model))
+    try:
+        planner = dagger.ServedPlanner(addr)
+        jobs = [("highway", 42), ("merge", 43)]
+        parts = tmp_path / "parts"
+        parts.mkdir()
+        dagger.drive_in_workers(cfg, planner, jobs, "train", 1, "v2", parts, workers=2, max_seconds=3.0)
+        assert planner.plans == 0, "the parent drove episodes the workers were given"
+        samples, stats = collect(cfg, planner, jobs, "train", every=1, log=lambda m: None, max_seconds=3.0,
+                                 parts=parts)
+        assert len(samples) >= 2 and [e["seed"] for e in stats["episodes"]] == [42, 43]
+        # One episode driven again in this process goes through the server: one plan per replan.
+        again, st = collect(cfg, planner, [("highway", 44)], "train", every=1, log=lambda m: None, max_seconds=3.0)
+        assert planner.plans >= 4 and st["episodes"][0]["samples"] == len(again) >= 1
+        planner.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+
+
+def test_served_settings_name_only_the_server_configuration(monkeypatch):
+    monkeypatch.setenv("DAP_POST_TUNE__LEAD_GUARD", "false")
+    monkeypatch.setenv("DAP_VENV", "/x")
+    assert dagger.served_settings().get("DAP_POST_TUNE__LEAD_GUARD") == "false"
+    assert "DAP_VENV" not in dagger.served_settings()

@@ -15,6 +15,10 @@ other's episodes or the logged data's.
 
 The planner is the model directory's PyTorch weights (checkpoint.pt), decoded greedily under
 its action rule by the reference decoder, and tracked by the closed-loop harness's controller.
+With --served it is the served planner instead: dap-server started on the model directory, with
+the post-tuning and guards of its configuration (the defaults, and any DAP_SECTION__KEY variables
+in the environment), so that the states relabelled are the ones the shipped service drives into,
+a car the guards hold at a standstill among them.
 Writes DIR/{split}-00000.dapscene … and DIR/{split}.json, the format of data.generate, so that
 the pipeline reads them as another split directory. Each finished episode is kept in DIR/parts
 first, so that a stopped collection, run again with the same arguments, drives only the episodes
@@ -85,6 +89,50 @@ class TorchPlanner(Planner):
                     speed=np.array([p["speed"] for p in det]))
 
 
+class ServedPlanner(Planner):
+    """The served planner (eval.closed_loop.planners.DapServer) at `server` (HOST:PORT): one
+    PlanStream session per episode. Its client connects at the first episode of each process, so
+    that the forked workers of `drive_in_workers` each open their own channel."""
+
+    native = False
+    needs_raster = True
+
+    def __init__(self, server: str, label: str = "dap-served"):
+        self.server, self.label = server, label
+        self._client = None
+        self.plans = 0
+
+    def _planner(self):
+        if self._client is None:
+            from dap_train.eval.closed_loop.planners import DapServer
+
+            self._client = DapServer(self.server, label=self.label, connect={"env": False})
+        return self._client
+
+    def begin(self, episode_id: str) -> None:
+        self._planner().begin(episode_id)
+
+    def plan(self, obs: Observation) -> Plan:
+        self.plans += 1
+        return self._planner().plan(obs)
+
+    def end(self) -> None:
+        if self._client is not None:
+            self._client.end()
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+
+def served_settings() -> dict:
+    """The server configuration overrides in this environment (DAP_SECTION__KEY, DAP_CONFIG)."""
+    import os
+
+    return {k: v for k, v in sorted(os.environ.items()) if (k.startswith("DAP_") and "__" in k) or k == "DAP_CONFIG"}
+
+
 class MixedPlanner(Planner):
     """DAgger's mixture policy, drawn per replan: the expert's plan with probability `beta`, the
     learner's otherwise. The draws come from a generator seeded by the episode id (and `seed`),
@@ -122,6 +170,10 @@ class MixedPlanner(Planner):
     def end(self) -> None:
         self.learner.end()
         self.expert.end()
+
+    def close(self) -> None:
+        self.learner.close()
+        self.expert.close()
 
 
 class Relabeler:
@@ -262,16 +314,20 @@ def _worker(cfg, planner, jobs, split, every, profile, parts, max_seconds) -> No
     collect(cfg, planner, jobs, split, every, profile, max_seconds=max_seconds, parts=parts)
 
 
-def parts_folder(out: Path, model: Path, split: str, profile: str, every: int, beta: float = 0.0) -> Path:
+def parts_folder(out: Path, model: Path, split: str, profile: str, every: int, beta: float = 0.0,
+                 served: dict | None = None) -> Path:
     """OUT/parts, the episodes of one collection: refused when it holds another model's or
     other settings' episodes (its key.json: the checkpoint's sha256, split, profile, every and,
-    when the mixture drives, beta)."""
+    when the mixture drives, beta; when the served planner drives, `served`: the server's
+    configuration overrides)."""
     import hashlib
 
     key = {"checkpoint_sha256": hashlib.sha256((model / "checkpoint.pt").read_bytes()).hexdigest(), "split": split,
            "profile": profile, "every": every}
     if beta:
         key["beta"] = beta
+    if served is not None:
+        key["served"] = served
     parts = out / "parts"
     kf = parts / "key.json"
     if kf.exists() and json.loads(kf.read_text()) != key:
@@ -319,6 +375,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="episodes driven in N processes at once (one thread each); they meet in DIR/parts")
     ap.add_argument("--beta", type=float, default=0.0,
                     help="the mixture policy: the expert's plan is driven at a replan with this probability")
+    ap.add_argument("--served", action="store_true",
+                    help="drive the served planner: dap-server on --model (a model directory with manifest.json), "
+                         "with its configured post-tuning and guards, instead of the PyTorch reference decode")
     a = ap.parse_args(argv)
     if not 0.0 <= a.beta <= 1.0:
         raise SystemExit(f"--beta: expected a probability in [0, 1], got {a.beta}")
@@ -330,19 +389,37 @@ def main(argv: list[str] | None = None) -> None:
     cfg, vq, pl = load_model(a.model)
     fams = [f for f in a.families.split(",") if f]
     t0 = time.time()
-    planner, jobs = TorchPlanner(cfg, vq, pl), round_jobs(a.split, fams, a.episodes, a.round)
+    jobs = round_jobs(a.split, fams, a.episodes, a.round)
+    served = served_settings() if a.served else None
+    parts = parts_folder(a.out, a.model, a.split, a.profile, a.every, a.beta, served)
+    proc = None
+    if a.served:
+        from dap_train.eval.closed_loop.planners import start_server
+
+        if not (a.model / "manifest.json").exists():
+            raise SystemExit(f"--served: {a.model} has no manifest.json (dap-server serves an exported model directory)")
+        proc, addr = start_server(str(a.model))
+        planner: Planner = ServedPlanner(addr)
+    else:
+        planner = TorchPlanner(cfg, vq, pl)
     if a.beta:
         from dap_train.eval.closed_loop.planners import TrackedExpert
 
         planner = MixedPlanner(planner, TrackedExpert(cfg.horizon_steps, cfg.dt_s), a.beta, seed=a.round)
-    parts = parts_folder(a.out, a.model, a.split, a.profile, a.every, a.beta)
-    if a.workers > 1:
-        drive_in_workers(cfg, planner, jobs, a.split, a.every, a.profile, parts, a.workers)
-    samples, stats = collect(cfg, planner, jobs, a.split, a.every, a.profile, parts=parts)
+    try:
+        if a.workers > 1:
+            drive_in_workers(cfg, planner, jobs, a.split, a.every, a.profile, parts, a.workers)
+        samples, stats = collect(cfg, planner, jobs, a.split, a.every, a.profile, parts=parts)
+    finally:
+        planner.close()
+        if proc is not None:
+            proc.terminate()
+            proc.wait(timeout=60)
     pdms = [e["pdms"] for e in stats["episodes"] if e["pdms"] is not None and np.isfinite(e["pdms"])]
     ends = dict(Counter(e["end"] for e in stats["episodes"]))
     summary = {"dagger_round": a.round, "model": str(a.model), "profile": a.profile, "families_requested": fams,
                "every": a.every, "elapsed_s": round(time.time() - t0, 1),
+               **({"served": served} if served is not None else {}),
                "episodes_wall_s": round(sum(e["wall_s"] for e in stats["episodes"]), 1),
                "mean_pdms": round(float(np.mean(pdms)), 4) if pdms else None, "ends": ends, **stats}
     if a.beta:
