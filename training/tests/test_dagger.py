@@ -192,8 +192,10 @@ def test_the_served_planner_drives_the_collection_through_dap_server(tmp_path):
         proc.wait(timeout=60)
 
 
-def test_served_settings_name_only_the_server_configuration(monkeypatch):
+def test_the_served_collections_key_names_only_the_server_configuration(monkeypatch):
+    from dap_train.eval.closed_loop.planners import config_overrides
+
     monkeypatch.setenv("DAP_POST_TUNE__LEAD_GUARD", "false")
     monkeypatch.setenv("DAP_VENV", "/x")
-    assert dagger.served_settings().get("DAP_POST_TUNE__LEAD_GUARD") == "false"
-    assert "DAP_VENV" not in dagger.served_settings()
+    assert config_overrides().get("DAP_POST_TUNE__LEAD_GUARD") == "false"
+    assert "DAP_VENV" not in config_overrides()

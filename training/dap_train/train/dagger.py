@@ -126,13 +126,6 @@ class ServedPlanner(Planner):
             self._client = None
 
 
-def served_settings() -> dict:
-    """The server configuration overrides in this environment (DAP_SECTION__KEY, DAP_CONFIG)."""
-    import os
-
-    return {k: v for k, v in sorted(os.environ.items()) if (k.startswith("DAP_") and "__" in k) or k == "DAP_CONFIG"}
-
-
 class MixedPlanner(Planner):
     """DAgger's mixture policy, drawn per replan: the expert's plan with probability `beta`, the
     learner's otherwise. The draws come from a generator seeded by the episode id (and `seed`),
@@ -390,7 +383,9 @@ def main(argv: list[str] | None = None) -> None:
     fams = [f for f in a.families.split(",") if f]
     t0 = time.time()
     jobs = round_jobs(a.split, fams, a.episodes, a.round)
-    served = served_settings() if a.served else None
+    from dap_train.eval.closed_loop.planners import config_overrides
+
+    served = config_overrides() if a.served else None
     parts = parts_folder(a.out, a.model, a.split, a.profile, a.every, a.beta, served)
     proc = None
     if a.served:

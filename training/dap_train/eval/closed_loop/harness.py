@@ -31,7 +31,7 @@ from dap_train.config import RasterSpec
 from dap_train.data.scenarios import ALL_FAMILIES, FAMILIES, PROFILES
 from dap_train.eval.closed_loop import metrics as M
 from dap_train.eval.closed_loop import sim
-from dap_train.eval.closed_loop.planners import PLANNERS, add_connect_args
+from dap_train.eval.closed_loop.planners import PLANNERS, add_connect_args, config_overrides
 
 # Closed-loop seeds: 30 000 000.. are scored for the model card only; recipes are chosen on the
 # val seeds 31 000 000.. (`--split val`). The data uses 0.. (train), 10 000 000.. (val) and
@@ -123,8 +123,7 @@ def server_env(args) -> dict | None:
     that the server this run starts (--model-dir) inherits; None for none, or for --server."""
     if not getattr(args, "model_dir", None):
         return None
-    env = {k: v for k, v in sorted(os.environ.items()) if k.startswith("DAP_") and ("__" in k or k == "DAP_CONFIG")}
-    return env or None
+    return config_overrides() or None
 
 
 def row_label(args) -> str:

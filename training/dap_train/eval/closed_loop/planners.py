@@ -255,6 +255,14 @@ def model_info(server: str, timeout: float = 30.0, connect: dict | None = None) 
                        "orientation": "row0_front_col0_left"}}
 
 
+def config_overrides() -> dict:
+    """The server configuration overrides in this environment, which a server started here
+    inherits: the DAP_SECTION__KEY variables and DAP_CONFIG (docs/DEPLOYMENT.md)."""
+    import os
+
+    return {k: v for k, v in sorted(os.environ.items()) if k.startswith("DAP_") and ("__" in k or k == "DAP_CONFIG")}
+
+
 def start_server(model_dir: str, binary: str | None = None, timeout: float = 60.0, args: tuple = (),
                  connect: dict | None = None, precision: str | None = None):
     """Starts dap-server (default <repo>/target/release/dap-server) on free loopback ports with
