@@ -97,6 +97,11 @@ pub struct SchedulerConfig {
     /// batches needed and never gives it back (about 96 MiB more at idle, and the RSS stays
     /// high after a burst); the system allocator costs no measurable throughput here.
     pub cpu_mem_arena: bool,
+    /// Pass a windowed planner graph (its `attention_mask` width dynamic) only the cache columns
+    /// up to the call's last new position, so early calls do not attend over the unwritten rest
+    /// of the cache. The tokens are the same either way; off passes the whole capacity, as for
+    /// a graph without the window (`docs/DECODING.md`, "The attention window").
+    pub attention_window: bool,
     /// Seconds one engine call (encode, a decode step, finish) may run before the lane watchdog
     /// declares its lane hung, answers its requests UNAVAILABLE and replaces it.
     pub call_timeout_s: f64,
@@ -200,7 +205,12 @@ impl Default for Config {
 /// The ONNX Runtime settings of each lane's sessions.
 impl From<&SchedulerConfig> for SessionOptions {
     fn from(c: &SchedulerConfig) -> Self {
-        Self { intra_threads: c.intra_threads, spinning: c.spinning, cpu_mem_arena: c.cpu_mem_arena }
+        Self {
+            intra_threads: c.intra_threads,
+            spinning: c.spinning,
+            cpu_mem_arena: c.cpu_mem_arena,
+            attention_window: c.attention_window,
+        }
     }
 }
 
@@ -217,6 +227,7 @@ impl Default for SchedulerConfig {
             intra_threads: 2,
             spinning: false,
             cpu_mem_arena: false,
+            attention_window: true,
             call_timeout_s: 30.0,
         }
     }

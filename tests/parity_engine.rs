@@ -10,6 +10,7 @@ use dap::engine::graphs::SessionOptions;
 use dap::engine::sample::SamplingParams;
 use dap::engine::{runtime, Executor, Model, PlanInput};
 use dap::post_tune::PostTuneConfig;
+use dap::scene::json::SceneListJson;
 
 #[test]
 fn teacher_forced_logits_match_the_reference() {
@@ -34,29 +35,7 @@ fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
     let (t, m, k, a) = (model.layout.t, model.layout.m, model.vocab.n_codes, model.vocab.n_actions);
     let per_scene = t * m * k + t * a;
     assert_eq!(reference.len(), per_scene * fx.scenes.len(), "logits file size");
-    let mut inputs = Vec::new();
-    for s in &fx.scenes {
-        let exp = s.expected.as_ref().expect("expected");
-        let req = s.to_request(None).expect("scene");
-        let bev: Vec<u8> = req.bev_history.iter().flat_map(|b| b.data.clone()).collect();
-        inputs.push(PlanInput {
-            command: req.command as usize,
-            poses: req.ego_history.iter().map(|e| e.pose.map(|p| [p.x, p.y, p.yaw]).unwrap_or_default()).collect(),
-            speed: req.ego_history.last().map_or(0.0, |e| e.speed),
-            bev,
-            sampling: SamplingParams::greedy(),
-            num_samples: 1,
-            skip_post_tuning: true,
-            known_codes: Vec::new(),
-            forced: Some(Forced {
-                bev: serde_json::from_value(exp["bev_tokens"].clone()).expect("bev"),
-                actions: serde_json::from_value(exp["action_tokens"].clone()).expect("actions"),
-            }),
-            record_logits: true,
-            fault: None,
-            decode_bev: false,
-        });
-    }
+    let inputs = plan_inputs(&fx, true);
     // All fixture scenes in one batch.
     let outs = ex.plan(&model, &inputs, &PostTuneConfig::default()).expect("plan");
     let mut worst = 0.0f32;
@@ -77,6 +56,70 @@ fn teacher_forced(model_dir: &std::path::Path, fixture_dir: &std::path::Path) {
         assert_eq!(out.history_codes, hist, "{}: VQ-VAE codes of the history", s.scene_id);
     }
     eprintln!("teacher forcing ({}): max |Δlogit| {worst:e} over {} scenes", model_dir.display(), fx.scenes.len());
+}
+
+/// The fixture scenes as engine inputs, with their logits recorded; teacher-forced along the
+/// reference's tokens (`forced`) or greedy.
+fn plan_inputs(fx: &SceneListJson, forced: bool) -> Vec<PlanInput> {
+    let mut inputs = Vec::new();
+    for s in &fx.scenes {
+        let exp = s.expected.as_ref().expect("expected");
+        let req = s.to_request(None).expect("scene");
+        let bev: Vec<u8> = req.bev_history.iter().flat_map(|b| b.data.clone()).collect();
+        inputs.push(PlanInput {
+            command: req.command as usize,
+            poses: req.ego_history.iter().map(|e| e.pose.map(|p| [p.x, p.y, p.yaw]).unwrap_or_default()).collect(),
+            speed: req.ego_history.last().map_or(0.0, |e| e.speed),
+            bev,
+            sampling: SamplingParams::greedy(),
+            num_samples: 1,
+            skip_post_tuning: true,
+            known_codes: Vec::new(),
+            forced: forced.then(|| Forced {
+                bev: serde_json::from_value(exp["bev_tokens"].clone()).expect("bev"),
+                actions: serde_json::from_value(exp["action_tokens"].clone()).expect("actions"),
+            }),
+            record_logits: true,
+            fault: None,
+            decode_bev: false,
+        });
+    }
+    inputs
+}
+
+/// The attention window changes no bit: each committed model's greedy plans of its fixture
+/// scenes (one batch), tokens and every recorded logit, are the same with the window as with
+/// the mask over the whole capacity (`scheduler.attention_window` off), the form a graph without
+/// the window is driven in.
+#[test]
+fn the_attention_window_changes_no_logit() {
+    for (model_dir, fixture_dir) in parity_sets() {
+        let model = Model::load(&model_dir).expect("model");
+        let env = runtime::environment(None).expect("ONNX Runtime");
+        let fx = fixtures_in(&fixture_dir);
+        let mut runs = Vec::new();
+        for window in [true, false] {
+            let opt = SessionOptions {
+                intra_threads: 2,
+                attention_window: window,
+                ..SessionOptions::from(&SchedulerConfig::default())
+            };
+            let mut ex = Executor::open(&model, env, &opt).expect("sessions");
+            assert_eq!(ex.graphs.kv_window, window, "{}: the committed graph has the window", model_dir.display());
+            let outs = ex.plan(&model, &plan_inputs(&fx, false), &PostTuneConfig::default()).expect("plan");
+            runs.push(outs);
+        }
+        for ((a, b), s) in runs[0].iter().zip(&runs[1]).zip(&fx.scenes) {
+            let (a, b) = (&a.candidates[0], &b.candidates[0]);
+            assert_eq!(a.action_tokens, b.action_tokens, "{}: action tokens", s.scene_id);
+            assert_eq!(a.bev_tokens, b.bev_tokens, "{}: BEV tokens", s.scene_id);
+            assert!(!a.action_logits.is_empty() && !a.bev_logits.is_empty(), "{}: logits recorded", s.scene_id);
+            let same =
+                |x: &[f32], y: &[f32]| x.len() == y.len() && x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same(&a.action_logits, &b.action_logits), "{}: action logits differ", s.scene_id);
+            assert!(same(&a.bev_logits, &b.bev_logits), "{}: BEV logits differ", s.scene_id);
+        }
+    }
 }
 
 #[test]

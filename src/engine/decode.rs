@@ -4,9 +4,11 @@
 //! Each row owns one slot of a fixed-capacity KV cache (`KvCache`, CAP positions) and writes
 //! its new positions at its own `write_index`; every call gives every row S = M + 1 new
 //! positions: a prefill chunk, a call (a) `[A_{s-1}, Q_1…Q_M]` or a call (b) `[V_s, PAD]`.
-//! The attention of every row reduces over all CAP positions under a mask that the server
-//! builds, so a row's arithmetic is the same whatever shares its call and wherever it sits in
-//! it: its tokens are bitwise those of its solo run (tests/batch_invariance.rs). Rows join the
+//! The attention of every row reduces over the call's window of the cache (for a windowed graph
+//! the positions up to the last new one of any row, otherwise all CAP) under a mask that the
+//! server builds, and the columns past a row's own positions are masked, so a row's arithmetic
+//! is the same whatever shares its call and wherever it sits in it: its tokens are bitwise those
+//! of its solo run (`tests/batching.rs`). Rows join the
 //! pool between calls and leave when done; the K candidates of a scene share its prefill and
 //! its first call (a), then fan out by copying the leader's cache slot.
 use super::error::EngineError;
@@ -292,6 +294,11 @@ impl Pool {
         let w = m + 1;
         let cap = self.cache.capacity;
         self.cache.reserve_rows(b);
+        // The mask's width: the columns up to the last new position of any row, for a graph with
+        // the attention window; the whole capacity otherwise. Columns past a row's own new
+        // positions are masked either way, so a row's tokens do not depend on its neighbours.
+        let kv =
+            if graphs.kv_window { self.rows.iter().map(|r| (r.pos + w).min(cap)).max().unwrap_or(cap) } else { cap };
         let mut inp = PlannerInputs {
             batch: b,
             seq: w,
@@ -299,7 +306,8 @@ impl Pool {
             step_ids: Vec::with_capacity(b * w),
             slot_ids: Vec::with_capacity(b * w),
             type_ids: Vec::with_capacity(b * w),
-            mask: Vec::with_capacity(b * w * cap),
+            kv,
+            mask: Vec::with_capacity(b * w * kv),
             write_index: Vec::with_capacity(b),
             logit_index: Vec::new(),
             ego_state: Vec::with_capacity(b * graphs.ego_features),
@@ -319,7 +327,7 @@ impl Pool {
             inp.step_ids.extend_from_slice(&new.steps);
             inp.slot_ids.extend_from_slice(&new.slots);
             inp.type_ids.extend_from_slice(&new.types);
-            push_row_mask(&mut inp.mask, row.pos, &new, pad, cap);
+            push_row_mask(&mut inp.mask, row.pos, &new, pad, kv);
             inp.write_index.push(row.pos as i64);
             // Every call, every phase: the graph reads it at the command position only.
             inp.ego_state.extend_from_slice(&row.ego);
@@ -466,17 +474,18 @@ fn slice_tokens(t: &Tokens, from: usize, to: usize) -> Tokens {
     }
 }
 
-/// Appends a row's mask bool[S, CAP] (true = attend) for `new` positions written at `pos`:
+/// Appends a row's mask bool[S, width] (true = attend; `width` ≥ pos + S: the capacity, or the
+/// call's attention window) for `new` positions written at `pos`:
 /// every cached position before `pos` (all real tokens), then the block rules among the new
 /// ones (docs/DECODING.md): a query sees the earlier real tokens and its step's queries; no
 /// real token sees a query; a BEV block is bidirectional within its step; the rest is causal.
 /// A trailing PAD (`pad`) is seen by nobody else and sees causally, so its keys stay finite.
-pub fn push_row_mask(mask: &mut Vec<bool>, pos: usize, new: &Tokens, pad: bool, cap: usize) {
+pub fn push_row_mask(mask: &mut Vec<bool>, pos: usize, new: &Tokens, pad: bool, width: usize) {
     let s = new.len();
     for r in 0..s {
         let start = mask.len();
-        mask.resize(start + cap, false);
-        let row = &mut mask[start..start + cap];
+        mask.resize(start + width, false);
+        let row = &mut mask[start..start + width];
         row[..pos].iter_mut().for_each(|x| *x = true);
         let (tr, sr) = (new.types[r], new.steps[r]);
         let r_pad = pad && r == s - 1;

@@ -23,6 +23,9 @@ pub struct SessionOptions {
     /// ONNX Runtime's CPU memory arena (kept at its peak) instead of the system allocator
     /// (`scheduler.cpu_mem_arena`).
     pub cpu_mem_arena: bool,
+    /// Cut each planner call's mask to the attention window when the graph has one
+    /// (`scheduler.attention_window`).
+    pub attention_window: bool,
 }
 
 /// The three graphs of the ONNX contract.
@@ -63,6 +66,10 @@ pub struct Graphs {
     pub planner: Session,
     /// F, the features of the planner's `ego_state` input f32[B, F]; 0 when it has none.
     pub ego_features: usize,
+    /// The planner graph takes a mask narrower than the capacity (its `attention_mask` width is
+    /// dynamic: the attention window), and the settings use it. Otherwise every call's mask
+    /// spans the whole capacity.
+    pub kv_window: bool,
     /// Told each call's duration.
     pub observer: Option<Arc<dyn CallObserver>>,
     /// The fault to inject into the next calls of its graph (`fault`: fault-injection builds only).
@@ -180,7 +187,9 @@ impl Graphs {
             }
         }
         let mask = [-1, -1, m.kv_capacity as i64];
-        check_dims(&p, "input attention_mask", dims(&planner, true, "attention_mask"), &mask)?;
+        let mask_dims = dims(&planner, true, "attention_mask");
+        let windowed = matches!(mask_dims.as_deref(), Some([_, _, kv]) if *kv < 0);
+        check_dims(&p, "input attention_mask", mask_dims, &mask)?;
         check_dims(&p, "output logits", dims(&planner, false, "logits"), &[-1, m.vocab.size as i64])?;
         let ego = m.ego_state_input().map_err(|e| ModelError::file(&dir.join("manifest.json"), e))?;
         let ego_features = ego.map_or(0, |e| e.len());
@@ -192,7 +201,15 @@ impl Graphs {
             };
             checked.map_err(|e| ModelError::file(&p, e))?;
         }
-        Ok(Self { bev_encoder, bev_decoder, planner, ego_features, observer: None, armed: None })
+        Ok(Self {
+            bev_encoder,
+            bev_decoder,
+            planner,
+            ego_features,
+            kv_window: windowed && opt.attention_window,
+            observer: None,
+            armed: None,
+        })
     }
 }
 
@@ -204,7 +221,10 @@ pub struct PlannerInputs {
     pub step_ids: Vec<i64>,
     pub slot_ids: Vec<i64>,
     pub type_ids: Vec<i64>,
-    /// bool[B, S, CAP]
+    /// The mask's width: the capacity, or for a windowed graph at least every row's write index
+    /// + S (`Graphs::kv_window`).
+    pub kv: usize,
+    /// bool[B, S, kv]
     pub mask: Vec<bool>,
     /// i64[B]: the cache position of each row's first new position.
     pub write_index: Vec<i64>,
@@ -385,6 +405,17 @@ impl Graphs {
         if b == 0 || cache.rows() < b || cache.bufs.is_empty() {
             return Err(EngineError::Input(format!("planner call of {b} rows on a cache of {} rows", cache.rows())));
         }
+        let reach = inp.write_index.iter().map(|&w| w.max(0) as usize + s).max().unwrap_or(s);
+        let kv_ok = if self.kv_window { reach <= inp.kv && inp.kv <= cap } else { inp.kv == cap };
+        if !kv_ok || inp.mask.len() != b * s * inp.kv {
+            return Err(EngineError::Input(format!(
+                "planner call with a mask of {} values and width {} for {b} rows of {s} positions reaching \
+                 position {reach} (capacity {cap}, attention window {})",
+                inp.mask.len(),
+                inp.kv,
+                if self.kv_window { "on" } else { "off" }
+            )));
+        }
         let f = self.ego_features;
         if inp.ego_state.len() != b * f {
             return Err(EngineError::Input(format!(
@@ -400,7 +431,7 @@ impl Graphs {
             bind.bind_input("step_ids", &Tensor::from_array((bs.clone(), inp.step_ids)).map_err(&e)?).map_err(&e)?;
             bind.bind_input("slot_ids", &Tensor::from_array((bs.clone(), inp.slot_ids)).map_err(&e)?).map_err(&e)?;
             bind.bind_input("type_ids", &Tensor::from_array((bs, inp.type_ids)).map_err(&e)?).map_err(&e)?;
-            let ms = vec![b as i64, s as i64, cap as i64];
+            let ms = vec![b as i64, s as i64, inp.kv as i64];
             bind.bind_input("attention_mask", &Tensor::from_array((ms, inp.mask)).map_err(&e)?).map_err(&e)?;
             bind.bind_input("write_index", &Tensor::from_array((vec![b as i64], inp.write_index)).map_err(&e)?)
                 .map_err(&e)?;

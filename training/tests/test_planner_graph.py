@@ -112,7 +112,8 @@ def check_form2_structure(model: onnx.ModelProto, n_layers: int, n_experts: int,
     dims = lambda v: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
     io = {v.name: dims(v) for v in [*g.input, *g.output]}
     assert io["input_ids"] == ["batch", "seq"] and io["write_index"] == ["batch"]
-    assert io["attention_mask"] == ["batch", "seq", capacity] and io["logit_index"] == ["n_logits"]
+    # The attention window: the mask's width is dynamic (≤ CAP), the caches' is fixed.
+    assert io["attention_mask"] == ["batch", "seq", "kv"] and io["logit_index"] == ["n_logits"]
     assert io["logits"][0] == "n_logits"
     prod = _producers(g)
     attn = [n for n in g.node if n.op_type == "Attention"]
@@ -123,8 +124,13 @@ def check_form2_structure(model: onnx.ModelProto, n_layers: int, n_experts: int,
             assert w.op_type == "TensorScatter" and list(w.input) == [f"past_{kv}_{i}", w.input[1], "write_index"]
             assert {a.name: a for a in w.attribute}["axis"].i == 2
             assert {a.name: a for a in w.attribute}["mode"].s == b"linear"
-        # Attention reads the whole written caches, under the call's mask.
-        assert list(attn[i].input[1:3]) == [f"present_key_{i}", f"present_value_{i}"]
+        # Attention reads the written caches cut to the mask's width, under the call's mask.
+        for j, kv in ((1, "key"), (2, "value")):
+            cut = prod[attn[i].input[j]]
+            assert cut.op_type == "Slice" and cut.input[0] == f"present_{kv}_{i}"
+            width = prod[cut.input[2]]
+            assert width.op_type == "Shape" and list(width.input) == ["attention_mask"]
+            assert {a.name: a.i for a in width.attribute} == {"start": 2, "end": 3}
         assert prod[attn[i].input[3]].input[0] == "attention_mask"
     # Sparse MoE: each expert runs on the rows NonZero picked (a Gather), and adds into the output.
     assert ops["NonZero"] == ops["ScatterND"] == n_layers * n_experts
@@ -194,6 +200,14 @@ def _copy(cache):
     return [a.copy() for a in cache[0]], [a.copy() for a in cache[1]]
 
 
+def _windowed(inputs, S):
+    """A call's inputs with the mask cut to the attention window: up to the last new position of
+    its rows (max write_index + S), as the server passes it to a windowed graph."""
+    *tokens, mask, write = inputs
+    width = int(write.max()) + S
+    return (*tokens, np.ascontiguousarray(mask[:, :, :width]), write)
+
+
 def _flat(positions, S):
     return np.array([b * S + p for b, ps in enumerate(positions) for p in ps], np.int64)
 
@@ -254,12 +268,16 @@ def test_the_ego_state_is_required_and_listed(tiny_cfg, tmp_path):
 
 def check_bitwise_batch_invariance(graph_path, lay: Layout, threads: int, seed: int = 0) -> None:
     """Each row of a mixed batch (rows at different write positions, duplicated so the batch has
-    7 rows) gives bitwise the same logits and present caches alone as in the batch."""
+    7 rows) gives bitwise the same logits and present caches alone as in the batch. With the
+    attention window each call passes the mask as the server does: the batch up to its last
+    row's new positions (here the whole capacity), a row alone up to its own."""
     rng = np.random.default_rng(seed)
     backend = OrtBackend(str(graph_path), threads=threads)
     inputs, positions = _mixed_batch(lay, rng)
     order = [0, 1, 2, 3, 2, 0, 3]
     inputs = tuple(x[order] for x in inputs)
+    if backend.kv_window:
+        inputs = _windowed(inputs, lay.width)
     positions = [positions[i] for i in order]
     cache = _random_cache(backend, len(order), rng)
     for r in range(len(order)):  # duplicated rows differ in their cached past
@@ -270,7 +288,10 @@ def check_bitwise_batch_invariance(graph_path, lay: Layout, threads: int, seed: 
     offset = 0
     for r, pos in enumerate(positions):
         alone_cache = ([a[r:r + 1].copy() for a in cache[0]], [a[r:r + 1].copy() for a in cache[1]])
-        logits, alone_cache = backend.run(*[x[r:r + 1] for x in inputs], np.array(pos, np.int64), alone_cache,
+        alone = tuple(x[r:r + 1] for x in inputs)
+        if backend.kv_window:
+            alone = _windowed(alone, lay.width)
+        logits, alone_cache = backend.run(*alone, np.array(pos, np.int64), alone_cache,
                                           ego_state=None if ego is None else ego[r:r + 1])
         got = batch_logits[offset:offset + len(pos)]
         offset += len(pos)
@@ -288,7 +309,7 @@ def test_a_row_is_bitwise_identical_alone_and_in_a_batch(tiny_planner, tiny_grap
     check_bitwise_batch_invariance(tiny_graph, Layout(tiny_planner.cfg), threads)
 
 
-@pytest.mark.parametrize("model_dir", MODEL_DIRS[:2])
+@pytest.mark.parametrize("model_dir", ["models/dap-fixture", "models/dap-small", "models/dap-v2"])
 def test_committed_graphs_are_bitwise_batch_invariant(model_dir):
     from dap_train.config import config_from_manifest
 
@@ -348,4 +369,70 @@ def test_reform_recovers_the_weights_of_a_form_1_graph(tiny_cfg, tmp_path):
     assert all((tmp_path / f).read_bytes() == b for f, b in bev.items())
     assert (tmp_path / "planner.onnx").read_bytes() == build_planner_graph(pl).SerializeToString()
     with pytest.raises(SystemExit, match="only 1 is rewritten"):
+        main([str(tmp_path)])
+
+
+# ---- the attention window ------------------------------------------------------------------------
+
+
+def test_the_window_rewrite_gives_the_built_graph_and_the_same_plans(tiny_planner, tmp_path):
+    """A model directory exported before the window (a fixed-width mask) is rewritten in place:
+    the graph becomes the one the builder now makes, its greedy plans are bitwise those of the old
+    graph at the full width, and a second run leaves it as it is."""
+    from dap_train.export import onnx as export
+    from dap_train.export.window import is_windowed, main
+    from dap_train.model.action_tokens import ActionTokenizer
+    from dap_train.model.decode import Scene, decode
+    from dap_train.model.vqvae import VQVAE
+
+    cfg = tiny_planner.cfg
+    export.export_model(cfg, VQVAE(cfg).eval(), tiny_planner, tmp_path)
+    old = build_planner_graph(tiny_planner, window=False)
+    assert not is_windowed(old)
+    onnx.save_model(old, str(tmp_path / "planner.onnx"))
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    man["graphs"]["planner"]["sha256"] = export._sha256(tmp_path / "planner.onnx")
+    (tmp_path / "manifest.json").write_text(json.dumps(man, indent=2) + "\n")
+    before = OrtBackend(str(tmp_path / "planner.onnx"))
+    assert not before.kv_window
+    main([str(tmp_path)])
+    assert (tmp_path / "planner.onnx").read_bytes() == build_planner_graph(tiny_planner).SerializeToString()
+    new = json.loads((tmp_path / "manifest.json").read_text())
+    assert new["graphs"]["planner"]["sha256"] == export._sha256(tmp_path / "planner.onnx")
+    assert {k: v for k, v in new.items() if k != "graphs"} == {k: v for k, v in man.items() if k != "graphs"}
+    after = OrtBackend(str(tmp_path / "planner.onnx"))
+    assert after.kv_window
+    lay, tok = Layout(cfg), ActionTokenizer(cfg.actions, cfg.dt_s)
+    rng = np.random.default_rng(5)
+    scenes = [Scene(command=c, bev=np.zeros((lay.H, 1, 1, 1), np.uint8),
+                    poses=np.cumsum(rng.uniform(0.5, 2.0, (lay.H, 3)) * [1, 0.05, 0.01], axis=0),
+                    speeds=rng.uniform(0.0, 15.0, lay.H)) for c in (0, 1, 2)]
+    codes = rng.integers(0, cfg.codebook_size, (3, lay.H, lay.M))
+    calls = []
+
+    class Widths(OrtBackend):
+        def run(self, *args, **kwargs):
+            calls.append(args[4].shape[2])
+            return super().run(*args, **kwargs)
+
+    a = decode(before, lay, tok, scenes, codes)
+    b = decode(Widths(str(tmp_path / "planner.onnx")), lay, tok, scenes, codes)
+    for x, y in zip(a, b):
+        assert np.array_equal(x.bev_tokens, y.bev_tokens) and np.array_equal(x.action_tokens, y.action_tokens)
+        assert np.array_equal(x.bev_logits, y.bev_logits) and np.array_equal(x.action_logits, y.action_logits)
+    W, cap = lay.width, lay.kv_capacity()
+    assert calls[0] == W and calls[-1] == cap, "the first call reads one block, the last the whole capacity"
+    assert calls == sorted(calls) and len(set(calls)) > lay.H
+    main([str(tmp_path)])
+    assert json.loads((tmp_path / "manifest.json").read_text()) == new
+
+
+def test_the_window_rewrite_refuses_a_graph_that_does_not_match_its_manifest(tiny_planner, tmp_path):
+    from dap_train.export import onnx as export
+    from dap_train.export.window import main
+    from dap_train.model.vqvae import VQVAE
+
+    export.export_model(tiny_planner.cfg, VQVAE(tiny_planner.cfg).eval(), tiny_planner, tmp_path)
+    onnx.save_model(build_planner_graph(tiny_planner, window=False), str(tmp_path / "planner.onnx"))
+    with pytest.raises(SystemExit, match="planner.onnx: its sha256 does not match"):
         main([str(tmp_path)])

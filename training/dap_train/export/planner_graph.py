@@ -4,8 +4,9 @@ a `Planner`'s weights, the contract of docs/ONNX_CONTRACT.md.
 One call writes S new positions per row into fixed-capacity per-layer KV caches [B,h,CAP,d] at
 the row's `write_index` (`TensorScatter`, so that a server can bind each present output to its
 past input and update the cache in place) and attends over the whole capacity under the
-caller's mask [B,S,CAP] (the fused opset-24 `Attention`). Every row therefore reduces over the
-same CAP keys, whatever it is batched with. The MoE layers dispatch each token to its top-k
+caller's mask [B,S,KV] (the fused opset-24 `Attention`), where the mask's width KV ≤ CAP cuts the
+keys and values each call reduces over (`dap_train.export.window`). Every row of a call reduces
+over the same KV keys, whatever it is batched with, and positions beyond a row's own are masked. The MoE layers dispatch each token to its top-k
 experts only (`NonZero`, `Gather`, `ScatterND` with reduction "add"). No `Concat` anywhere.
 
 `Planner.forward_capacity` is the PyTorch reference of the same function.
@@ -17,6 +18,7 @@ import onnx
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
+from dap_train.export.window import window_attention
 from dap_train.model.planner import Planner
 
 OPSET = 24
@@ -145,9 +147,12 @@ def _moe_dense(g: _Builder, x: str, moe, prefix: str, d_model: int) -> str:
     return g.op("Reshape", [out, g.op("Shape", [x], f"{prefix}.in_shape")], f"{prefix}.out")
 
 
-def build_planner_graph(planner: Planner, capacity: int | None = None, dense_moe: bool = False) -> onnx.ModelProto:
-    """planner.onnx, form 2, with `planner`'s weights inside (contract: docs/ONNX_CONTRACT.md).
-    `dense_moe` builds the dense expert evaluation instead, for measurement only."""
+def build_planner_graph(planner: Planner, capacity: int | None = None, dense_moe: bool = False,
+                        window: bool = True) -> onnx.ModelProto:
+    """planner.onnx, form 2, with `planner`'s weights inside (contract: docs/ONNX_CONTRACT.md),
+    with the attention window (`dap_train.export.window`); `window=False` keeps the mask's width
+    fixed at the capacity, the form of graphs exported before it. `dense_moe` builds the dense
+    expert evaluation instead, for measurement only."""
     moe_layer = _moe_dense if dense_moe else _moe
     cfg = planner.cfg
     cap = capacity if capacity is not None else planner.kv_capacity()
@@ -204,7 +209,7 @@ def build_planner_graph(planner: Planner, capacity: int | None = None, dense_moe
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], ir_version=IR_VERSION,
                               producer_name="dap_train.export.planner_graph", producer_version="2")
     helper.set_model_props(model, {"dap.form": "2", "dap.kv_capacity": str(cap)})
-    return model
+    return window_attention(model) if window else model
 
 
 def save_planner_graph(planner: Planner, path, capacity: int | None = None) -> onnx.ModelProto:

@@ -81,6 +81,9 @@ class OrtBackend:
             raise ValueError(f"{path}: not a form-2 planner graph (inputs {names})")
         shape = self.sess.get_inputs()[7].shape  # [batch, h, CAP, d]
         self.heads, self.capacity, self.head_dim = (int(v) for v in shape[1:])
+        # The attention window (dap_train.export.window): the mask's width is a named, dynamic
+        # axis, and a call may pass only the columns up to its rows' last new position.
+        self.kv_window = not isinstance(self.sess.get_inputs()[4].shape[2], int)
         self.path = path
 
     def new_cache(self, batch: int) -> Cache:
@@ -168,11 +171,12 @@ def decode(backend, layout: Layout, tok: ActionTokenizer, scenes: list[Scene], c
         if len(r0) != S:
             raise ValueError(f"a call carries {S} positions per row, not {len(r0)}")
         mask = capacity_mask(r0.types, r0.steps, w, cap, pad=[i == pad_id for i in r0.ids]).numpy()
+        width = w + S if getattr(backend, "kv_window", False) else cap  # as the server passes it
         arr = lambda f: np.array([getattr(r, f) for r in rows], np.int64)
         li = (rows_b[:, None] * S + np.asarray(logit_pos, np.int64)[None, :]).reshape(-1)
         logits, cache = backend.run(arr("ids"), arr("steps"), arr("slots"), arr("types"),
-                                    np.broadcast_to(mask, (B, S, cap)).copy(), np.full(B, w, np.int64), li, cache,
-                                    ego_state=ego)
+                                    np.broadcast_to(mask[:, :width], (B, S, width)).copy(), np.full(B, w, np.int64),
+                                    li, cache, ego_state=ego)
         return logits.reshape(B, len(logit_pos), voc.size)
 
     # Every row has the same layout, so the calls' write indices and masks are shared.
