@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
 # Batch-1 Plan latency of two model directories, side by side in one run: one dap-server per
 # model (both up for the whole run), then ROUNDS interleaved rounds of `dap-cli bench --requests
-# 100 --concurrency 1` on the same scene list, A then B. Prints each round's client p50, the
-# medians over rounds, their ratio B / A, and the CPU's flags; the JSON goes to OUT_DIR. A model
+# REQUESTS --concurrency CONCURRENCY` (100 and 1 by default) on the same scene list, A then B.
+# Prints each round's client p50 and plans/s, the medians over rounds, the p50 ratio B / A, and
+# the CPU's flags; the JSON goes to OUT_DIR. A model
 # given as DIR:PRECISION is served at that precision (fp32 or int8, the server's `precision`).
 # ENV_A and ENV_B are extra server config overrides (space-separated DAP_KEY=VALUE) for A and B.
 #   bench/models_side_by_side.sh [MODEL_A] [MODEL_B] [OUT_DIR]
 #   ENV_A="DAP_POST_TUNE__LEAD_GUARD=false DAP_POST_TUNE__ROAD_GUARD=false" \
 #     bench/models_side_by_side.sh models/dap-small models/dap-small   # the guards' cost
 #   bench/models_side_by_side.sh models/dap-small models/dap-v2:int8
+#   ENV_A=DAP_SCHEDULER__ATTENTION_WINDOW=false bench/models_side_by_side.sh models/dap-v2 models/dap-v2   # the window's gain
+#   CONCURRENCY=32 REQUESTS=320 bench/models_side_by_side.sh ...   # throughput under 32 closed-loop clients
 #   (defaults models/dap-small models/dap-v2 bench/out-models; ROUNDS=5, SCENES=tests/fixtures/dap-v2/parity.json)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,6 +19,8 @@ a=${1:-models/dap-small}
 b=${2:-models/dap-v2}
 out=${3:-bench/out-models}
 rounds=${ROUNDS:-5}
+requests=${REQUESTS:-100}
+concurrency=${CONCURRENCY:-1}
 scenes=${SCENES:-tests/fixtures/dap-v2/parity.json}
 mkdir -p "$out"
 eval "$(scripts/bootstrap.sh all)"
@@ -42,22 +47,26 @@ for m in "$a" "$b"; do
 done
 for r in $(seq "$rounds"); do
   for i in 0 1; do
-    "$cli" bench --server "http://127.0.0.1:$((port + 2 * i))" --scenes "$scenes" --requests 100 --concurrency 1 \
+    "$cli" bench --server "http://127.0.0.1:$((port + 2 * i))" --scenes "$scenes" --requests "$requests" --concurrency "$concurrency" \
       --warmup 10 --json "$out/round$r-$i.json" > /dev/null
   done
 done
-"$DAP_VENV/bin/python" - "$a" "$b" "$out" "$rounds" "$scenes" "${ENV_A:-}" "${ENV_B:-}" <<'PY'
+"$DAP_VENV/bin/python" - "$a" "$b" "$out" "$rounds" "$scenes" "${ENV_A:-}" "${ENV_B:-}" "$requests" "$concurrency" <<'PY'
 import json, re, statistics, sys
 a, b, out, rounds, scenes = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]
-env_a, env_b = sys.argv[6], sys.argv[7]
+env_a, env_b, requests, concurrency = sys.argv[6], sys.argv[7], int(sys.argv[8]), int(sys.argv[9])
 info = open("/proc/cpuinfo").read()
 flags = set(info.split("flags")[1].split("\n")[0].replace(":", " ").split())
 model = re.search(r"model name\s*:\s*(.*)", info)
 p50 = {i: [json.load(open(f"{out}/round{r}-{i}.json"))["latency_ms"]["p50"] for r in range(1, rounds + 1)] for i in (0, 1)}
 med = {i: statistics.median(v) for i, v in p50.items()}
+tput = {i: [json.load(open(f"{out}/round{r}-{i}.json"))["plans_per_s"] for r in range(1, rounds + 1)] for i in (0, 1)}
 res = {"cpu": model.group(1) if model else "", "flags": sorted(flags & {"avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_tile"}),
-       "scenes": scenes, "rounds": rounds, "models": [a, b], "server_env": [env_a, env_b], "p50_ms_by_round": [p50[0], p50[1]],
-       "median_p50_ms": [med[0], med[1]], "ratio_b_over_a": med[1] / med[0]}
+       "scenes": scenes, "rounds": rounds, "requests": requests, "concurrency": concurrency, "models": [a, b],
+       "server_env": [env_a, env_b], "p50_ms_by_round": [p50[0], p50[1]],
+       "median_p50_ms": [med[0], med[1]], "ratio_b_over_a": med[1] / med[0],
+       "plans_per_s_by_round": [tput[0], tput[1]],
+       "median_plans_per_s": [statistics.median(tput[0]), statistics.median(tput[1])]}
 json.dump(res, open(f"{out}/summary.json", "w"), indent=1)
 print(json.dumps(res, indent=1))
 PY
