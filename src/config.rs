@@ -81,6 +81,9 @@ pub struct SchedulerConfig {
     /// "wave": a lane admits a new batch only when the previous one has finished.
     pub batching: BatchingMode,
     /// Milliseconds a batch waits for more requests, only while it is not full (Triton's meaning).
+    /// 0 by default: in continuous mode later requests join the pool between calls anyway, so
+    /// waiting costs an idle lane's first request this long and buys nothing but a shared
+    /// encoder call. Wave mode may want a few milliseconds.
     pub max_queue_delay_ms: u64,
     /// Queued requests beyond which new ones get RESOURCE_EXHAUSTED at once.
     pub max_queue_size: usize,
@@ -220,7 +223,7 @@ impl Default for SchedulerConfig {
             max_batch_size: 16,
             max_inflight_rows: 32,
             batching: BatchingMode::Continuous,
-            max_queue_delay_ms: 2,
+            max_queue_delay_ms: 0,
             max_queue_size: 256,
             max_queue_rows: 1024,
             lanes: 1,
