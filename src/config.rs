@@ -90,7 +90,10 @@ pub struct SchedulerConfig {
     /// Queued rows (scenes × samples) beyond which new requests get RESOURCE_EXHAUSTED at once:
     /// a request of 16 samples weighs 16. At least `limits.max_num_samples`.
     pub max_queue_rows: usize,
-    /// Concurrent executor lanes, each with its own ONNX Runtime sessions and thread.
+    /// Concurrent executor lanes, each with its own ONNX Runtime sessions and thread. 2 by
+    /// default, of 1 intra-op thread each: on 2 cores, two lanes that each keep a core busy
+    /// serve more than one lane whose operators are split over both (the planner's operators
+    /// are small, and every split costs a hand-off; `docs/PERFORMANCE.md`).
     pub lanes: usize,
     /// ONNX Runtime intra-op threads per lane.
     pub intra_threads: usize,
@@ -226,8 +229,8 @@ impl Default for SchedulerConfig {
             max_queue_delay_ms: 0,
             max_queue_size: 256,
             max_queue_rows: 1024,
-            lanes: 1,
-            intra_threads: 2,
+            lanes: 2,
+            intra_threads: 1,
             spinning: false,
             cpu_mem_arena: false,
             attention_window: true,

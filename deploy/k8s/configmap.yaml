@@ -20,8 +20,8 @@ data:
     max_inflight_rows = 32
     max_queue_size = 256
     max_queue_rows = 1024
-    lanes = 1
-    intra_threads = 2
+    lanes = 2
+    intra_threads = 1
 
     [limits]
     max_message_bytes = 4194304

@@ -214,9 +214,11 @@ impl Drop for TempDir {
     }
 }
 
-/// One row per batch (and one candidate per request), so that concurrent requests queue.
+/// One row at a time: one lane, one row per batch (and one candidate per request), so that
+/// concurrent requests queue.
 pub fn one_row_per_batch(cmd: &mut Command) -> &mut Command {
-    cmd.env("DAP_SCHEDULER__MAX_BATCH_SIZE", "1")
+    cmd.env("DAP_SCHEDULER__LANES", "1")
+        .env("DAP_SCHEDULER__MAX_BATCH_SIZE", "1")
         .env("DAP_SCHEDULER__MAX_INFLIGHT_ROWS", "1")
         .env("DAP_LIMITS__MAX_NUM_SAMPLES", "1")
 }
