@@ -26,8 +26,8 @@ mkdir -p "$out"
 eval "$(scripts/bootstrap.sh all)"
 cargo build --release --locked --bins >&2
 cli=target/release/dap-cli
-port=$((20000 + RANDOM % 20000))
 pids=()
+addrs=()
 trap 'kill "${pids[@]}" 2>/dev/null || true' EXIT
 i=0
 for m in "$a" "$b"; do
@@ -37,17 +37,24 @@ for m in "$a" "$b"; do
   extra=${ENV_A:-}
   [ "$i" = 0 ] || extra=${ENV_B:-}
   # shellcheck disable=SC2086  # word splitting of the assignments is intended
-  env $extra DAP_PRECISION=$prec target/release/dap-server --addr "127.0.0.1:$((port + 2 * i))" --metrics-addr "127.0.0.1:$((port + 2 * i + 1))" \
-    --model-dir "$dir" > "$out/server-$i.log" 2>&1 &
+  # Port 0: the kernel picks free ports, and the server writes them to its ready file.
+  ready="$out/ready-$i.json"
+  rm -f "$ready"
+  env $extra DAP_PRECISION=$prec target/release/dap-server --addr 127.0.0.1:0 --metrics-addr 127.0.0.1:0 \
+    --ready-file "$ready" --model-dir "$dir" > "$out/server-$i.log" 2>&1 &
   pids+=($!)
+  for _ in $(seq 300); do [ -s "$ready" ] && break; sleep 0.1; done
+  addr=$(sed -n 's/.*"addr": *"\([^"]*\)".*/\1/p' "$ready" 2>/dev/null || true)
+  [ -n "$addr" ] || { echo "$m: server wrote no ready file $ready (log $out/server-$i.log)" >&2; exit 1; }
+  addrs+=("$addr")
   ok=0
-  for _ in $(seq 150); do "$cli" health --server "http://127.0.0.1:$((port + 2 * i))" >/dev/null 2>&1 && { ok=1; break; }; sleep 0.2; done
+  for _ in $(seq 150); do "$cli" health --server "http://$addr" >/dev/null 2>&1 && { ok=1; break; }; sleep 0.2; done
   [ "$ok" = 1 ] || { echo "$m: server did not start (log $out/server-$i.log)" >&2; exit 1; }
   i=$((i + 1))
 done
 for r in $(seq "$rounds"); do
   for i in 0 1; do
-    "$cli" bench --server "http://127.0.0.1:$((port + 2 * i))" --scenes "$scenes" --requests "$requests" --concurrency "$concurrency" \
+    "$cli" bench --server "http://${addrs[$i]}" --scenes "$scenes" --requests "$requests" --concurrency "$concurrency" \
       --warmup 10 --json "$out/round$r-$i.json" > /dev/null
   done
 done
