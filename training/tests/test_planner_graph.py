@@ -423,8 +423,10 @@ def test_the_window_rewrite_gives_the_built_graph_and_the_same_plans(tiny_planne
     W, cap = lay.width, lay.kv_capacity()
     assert calls[0] == W and calls[-1] == cap, "the first call reads one block, the last the whole capacity"
     assert calls == sorted(calls) and len(set(calls)) > lay.H
+    written = (tmp_path / "manifest.json").stat().st_mtime_ns
     main([str(tmp_path)])
     assert json.loads((tmp_path / "manifest.json").read_text()) == new
+    assert (tmp_path / "manifest.json").stat().st_mtime_ns == written, "nothing to rewrite, nothing written"
 
 
 def test_the_window_rewrite_refuses_a_graph_that_does_not_match_its_manifest(tiny_planner, tmp_path):

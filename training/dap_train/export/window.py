@@ -20,7 +20,6 @@ windowed is left as it is.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import sys
@@ -139,14 +138,10 @@ def compare(old: onnx.ModelProto, new: onnx.ModelProto, calls: int = 6, seed: in
     return worst
 
 
-def _sha256(p: Path) -> str:
-    return hashlib.sha256(p.read_bytes()).hexdigest()
-
-
 def rewrite_dir(model_dir: Path) -> list[str]:
     """Rewrites MODEL_DIR's planner graphs in place (see the module docstring); what it did, one
     line per graph."""
-    from dap_train.export.onnx import check_loads
+    from dap_train.export.onnx import _sha256, check_loads
 
     man_path = model_dir / "manifest.json"
     try:
@@ -187,6 +182,8 @@ def rewrite_dir(model_dir: Path) -> list[str]:
             tmp.unlink(missing_ok=True)
         graphs[key]["sha256"] = _sha256(path)
         done.append(f"{path}: windowed (largest difference against the original {diff:.1e})")
+    if graphs["planner"]["sha256"] == old_fp32 and all(line.endswith("already windowed") for line in done):
+        return done  # nothing rewritten: the manifest stays as it is
     q = manifest.get("quantization")
     if isinstance(q, dict) and q.get("source_sha256") == old_fp32:
         q["source_sha256"] = graphs["planner"]["sha256"]
