@@ -12,7 +12,8 @@ from dap_train.model.decode import TorchBackend, decode, encode_scene_codes
 from dap_train.model.layout import Layout
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
-from dap_train.train.bc import SequenceBatch, sampled_inputs, train_planner
+from dap_train.train.bc import (SequenceBatch, bc_loss, BCWeights, drop_history_actions, history_action_positions,
+                                sampled_inputs, train_planner)
 
 
 def _setup(cfg, n=6, seed=0):
@@ -43,6 +44,31 @@ def test_2t_passes_at_p1_are_the_free_running_rollout(tiny_cfg, ego):
     # One pass is not the rollout: its later steps are predicted from the logged earlier ones.
     one = sampled_inputs(pl, sb, idx, 1.0, 1.0, torch.Generator().manual_seed(0), passes=1)
     assert not torch.equal(one, ids)
+
+
+def test_history_dropout_hides_only_the_past_actions_of_the_drawn_rows(tiny_cfg):
+    cfg = dataclasses.replace(tiny_cfg, ego_features=("speed",))
+    _, pl, sb, _ = _setup(cfg, n=64)
+    lay = Layout(cfg)
+    hist = history_action_positions(sb)
+    # The prefix [CMD, V, A, …, V, A] holds one action token per history step, each after its V block.
+    assert hist.tolist() == [(k + 1) * (lay.M + 1) for k in range(cfg.history_steps)]
+    ids = drop_history_actions(sb, sb.ids.clone(), 0.5, torch.Generator().manual_seed(3))
+    changed = (ids != sb.ids)
+    rows = changed.any(1)
+    assert 10 < int(rows.sum()) < 54  # about half of 64 rows
+    # A drawn row loses every history action and nothing else; the others are untouched.
+    assert bool((ids[rows][:, hist] == sb.vocab.pad_id).all())
+    keep = torch.ones(ids.shape[1], dtype=torch.bool)
+    keep[hist] = False
+    assert torch.equal(ids[:, keep], sb.ids[:, keep]) and torch.equal(ids[~rows], sb.ids[~rows])
+    assert torch.equal(drop_history_actions(sb, sb.ids.clone(), 0.0, torch.Generator()), sb.ids)
+    # The loss sees the hidden history: with every row's past hidden it differs from the logged one's.
+    idx = torch.arange(8)
+    with torch.no_grad():
+        a, _ = bc_loss(pl, sb, idx, BCWeights(), 0.0, torch.Generator().manual_seed(0))
+        b, _ = bc_loss(pl, sb, idx, BCWeights(), 0.0, torch.Generator().manual_seed(0), history_dropout=1.0)
+    assert float(a) != float(b)
 
 
 def test_a_stopped_stage1_resumes_to_the_same_weights_and_curve(tiny_cfg, tmp_path):

@@ -274,6 +274,7 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
               if card.get("bc_tail_steps") else "")
            + (" --bf16" if card.get("bf16") else " --no-bf16")
            + (f" --ss-passes {card['ss_passes']}" if card.get("ss_passes", 1) != 1 else "")
+           + (f" --history-dropout {card['history_dropout']}" if card.get("history_dropout") else "")
            + (f" --curve-every {card['curve_every']}" if card.get("curve_every") else "")
            + "".join(f" --extra-data {e}" for e in card.get("extra_data", []))
            + (f" --init-from {card['init_from']}" if card.get("init_from") else "")

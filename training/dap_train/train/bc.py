@@ -290,9 +290,35 @@ def token_losses(sb: SequenceBatch, idx: torch.Tensor, bev_logits: torch.Tensor,
     return l_bev, l_traj
 
 
+def history_action_positions(sb: SequenceBatch) -> torch.Tensor:
+    """The positions of the history's κ–a tokens A_{-H+1} … A_0 in the training sequence (the
+    prefix's action positions, before the first query block)."""
+    types = sb.types[0]
+    pos = torch.arange(types.numel())
+    return pos[(types == TYPE_ACTION) & (pos < int(sb.q_pos.min()))]
+
+
+def drop_history_actions(sb: SequenceBatch, ids: torch.Tensor, p: float, g: torch.Generator) -> torch.Tensor:
+    """Past-motion dropout: in each row, with probability `p`, every history action token is
+    replaced by the pad token, so that the row's future must be read from the rasters, the command
+    and the ego state rather than continued from the past motion (a policy that copies its own
+    past actions stops in traffic and stays stopped). `ids` is changed in place and returned.
+
+    The pad token is never attended to when serving (`docs/DECODING.md`), and a served prefix
+    always carries its history actions, so the serving contract does not change."""
+    if p <= 0:
+        return ids
+    drop = torch.rand(ids.shape[0], generator=g) < p
+    if bool(drop.any()):
+        hist = history_action_positions(sb)
+        rows = drop.nonzero().squeeze(1)
+        ids[rows.unsqueeze(1), hist.unsqueeze(0)] = sb.vocab.pad_id
+    return ids
+
+
 @torch.no_grad()
 def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev: float, p_action: float,
-                   g: torch.Generator, passes: int = 1) -> torch.Tensor:
+                   g: torch.Generator, passes: int = 1, ids: torch.Tensor | None = None) -> torch.Tensor:
     """Scheduled sampling (Eq. 6): the input ids of rows `idx`, where a gradient-free pass predicts
     every future BEV token and action token, and each logged one is replaced by its greedy
     prediction with probability p_bev (BEV) or p_action (actions).
@@ -302,8 +328,8 @@ def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev
     before it and its action on the block too, so each pass makes one more of V_1, A_1, V_2, …
     what a free-running rollout from the logged history gives: k = 2T is the planner's own
     multi-step rollout at p = 1; k = 1 is the one-pass approximation from teacher-forced
-    predictions."""
-    ids = sb.ids[idx].clone()
+    predictions. `ids` gives the rows' inputs before sampling (default: their logged tokens)."""
+    ids = sb.ids[idx].clone() if ids is None else ids.clone()
     if p_bev <= 0 and p_action <= 0:
         return ids
     rv = ra = None
@@ -321,8 +347,9 @@ def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev
 
 
 def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights, p_sample: float,
-            g: torch.Generator, passes: int = 1) -> tuple[torch.Tensor, dict]:
-    ids = sampled_inputs(planner, sb, idx, p_sample, p_sample, g, passes)
+            g: torch.Generator, passes: int = 1, history_dropout: float = 0.0) -> tuple[torch.Tensor, dict]:
+    base = drop_history_actions(sb, sb.ids[idx].clone(), history_dropout, g) if history_dropout > 0 else None
+    ids = sampled_inputs(planner, sb, idx, p_sample, p_sample, g, passes, ids=base)
     bev_logits, act_logits, aux = _bev_and_action_logits(planner, sb, idx, ids)
     l_bev, l_traj = token_losses(sb, idx, bev_logits, act_logits)
     loss = w.traj * l_traj + w.bev * l_bev + w.balance * aux
@@ -365,7 +392,8 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
                   w: BCWeights = BCWeights(), seed: int = 0, ss_warmup: float = 0.0, ss_full: float = 1.0,
                   bf16: bool = False, p_fixed: float | None = None, lr_constant: bool = False, log=print,
                   val: SequenceBatch | None = None, curve: list | None = None, curve_every: int = 0,
-                  resume_path: Path | None = None, save_every: int = 200, ss_passes: int = 1) -> dict:
+                  resume_path: Path | None = None, save_every: int = 200, ss_passes: int = 1,
+                  history_dropout: float = 0.0) -> dict:
     """Stage I: `steps` AdamW updates (cosine decay from `lr`) with scheduled sampling whose p is 0
     for the first `ss_warmup` fraction of the steps, then rises linearly to 1, which it reaches once
     the `ss_full` fraction is done and keeps to the end (so that the planner trains on its own
@@ -381,6 +409,9 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
 
     `ss_passes` k: the scheduled-sampling predictions come from k chained passes
     (`sampled_inputs`), a multi-step free-running rollout for k = 2T.
+
+    `history_dropout` p: each training row's history action tokens are hidden with probability p
+    (`drop_history_actions`), for the sampling passes and the loss alike.
 
     Learning curve: with `curve` (a list) and `curve_every` N, every N steps and at the end it gets
     {step, p, lr, train: the mean losses since the last point, val: `eval_losses` on `val`}.
@@ -420,7 +451,7 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
         for group in opt.param_groups:
             group["lr"] = lr_t
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss, stats = bc_loss(planner, sb, idx, w, p, g, ss_passes)
+            loss, stats = bc_loss(planner, sb, idx, w, p, g, ss_passes, history_dropout)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(planner.parameters(), 1.0)

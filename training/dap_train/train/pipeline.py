@@ -64,6 +64,7 @@ class Preset:
     reward: dict = field(default_factory=dict)  # RewardConfig overrides (train.rewards): Stage II's reward
     ss_passes: int = 1  # chained scheduled-sampling passes (train.bc.sampled_inputs; 2T: a full rollout)
     curve_every: int = 0  # a learning-curve point (train and val losses) every N Stage-I steps
+    history_dropout: float = 0.0  # Stage I's past-motion dropout (train.bc.drop_history_actions)
 
 
 PAPER_KEYS = ("codebook_size", "code_dim", "vq_channels", "n_layers", "n_heads", "d_model", "n_experts",
@@ -337,6 +338,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                       seed=seed, ss_warmup=preset.ss_warmup, ss_full=preset.ss_full, bf16=preset.bf16,
                                       log=lambda m, v=v: log(f"[{v}] {m}"), val=val_sb, curve=curves[v],
                                       curve_every=preset.curve_every, ss_passes=preset.ss_passes,
+                                      history_dropout=preset.history_dropout,
                                       resume_path=None if cache is None else cache / f"stage1_{v}.pt")
             t = lap(f"train_{v}", t)
             if t_path is not None:
@@ -399,7 +401,8 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup,
             "ss_full": preset.ss_full, "bc_tail_steps": preset.bc_tail_steps, "bc_tail_lr": preset.bc_tail_lr,
             "bf16": preset.bf16,
-            "ss_passes": preset.ss_passes, "curve_every": preset.curve_every, "curves": curves,
+            "ss_passes": preset.ss_passes, "history_dropout": preset.history_dropout,
+            "curve_every": preset.curve_every, "curves": curves,
             "reward": asdict(reward), "extra_data": [str(e) for e in extra_data],
             "init_from": None if init_from is None else str(init_from),
             "init_variant": init_variant,
@@ -458,7 +461,12 @@ def run_cache(data: Path, out: Path, preset_name: str, seed: int, variants, over
             summaries[name] = hashlib.sha256(ck.read_bytes()).hexdigest() if ck.exists() else str(start)
     if init_variant:
         summaries["init_variant"] = init_variant
-    key = json.dumps({"preset": asdict(replace(PRESETS[preset_name], **over)), "seed": seed, "variants": list(variants),
+    preset = asdict(replace(PRESETS[preset_name], **over))
+    # Settings added later enter the key only when set, so that earlier runs keep their caches.
+    for k, default in (("history_dropout", 0.0),):
+        if preset.get(k) == default:
+            preset.pop(k)
+    key = json.dumps({"preset": preset, "seed": seed, "variants": list(variants),
                       "sac": asdict(sac), "data": summaries}, sort_keys=True, default=str)
     root = Path(os.environ.get("DAP_CACHE", Path.home() / ".cache" / "dap")) / "runs"
     return root / f"{out.name}-{hashlib.sha256(key.encode()).hexdigest()[:12]}"
@@ -478,6 +486,9 @@ def main(argv: list[str] | None = None) -> None:
     for k in ("ss_warmup", "ss_full"):
         ap.add_argument("--" + k.replace("_", "-"), type=float, default=None,
                         help="override the preset's scheduled-sampling schedule (fractions of the Stage-I steps)")
+    ap.add_argument("--history-dropout", type=float, default=None,
+                    help="past-motion dropout: the probability that a Stage-I training row's history action "
+                         "tokens are hidden (train.bc.drop_history_actions; default: the preset's)")
     ap.add_argument("--bc-lr", type=float, default=None,
                     help="the peak learning rate of Stage I's cosine schedule (default: the preset's), e.g. lower "
                          "for a DAgger round that continues from --init-from")
@@ -517,7 +528,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
                                        "eval_scenes", "ss_warmup", "ss_full", "bc_lr", "bc_tail_lr", "ss_passes",
-                                       "curve_every")
+                                       "curve_every", "history_dropout")
             if getattr(a, k) is not None}
     if a.bf16 is not None:
         over["bf16"] = a.bf16
