@@ -6,7 +6,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::pki::Pki;
-use common::{free_port, model_dir, root, start, wait_serving, Server, TempDir};
+use common::{model_dir, root, start, wait_serving, Server, TempDir};
 
 fn shard() -> String {
     root().join("tests/fixtures/scenes/sample.dapscene").display().to_string()
@@ -190,10 +190,16 @@ async fn spawn_at(ip: &str, port: u16, delay_ms: u64, extra: &[&str]) -> Server 
     Server { child, addr, metrics_addr }
 }
 
-/// Plaintext servers on 127.0.0.2 and 127.0.0.3 at one port, SERVING.
+/// The port of a server's `ip:port` address.
+fn port_of(s: &Server) -> u16 {
+    s.addr.rsplit(':').next().and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("no port in {}", s.addr))
+}
+
+/// Plaintext servers on 127.0.0.2 and 127.0.0.3 at one port, SERVING: the first binds port 0,
+/// the second the port the first reported (no port is picked in advance).
 async fn replicas(delay_ms: u64) -> (u16, Server, Server) {
-    let port = free_port();
-    let a = wait_serving(spawn_at("127.0.0.2", port, delay_ms, &[]).await).await;
+    let a = wait_serving(spawn_at("127.0.0.2", 0, delay_ms, &[]).await).await;
+    let port = port_of(&a);
     let b = wait_serving(spawn_at("127.0.0.3", port, delay_ms, &[]).await).await;
     (port, a, b)
 }
@@ -304,10 +310,12 @@ async fn score_over_a_name_keeps_tls_sni_and_the_token_on_every_address() {
     // the client verifies (and sends as SNI) the URL's host name, not the address it dials.
     let pki = Pki::new();
     let config = pki.config(false, true).display().to_string();
-    let port = free_port();
+    // The first replica binds port 0; the second takes the port the first reported.
+    let mut port = 0;
     let mut servers = Vec::new();
     for ip in ["127.0.0.2", "127.0.0.3"] {
         let mut s = spawn_at(ip, port, 2, &["--config", &config]).await;
+        port = port_of(&s);
         let t0 = Instant::now();
         loop {
             assert!(s.child.try_wait().expect("wait").is_none(), "dap-server exited early");

@@ -42,9 +42,9 @@ pub fn parity_sets() -> Vec<(PathBuf, PathBuf)> {
     ]
 }
 
-/// A port that was free a moment ago, for the processes that cannot report the port they bound
-/// (Prometheus; replicas that must share one port on several addresses). Another process can
-/// take it before it is used: the server is given port 0 and its ready file instead.
+/// A port that was free a moment ago, for a process that cannot report the port it bound
+/// (Prometheus). Another process can take it before it is used: the server is given port 0 and
+/// its ready file instead.
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("free port")
 }
