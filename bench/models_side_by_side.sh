@@ -12,6 +12,12 @@
 #   bench/models_side_by_side.sh models/dap-small models/dap-v2:int8
 #   ENV_A=DAP_SCHEDULER__ATTENTION_WINDOW=false bench/models_side_by_side.sh models/dap-v2 models/dap-v2   # the window's gain
 #   CONCURRENCY=32 REQUESTS=320 bench/models_side_by_side.sh ...   # throughput under 32 closed-loop clients
+# SERVER_A and SERVER_B are the dap-server binaries (default target/release/dap-server), e.g. one
+# built from an earlier commit with that commit's model directory (the engine of that day):
+#   git worktree add --detach ../old COMMIT && (cd ../old && cargo build --release --locked --bins)
+#   SERVER_A=../old/target/release/dap-server bench/models_side_by_side.sh ../old/models/dap-small models/dap-v2
+# A binary without --ready-file gets ports picked just before it starts (the only ports picked in
+# advance here).
 #   (defaults models/dap-small models/dap-v2 bench/out-models; ROUNDS=5, SCENES=tests/fixtures/dap-v2/parity.json)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,9 +31,11 @@ scenes=${SCENES:-tests/fixtures/dap-v2/parity.json}
 mkdir -p "$out"
 eval "$(scripts/bootstrap.sh all)"
 cargo build --release --locked --bins >&2
+. bench/serve.sh
 cli=target/release/dap-cli
 pids=()
 addrs=()
+bins=()
 trap 'kill "${pids[@]}" 2>/dev/null || true' EXIT
 i=0
 for m in "$a" "$b"; do
@@ -36,20 +44,29 @@ for m in "$a" "$b"; do
   [ "$dir" = "$m" ] || prec=${m#*:}
   extra=${ENV_A:-}
   [ "$i" = 0 ] || extra=${ENV_B:-}
-  # shellcheck disable=SC2086  # word splitting of the assignments is intended
-  # Port 0: the kernel picks free ports, and the server writes them to its ready file.
+  bin=${SERVER_A:-target/release/dap-server}
+  [ "$i" = 0 ] || bin=${SERVER_B:-target/release/dap-server}
+  bins+=("$bin")
   ready="$out/ready-$i.json"
+  log="$out/server-$i.log"
   rm -f "$ready"
-  env $extra DAP_PRECISION=$prec target/release/dap-server --addr 127.0.0.1:0 --metrics-addr 127.0.0.1:0 \
-    --ready-file "$ready" --model-dir "$dir" > "$out/server-$i.log" 2>&1 &
-  pids+=($!)
-  for _ in $(seq 300); do [ -s "$ready" ] && break; sleep 0.1; done
-  addr=$(sed -n 's/.*"addr": *"\([^"]*\)".*/\1/p' "$ready" 2>/dev/null || true)
-  [ -n "$addr" ] || { echo "$m: server wrote no ready file $ready (log $out/server-$i.log)" >&2; exit 1; }
+  if "$bin" --help 2>/dev/null | grep -q -- --ready-file; then
+    # Port 0: the kernel picks free ports, and the server writes them to its ready file.
+    # shellcheck disable=SC2086  # word splitting of the assignments is intended
+    env $extra DAP_PRECISION=$prec "$bin" --addr 127.0.0.1:0 --metrics-addr 127.0.0.1:0 \
+      --ready-file "$ready" --model-dir "$dir" > "$log" 2>&1 &
+    pids+=($!)
+    addr=$(ready_addr "$ready" "$!" "$log") || { echo "$m: no server" >&2; exit 1; }
+  else
+    read -r port mport < <(free_ports)
+    addr="127.0.0.1:$port"
+    # shellcheck disable=SC2086
+    env $extra DAP_PRECISION=$prec "$bin" --addr "$addr" --metrics-addr "127.0.0.1:$mport" \
+      --model-dir "$dir" > "$log" 2>&1 &
+    pids+=($!)
+  fi
+  wait_health "$addr" "$log" || { echo "$m: no server" >&2; exit 1; }
   addrs+=("$addr")
-  ok=0
-  for _ in $(seq 150); do "$cli" health --server "http://$addr" >/dev/null 2>&1 && { ok=1; break; }; sleep 0.2; done
-  [ "$ok" = 1 ] || { echo "$m: server did not start (log $out/server-$i.log)" >&2; exit 1; }
   i=$((i + 1))
 done
 for r in $(seq "$rounds"); do
@@ -58,10 +75,22 @@ for r in $(seq "$rounds"); do
       --warmup 10 --json "$out/round$r-$i.json" > /dev/null
   done
 done
-"$DAP_VENV/bin/python" - "$a" "$b" "$out" "$rounds" "$scenes" "${ENV_A:-}" "${ENV_B:-}" "$requests" "$concurrency" <<'PY'
-import json, re, statistics, sys
+"$DAP_VENV/bin/python" - "$a" "$b" "$out" "$rounds" "$scenes" "${ENV_A:-}" "${ENV_B:-}" "$requests" "$concurrency" \
+  "${bins[0]}" "${bins[1]}" <<'PY'
+import json, re, statistics, subprocess, sys
+from pathlib import Path
 a, b, out, rounds, scenes = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]
 env_a, env_b, requests, concurrency = sys.argv[6], sys.argv[7], int(sys.argv[8]), int(sys.argv[9])
+
+
+def commit(path):
+    """The commit of the checkout a binary or model directory lies in (its work tree's HEAD)."""
+    r = subprocess.run(["git", "-C", str(Path(path).resolve().parent), "rev-parse", "--short", "HEAD"],
+                       capture_output=True, text=True)
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+servers = [{"binary": p, "commit": commit(p)} for p in sys.argv[10:12]]
 info = open("/proc/cpuinfo").read()
 flags = set(info.split("flags")[1].split("\n")[0].replace(":", " ").split())
 model = re.search(r"model name\s*:\s*(.*)", info)
@@ -70,8 +99,14 @@ med = {i: statistics.median(v) for i, v in p50.items()}
 tput = {i: [json.load(open(f"{out}/round{r}-{i}.json"))["plans_per_s"] for r in range(1, rounds + 1)] for i in (0, 1)}
 res = {"cpu": model.group(1) if model else "", "flags": sorted(flags & {"avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_tile"}),
        "scenes": scenes, "rounds": rounds, "requests": requests, "concurrency": concurrency, "models": [a, b],
-       "server_env": [env_a, env_b], "p50_ms_by_round": [p50[0], p50[1]],
+       "model_commits": [commit(m.split(":")[0] + "/manifest.json") for m in (a, b)],
+       "servers": servers, "server_env": [env_a, env_b], "p50_ms_by_round": [p50[0], p50[1]],
        "median_p50_ms": [med[0], med[1]], "ratio_b_over_a": med[1] / med[0],
+       # Each round's B / A (the two ran back to back), so that a drift of the machine's speed
+       # over the run cancels: their median and range, and in how many rounds B was the faster.
+       "ratio_by_round": [y / x for x, y in zip(p50[0], p50[1])],
+       "median_ratio_by_round": statistics.median(y / x for x, y in zip(p50[0], p50[1])),
+       "rounds_b_faster": sum(y < x for x, y in zip(p50[0], p50[1])),
        "plans_per_s_by_round": [tput[0], tput[1]],
        "median_plans_per_s": [statistics.median(tput[0]), statistics.median(tput[1])]}
 json.dump(res, open(f"{out}/summary.json", "w"), indent=1)

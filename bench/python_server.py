@@ -7,6 +7,7 @@ decodes them in lockstep, one call for all of them. It serves dap.v1.Planner.Pla
 proto, greedy only, without post-tuning.
 
     python bench/python_server.py --addr 127.0.0.1:50061 [--model-dir models/dap-small]
+    python bench/python_server.py --addr 127.0.0.1:0 --ready-file F   # F gets {"addr": …} once bound
 """
 import argparse
 import json
@@ -37,6 +38,8 @@ def main():
     ap.add_argument("--max-batch", type=int, default=32)
     ap.add_argument("--delay-ms", type=float, default=2.0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--ready-file", type=Path, default=None,
+                    help="once listening, write {\"addr\": host:port} here (in one step), e.g. for --addr HOST:0")
     a = ap.parse_args()
     pb, pbg = load_stubs()
     md = Path(a.model_dir)
@@ -112,9 +115,16 @@ def main():
 
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=64))
     pbg.add_PlannerServicer_to_server(Planner(), server)
-    server.add_insecure_port(a.addr)
+    port = server.add_insecure_port(a.addr)
+    if port == 0:
+        raise SystemExit(f"--addr {a.addr}: could not listen there")
     server.start()
-    print(f"python reference server on {a.addr}", flush=True)
+    addr = f"{a.addr.rsplit(':', 1)[0]}:{port}"
+    if a.ready_file is not None:
+        tmp = a.ready_file.with_name(a.ready_file.name + ".tmp")
+        tmp.write_text(json.dumps({"addr": addr}))
+        tmp.replace(a.ready_file)
+    print(f"python reference server on {addr}", flush=True)
     server.wait_for_termination()
 
 

@@ -18,50 +18,56 @@ cargo build --release --locked --bins >&2
 py="$DAP_VENV/bin/python"
 cli=target/release/dap-cli
 scenes=tests/fixtures/parity.json
-port=$((20000 + RANDOM % 20000))
+. bench/serve.sh
 
 model=${DAP_BENCH_MODEL:-models/dap-small}
 "$py" -c "import json,re; f=set(open('/proc/cpuinfo').read().split('flags')[1].split(chr(10))[0].split()); m=re.search(r'model name\s*:\s*(.*)', open('/proc/cpuinfo').read()); print(json.dumps({'model': m.group(1) if m else '', 'flags': sorted(f & {'avx2','avx512f','avx512_vnni','avx_vnni','amx_tile','amx_bf16','amx_int8'})}))" > "$out/cpu.json"
 "$py" bench/gemm_peak.py --threads 2 > "$out/gemm.json"
 "$py" bench/torch_eager.py --threads 2 > "$out/torch_eager.json"
 
-serve() {  # serve MODE [PRECISION]: starts dap-server in that batching mode, waits until SERVING
+serve() {  # serve MODE [PRECISION]: starts dap-server in that batching mode on port 0, waits until
+  # SERVING; $url is its address
   printf 'precision = "%s"\n[scheduler]\nbatching = "%s"\nmax_batch_size = 32\nmax_inflight_rows = 64\nmax_queue_size = 1024\n' "${2:-fp32}" "$1" > "$out/$1.toml"
-  target/release/dap-server --addr "127.0.0.1:$port" --metrics-addr "127.0.0.1:$((port + 1))" \
+  rm -f "$out/ready.json"
+  target/release/dap-server --addr 127.0.0.1:0 --metrics-addr 127.0.0.1:0 --ready-file "$out/ready.json" \
     --model-dir "$model" --config "$out/$1.toml" > "$out/server-$1.log" 2>&1 &
   pid=$!
-  for _ in $(seq 100); do "$cli" health --server "http://127.0.0.1:$port" >/dev/null 2>&1 && return 0; sleep 0.2; done
-  echo "server did not start" >&2; exit 1
+  local addr
+  addr=$(ready_addr "$out/ready.json" "$pid" "$out/server-$1.log") || exit 1
+  wait_health "$addr" "$out/server-$1.log" || exit 1
+  url="http://$addr"
 }
 stop() { kill "$pid"; wait "$pid" 2>/dev/null || true; }
 
 serve continuous
-"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 100 --concurrency 1 --json "$out/closed1.json"
-"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 320 --concurrency 32 --json "$out/closed32.json"
-"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 384 --concurrency 64 --json "$out/closed64.json"
+"$cli" bench --server "$url" --scenes $scenes --requests 100 --concurrency 1 --json "$out/closed1.json"
+"$cli" bench --server "$url" --scenes $scenes --requests 320 --concurrency 32 --json "$out/closed32.json"
+"$cli" bench --server "$url" --scenes $scenes --requests 384 --concurrency 64 --json "$out/closed64.json"
 rate=$("$py" -c "import json;print(round(0.7*json.load(open('$out/closed32.json'))['plans_per_s'],2))")
-"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-continuous.json"
-flops=$("$cli" info --server "http://127.0.0.1:$port" | sed -n 's/.*flops_per_plan: \([0-9.e+]*\).*/\1/p')
+"$cli" bench --server "$url" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-continuous.json"
+flops=$("$cli" info --server "$url" | sed -n 's/.*flops_per_plan: \([0-9.e+]*\).*/\1/p')
 stop
 # The int8 planner (precision = "int8"), the same clients right after fp32's, when the model ships one.
 if grep -q '"planner_int8"' "$model/manifest.json"; then
   serve continuous int8
-  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 100 --concurrency 1 --json "$out/int8-closed1.json"
-  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 320 --concurrency 32 --json "$out/int8-closed32.json"
-  "$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 384 --concurrency 64 --json "$out/int8-closed64.json"
+  "$cli" bench --server "$url" --scenes $scenes --requests 100 --concurrency 1 --json "$out/int8-closed1.json"
+  "$cli" bench --server "$url" --scenes $scenes --requests 320 --concurrency 32 --json "$out/int8-closed32.json"
+  "$cli" bench --server "$url" --scenes $scenes --requests 384 --concurrency 64 --json "$out/int8-closed64.json"
   stop
   "$py" bench/precision_forms.py --model-dir "$model" > "$out/precision_forms.json"
 fi
 # Peer (b): the reference Python server (grpcio + onnxruntime), same graphs and scenes.
-pport=$((port + 2))
-"$py" bench/python_server.py --addr "127.0.0.1:$pport" --model-dir "$model" > "$out/python-server.log" 2>&1 &
+rm -f "$out/ready-python.json"
+"$py" bench/python_server.py --addr 127.0.0.1:0 --ready-file "$out/ready-python.json" --model-dir "$model" \
+  > "$out/python-server.log" 2>&1 &
 ppid=$!
-for _ in $(seq 150); do "$cli" plan --server "http://127.0.0.1:$pport" --scene "$scenes#0" >/dev/null 2>&1 && break; sleep 0.2; done
-"$cli" bench --server "http://127.0.0.1:$pport" --scenes $scenes --requests 320 --concurrency 32 --json "$out/python32.json"
+paddr=$(ready_addr "$out/ready-python.json" "$ppid" "$out/python-server.log") || exit 1
+for _ in $(seq 150); do "$cli" plan --server "http://$paddr" --scene "$scenes#0" >/dev/null 2>&1 && break; sleep 0.2; done
+"$cli" bench --server "http://$paddr" --scenes $scenes --requests 320 --concurrency 32 --json "$out/python32.json"
 kill "$ppid"; wait "$ppid" 2>/dev/null || true
 
 serve wave
-"$cli" bench --server "http://127.0.0.1:$port" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-wave.json"
+"$cli" bench --server "$url" --scenes $scenes --requests 300 --rate "$rate" --json "$out/poisson-wave.json"
 stop
 # The graph forms at batch 1, same weights: form 1 (concatenating cache, dense MoE) and form 2.
 "$py" bench/graph_forms.py --model-dir "$model" --scenes $scenes > "$out/graph_forms.json"

@@ -8,12 +8,16 @@ cd "$(dirname "$0")/.."
 dur=${1:-600}
 eval "$(scripts/bootstrap.sh ort)"
 cargo build --release --locked --bins >&2
-port=$((20000 + RANDOM % 20000))
-target/release/dap-server --addr "127.0.0.1:$port" --metrics-addr "127.0.0.1:$((port + 1))" > /dev/null 2>&1 &
+. bench/serve.sh
+dir=$(mktemp -d)
+load=""
+target/release/dap-server --addr 127.0.0.1:0 --metrics-addr 127.0.0.1:0 --ready-file "$dir/ready.json" \
+  > "$dir/server.log" 2>&1 &
 pid=$!
-trap 'kill $pid $load 2>/dev/null || true' EXIT
-for _ in $(seq 100); do target/release/dap-cli health --server "http://127.0.0.1:$port" >/dev/null 2>&1 && break; sleep 0.2; done
-target/release/dap-cli bench --server "http://127.0.0.1:$port" --scenes tests/fixtures/parity.json \
+trap 'kill $pid $load 2>/dev/null || true; rm -rf "$dir"' EXIT
+addr=$(ready_addr "$dir/ready.json" "$pid" "$dir/server.log")
+wait_health "$addr" "$dir/server.log"
+target/release/dap-cli bench --server "http://$addr" --scenes tests/fixtures/parity.json \
   --requests 100000000 --concurrency 8 --warmup 0 > /dev/null 2>&1 &
 load=$!
 start=$(date +%s)
