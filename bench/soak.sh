@@ -24,4 +24,5 @@ start=$(date +%s)
 while [ $(( $(date +%s) - start )) -lt "$dur" ]; do
   echo "$(( $(date +%s) - start )) $(awk '/VmRSS/ {print $2}' /proc/$pid/status)"
   sleep 10
-done | tee /dev/stderr | awk '$1 >= 60 && !b {b = $2} {last = $2} END {printf "RSS at 60 s %d KiB, at end %d KiB: %+.1f%%\n", b, last, 100 * (last - b) / b}'
+done | tee /dev/stderr | awk '$1 >= 60 && !b {b = $2} {last = $2} END {if (!b) {print "no sample at 60 s or later (DURATION under 70 s)"; exit}
+  printf "RSS at 60 s %d KiB, at end %d KiB: %+.1f%%\n", b, last, 100 * (last - b) / b}'
