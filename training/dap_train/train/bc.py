@@ -301,8 +301,9 @@ def history_action_positions(sb: SequenceBatch) -> torch.Tensor:
 def drop_history_actions(sb: SequenceBatch, ids: torch.Tensor, p: float, g: torch.Generator) -> torch.Tensor:
     """Past-motion dropout: in each row, with probability `p`, every history action token is
     replaced by the pad token, so that the row's future must be read from the rasters, the command
-    and the ego state rather than continued from the past motion (a policy that copies its own
-    past actions stops in traffic and stays stopped). `ids` is changed in place and returned.
+    and the ego state rather than continued from the past motion (the usual remedy for a cloned
+    policy that copies its own past actions; on dap-v2 it did not help, its card's notes). `ids`
+    is changed in place and returned.
 
     The pad token is never attended to when serving (`docs/DECODING.md`), and a served prefix
     always carries its history actions, so the serving contract does not change."""
