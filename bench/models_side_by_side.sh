@@ -102,13 +102,13 @@ res = {"cpu": model.group(1) if model else "", "flags": sorted(flags & {"avx2", 
        "model_commits": [commit(m.split(":")[0] + "/manifest.json") for m in (a, b)],
        "servers": servers, "server_env": [env_a, env_b], "p50_ms_by_round": [p50[0], p50[1]],
        "median_p50_ms": [med[0], med[1]], "ratio_b_over_a": med[1] / med[0],
-       # Each round's B / A (the two ran back to back), so that a drift of the machine's speed
-       # over the run cancels: their median and range, and in how many rounds B was the faster.
-       "ratio_by_round": [y / x for x, y in zip(p50[0], p50[1])],
-       "median_ratio_by_round": statistics.median(y / x for x, y in zip(p50[0], p50[1])),
-       "rounds_b_faster": sum(y < x for x, y in zip(p50[0], p50[1])),
        "plans_per_s_by_round": [tput[0], tput[1]],
        "median_plans_per_s": [statistics.median(tput[0]), statistics.median(tput[1])]}
+# Each round's B / A (the two ran back to back, so that a drift of the machine's speed over the
+# run cancels): their median with an interval, and in how many rounds B was the faster.
+sys.path.insert(0, "bench")
+from pool_rounds import pooled  # noqa: E402
+res["by_round"] = {k: v for k, v in pooled([res]).items() if k not in ("models", "runs")}
 json.dump(res, open(f"{out}/summary.json", "w"), indent=1)
 print(json.dumps(res, indent=1))
 PY
