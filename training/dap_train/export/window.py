@@ -152,7 +152,7 @@ def rewrite_dir(model_dir: Path) -> list[str]:
     if manifest.get("schema_version") != 2:
         raise SystemExit(f"{man_path}: schema_version {manifest.get('schema_version')}, the window rewrites form 2 "
                          "(python -m dap_train.export.reform first)")
-    done = []
+    done, rewritten = [], False
     old_fp32 = graphs["planner"]["sha256"]
     for key in ("planner", "planner_int8"):
         if key not in graphs:
@@ -181,9 +181,10 @@ def rewrite_dir(model_dir: Path) -> list[str]:
         finally:
             tmp.unlink(missing_ok=True)
         graphs[key]["sha256"] = _sha256(path)
+        rewritten = True
         done.append(f"{path}: windowed (largest difference against the original {diff:.1e})")
-    if graphs["planner"]["sha256"] == old_fp32 and all(line.endswith("already windowed") for line in done):
-        return done  # nothing rewritten: the manifest stays as it is
+    if not rewritten:
+        return done  # the manifest stays as it is
     q = manifest.get("quantization")
     if isinstance(q, dict) and q.get("source_sha256") == old_fp32:
         q["source_sha256"] = graphs["planner"]["sha256"]
