@@ -341,8 +341,7 @@ async fn a_lane_that_keeps_exiting_is_restarted_with_backoff() {
     }
     // Served one per lane, the lanes 0.5 + 1 + 2 s apart at least.
     assert!(last >= Duration::from_millis(3300), "four lanes in {last:?}: no backoff");
-    // The fourth lane ends too (until then its poisoned lock answers UNAVAILABLE), and a fifth
-    // starts 4 s later.
+    // The fourth lane ends too, and a fifth starts 4 s later.
     let t1 = Instant::now();
     while metric(&server, "dap_lane_restarts_total{reason=\"exited\"}") < 4.0 {
         assert!(t1.elapsed() < Duration::from_secs(5), "the fourth lane did not end");
@@ -351,5 +350,22 @@ async fn a_lane_that_keeps_exiting_is_restarted_with_backoff() {
     wait_health(&server, 1, Duration::from_secs(10)).await;
     PlannerClient::new(ch).plan(g).await.expect("a plan on the lane started last");
     assert_eq!(metric(&server, "dap_lane_restarts_total{reason=\"exited\"}"), 4.0);
+    assert!(server.child.try_wait().expect("wait").is_none(), "the server died");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_sent_while_a_failed_lane_is_replaced_is_queued_not_refused() {
+    let Some(mut server) = start_faulty_with(&[CALL_TIMEOUT]).await else { return };
+    let ch = server.channel().await;
+    let g = good();
+    // The `lane-exit` plan is answered just before its lane poisons the queue lock; a request
+    // sent at once lands in the poisoned queue (the watchdog heals it on its next tick) and is
+    // served by the replacement lane 0.5 s later.
+    PlannerClient::new(ch.clone()).plan(with_fault(&g, "lane-exit")).await.expect("the lane-exit plan");
+    let t0 = Instant::now();
+    let reply = PlannerClient::new(ch.clone()).plan(g.clone()).await;
+    reply.unwrap_or_else(|e| panic!("a request sent while the lane was replaced: {e}"));
+    assert!(t0.elapsed() >= Duration::from_millis(400), "served after {:?}, before any replacement", t0.elapsed());
+    assert_eq!(metric(&server, "dap_lane_restarts_total{reason=\"exited\"}"), 1.0);
     assert!(server.child.try_wait().expect("wait").is_none(), "the server died");
 }

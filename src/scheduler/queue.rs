@@ -125,12 +125,11 @@ impl Shared {
     pub fn push(&self, input: PlanInput, deadline: Option<Instant>) -> Result<oneshot::Receiver<PlanReply>, PlanError> {
         let (tx, rx) = oneshot::channel();
         {
-            // Poisoned: a lane panicked under the lock and ended; the watchdog heals the lock and
-            // replaces the lane.
-            let mut q = self
-                .queue
-                .lock()
-                .map_err(|_| PlanError::Unavailable("an executor lane failed and is being restarted; retry".into()))?;
+            // Poisoned: a lane panicked under the lock and ends; the watchdog heals the lock and
+            // replaces the lane. The queue is whole at every point where a panic can strike
+            // (`heal`), so the request is queued for the replacement as the ones already queued
+            // are, rather than refused for the moment between the panic and the heal.
+            let mut q = self.queue.lock().unwrap_or_else(PoisonError::into_inner);
             if q.closed {
                 return Err(PlanError::Unavailable("server is shutting down".into()));
             }

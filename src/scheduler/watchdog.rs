@@ -10,8 +10,8 @@
 //!   would answer goes nowhere (its replies were taken).
 //!
 //! Either way it logs an error naming the lane and why, counts `dap_lane_restarts_total{reason}`,
-//! answers the requests the lane held UNAVAILABLE (the queued ones stay queued for the
-//! replacement), and opens a new lane (new ONNX Runtime sessions) after a backoff that starts
+//! answers the requests the lane held UNAVAILABLE (the queued ones, and those that arrive
+//! meanwhile, poisoned lock or not, stay queued for the replacement), and opens a new lane (new ONNX Runtime sessions) after a backoff that starts
 //! at [`FIRST_BACKOFF`] and doubles to [`MAX_BACKOFF`] for each restart of the same lane, back
 //! to the start once a lane has run [`HEALTHY`] without failing. At most
 //! [`ABANDONED_PER_LANE`] × `scheduler.lanes` abandoned threads may exist: past that no lane is
