@@ -369,3 +369,30 @@ async fn a_request_sent_while_a_failed_lane_is_replaced_is_queued_not_refused() 
     assert_eq!(metric(&server, "dap_lane_restarts_total{reason=\"exited\"}"), 1.0);
     assert!(server.child.try_wait().expect("wait").is_none(), "the server died");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lane_that_fails_under_the_queue_lock_ends_alone() {
+    let Some(server) = start_faulty_with(&[CALL_TIMEOUT, ("DAP_SCHEDULER__LANES", "2")]).await else { return };
+    let ch = server.channel().await;
+    let g = good();
+    assert_eq!(metric(&server, "dap_lanes_ready"), 2.0);
+    // The `lane-exit` plan's lane poisons the queue lock and ends; the requests sent at once
+    // wake the other lane, which serves them through the poisoned lock instead of ending too.
+    PlannerClient::new(ch.clone()).plan(with_fault(&g, "lane-exit")).await.expect("the lane-exit plan");
+    let rows: Vec<_> = (0..4).map(|_| plan(&ch, g.clone())).collect();
+    for (i, r) in rows.into_iter().enumerate() {
+        let res = tokio::time::timeout(Duration::from_secs(10), r).await.expect("a plan hangs");
+        res.expect("join").unwrap_or_else(|e| panic!("plan {i} after the lane failed: {e}"));
+    }
+    // The failed lane ends when the watchdog next looks, which may be after the plans above
+    // were answered: wait for its restart, then for both lanes, then check that it was alone.
+    let restarts = || metric(&server, "dap_lane_restarts_total{reason=\"exited\"}");
+    let t0 = Instant::now();
+    while restarts() < 1.0 || metric(&server, "dap_lanes_ready") < 2.0 {
+        assert!(t0.elapsed() < Duration::from_secs(5), "the failed lane was not replaced");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(restarts(), 1.0, "another lane ended with it");
+    assert_eq!(metric(&server, "dap_lanes_ready"), 2.0);
+}

@@ -19,9 +19,9 @@
 //! - `hang` or `hang-<ms>`: each call blocks, as a hung ONNX Runtime call would: for
 //!   `<ms>` (at most 10 min; `hang` alone is 10 min), far past `scheduler.call_timeout_s`, so
 //!   the lane watchdog abandons the lane (src/scheduler/watchdog.rs);
-//! - `lane-exit`: the call succeeds, then its lane poisons the queue lock, so that the lane
-//!   thread ends once its batches are done, as after a panic under that lock
-//!   ([`on_lane_exit`]).
+//! - `lane-exit`: the call succeeds, then its lane poisons the queue lock (as a panic under it
+//!   would) and its thread ends once its batches are done ([`on_lane_exit`]); the other lanes
+//!   and the requests that arrive meanwhile go on, the poisoned lock notwithstanding.
 //!
 //! The BEV decoder runs only for requests that need it (`num_samples` > 1, or `decode_bev`).
 #[cfg(feature = "fault-injection")]
@@ -64,7 +64,9 @@ mod none {
     pub enum Fault {}
 
     /// No lane is ever asked to exit in this build: `poison` is never called.
-    pub fn on_lane_exit(_poison: impl FnOnce()) {}
+    pub fn on_lane_exit(_poison: impl FnOnce()) -> bool {
+        false
+    }
 
     impl Fault {
         pub fn from_scene_id(_scene_id: &str) -> Option<Self> {
@@ -108,12 +110,14 @@ mod injected {
     /// Set by a `lane-exit` call; the lane that made it takes it after the call.
     static LANE_EXIT: AtomicBool = AtomicBool::new(false);
 
-    /// Called by a lane after each step: if a `lane-exit` fault struck since, clears it and
-    /// calls `poison` (which poisons the queue lock).
-    pub fn on_lane_exit(poison: impl FnOnce()) {
-        if LANE_EXIT.swap(false, Ordering::Relaxed) {
+    /// Called by a lane after each step: if a `lane-exit` fault struck since, clears it, calls
+    /// `poison` (which poisons the queue lock) and says that the lane is to end.
+    pub fn on_lane_exit(poison: impl FnOnce()) -> bool {
+        let struck = LANE_EXIT.swap(false, Ordering::Relaxed);
+        if struck {
             poison();
         }
+        struck
     }
 
     fn millis(s: &str, max: u64) -> Option<Duration> {

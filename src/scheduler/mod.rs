@@ -116,7 +116,7 @@ fn spawn_lane(
 ) -> std::io::Result<std::thread::JoinHandle<()>> {
     std::thread::Builder::new()
         .name(format!("dap-lane-{}", slot.index))
-        .spawn(move || Lane { sh, model, ex, finishing, active: Vec::new(), slot }.run())
+        .spawn(move || Lane { sh, model, ex, finishing, active: Vec::new(), slot, exiting: false }.run())
 }
 
 /// A batch decoding in the lane's pool and the callers of its scenes (None once a caller is
@@ -135,6 +135,8 @@ struct Lane {
     finishing: Finishing,
     active: Vec<Running>,
     slot: Arc<Slot>,
+    /// Set by the `lane-exit` fault: admit nothing more, end once the batches in flight are done.
+    exiting: bool,
 }
 
 /// The message of a caught panic.
@@ -191,7 +193,10 @@ impl Lane {
                 BatchingMode::Continuous => in_flight < cfg.max_inflight_rows,
                 BatchingMode::Wave => self.active.is_empty(),
             };
-            if may_admit {
+            if self.exiting && self.active.is_empty() {
+                return;
+            }
+            if may_admit && !self.exiting {
                 let cap = cfg.max_batch_size.min(cfg.max_inflight_rows - in_flight).max(1);
                 let jobs = if self.active.is_empty() { self.sh.next_batch(cap) } else { Some(self.sh.try_take(cap)) };
                 match jobs {
@@ -205,7 +210,7 @@ impl Lane {
             }
             self.prune();
             self.step();
-            fault::on_lane_exit(|| self.sh.poison());
+            self.exiting |= fault::on_lane_exit(|| self.sh.poison());
         }
     }
 

@@ -1,7 +1,7 @@
 //! The bounded request queue shared by the lanes.
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex, PoisonError};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, watch};
@@ -118,6 +118,13 @@ impl Shared {
         }
     }
 
+    /// The queue, poisoned or not: it is a list and a flag, whole at every point where a panic
+    /// can strike, so a panic under its lock (a lane's; the lane's loop catches it) neither ends
+    /// the other lanes nor refuses requests.
+    fn lock(&self) -> MutexGuard<'_, Queue> {
+        self.queue.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
     pub fn next_batch_id(&self) -> u64 {
         self.batch_ids.fetch_add(1, Ordering::Relaxed)
     }
@@ -125,11 +132,7 @@ impl Shared {
     pub fn push(&self, input: PlanInput, deadline: Option<Instant>) -> Result<oneshot::Receiver<PlanReply>, PlanError> {
         let (tx, rx) = oneshot::channel();
         {
-            // Poisoned: a lane panicked under the lock and ends; the watchdog heals the lock and
-            // replaces the lane. The queue is whole at every point where a panic can strike
-            // (`heal`), so the request is queued for the replacement as the ones already queued
-            // are, rather than refused for the moment between the panic and the heal.
-            let mut q = self.queue.lock().unwrap_or_else(PoisonError::into_inner);
+            let mut q = self.lock();
             if q.closed {
                 return Err(PlanError::Unavailable("server is shutting down".into()));
             }
@@ -161,12 +164,12 @@ impl Shared {
     }
 
     pub fn close(&self) {
-        self.queue.lock().unwrap_or_else(PoisonError::into_inner).closed = true;
+        self.lock().closed = true;
         self.ready.notify_all();
     }
 
     pub fn is_closed(&self) -> bool {
-        self.queue.lock().unwrap_or_else(PoisonError::into_inner).closed
+        self.lock().closed
     }
 
     /// Clears a poisoned queue lock (a lane panicked while holding it): the queue itself is a
@@ -177,7 +180,7 @@ impl Shared {
 
     /// Answers every queued request with `e` (nothing will serve them).
     pub fn fail_queued(&self, e: &PlanError) {
-        let jobs = std::mem::take(&mut self.queue.lock().unwrap_or_else(PoisonError::into_inner).jobs);
+        let jobs = std::mem::take(&mut self.lock().jobs);
         self.metrics.queue_depth.set(0);
         for j in jobs {
             let _ = j.reply.send(Err(e.clone()));
@@ -226,7 +229,7 @@ impl Shared {
         self.idle_lanes.fetch_add(1, Ordering::Relaxed);
         let _idle = Idle(&self.idle_lanes);
         let delay = Duration::from_millis(self.cfg.max_queue_delay_ms);
-        let mut q = self.queue.lock().ok()?;
+        let mut q = self.lock();
         loop {
             let mut jobs = std::mem::take(&mut q.jobs);
             self.drop_dead(&mut jobs);
@@ -237,7 +240,7 @@ impl Shared {
                 if rows >= cap || oldest >= delay || q.closed {
                     break;
                 }
-                let (g, _) = self.ready.wait_timeout(q, delay - oldest).ok()?;
+                let (g, _) = self.ready.wait_timeout(q, delay - oldest).unwrap_or_else(PoisonError::into_inner);
                 q = g;
                 continue;
             }
@@ -248,18 +251,19 @@ impl Shared {
                 // Work was served since the last trim: once the queue has stayed empty for
                 // IDLE_TRIM with every lane idle, give the freed heap back (outside the lock),
                 // then wait as usual.
-                let (g, res) = self.ready.wait_timeout(q, crate::memory::IDLE_TRIM).ok()?;
+                let (g, res) =
+                    self.ready.wait_timeout(q, crate::memory::IDLE_TRIM).unwrap_or_else(PoisonError::into_inner);
                 q = g;
                 let all_idle = self.idle_lanes.load(Ordering::Relaxed) >= self.cfg.lanes;
                 if res.timed_out() && q.jobs.is_empty() && all_idle && self.trim_pending.swap(false, Ordering::Relaxed)
                 {
                     drop(q);
                     crate::memory::release_free_memory();
-                    q = self.queue.lock().ok()?;
+                    q = self.lock();
                 }
                 continue;
             }
-            q = self.ready.wait(q).ok()?;
+            q = self.ready.wait(q).unwrap_or_else(PoisonError::into_inner);
         }
         self.trim_pending.store(true, Ordering::Relaxed);
         Some(self.take(&mut q, cap))
@@ -267,7 +271,7 @@ impl Shared {
 
     /// Whatever is queued now, up to `cap` rows, without waiting.
     pub fn try_take(&self, cap: usize) -> Vec<Job> {
-        let Ok(mut q) = self.queue.lock() else { return Vec::new() };
+        let mut q = self.lock();
         let mut jobs = std::mem::take(&mut q.jobs);
         self.drop_dead(&mut jobs);
         q.jobs = jobs;

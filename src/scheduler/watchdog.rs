@@ -3,8 +3,8 @@
 //! Each lane publishes a heartbeat in its [`Slot`]: the instant its current engine call
 //! (encode, one decode step, finish) began, or nothing while it is between calls, and the replies
 //! of the requests it holds. The watchdog notices
-//! - a lane thread that ended while the scheduler is open (`exited`: whatever the reason, a
-//!   poisoned queue lock included, which it clears), and
+//! - a lane thread that ended while the scheduler is open (`exited`, whatever the reason; a
+//!   poisoned queue lock ends no lane, and is cleared), and
 //! - a lane whose current call has run past `scheduler.call_timeout_s` (`hung`): a thread cannot
 //!   be killed, so it is abandoned; it leaves as soon as its call returns, and whatever it
 //!   would answer goes nowhere (its replies were taken).
@@ -156,8 +156,8 @@ pub(super) fn run(sh: Arc<Shared>, opener: Opener, mut lanes: Vec<Watched>) {
                         _ => "its thread ended".to_string(),
                     };
                     m.lanes_ready.dec();
-                    // A lane ends on its own when the queue is closed and drained, or when its
-                    // lock is poisoned; only the latter is a failure.
+                    // A lane ends on its own when the queue is closed and drained; ended while it
+                    // is open, it failed.
                     if !closed {
                         sh.heal();
                         fail_lane(&sh, w, "exited", &why);
