@@ -172,12 +172,6 @@ impl Shared {
         self.lock().closed
     }
 
-    /// Clears a poisoned queue lock (a lane panicked while holding it): the queue itself is a
-    /// list and a flag, whole at every point where a panic can strike.
-    pub fn heal(&self) {
-        self.queue.clear_poison();
-    }
-
     /// Answers every queued request with `e` (nothing will serve them).
     pub fn fail_queued(&self, e: &PlanError) {
         let jobs = std::mem::take(&mut self.lock().jobs);

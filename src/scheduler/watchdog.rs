@@ -4,19 +4,19 @@
 //! (encode, one decode step, finish) began, or nothing while it is between calls, and the replies
 //! of the requests it holds. The watchdog notices
 //! - a lane thread that ended while the scheduler is open (`exited`, whatever the reason; a
-//!   poisoned queue lock ends no lane, and is cleared), and
+//!   poisoned queue lock ends no lane: the queue is read through it), and
 //! - a lane whose current call has run past `scheduler.call_timeout_s` (`hung`): a thread cannot
 //!   be killed, so it is abandoned; it leaves as soon as its call returns, and whatever it
 //!   would answer goes nowhere (its replies were taken).
 //!
 //! Either way it logs an error naming the lane and why, counts `dap_lane_restarts_total{reason}`,
 //! answers the requests the lane held UNAVAILABLE (the queued ones, and those that arrive
-//! meanwhile, poisoned lock or not, stay queued for the replacement), and opens a new lane (new ONNX Runtime sessions) after a backoff that starts
-//! at [`FIRST_BACKOFF`] and doubles to [`MAX_BACKOFF`] for each restart of the same lane, back
-//! to the start once a lane has run [`HEALTHY`] without failing. At most
-//! [`ABANDONED_PER_LANE`] × `scheduler.lanes` abandoned threads may exist: past that no lane is
-//! started until one returns, and while no lane runs the queue is answered UNAVAILABLE and
-//! new requests refused. `lanes_ready` (a `tokio::sync::watch`) tells the server how many lanes
+//! meanwhile, poisoned lock or not, stay queued for the replacement), and opens a new lane (new
+//! ONNX Runtime sessions) after a backoff that starts at [`FIRST_BACKOFF`] and doubles to
+//! [`MAX_BACKOFF`] for each restart of the same lane, back to the start once a lane has run
+//! [`HEALTHY`] without failing. At most [`ABANDONED_PER_LANE`] × `scheduler.lanes` abandoned
+//! threads may exist: past that no lane is started until one returns, and while no lane runs the
+//! queue is answered UNAVAILABLE and new requests refused. `lanes_ready` (a `tokio::sync::watch`) tells the server how many lanes
 //! take work, for its health status.
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -159,7 +159,6 @@ pub(super) fn run(sh: Arc<Shared>, opener: Opener, mut lanes: Vec<Watched>) {
                     // A lane ends on its own when the queue is closed and drained; ended while it
                     // is open, it failed.
                     if !closed {
-                        sh.heal();
                         fail_lane(&sh, w, "exited", &why);
                     }
                 } else if let Some(busy) = w.slot.busy_for().filter(|b| *b > timeout) {
