@@ -222,7 +222,12 @@ def test_stage2_again_on_an_earlier_stage1(tmp_path):
     with pytest.raises(SystemExit, match="--bc-lr: .*--stage1-from"):
         main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--variants", "bc",
               "--stage1-from", str(first), "--bc-lr", "0.0004"])
+    bad_devices = ["tpu"] + ([] if torch.cuda.is_available() else ["cuda"])
+    for bad in bad_devices:
+        with pytest.raises(SystemExit, match=f"--device: device '{bad}': "):
+            main(["--data", str(data), "--out", str(tmp_path / "x"), "--preset", "tiny", "--device", bad])
     assert not (tmp_path / "x").exists()
+    assert json.loads((first / "training.json").read_text())["device"] == "cpu"
     # A round from earlier weights at a lower peak learning rate: it trains under it, and the record
     # and the card's command say so.
     low = tmp_path / "low"

@@ -12,7 +12,7 @@ from dap_train.model.decode import TorchBackend, decode, encode_scene_codes
 from dap_train.model.layout import Layout
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
-from dap_train.train.bc import (SequenceBatch, bc_loss, BCWeights, drop_history_actions, history_action_positions,
+from dap_train.train.bc import (SequenceBatch, bc_terms, BCWeights, drop_history_actions, history_action_positions,
                                 sampled_inputs, train_planner)
 
 
@@ -66,8 +66,8 @@ def test_history_dropout_hides_only_the_past_actions_of_the_drawn_rows(tiny_cfg)
     # The loss sees the hidden history: with every row's past hidden it differs from the logged one's.
     idx = torch.arange(8)
     with torch.no_grad():
-        a, _ = bc_loss(pl, sb, idx, BCWeights(), 0.0, torch.Generator().manual_seed(0))
-        b, _ = bc_loss(pl, sb, idx, BCWeights(), 0.0, torch.Generator().manual_seed(0), history_dropout=1.0)
+        a, _ = bc_terms(pl, sb, idx, BCWeights(), 0.0, torch.Generator().manual_seed(0))
+        b, _ = bc_terms(pl, sb, idx, BCWeights(), 0.0, torch.Generator().manual_seed(0), history_dropout=1.0)
     assert float(a) != float(b)
 
 
@@ -104,3 +104,39 @@ def test_a_stopped_stage1_resumes_to_the_same_weights_and_curve(tiny_cfg, tmp_pa
     for k, v in whole.state_dict().items():
         assert torch.equal(v, resumed.state_dict()[k]), k
     assert curve == curve_whole
+
+
+def test_a_stage1_loss_on_a_cuda_device_keeps_every_tensor_there(tiny_cfg):
+    """The CUDA path of Stage I without a GPU: the loss of a batch (two chained scheduled-sampling
+    passes at p = 1, then the teacher-forced pass) with the planner and the sequences on a fake
+    CUDA device (FakeTensorMode: shapes and devices, no data). A tensor made on the CPU inside it
+    (a cache, a mask, a random draw) would fail it with a device mismatch."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+    from torch.fx.experimental.symbolic_shapes import ShapeEnv
+
+    cfg = dataclasses.replace(tiny_cfg, ego_features=("speed",))
+    _, pl, sb, _ = _setup(cfg)
+    pl.train()
+    g = torch.Generator().manual_seed(0)
+    # The MoE dispatch's routed rows have a data-dependent count: the shape environment gives it a symbol.
+    with FakeTensorMode(allow_non_fake_inputs=True, shape_env=ShapeEnv()):
+        pl.to("cuda")
+        on_gpu = sb.to("cuda")
+        idx = torch.randint(0, len(sb), (4,), generator=g).to("cuda")
+        loss, terms = bc_terms(pl, on_gpu, idx, BCWeights(), 1.0, g, passes=2)
+    assert loss.device.type == "cuda" and all(t.device.type == "cuda" for t in terms.values())
+    assert sb.ids.device.type == "cpu", "SequenceBatch.to moved the original"
+    assert {k for k, v in vars(on_gpu).items() if isinstance(v, torch.Tensor) and v.device.type != "cuda"} == set()
+
+
+def test_the_training_device_is_checked_before_training():
+    from dap_train.train.bc import training_device
+
+    assert training_device("cpu") == torch.device("cpu")
+    assert training_device("auto") == torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    for bad in ("tpu", "gpu", "mps"):
+        with pytest.raises(ValueError, match=f"device '{bad}': expected cpu, cuda, cuda:N or auto"):
+            training_device(bad)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="sees no CUDA GPU"):
+            training_device("cuda:0")

@@ -13,7 +13,7 @@ from dap_train.model.decode import OrtBackend, TorchBackend, decode, encode_scen
 from dap_train.model.layout import Layout
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
-from dap_train.train.bc import (SequenceBatch, bc_loss, BCWeights, bf16_supported, codebook_stats, train_planner,
+from dap_train.train.bc import (SequenceBatch, bc_terms, BCWeights, bf16_supported, codebook_stats, train_planner,
                              train_vqvae)
 
 
@@ -52,7 +52,7 @@ def test_codebook_stats():
     assert abs(s["perplexity"] - 4) < 1e-5 and s["dead_codes"] == 4
 
 
-def test_bc_loss_decreases_and_scheduled_sampling_runs(tiny_cfg):
+def test_bc_terms_decrease_and_scheduled_sampling_runs(tiny_cfg):
     torch.manual_seed(0)
     cfg = tiny_cfg
     samples = [make_scene(cfg, i) for i in range(8)]
@@ -63,7 +63,7 @@ def test_bc_loss_decreases_and_scheduled_sampling_runs(tiny_cfg):
     idx = torch.arange(8)
     losses = []
     for it in range(25):
-        loss, parts = bc_loss(pl, sb, idx, BCWeights(), p_sample=it / 24, g=g)
+        loss, parts = bc_terms(pl, sb, idx, BCWeights(), p_sample=it / 24, g=g)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -98,7 +98,7 @@ def test_bf16_stage1_learns_and_keeps_float32_weights(tiny_cfg):
 
     def loss_of(pl):
         with torch.no_grad():
-            return bc_loss(pl.train(), sb, torch.arange(8), BCWeights(), 0.0, g)[0].item()
+            return bc_terms(pl.train(), sb, torch.arange(8), BCWeights(), 0.0, g)[0].item()
 
     torch.manual_seed(0)
     pl = Planner(cfg)

@@ -141,6 +141,11 @@ def family_table(ol: dict, order: list[str], counts: bool = True) -> str:
     return "\n".join(rows) + (f"\n\nScenes per family: {per}." if counts and per else "")
 
 
+def _device_words(device: str) -> str:
+    """Where the run trained, for the card: the CPU, or Stage I on the named GPU device."""
+    return "CPU" if device == "cpu" else f"CPU; Stage I on {device}"
+
+
 def _ss_text(warmup: float, full: float = 1.0) -> str:
     ramp = "rising linearly from 0 to 1" if not warmup else \
         f"0 for the first {100 * warmup:.0f}% of the steps, then rising linearly to 1"
@@ -275,6 +280,7 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
            + (" --bf16" if card.get("bf16") else " --no-bf16")
            + (f" --ss-passes {card['ss_passes']}" if card.get("ss_passes", 1) != 1 else "")
            + (f" --history-dropout {card['history_dropout']}" if card.get("history_dropout") else "")
+           + (f" --device {card['device']}" if card.get("device", "cpu") != "cpu" else "")
            + (f" --curve-every {card['curve_every']}" if card.get("curve_every") else "")
            + "".join(f" --extra-data {e}" for e in card.get("extra_data", []))
            + (f" --init-from {card['init_from']}" if card.get("init_from") else "")
@@ -307,7 +313,8 @@ def render(out: Path, latency: Path | None = None, data_info: Path | None = None
                  "; no Stage II")
               + ". The future "
               f"action targets are fitted in closed loop to the logged poses (`docs/DATA.md`, \"Action tokens of a "
-              f"sample\"). Seed {card['seed']}, {card.get('threads', '?')} torch threads (CPU).", ""]
+              f"sample\"). Seed {card['seed']}, {card.get('threads', '?')} torch threads "
+              f"({_device_words(card.get('device', 'cpu'))}).", ""]
     if wall:
         lines += ["Wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in wall.items())
                   + f"; total {card['elapsed_s'] / 60:.1f} min"

@@ -54,7 +54,6 @@ class SparseMoE(nn.Module):
         g = gates.reshape(-1, self.n_experts)
         out = torch.zeros_like(flat)
         for e, expert in enumerate(self.experts):
-            rows = g[:, e].nonzero().squeeze(-1)
-            if rows.numel():
-                out.index_add_(0, rows, (expert(flat[rows]) * g[rows, e].unsqueeze(-1)).to(out.dtype))
+            rows = g[:, e].nonzero().squeeze(-1)  # may be empty: then the expert adds nothing
+            out.index_add_(0, rows, (expert(flat[rows]) * g[rows, e].unsqueeze(-1)).to(out.dtype))
         return out.view_as(x)

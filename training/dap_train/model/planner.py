@@ -168,7 +168,7 @@ class Planner(nn.Module):
 
     def empty_cache(self, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
         c = self.cfg
-        z = torch.zeros(c.n_layers, batch, c.n_heads, 0, c.head_dim)
+        z = torch.zeros(c.n_layers, batch, c.n_heads, 0, c.head_dim, device=self.head.weight.device)
         return z, z.clone()
 
     def embed(self, input_ids, step_ids, slot_ids, type_ids, ego_state=None):
@@ -196,7 +196,7 @@ class Planner(nn.Module):
             # Only the sampled positions need the output projection.
             x = x.gather(1, logit_index.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
         logits = self.head(x)
-        aux = sum(b.moe.aux_loss for b in self.blocks) if self.training else torch.zeros(())
+        aux = sum(b.moe.aux_loss for b in self.blocks) if self.training else logits.new_zeros(())
         return logits, torch.stack(keys), torch.stack(values), aux
 
 

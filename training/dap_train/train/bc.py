@@ -245,6 +245,15 @@ class SequenceBatch:
     def __len__(self) -> int:
         return self.ids.shape[0]
 
+    def to(self, device: str | torch.device) -> "SequenceBatch":
+        """A copy whose tensors are on `device` (this one when they are there already)."""
+        device = torch.device(device)
+        if self.ids.device == device:
+            return self
+        out = self.__class__.__new__(self.__class__)
+        out.__dict__.update({k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in vars(self).items()})
+        return out
+
     def ego_at(self, idx: torch.Tensor) -> torch.Tensor | None:
         """The ego-state inputs of rows `idx` (None without ego features)."""
         return None if self.ego is None else self.ego[idx]
@@ -294,7 +303,7 @@ def history_action_positions(sb: SequenceBatch) -> torch.Tensor:
     """The positions of the history's κ–a tokens A_{-H+1} … A_0 in the training sequence (the
     prefix's action positions, before the first query block)."""
     types = sb.types[0]
-    pos = torch.arange(types.numel())
+    pos = torch.arange(types.numel(), device=types.device)
     return pos[(types == TYPE_ACTION) & (pos < int(sb.q_pos.min()))]
 
 
@@ -309,10 +318,10 @@ def drop_history_actions(sb: SequenceBatch, ids: torch.Tensor, p: float, g: torc
     always carries its history actions, so the serving contract does not change."""
     if p <= 0:
         return ids
-    drop = torch.rand(ids.shape[0], generator=g) < p
+    drop = torch.rand(ids.shape[0], generator=g) < p  # drawn on the CPU generator wherever ids are
     if bool(drop.any()):
         hist = history_action_positions(sb)
-        rows = drop.nonzero().squeeze(1)
+        rows = drop.nonzero().squeeze(1).to(ids.device)
         ids[rows.unsqueeze(1), hist.unsqueeze(0)] = sb.vocab.pad_id
     return ids
 
@@ -339,22 +348,24 @@ def sampled_inputs(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, p_bev
         bev_logits, act_logits, _ = _bev_and_action_logits(planner, sb, idx, ids)
         pv = bev_logits.argmax(-1) + sb.vocab.bev_start
         pa = act_logits.argmax(-1) + sb.vocab.action_start
-        if rv is None:
-            rv = torch.rand(pv.shape, generator=g) < p_bev
-            ra = torch.rand(pa.shape, generator=g) < p_action
+        if rv is None:  # drawn on the CPU generator, so that every device draws the same positions
+            rv = (torch.rand(pv.shape, generator=g) < p_bev).to(pv.device)
+            ra = (torch.rand(pa.shape, generator=g) < p_action).to(pa.device)
         ids[:, sb.v_target_pos] = torch.where(rv, pv, logged_v)
         ids[:, sb.a_target_pos] = torch.where(ra, pa, logged_a)
     return ids
 
 
-def bc_loss(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights, p_sample: float,
-            g: torch.Generator, passes: int = 1, history_dropout: float = 0.0) -> tuple[torch.Tensor, dict]:
+def bc_terms(planner: Planner, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights, p_sample: float,
+             g: torch.Generator, passes: int = 1, history_dropout: float = 0.0) -> tuple[torch.Tensor, dict]:
+    """Stage I's loss on rows `idx` and its terms {traj, bev, balance}, detached, all tensors on the
+    planner's device."""
     base = drop_history_actions(sb, sb.ids[idx].clone(), history_dropout, g) if history_dropout > 0 else None
     ids = sampled_inputs(planner, sb, idx, p_sample, p_sample, g, passes, ids=base)
     bev_logits, act_logits, aux = _bev_and_action_logits(planner, sb, idx, ids)
     l_bev, l_traj = token_losses(sb, idx, bev_logits, act_logits)
     loss = w.traj * l_traj + w.bev * l_bev + w.balance * aux
-    return loss, {"traj": l_traj.item(), "bev": l_bev.item(), "balance": float(aux.detach())}
+    return loss, {"traj": l_traj.detach(), "bev": l_bev.detach(), "balance": aux.detach()}
 
 
 def bf16_supported() -> bool:
@@ -363,6 +374,35 @@ def bf16_supported() -> bool:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
+
+
+def stage1_step(planner: Planner, opt: torch.optim.Optimizer, sb: SequenceBatch, idx: torch.Tensor, w: BCWeights,
+                p: float, g: torch.Generator, passes: int = 1, history_dropout: float = 0.0,
+                bf16: bool = False) -> tuple[torch.Tensor, dict]:
+    """One Stage-I update on rows `idx` (on the planner's device): the loss under bfloat16
+    autocast with `bf16`, backward, gradient clip at 1.0, an optimiser step. Returns `bc_terms`."""
+    with torch.autocast(idx.device.type, dtype=torch.bfloat16, enabled=bf16):
+        loss, terms = bc_terms(planner, sb, idx, w, p, g, passes, history_dropout)
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(planner.parameters(), 1.0)
+    opt.step()
+    return loss, terms
+
+
+def training_device(name: str) -> torch.device:
+    """`--device`: "cpu", "cuda" (or "cuda:N"), or "auto" (CUDA when PyTorch sees a GPU)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except RuntimeError as e:
+        raise ValueError(f"device {name!r}: expected cpu, cuda, cuda:N or auto ({e})") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device {name!r}: expected cpu, cuda, cuda:N or auto")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r}: PyTorch sees no CUDA GPU on this machine")
+    return dev
 
 
 @torch.no_grad()
@@ -374,7 +414,7 @@ def eval_losses(planner: Planner, sb: SequenceBatch, rows: int = 256, batch: int
     n = min(rows, len(sb))
     tot = {"traj": 0.0, "bev": 0.0}
     for i in range(0, n, batch):
-        idx = torch.arange(i, min(i + batch, n))
+        idx = torch.arange(i, min(i + batch, n), device=sb.ids.device)
         l_bev, l_traj = token_losses(sb, idx, *_bev_and_action_logits(planner, sb, idx, sb.ids[idx])[:2])
         tot["bev"] += len(idx) * float(l_bev)
         tot["traj"] += len(idx) * float(l_traj)
@@ -394,7 +434,7 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
                   bf16: bool = False, p_fixed: float | None = None, lr_constant: bool = False, log=print,
                   val: SequenceBatch | None = None, curve: list | None = None, curve_every: int = 0,
                   resume_path: Path | None = None, save_every: int = 200, ss_passes: int = 1,
-                  history_dropout: float = 0.0) -> dict:
+                  history_dropout: float = 0.0, device: str | torch.device = "cpu") -> dict:
     """Stage I: `steps` AdamW updates (cosine decay from `lr`) with scheduled sampling whose p is 0
     for the first `ss_warmup` fraction of the steps, then rises linearly to 1, which it reaches once
     the `ss_full` fraction is done and keeps to the end (so that the planner trains on its own
@@ -419,19 +459,30 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
 
     Resumable: with `resume_path`, the weights, the optimiser, the random generator, the step and
     the curve are saved there every `save_every` steps, and a run that finds the file continues
-    from it (the same updates as an uninterrupted run)."""
-    if bf16 and not bf16_supported():
+    from it (the same updates as an uninterrupted run).
+
+    `device` ("cpu", "cuda", `training_device`): where the planner and the sequences are while
+    training; the planner is back on the CPU when this returns. The random draws (rows, sampled
+    positions) come from one CPU generator on every device, so a run on another device sees the
+    same rows; its updates differ only by the device's arithmetic. The CUDA path is checked on the
+    CPU by running a step with every tensor on a fake CUDA device (tests/test_stage1.py); it has not
+    been run on a GPU in this project."""
+    device = torch.device(device)
+    if bf16 and device.type == "cpu" and not bf16_supported():
         log("bfloat16 is not native on this CPU: training in float32")
         bf16 = False
     check_schedule(ss_warmup, ss_full)
     g = torch.Generator().manual_seed(seed)
+    planner.to(device)
+    sb = sb.to(device)
+    val = None if val is None else val.to(device)
     opt = torch.optim.AdamW(planner.parameters(), lr=lr, weight_decay=1e-4)
     start, stats_resumed = 0, {}
     if resume_path is not None and Path(resume_path).exists():
-        ck = torch.load(resume_path, weights_only=False)
+        ck = torch.load(resume_path, map_location=device, weights_only=False)
         planner.load_state_dict(ck["planner"])
         opt.load_state_dict(ck["opt"])
-        g.set_state(ck["generator"])
+        g.set_state(ck["generator"].cpu())
         start = int(ck["step"])
         stats_resumed = ck.get("stats", {})
         if curve is not None:
@@ -447,16 +498,12 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
 
     for it in range(start, steps):
         p = p_fixed if p_fixed is not None else scheduled_sampling_p(it, steps, warmup=ss_warmup, full=ss_full)
-        idx = torch.randint(0, len(sb), (batch,), generator=g)
+        idx = torch.randint(0, len(sb), (batch,), generator=g).to(device)
         lr_t = lr if lr_constant else lr * 0.5 * (1 + math.cos(math.pi * it / steps))
         for group in opt.param_groups:
             group["lr"] = lr_t
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss, stats = bc_loss(planner, sb, idx, w, p, g, ss_passes, history_dropout)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(planner.parameters(), 1.0)
-        opt.step()
+        loss, terms = stage1_step(planner, opt, sb, idx, w, p, g, ss_passes, history_dropout, bf16)
+        stats = {k: float(v) for k, v in terms.items()}
         for k in ("traj", "bev"):
             acc.setdefault(k, []).append(stats[k])
         if it % max(1, steps // 5) == 0 or it == steps - 1:
@@ -472,4 +519,5 @@ def train_planner(planner: Planner, sb: SequenceBatch, steps: int, batch: int = 
         if resume_path is not None and ((it + 1) % save_every == 0 or it == steps - 1):
             save(it + 1)
     planner.eval()
+    planner.to("cpu")
     return stats

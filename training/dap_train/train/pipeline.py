@@ -33,7 +33,7 @@ from dap_train.eval.open_loop.scoring import baseline_scores, earlier_scores, re
 from dap_train.model.decode import TorchBackend
 from dap_train.model.planner import Planner
 from dap_train.model.vqvae import VQVAE
-from dap_train.train.bc import (BCWeights, check_schedule, reconstruction_iou, save_atomic, train_planner,
+from dap_train.train.bc import (BCWeights, check_schedule, reconstruction_iou, save_atomic, train_planner, training_device,
                                 train_vqvae)
 from dap_train.train.counterfactual import CounterfactualSpec
 from dap_train.train.rewards import RewardConfig
@@ -65,6 +65,7 @@ class Preset:
     ss_passes: int = 1  # chained scheduled-sampling passes (train.bc.sampled_inputs; 2T: a full rollout)
     curve_every: int = 0  # a learning-curve point (train and val losses) every N Stage-I steps
     history_dropout: float = 0.0  # Stage I's past-motion dropout (train.bc.drop_history_actions)
+    device: str = "cpu"  # where Stage I trains: cpu, cuda, cuda:N or auto (train.bc.training_device)
 
 
 PAPER_KEYS = ("codebook_size", "code_dim", "vq_channels", "n_layers", "n_heads", "d_model", "n_experts",
@@ -214,6 +215,10 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         check_schedule(preset.ss_warmup, preset.ss_full)
     except ValueError as e:
         raise SystemExit(f"--ss-warmup/--ss-full: {e}") from None
+    try:
+        device = training_device(preset.device)
+    except ValueError as e:
+        raise SystemExit(f"--device: {e}") from None
     if not (math.isfinite(preset.bc_lr) and preset.bc_lr > 0):
         raise SystemExit(f"--bc-lr {preset.bc_lr}: expected a finite learning rate > 0")
     if preset.bc_tail_steps < 0 or not preset.bc_tail_lr > 0:
@@ -338,7 +343,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
                                       seed=seed, ss_warmup=preset.ss_warmup, ss_full=preset.ss_full, bf16=preset.bf16,
                                       log=lambda m, v=v: log(f"[{v}] {m}"), val=val_sb, curve=curves[v],
                                       curve_every=preset.curve_every, ss_passes=preset.ss_passes,
-                                      history_dropout=preset.history_dropout,
+                                      history_dropout=preset.history_dropout, device=device,
                                       resume_path=None if cache is None else cache / f"stage1_{v}.pt")
             t = lap(f"train_{v}", t)
             if t_path is not None:
@@ -349,7 +354,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         if preset.bc_tail_steps:
             losses[v] = train_planner(planners[v], sb, preset.bc_tail_steps, batch=preset.batch, lr=preset.bc_tail_lr,
                                       w=w, seed=seed + 1, bf16=preset.bf16, p_fixed=1.0, lr_constant=True,
-                                      log=lambda m, v=v: log(f"[{v} tail] {m}"))
+                                      log=lambda m, v=v: log(f"[{v} tail] {m}"), device=device)
             t = lap(f"train_{v}_tail", t)
         pl = planners[v]
         if v in reuse.get("open_loop", {}) and v in reuse.get("open_loop_other_rule", {}).get("metrics", {}):
@@ -401,7 +406,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
             "batch": preset.batch, "bc_lr": preset.bc_lr, "ss_warmup": preset.ss_warmup,
             "ss_full": preset.ss_full, "bc_tail_steps": preset.bc_tail_steps, "bc_tail_lr": preset.bc_tail_lr,
             "bf16": preset.bf16,
-            "ss_passes": preset.ss_passes, "history_dropout": preset.history_dropout,
+            "ss_passes": preset.ss_passes, "history_dropout": preset.history_dropout, "device": str(device),
             "curve_every": preset.curve_every, "curves": curves,
             "reward": asdict(reward), "extra_data": [str(e) for e in extra_data],
             "init_from": None if init_from is None else str(init_from),
@@ -463,7 +468,7 @@ def run_cache(data: Path, out: Path, preset_name: str, seed: int, variants, over
         summaries["init_variant"] = init_variant
     preset = asdict(replace(PRESETS[preset_name], **over))
     # Settings added later enter the key only when set, so that earlier runs keep their caches.
-    for k, default in (("history_dropout", 0.0),):
+    for k, default in (("history_dropout", 0.0), ("device", "cpu")):
         if preset.get(k) == default:
             preset.pop(k)
     key = json.dumps({"preset": preset, "seed": seed, "variants": list(variants),
@@ -489,6 +494,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--history-dropout", type=float, default=None,
                     help="past-motion dropout: the probability that a Stage-I training row's history action "
                          "tokens are hidden (train.bc.drop_history_actions; default: the preset's)")
+    ap.add_argument("--device", default=None,
+                    help="where Stage I trains: cpu (the default), cuda, cuda:N, or auto (CUDA when PyTorch sees "
+                         "a GPU); the VQ-VAE, Stage II and the evaluation stay on the CPU")
     ap.add_argument("--bc-lr", type=float, default=None,
                     help="the peak learning rate of Stage I's cosine schedule (default: the preset's), e.g. lower "
                          "for a DAgger round that continues from --init-from")
@@ -528,7 +536,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
                                        "eval_scenes", "ss_warmup", "ss_full", "bc_lr", "bc_tail_lr", "ss_passes",
-                                       "curve_every", "history_dropout")
+                                       "curve_every", "history_dropout", "device")
             if getattr(a, k) is not None}
     if a.bf16 is not None:
         over["bf16"] = a.bf16
