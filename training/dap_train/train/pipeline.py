@@ -215,10 +215,7 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
         check_schedule(preset.ss_warmup, preset.ss_full)
     except ValueError as e:
         raise SystemExit(f"--ss-warmup/--ss-full: {e}") from None
-    try:
-        device = training_device(preset.device)
-    except ValueError as e:
-        raise SystemExit(f"--device: {e}") from None
+    device = _device(preset.device)
     if not (math.isfinite(preset.bc_lr) and preset.bc_lr > 0):
         raise SystemExit(f"--bc-lr {preset.bc_lr}: expected a finite learning rate > 0")
     if preset.bc_tail_steps < 0 or not preset.bc_tail_lr > 0:
@@ -449,6 +446,14 @@ def run(data: Path, out: Path, preset_name: str, seed: int = 0, variants: tuple[
     return card
 
 
+def _device(name: str) -> torch.device:
+    """`--device` resolved (`auto` to what this machine has), or the run stopped saying why."""
+    try:
+        return training_device(name)
+    except ValueError as e:
+        raise SystemExit(f"--device: {e}") from None
+
+
 def run_cache(data: Path, out: Path, preset_name: str, seed: int, variants, over: dict, sac: SACBCConfig,
               extra: tuple[Path, ...] = (), init_from: Path | None = None, stage1_from: Path | None = None,
               init_variant: str | None = None) -> Path:
@@ -536,10 +541,12 @@ def main(argv: list[str] | None = None) -> None:
         return
     over = {k: getattr(a, k) for k in ("vq_steps", "bc_steps", "bc_tail_steps", "sac_steps", "batch", "max_train",
                                        "eval_scenes", "ss_warmup", "ss_full", "bc_lr", "bc_tail_lr", "ss_passes",
-                                       "curve_every", "history_dropout", "device")
+                                       "curve_every", "history_dropout")
             if getattr(a, k) is not None}
     if a.bf16 is not None:
         over["bf16"] = a.bf16
+    if a.device is not None:  # resolved here, so that `auto` keys the cache by the device it picked
+        over["device"] = str(_device(a.device))
     variants = tuple(v for v in a.variants.split(",") if v)
     sac = sac_config(a.sac)
     if a.bc_lr is not None and a.stage1_from is not None:
